@@ -1,0 +1,3 @@
+from smartbeam_cli.cli import main
+
+main()

@@ -1,0 +1,164 @@
+"""The engine: one plain loop over preallocated arrays, composing the blocks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from smartbeam_cli.controllers.base import Controller
+from smartbeam_cli.fusion import MinimumVarianceFusion, ObserverInput
+from smartbeam_cli.observers.base import Observer
+from smartbeam_cli.plant import DiscretePlant
+from smartbeam_cli.sensors import SensorArray
+
+
+@dataclass(frozen=True)
+class Loop:
+    """The blocks of one closed (or open) loop, ready to simulate.
+
+    Attributes
+    ----------
+    plant : DiscretePlant
+        The simulated plant (also the observer's and controller's model).
+    sensors : SensorArray
+        The sensors read each sample.
+    observer_input : ObserverInput
+        Fusion of all sensors, or one selected sensor.
+    observer : Observer
+        State observer.
+    controller : Controller
+        Controller (``OpenLoop`` for none).
+    """
+
+    plant: DiscretePlant
+    sensors: SensorArray
+    observer_input: ObserverInput
+    observer: Observer
+    controller: Controller
+
+
+@dataclass
+class SimulationResult:
+    """Named signals of one run, one row per sample ``k = 0..N-1``.
+
+    Attributes
+    ----------
+    t : ndarray (N,)
+        Time, s.
+    d : ndarray (N,)
+        Disturbance actuator drive, V.
+    x, x_hat : ndarray (N, n)
+        True state and the estimate used by the controller at sample k.
+    y, y_hat : ndarray (N,)
+        True controlled output ``C x`` and its estimate ``C x_hat``, V.
+    y_meas : ndarray (N,)
+        The observer's measurement (fused or single sensor), V.
+    z : ndarray (N, m)
+        Each sensor's measurement, V.
+    u : ndarray (N,)
+        Control input, V.
+    s : ndarray (N,)
+        Sliding variable ``c^T x_hat`` (NaN in open loop).
+    d_hat : ndarray (N,)
+        The observer's estimate of ``d(k)`` (known at sample k+1; NaN if none).
+    innovation : ndarray (N,)
+        ``c x_hat_prior(k) - y_meas(k)``: prediction error before the sample's correction.
+    """
+
+    t: np.ndarray
+    d: np.ndarray
+    x: np.ndarray
+    x_hat: np.ndarray
+    y: np.ndarray
+    y_hat: np.ndarray
+    y_meas: np.ndarray
+    z: np.ndarray
+    u: np.ndarray
+    s: np.ndarray
+    d_hat: np.ndarray
+    innovation: np.ndarray
+    sensor_names: list[str] = field(default_factory=list)
+    fused: bool = False
+
+    def to_pandas(self) -> pd.DataFrame:
+        """One row per sample with the columns of ``timeseries.csv``."""
+        cols = {"t": self.t, "d": self.d, "y": self.y, "u": self.u, "s": self.s,
+                "yhat": self.y_hat, "dhat": self.d_hat, "y_meas": self.y_meas}
+        for i in range(self.x.shape[1]):
+            cols[f"x{i + 1}"] = self.x[:, i]
+        for i in range(self.x.shape[1]):
+            cols[f"xhat{i + 1}"] = self.x_hat[:, i]
+        for i, name in enumerate(self.sensor_names):
+            cols[f"z_{name}"] = self.z[:, i]
+        if self.fused:
+            cols["z_fused"] = self.y_meas
+        return pd.DataFrame(cols)
+
+
+def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
+             x0: np.ndarray | None = None, x_hat0: np.ndarray | None = None) -> SimulationResult:
+    """Simulate ``len(disturbance)`` samples of the loop.
+
+    Per sample ``k``: measure, fuse, correct the estimate (current-form
+    observers), compute ``u(k)``, predict, and advance the plant with ``u(k)``
+    and ``d(k)``. One more measurement and correction after the last sample
+    gives the observer's estimate of the last ``d``.
+
+    Parameters
+    ----------
+    loop : Loop
+        The blocks.
+    disturbance : ndarray (N,)
+        ``d(k)``, V.
+    rng : numpy.random.Generator
+        Source of all measurement noise (drawn once, before the loop).
+    x0, x_hat0 : ndarray (n,), optional
+        Initial state and initial estimate (zeros by default).
+
+    Returns
+    -------
+    SimulationResult
+    """
+    plant, obs, ctrl = loop.plant, loop.observer, loop.controller
+    n, N, m = plant.n, len(disturbance), len(loop.sensors)
+    d = np.asarray(disturbance, dtype=float)
+    noise = loop.sensors.draw_noise(rng, N + 1)
+    x = np.zeros((N + 1, n))
+    x[0] = 0.0 if x0 is None else x0
+    x_hat = np.zeros((N, n))
+    z = np.zeros((N + 1, m))
+    y_meas = np.zeros(N + 1)
+    u = np.zeros(N)
+    s = np.full(N, np.nan)
+    innovation = np.zeros(N)
+    d_hat = np.full(N, np.nan)
+    state = obs.initial_state(np.zeros(n) if x_hat0 is None else x_hat0)
+    row = loop.observer_input.row
+    d_estimate = 0.0  # feed-forward estimate of d(k) before any is known
+
+    for k in range(N):
+        z[k] = loop.sensors.measure(x[k], noise[k])
+        y_meas[k] = loop.observer_input.combine(z[k])
+        innovation[k] = state[:n] @ row - y_meas[k]
+        state, x_hat[k] = obs.correct(state, y_meas[k])
+        if k > 0 and obs.has_disturbance_estimate:
+            d_hat[k - 1] = obs.disturbance_estimate(state)
+            d_estimate = d_hat[k - 1]  # best available estimate of d(k) is that of d(k-1)
+        d_ff = d[k] if ctrl.feedforward == "measured" else d_estimate
+        u[k], s[k] = ctrl.control(x_hat[k], d_ff)
+        state = obs.predict(state, x_hat[k], y_meas[k], u[k])
+        x[k + 1] = plant.step(x[k], u[k], d[k])
+
+    if obs.has_disturbance_estimate:
+        z_last = loop.sensors.measure(x[N], noise[N])
+        state, _ = obs.correct(state, loop.observer_input.combine(z_last))
+        d_hat[N - 1] = obs.disturbance_estimate(state)
+
+    return SimulationResult(
+        t=np.arange(N) * plant.tau, d=d, x=x[:N], x_hat=x_hat, y=x[:N] @ plant.C[0],
+        y_hat=x_hat @ plant.C[0], y_meas=y_meas[:N], z=z[:N], u=u, s=s, d_hat=d_hat,
+        innovation=innovation, sensor_names=list(loop.sensors.names),
+        fused=isinstance(loop.observer_input, MinimumVarianceFusion),
+    )

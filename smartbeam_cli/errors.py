@@ -1,0 +1,30 @@
+"""One family of errors, mapped by the CLI to exit code 2 and a one-line message."""
+
+from __future__ import annotations
+
+
+class SmartbeamError(Exception):
+    """Base of every error smartbeam reports to a user (bad input, bad design)."""
+
+    def __init__(self, reason: str, *, source: str | None = None, key: str | None = None):
+        self.reason = reason
+        self.source = source
+        self.key = key
+        super().__init__(self.one_line())
+
+    def one_line(self) -> str:
+        """Return ``file: key: reason`` with the parts that are known."""
+        parts = [p for p in (self.source, self.key) if p]
+        return ": ".join([*parts, self.reason.replace("\n", " ")])
+
+    def located(self, source: str | None = None, key: str | None = None) -> SmartbeamError:
+        """Return a copy that names ``source`` and ``key`` where this one does not."""
+        return type(self)(self.reason, source=self.source or source, key=self.key or key)
+
+
+class ScenarioError(SmartbeamError):
+    """The scenario file is missing, malformed, or holds an invalid value."""
+
+
+class DesignError(SmartbeamError):
+    """A design fails a hard check (existence condition, instability, singular gain)."""

@@ -1,0 +1,173 @@
+"""From a validated Scenario to blocks, a simulation, metrics and a design report.
+
+This is the only module that knows both the scenario schema and the blocks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from smartbeam_cli import __version__
+from smartbeam_cli._json import complex_list, finite_or_none
+from smartbeam_cli.controllers import OpenLoop, ReachingLawDSMC
+from smartbeam_cli.engine import Loop, SimulationResult, simulate
+from smartbeam_cli.errors import DesignError, SmartbeamError
+from smartbeam_cli.excitation import Schedule, Segment
+from smartbeam_cli.fusion import MinimumVarianceFusion, SingleSensor
+from smartbeam_cli.metrics import DEFINITIONS, compute_metrics
+from smartbeam_cli.observers import HOSMObserver, LuenbergerObserver
+from smartbeam_cli.plant import ContinuousPlant, paper_beam
+from smartbeam_cli.scenario import Scenario
+from smartbeam_cli.sensors import Sensor, SensorArray
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A scenario turned into blocks and signals, ready to run."""
+
+    scenario: Scenario
+    loop: Loop
+    disturbance: np.ndarray
+    schedule: Schedule
+    x0: np.ndarray
+    x_hat0: np.ndarray
+
+
+def build(scenario: Scenario, source: str | None = None) -> Experiment:
+    """Build every block of ``scenario``; design failures name ``source`` and the key.
+
+    Raises
+    ------
+    DesignError
+        A block refuses its parameters (failed existence condition, unstable
+        design, inconsistent shapes).
+    """
+    try:
+        return _build(scenario)
+    except SmartbeamError as exc:
+        raise exc.located(source=source) from None
+
+
+def _build(sc: Scenario) -> Experiment:
+    p = sc.plant
+    continuous = paper_beam() if p.A is None else ContinuousPlant(p.A, p.B, p.E, p.C)
+    n = continuous.n
+    discrete = continuous.discretize(p.tau)
+    plant = discrete.to_observable_canonical() if p.canonical else discrete
+    T_inv = np.linalg.inv(plant.transform)
+
+    sensors = []
+    for i, s in enumerate(sc.sensors):
+        row = continuous.C[0] if s.row is None else np.asarray(s.row, dtype=float)
+        if row.shape != (n,):
+            raise DesignError(f"row must have {n} entries, got {row.size}",
+                              key=f"sensors.{i}.row")
+        # Rows are given in the model's coordinates; the loop runs in the plant's.
+        sensors.append(Sensor(s.name, row @ T_inv, s.variance))
+    array = SensorArray(sensors)
+    observer_input = (MinimumVarianceFusion(array) if sc.fusion.enabled
+                      else SingleSensor(array, sc.fusion.sensor))
+
+    o = sc.observer
+    if o.kind == "hosm":
+        observer = HOSMObserver(plant, observer_input.row, o.A22s, o.lam, o.W, o.rho)
+    else:
+        poles = [complex(x.replace(" ", "")) if isinstance(x, str) else x for x in o.poles]
+        observer = LuenbergerObserver(plant, observer_input.row, poles)
+
+    c = sc.controller
+    if c.kind == "dsmc":
+        controller = ReachingLawDSMC(plant, c.c, c.q_tau, c.eps_tau, c.feedforward)
+        if c.feedforward == "estimated" and not observer.has_disturbance_estimate:
+            raise DesignError(f"the {o.kind} observer gives no disturbance estimate; use "
+                              "feedforward: none or measured", key="controller.feedforward")
+    else:
+        controller = OpenLoop()
+
+    schedule = Schedule([Segment(s.kind, s.duration, s.amplitude, s.frequency)
+                         for s in sc.excitation])
+    disturbance = schedule.signal(p.tau)
+    x0 = _vector(p.initial_state, n, "plant.initial_state")
+    x_hat0 = _vector(o.initial_estimate, n, "observer.initial_estimate")
+    loop = Loop(plant, array, observer_input, observer, controller)
+    return Experiment(sc, loop, disturbance, schedule, x0, x_hat0)
+
+
+def _vector(values, n: int, key: str) -> np.ndarray:
+    if values is None:
+        return np.zeros(n)
+    v = np.asarray(values, dtype=float)
+    if v.shape != (n,):
+        raise DesignError(f"must have {n} entries, got {v.size}", key=key)
+    return v
+
+
+def run(experiment: Experiment, seed: int | None = None) -> tuple[SimulationResult, dict]:
+    """Simulate with ``seed`` (default: the scenario's) and return the result and its metrics."""
+    seed = experiment.scenario.seed if seed is None else seed
+    rng = np.random.default_rng(seed)
+    result = simulate(experiment.loop, experiment.disturbance, rng, experiment.x0,
+                      experiment.x_hat0)
+    metrics = compute_metrics(result)
+    optional = {"disturbance_estimate_rms_error"}  # NaN by definition without dhat
+    bad = [k for k, v in metrics.items() if k not in optional and not np.isfinite(v)]
+    if bad:
+        raise SmartbeamError(f"simulation produced non-finite {', '.join(bad)}: the loop "
+                             "diverged", source=experiment.scenario.name)
+    return result, metrics
+
+
+def describe(experiment: Experiment) -> dict:
+    """The derived design: matrices, gains, eigenvalues, and every check's outcome."""
+    loop = experiment.loop
+    plant = loop.plant
+    if isinstance(loop.observer, HOSMObserver):
+        obs = loop.observer.design_report(disturbance_rate_bound=experiment.schedule.rate_bound())
+    else:
+        obs = loop.observer.design_report()
+    ctrl = loop.controller.design_report()
+    checks = [dict(block="observer", **c) for c in obs.get("checks", [])]
+    checks += [dict(block="controller", **c) for c in ctrl.get("checks", [])]
+    return {
+        "scenario": experiment.scenario.name,
+        "plant": {
+            "tau": plant.tau,
+            "Phi_tau": plant.Phi.tolist(),
+            "Gamma_tau": plant.Gamma[:, 0].tolist(),
+            "E_tau": plant.E_d[:, 0].tolist(),
+            "C": plant.C[0].tolist(),
+            "T": plant.transform.tolist(),
+            "open_loop_eigenvalues": complex_list(np.linalg.eigvals(plant.Phi)),
+        },
+        "observer_input": {
+            "label": loop.observer_input.label,
+            "variance": loop.observer_input.variance,
+            "weights": np.asarray(loop.observer_input.weights).tolist(),
+        },
+        "observer": {k: v for k, v in obs.items() if k != "checks"},
+        "controller": {k: v for k, v in ctrl.items() if k != "checks"},
+        "checks": checks,
+    }
+
+
+def _pairs(values) -> list:
+    from smartbeam_cli._json import complex_list
+
+    return complex_list(values)
+
+
+def metrics_document(experiment: Experiment, metrics: dict, seed: int) -> dict:
+    """The content of ``metrics.json``: values, definitions and where they came from."""
+    sc = experiment.scenario
+    return {
+        "scenario": sc.name,
+        "observer": sc.observer.kind,
+        "observer_input": experiment.loop.observer_input.label,
+        "controller": sc.controller.kind,
+        "seed": seed,
+        "smartbeam_version": __version__,
+        "metrics": {k: finite_or_none(v) for k, v in metrics.items()},
+        "definitions": {k: {"unit": u, "definition": d} for k, (u, d) in DEFINITIONS.items()},
+    }

@@ -1,0 +1,77 @@
+"""Measurement fusion: what the observer is given as its one measurement.
+
+Minimum-variance measurement fusion (paper, Section 3.2) of N sensors with
+independent noise and the same output row:
+
+.. math::
+
+    \\bar z = \\bar R \\sum_i R_i^{-1} z_i, \\qquad
+    \\bar R = \\Big(\\sum_i R_i^{-1}\\Big)^{-1}
+
+which is Eq. 14's variance. For two sensors it is
+:math:`\\bar z = z^i + R^i (R^i + R^j)^{-1} (z^j - z^i)`; the paper's printed
+Eq. 13 starts from :math:`z^j` instead, which would weight the sensors by more
+than one in total and not give Eq. 14 (see ``docs/paper-notes.md``).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+from smartbeam_cli.errors import DesignError
+from smartbeam_cli.sensors import SensorArray
+
+
+class ObserverInput(ABC):
+    """Maps the sensors' measurements ``z`` (shape ``(..., m)``) to one measurement."""
+
+    #: Output row of the combined measurement, shape (n,).
+    row: np.ndarray
+    #: Noise variance of the combined measurement, V^2.
+    variance: float
+    #: Label used in tables ("fused" or a sensor's name).
+    label: str
+
+    @abstractmethod
+    def combine(self, z: np.ndarray) -> np.ndarray:
+        """Return the observer's measurement, shape ``(...)``."""
+
+
+class SingleSensor(ObserverInput):
+    """Fusion off: the observer reads one named sensor."""
+
+    def __init__(self, sensors: SensorArray, name: str):
+        self.i = sensors.index(name)
+        self.row = sensors.rows[self.i]
+        self.variance = float(sensors.variances[self.i])
+        self.label = name
+        self.weights = np.eye(len(sensors))[self.i]
+
+    def combine(self, z: np.ndarray) -> np.ndarray:
+        return z[..., self.i]
+
+
+class MinimumVarianceFusion(ObserverInput):
+    """Fusion on: inverse-variance weighting of all sensors (Eqs. 13-14, N sensors).
+
+    Raises
+    ------
+    DesignError
+        If the sensors do not all measure the same output row: fusing different
+        quantities has no meaning as one measurement.
+    """
+
+    def __init__(self, sensors: SensorArray):
+        if not np.allclose(sensors.rows, sensors.rows[0], rtol=1e-12, atol=1e-12):
+            raise DesignError("fusion needs every sensor to measure the same output row",
+                              key="fusion.enabled")
+        information = 1.0 / sensors.variances
+        self.variance = float(1.0 / information.sum())  # Eq. 14
+        self.weights = information * self.variance
+        self.row = sensors.rows[0]
+        self.label = "fused"
+
+    def combine(self, z: np.ndarray) -> np.ndarray:
+        return z @ self.weights

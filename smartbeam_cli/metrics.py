@@ -1,0 +1,52 @@
+"""Performance indices of one run (paper Tables 3-5), computed from a SimulationResult.
+
+All indices are **sums over the N samples** ``k = 0..N-1``, not integrals:
+the paper's Table 3 values are consistent only with sums (for Gaussian-like
+errors, IAE^2 / (ISE * 2/pi) gives N = 1005-1072 samples, against the
+1000 samples of its 10 s run at 0.01 s). Multiply by ``tau`` for the
+integral approximation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from smartbeam_cli.engine import SimulationResult
+
+#: name -> (unit, definition); the order is the order of metrics.csv.
+DEFINITIONS = {
+    "observer_ise": ("V^2", "sum_k (yhat(k) - y(k))^2, yhat = C xhat(k), y = C x(k) true output"),
+    "observer_iae": ("V", "sum_k |yhat(k) - y(k)|"),
+    "innovation_ise": ("V^2", "sum_k (C xhat_prior(k) - y_meas(k))^2, prediction vs measurement"),
+    "innovation_iae": ("V", "sum_k |C xhat_prior(k) - y_meas(k)|"),
+    "state_error_rms": ("state units", "sqrt(mean_k ||xhat(k) - x(k)||^2)"),
+    "output_ise": ("V^2", "sum_k y(k)^2, true controlled output"),
+    "output_iae": ("V", "sum_k |y(k)|"),
+    "max_abs_output": ("V", "max_k |y(k)|"),
+    "max_abs_control": ("V", "max_k |u(k)|"),
+    "disturbance_estimate_rms_error": ("V", "sqrt(mean_k (dhat(k) - d(k))^2); NaN without dhat"),
+    "n_samples": ("1", "N, number of samples summed"),
+}
+
+
+def compute_metrics(result: SimulationResult) -> dict[str, float]:
+    """Return every index of :data:`DEFINITIONS` for one run."""
+    e_y = result.y_hat - result.y
+    e_x = result.x_hat - result.x
+    if np.all(np.isnan(result.d_hat)):
+        d_rms = float("nan")
+    else:
+        d_rms = float(np.sqrt(np.mean((result.d_hat - result.d) ** 2)))
+    return {
+        "observer_ise": float(np.sum(e_y**2)),
+        "observer_iae": float(np.sum(np.abs(e_y))),
+        "innovation_ise": float(np.sum(result.innovation**2)),
+        "innovation_iae": float(np.sum(np.abs(result.innovation))),
+        "state_error_rms": float(np.sqrt(np.mean(np.sum(e_x**2, axis=1)))),
+        "output_ise": float(np.sum(result.y**2)),
+        "output_iae": float(np.sum(np.abs(result.y))),
+        "max_abs_output": float(np.max(np.abs(result.y))),
+        "max_abs_control": float(np.max(np.abs(result.u))),
+        "disturbance_estimate_rms_error": d_rms,
+        "n_samples": float(len(result.t)),
+    }

@@ -1,0 +1,277 @@
+"""Scenario files: YAML parsed and validated once into typed objects.
+
+The schema is a set of pydantic models with ``extra="forbid"``: a misspelt key
+is an error, never a silent default. Nothing here simulates; see
+:mod:`smartbeam_cli.experiment` for turning a :class:`Scenario` into blocks.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from smartbeam_cli.errors import ScenarioError
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Vector = list[FiniteFloat]
+Matrix = list[list[FiniteFloat]]
+
+
+class _Spec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PlantSpec(_Spec):
+    """Plant model. Omit ``A, B, E, C`` for the paper's beam (Section 2, Eq. 1)."""
+
+    tau: Positive = Field(description="sampling interval, s (paper: 0.01)")
+    A: Matrix | None = Field(None, description="continuous system matrix, n x n, 1/s")
+    B: Vector | None = Field(None, description="control-input column, n entries")
+    E: Vector | None = Field(None, description="disturbance-input column, n entries")
+    C: Vector | None = Field(None, description="controlled-output row, n entries")
+    canonical: bool = Field(True, description="transform to observable canonical form")
+    initial_state: Vector | None = Field(None, description="x(0) in the simulated coordinates")
+
+    @model_validator(mode="after")
+    def _all_or_none(self):
+        given = [m is not None for m in (self.A, self.B, self.E, self.C)]
+        if any(given) and not all(given):
+            raise ValueError("give all of A, B, E, C or none of them (the paper's beam)")
+        return self
+
+
+class SensorSpec(_Spec):
+    """One sensor."""
+
+    name: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")]
+    variance: Positive = Field(description="measurement-noise variance R, V^2")
+    row: Vector | None = Field(None, description="output row in the model's coordinates "
+                                                 "(default: the plant's C)")
+
+
+class FusionSpec(_Spec):
+    """What the observer reads: the fused measurement or one sensor."""
+
+    enabled: bool = Field(description="minimum-variance fusion of all sensors")
+    sensor: str | None = Field(None, description="sensor read when fusion is off")
+
+
+class HOSMSpec(_Spec):
+    """Higher-order sliding-mode observer (Eqs. 5-12)."""
+
+    kind: Literal["hosm"]
+    A22s: FiniteFloat = Field(description="stable design parameter, |A22s| < 1")
+    lam: Positive = Field(description="super-twisting gain lambda")
+    W: Positive = Field(description="super-twisting gain W")
+    rho: Annotated[float, Field(gt=0, le=0.5)] = Field(description="exponent, 0 < rho <= 0.5")
+    initial_estimate: Vector | None = None
+
+
+class LuenbergerSpec(_Spec):
+    """Conventional observer by pole placement."""
+
+    kind: Literal["luenberger"]
+    poles: list[FiniteFloat | str] = Field(description="desired eigenvalues, e.g. 0.3 or "
+                                                       "'0.5+0.2j'")
+    initial_estimate: Vector | None = None
+
+    @field_validator("poles")
+    @classmethod
+    def _complex_strings(cls, v):
+        for p in v:
+            if isinstance(p, str):
+                try:
+                    z = complex(p.replace(" ", ""))
+                except ValueError:
+                    raise ValueError(f"{p!r} is not a number") from None
+                if not (math.isfinite(z.real) and math.isfinite(z.imag)):
+                    raise ValueError(f"{p!r} is not finite")
+        return v
+
+
+class DSMCSpec(_Spec):
+    """Discrete sliding-mode controller with Gao's reaching law (Eqs. 15-20)."""
+
+    kind: Literal["dsmc"]
+    c: Vector = Field(description="switching vector, n entries (canonical coordinates)")
+    q_tau: Positive = Field(description="q * tau, with 1 - q*tau > 0")
+    eps_tau: Positive = Field(description="epsilon * tau")
+    feedforward: Literal["none", "estimated", "measured"] = "none"
+
+
+class OpenLoopSpec(_Spec):
+    """No controller (u = 0)."""
+
+    kind: Literal["none"]
+
+
+class SegmentSpec(_Spec):
+    """One excitation segment."""
+
+    kind: Literal["sine", "constant", "zero"]
+    duration: Positive = Field(description="s, rounded to whole samples")
+    amplitude: FiniteFloat = Field(0.0, description="V")
+    frequency: NonNegative = Field(0.0, description="Hz (sine)")
+
+
+class Scenario(_Spec):
+    """A whole experiment."""
+
+    name: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")]
+    description: str = ""
+    seed: Annotated[int, Field(ge=0)] = Field(description="seed of the noise generator")
+    plant: PlantSpec
+    sensors: Annotated[list[SensorSpec], Field(min_length=1)]
+    fusion: FusionSpec
+    observer: Annotated[HOSMSpec | LuenbergerSpec, Field(discriminator="kind")]
+    controller: Annotated[DSMCSpec | OpenLoopSpec, Field(discriminator="kind")]
+    excitation: Annotated[list[SegmentSpec], Field(min_length=1)]
+
+    @field_validator("controller", mode="before")
+    @classmethod
+    def _none_shorthand(cls, v):
+        # `controller: none` reads as the open loop; YAML gives the string "none".
+        return {"kind": "none"} if v == "none" else v
+
+    @field_validator("fusion")
+    @classmethod
+    def _sensor_known(cls, v, info):
+        names = [s.name for s in info.data.get("sensors") or []]
+        if not v.enabled:
+            if v.sensor is None:
+                raise ValueError("fusion is off: name the sensor the observer reads "
+                                 "(fusion.sensor)")
+            if names and v.sensor not in names:
+                raise ValueError(f"no sensor named {v.sensor!r}; sensors are {names}")
+        return v
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
+    """Read, override and validate a scenario file.
+
+    Parameters
+    ----------
+    path : str or Path
+        YAML file.
+    overrides : list of str, optional
+        ``KEY.PATH=VALUE`` items; ``VALUE`` is read as YAML
+        (``sensors.0.variance=0.02``, ``observer.poles=[0.1,0.2,0.3,0.4]``).
+
+    Raises
+    ------
+    ScenarioError
+        One line naming the file, the key and the reason.
+    """
+    path = Path(path)
+    source = str(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ScenarioError("no such file", source=source) from None
+    except IsADirectoryError:
+        raise ScenarioError("is a directory, not a scenario file", source=source) from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"not UTF-8 text (byte {exc.start})", source=source) from None
+    except OSError as exc:
+        raise ScenarioError(exc.strerror or str(exc), source=source) from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        problem = getattr(exc, "problem", None) or "malformed YAML"
+        raise ScenarioError(f"{where}malformed YAML: {problem}", source=source) from None
+    if not isinstance(raw, dict):
+        raise ScenarioError("top level must be a mapping of keys", source=source)
+    return scenario_from_dict(raw, source=source, overrides=overrides)
+
+
+def scenario_from_dict(raw: dict, source: str = "<scenario>",
+                       overrides: list[str] | None = None) -> Scenario:
+    """Validate an already-parsed scenario mapping, after applying ``overrides``."""
+    raw = copy.deepcopy(raw)
+    for item in overrides or []:
+        apply_override(raw, item, source)
+    try:
+        return Scenario.model_validate(raw)
+    except ValidationError as exc:
+        raise ScenarioError(_summarise(exc), source=source) from None
+
+
+def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
+    """Set one ``KEY.PATH=VALUE`` in the raw mapping ``raw``, in place."""
+    key, sep, text = item.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ScenarioError(f"override {item!r} must look like KEY.PATH=VALUE", source="--set")
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        raise ScenarioError(f"value {text!r} is not valid YAML", source="--set", key=key) from None
+    parts = key.split(".")
+    node: Any = raw
+    for depth, part in enumerate(parts):
+        last = depth == len(parts) - 1
+        where = ".".join(parts[: depth + 1])
+        if isinstance(node, list):
+            if not part.lstrip("-").isdigit():
+                raise ScenarioError("expected a list index here", source="--set", key=where)
+            i = int(part)
+            if not -len(node) <= i < len(node):
+                raise ScenarioError(f"index {i} out of range (list has {len(node)} items)",
+                                    source="--set", key=where)
+            if last:
+                node[i] = value
+            else:
+                node = node[i]
+        elif isinstance(node, dict):
+            if last:
+                node[part] = value
+            else:
+                if part not in node or node[part] is None:
+                    node[part] = {}
+                node = node[part]
+        else:
+            raise ScenarioError(f"{'.'.join(parts[:depth])} is a value, not a mapping or list",
+                                source="--set", key=where)
+
+
+def _summarise(exc: ValidationError) -> str:
+    """All validation errors of ``exc`` as ``key: reason`` items on one line."""
+    items = []
+    for err in exc.errors():
+        # Drop the discriminator tag pydantic inserts into union locations.
+        loc = [str(p) for p in err["loc"] if p not in ("hosm", "luenberger", "dsmc", "none")
+               and not str(p).startswith("function-")]
+        key = ".".join(loc) or "<top level>"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+        elif err["type"] == "missing":
+            msg = "required key is missing"
+        elif msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        items.append(f"{key}: {msg}")
+    return "; ".join(items)
+
+
+def dump_scenario(scenario: Scenario) -> str:
+    """YAML text that loads back to an equal :class:`Scenario`."""
+    return yaml.safe_dump(scenario.model_dump(mode="json", exclude_none=True), sort_keys=False)

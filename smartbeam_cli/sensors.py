@@ -1,0 +1,76 @@
+"""Sensors: noisy measurements of output rows of the plant state.
+
+Each sensor ``i`` gives :math:`z_i(k) = c_i x(k) + n_i(k)` with
+:math:`n_i(k) \\sim \\mathcal N(0, R_i)` white and independent of the other
+sensors (paper, Section 4: sensor I has R = 0.01 V^2, sensor II R = 0.05 V^2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from smartbeam_cli.errors import DesignError
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """One sensor.
+
+    Parameters
+    ----------
+    name : str
+        Identifier, used for the ``z_<name>`` time-series column.
+    row : ndarray, shape (n,)
+        Output row in the plant's (canonical) coordinates, V per state unit.
+    variance : float
+        Measurement-noise variance :math:`R_i`, V^2.
+    """
+
+    name: str
+    row: np.ndarray
+    variance: float
+
+
+class SensorArray:
+    """A set of sensors read at the same instants.
+
+    Parameters
+    ----------
+    sensors : sequence of Sensor
+        At least one sensor; names must be unique.
+    """
+
+    def __init__(self, sensors: list[Sensor]):
+        if not sensors:
+            raise DesignError("at least one sensor is needed", key="sensors")
+        names = [s.name for s in sensors]
+        if len(set(names)) != len(names):
+            raise DesignError(f"sensor names must be unique, got {names}", key="sensors")
+        for i, s in enumerate(sensors):
+            if not (np.isfinite(s.variance) and s.variance > 0):
+                raise DesignError(f"variance must be > 0 V^2, got {s.variance}",
+                                  key=f"sensors.{i}.variance")
+        self.sensors = list(sensors)
+        self.names = names
+        self.rows = np.vstack([np.asarray(s.row, dtype=float) for s in sensors])  # (m, n)
+        self.variances = np.array([s.variance for s in sensors])  # (m,)
+
+    def __len__(self) -> int:
+        return len(self.sensors)
+
+    def index(self, name: str) -> int:
+        """Position of the sensor called ``name``."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise DesignError(f"no sensor named {name!r}; sensors are {self.names}") from None
+
+    def draw_noise(self, rng: np.random.Generator, n_samples: int) -> np.ndarray:
+        """Draw the measurement noise of ``n_samples`` samples, shape ``(n_samples, m)``, V."""
+        return rng.standard_normal((n_samples, len(self))) * np.sqrt(self.variances)
+
+    def measure(self, x: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """Return ``z = rows @ x + noise``; ``x`` has shape ``(..., n)``, result ``(..., m)``."""
+        return x @ self.rows.T + noise
