@@ -1,0 +1,210 @@
+"""The ``smartbeam`` command: a thin Typer layer over the library.
+
+It parses arguments, calls library functions, prints with Rich, and maps the
+:class:`~smartbeam_cli.errors.SmartbeamError` family to exit code 2 with a
+one-line message.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from smartbeam_cli import __version__
+from smartbeam_cli.errors import SmartbeamError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Simulate active vibration control of a piezo-actuated smart structure.",
+    pretty_exceptions_enable=False,
+)
+console = Console()
+err_console = Console(stderr=True)
+
+ScenarioArg = Annotated[Path, typer.Argument(help="Scenario YAML file.", show_default=False)]
+OutOpt = Annotated[Path, typer.Option("--out", help="Results folder.")]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override a scenario field: KEY.PATH=VALUE (repeatable).",
+                 show_default=False),
+]
+SeedOpt = Annotated[int | None, typer.Option("--seed", help="Noise seed (default: the "
+                                             "scenario's).", show_default=False)]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON on stdout for scripts.")]
+
+
+def _fail(exc: SmartbeamError) -> typer.Exit:
+    err_console.print(f"[bold red]error:[/] {exc.one_line()}", highlight=False, soft_wrap=True)
+    return typer.Exit(code=2)
+
+
+def _load(path: Path, overrides: list[str] | None):
+    from smartbeam_cli.experiment import build
+    from smartbeam_cli.scenario import load_scenario
+
+    scenario = load_scenario(path, overrides)
+    return build(scenario, source=str(path))
+
+
+def _run_one(path: Path, overrides, seed, out: Path):
+    """Run one scenario and write its folder; return its metrics document."""
+    from smartbeam_cli.experiment import metrics_document, run
+    from smartbeam_cli.output import metrics_frame, to_json, write_folder_atomically
+
+    experiment = _load(path, overrides)
+    seed = experiment.scenario.seed if seed is None else seed
+    result, metrics = run(experiment, seed)
+    doc = metrics_document(experiment, metrics, seed)
+    write_folder_atomically(out / experiment.scenario.name, {
+        "metrics.json": to_json(doc),
+        "metrics.csv": metrics_frame(metrics).to_csv(index=False),
+        "timeseries.csv": result.to_pandas().to_csv(index=False, float_format="%.10g"),
+    })
+    return experiment, doc
+
+
+def _warn_soft_checks(experiment) -> None:
+    from smartbeam_cli.experiment import describe
+
+    for check in describe(experiment)["checks"]:
+        if check.get("soft") and not check["passed"]:
+            err_console.print(f"[yellow]warning:[/] {experiment.scenario.name}: "
+                              f"{check['block']}: {check['name']} not met "
+                              f"(value {check['value']:.4g}); sufficient condition only",
+                              highlight=False, soft_wrap=True)
+
+
+def _fmt(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{v:.6g}"
+
+
+@app.command()
+def run(scenario: ScenarioArg, out: OutOpt = Path("results"), seed: SeedOpt = None,
+        set_: SetOpt = None, json_: JsonOpt = False) -> None:
+    """Run one scenario; write metrics.json, metrics.csv, timeseries.csv to OUT/<name>/."""
+    try:
+        experiment, doc = _run_one(scenario, set_, seed, out)
+    except SmartbeamError as exc:
+        raise _fail(exc) from None
+    if json_:
+        print(json.dumps(doc["metrics"], indent=2))
+        return
+    _warn_soft_checks(experiment)
+    table = Table(title=f"{doc['scenario']}: {doc['observer']} observer on "
+                        f"{doc['observer_input']}, controller {doc['controller']}, "
+                        f"seed {doc['seed']}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    table.add_column("unit")
+    for name, value in doc["metrics"].items():
+        table.add_row(name, _fmt(value), doc["definitions"][name]["unit"])
+    console.print(table)
+    console.print(f"wrote {out / doc['scenario']}/", highlight=False)
+
+
+@app.command()
+def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML files.")],
+            out: OutOpt = Path("results"), seed: SeedOpt = None) -> None:
+    """Run several scenarios and lay out the paper's Tables 3-5 side by side."""
+    from smartbeam_cli.output import long_frame, paper_tables, table_json, write_files_atomically
+
+    docs = []
+    try:
+        for path in scenarios:
+            docs.append(_run_one(path, None, seed, out)[1])
+        tables = paper_tables(docs)
+    except SmartbeamError as exc:
+        raise _fail(exc) from None
+    files = {"metrics_long.csv": long_frame(docs).to_csv(index=False)}
+    for name, df in tables.items():
+        files[f"{name}.csv"] = df.to_csv()
+        files[f"{name}.json"] = table_json(df)
+    write_files_atomically(out, files)
+    titles = {"table3": "Table 3: observer output-estimation indices",
+              "table4": "Table 4: closed loop with the HOSM observer",
+              "table5": "Table 5: closed loop with the conventional observer"}
+    for name, df in tables.items():
+        if df.empty:
+            continue
+        table = Table(title=titles[name])
+        table.add_column("observer input")
+        for col in df.columns:
+            table.add_column(col.replace("_", " "), justify="right")
+        for label, row in df.iterrows():
+            table.add_row(str(label), *[_fmt(v) for v in row])
+        console.print(table)
+    console.print(f"wrote {', '.join(sorted(files))} to {out}/", highlight=False)
+
+
+@app.command()
+def design(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False) -> None:
+    """Print the derived design (no simulation): matrices, gains, eigenvalues, checks."""
+    from smartbeam_cli.experiment import describe
+
+    try:
+        report = describe(_load(scenario, set_))
+    except SmartbeamError as exc:
+        raise _fail(exc) from None
+    if json_:
+        print(json.dumps(report, indent=2))
+        return
+    console.rule(f"design of {report['scenario']}")
+    for block in ("plant", "observer_input", "observer", "controller"):
+        table = Table(title=block, show_header=False)
+        table.add_column("name")
+        table.add_column("value")
+        for key, value in report[block].items():
+            table.add_row(key, _matrix_text(value))
+        console.print(table)
+    checks = Table(title="checks")
+    for col in ("block", "check", "passed", "value"):
+        checks.add_column(col)
+    for c in report["checks"]:
+        mark = "[green]yes[/]" if c["passed"] else ("[yellow]no (soft)[/]" if c.get("soft")
+                                                      else "[red]no[/]")
+        checks.add_row(c["block"], c["name"], mark, _fmt(c["value"]))
+    console.print(checks)
+
+
+def _matrix_text(value) -> str:
+    if isinstance(value, list) and value and isinstance(value[0], list) and \
+            len(value[0]) > 2:
+        return "\n".join(" ".join(f"{v:>12.6g}" for v in row) for row in value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_scalar_text(v) for v in value) + "]"
+    return _scalar_text(value)
+
+
+def _scalar_text(v) -> str:
+    if isinstance(v, list):
+        return f"{v[0]:.6g}{v[1]:+.6g}j"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"smartbeam {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(version: Annotated[bool, typer.Option("--version", callback=_version,
+                                                is_eager=True, help="Show the version.")]
+          = False) -> None:
+    """Simulate active vibration control of a piezo-actuated smart structure."""
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
