@@ -1,0 +1,34 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from smartbeam_cli.plant import paper_beam
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+
+
+@pytest.fixture(scope="session")
+def paper():
+    """The paper's printed values (tests/data/paper_values.yaml)."""
+    return yaml.safe_load((Path(__file__).parent / "data" / "paper_values.yaml").read_text())
+
+
+@pytest.fixture(scope="session")
+def plant():
+    """The paper's beam, ZOH at 0.01 s, in observable canonical form."""
+    return paper_beam().discretize(0.01).to_observable_canonical()
+
+
+def assert_close_except(derived, printed, tol, misprints=()):
+    """Compare element-wise at the printed precision, skipping listed misprints."""
+    derived = np.asarray(derived, dtype=float)
+    printed = np.asarray(printed, dtype=float)
+    tol = np.broadcast_to(np.asarray(tol, dtype=float), printed.shape)
+    for i in range(printed.size):
+        if i in misprints:
+            assert abs(derived[i] - printed[i]) > tol[i], f"element {i} is no misprint"
+        else:
+            assert abs(derived[i] - printed[i]) <= tol[i], (i, derived[i], printed[i])

@@ -1,0 +1,262 @@
+"""The smartbeam command: happy paths, outputs, and bad input."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from smartbeam_cli.cli import app
+from smartbeam_cli.scenario import dump_scenario, load_scenario, scenario_from_dict
+from tests.conftest import SCENARIOS
+
+runner = CliRunner()
+MAIN = SCENARIOS / "fused_hosm.yaml"
+PAPER = sorted((SCENARIOS / "paper").glob("*.yaml"))
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args], env={"COLUMNS": "120"})
+
+
+def scenario_file(tmp_path, edit=None, text=None, name="case.yaml"):
+    raw = yaml.safe_load(MAIN.read_text())
+    if edit:
+        edit(raw)
+    path = tmp_path / name
+    path.write_text(text if text is not None else yaml.safe_dump(raw))
+    return path
+
+
+def test_run_writes_the_three_files(tmp_path):
+    out = tmp_path / "out"
+    res = invoke("run", MAIN, "--out", out)
+    assert res.exit_code == 0, res.output
+    folder = out / "fused_hosm"
+    assert sorted(p.name for p in folder.iterdir()) == ["metrics.csv", "metrics.json",
+                                                          "timeseries.csv"]
+    doc = json.loads((folder / "metrics.json").read_text())
+    assert doc["observer"] == "hosm" and doc["observer_input"] == "fused"
+    assert doc["seed"] == 1
+    ts = pd.read_csv(folder / "timeseries.csv")
+    assert len(ts) == 1000
+    for col in ["t", "d", "y", "u", "s", "yhat", "dhat", "x1", "xhat4", "z_sensor_I",
+                "z_sensor_II", "z_fused"]:
+        assert col in ts.columns
+    # The table is computed from the time series it was written with.
+    assert doc["metrics"]["output_ise"] == pytest.approx(float(np.sum(ts["y"] ** 2)), rel=1e-8)
+    csv = pd.read_csv(folder / "metrics.csv")
+    assert csv.set_index("metric").loc["max_abs_control", "value"] == pytest.approx(
+        doc["metrics"]["max_abs_control"])
+
+
+def test_run_is_deterministic_and_seed_matters(tmp_path):
+    a = invoke("run", MAIN, "--out", tmp_path / "a", "--json")
+    b = invoke("run", MAIN, "--out", tmp_path / "b", "--json")
+    c = invoke("run", MAIN, "--out", tmp_path / "c", "--json", "--seed", "2")
+    assert a.exit_code == b.exit_code == c.exit_code == 0
+    assert json.loads(a.stdout) == json.loads(b.stdout)
+    assert json.loads(a.stdout) != json.loads(c.stdout)
+    ta = (tmp_path / "a" / "fused_hosm" / "timeseries.csv").read_bytes()
+    tb = (tmp_path / "b" / "fused_hosm" / "timeseries.csv").read_bytes()
+    assert ta == tb
+
+
+def test_set_overrides_reach_the_run(tmp_path):
+    res = invoke("run", MAIN, "--out", tmp_path, "--json",
+                 "--set", "sensors.0.variance=1e-8", "--set", "sensors.1.variance=5e-8",
+                 "--set", "observer.lam=10")
+    assert res.exit_code == 0, res.output
+    quiet = json.loads(res.stdout)
+    loud = json.loads(invoke("run", MAIN, "--out", tmp_path / "x", "--json").stdout)
+    assert quiet["output_ise"] < loud["output_ise"] / 100
+
+
+def test_open_loop_scenario(tmp_path):
+    res = invoke("run", SCENARIOS / "open_loop.yaml", "--out", tmp_path, "--json")
+    assert res.exit_code == 0, res.output
+    m = json.loads(res.stdout)
+    assert m["max_abs_control"] == 0.0
+    # Open-loop steady-state amplitude at 30.4 Hz, 0.4 V drive: |H| * 0.4 ~ 0.013 V.
+    assert 0.005 < m["max_abs_output"] < 0.05
+
+
+def test_compare_writes_paper_tables(tmp_path):
+    res = invoke("compare", *PAPER, "--out", tmp_path)
+    assert res.exit_code == 0, res.output
+    t3 = pd.read_csv(tmp_path / "table3.csv", index_col=0)
+    assert list(t3.index) == ["sensor_I", "sensor_II", "fused"]
+    assert list(t3.columns) == ["hosm_observer_ise", "hosm_observer_iae",
+                                "luenberger_observer_ise", "luenberger_observer_iae"]
+    for name in ("table4", "table5"):
+        t = pd.read_csv(tmp_path / f"{name}.csv", index_col=0)
+        assert list(t.columns) == ["output_ise", "output_iae", "max_abs_output",
+                                   "max_abs_control"]
+        assert t.shape == (3, 4)
+        j = json.loads((tmp_path / f"{name}.json").read_text())
+        assert j["fused"]["output_ise"] == pytest.approx(t.loc["fused", "output_ise"])
+    long = pd.read_csv(tmp_path / "metrics_long.csv")
+    assert set(long["scenario"]) == {p.stem for p in PAPER}
+    # Table cells are the per-scenario metrics, not computed on the side.
+    one = json.loads((tmp_path / "hosm_fused" / "metrics.json").read_text())
+    assert t3.loc["fused", "hosm_observer_ise"] == pytest.approx(one["metrics"]["observer_ise"])
+    assert "Table 3" in res.stdout and "Table 5" in res.stdout
+
+
+def test_compare_refuses_two_scenarios_for_one_cell(tmp_path):
+    res = invoke("compare", PAPER[0], PAPER[0], "--out", tmp_path)
+    assert res.exit_code == 2
+    assert "both fill" in res.stderr
+
+
+def test_design_json_reports_every_block():
+    res = invoke("design", MAIN, "--json")
+    assert res.exit_code == 0, res.output
+    rep = json.loads(res.stdout)
+    assert set(rep) >= {"plant", "observer", "controller", "checks", "observer_input"}
+    assert len(rep["plant"]["Phi_tau"]) == 4
+    assert len(rep["observer"]["Gl"]) == 4 and len(rep["controller"]["F"]) == 4
+    assert all(c["passed"] for c in rep["checks"])
+    assert rep["observer_input"]["variance"] == pytest.approx(1 / (100 + 20))
+
+
+def test_design_human_output():
+    res = invoke("design", MAIN)
+    assert res.exit_code == 0
+    for word in ("Phi_tau", "Gamma_tau", "Gl", "Gn", "closed_loop_eigenvalues", "checks"):
+        assert word in res.stdout
+
+
+def test_soft_check_warns_but_runs(tmp_path):
+    path = scenario_file(tmp_path, lambda r: r["excitation"][1].update(amplitude=2.0))
+    res = invoke("run", path, "--out", tmp_path / "o")
+    assert res.exit_code == 0
+    assert "warning" in res.stderr and "Eq. 11" in res.stderr
+
+
+# ---------------------------------------------------------------- bad input
+
+
+def _set(path, value):
+    def edit(raw):
+        node = raw
+        for p in path[:-1]:
+            node = node[p]
+        node[path[-1]] = value
+    return edit
+
+
+BAD = [
+    ("unknown-key", lambda r: r["observer"].update(lamda=3), None, "observer.lamda",
+     "unknown key"),
+    ("wrong-type", _set(["observer", "W"], "four"), None, "observer.W", "number"),
+    ("negative-variance", _set(["sensors", 0, "variance"], -0.01), None, "sensors.0.variance",
+     "greater than 0"),
+    ("empty-schedule", _set(["excitation"], []), None, "excitation", "at least 1"),
+    ("missing-key", lambda r: r.pop("seed"), None, "seed", "missing"),
+    ("unknown-observer", _set(["observer", "kind"], "kalman"), None, "observer", "kalman"),
+    ("fusion-off-unknown-sensor", _set(["fusion"], {"enabled": False, "sensor": "III"}), None,
+     "fusion", "no sensor named"),
+    ("malformed-yaml", None, "name: [unclosed\n", "line", "malformed YAML"),
+    ("not-a-mapping", None, "- just\n- a list\n", "", "mapping"),
+    ("not-utf8", None, b"name: caf\xe9\n", "", "UTF-8"),
+    ("unstable-design", _set(["controller", "c"], [0.0, 0.0, 0.0, 1.0]), None, "controller.c",
+     "unstable design"),
+    ("q_tau-too-big", _set(["controller", "q_tau"], 1.5), None, "controller.q_tau",
+     "1 - q_tau"),
+    ("poles-outside", _set(["observer"], {"kind": "luenberger", "poles": [0.3, 0.8, -0.3, 1.1]}),
+     None, "observer.poles", "unit circle"),
+    ("A22s-unstable", _set(["observer", "A22s"], 1.5), None, "observer.A22s", "unit circle"),
+    ("nyquist", _set(["excitation", 0, "frequency"], 60.0), None, "excitation.0.frequency",
+     "Nyquist"),
+    ("plant-partial", _set(["plant", "A"], [[0, 1], [-1, 0]]), None, "plant",
+     "all of A, B, E, C"),
+    ("feedforward-estimated-conventional",
+     lambda r: (r.update(observer={"kind": "luenberger", "poles": [0.3, 0.8, -0.3, -0.8]}),
+                r["controller"].update(feedforward="estimated")), None,
+     "controller.feedforward", "no disturbance estimate"),
+]
+
+
+@pytest.mark.parametrize("command", ["run", "design"])
+@pytest.mark.parametrize("case,edit,text,key,reason", BAD, ids=[b[0] for b in BAD])
+def test_bad_input_gets_one_line_and_exit_2(tmp_path, command, case, edit, text, key, reason):
+    if isinstance(text, bytes):
+        path = tmp_path / "case.yaml"
+        path.write_bytes(text)
+    else:
+        path = scenario_file(tmp_path, edit, text)
+    out = tmp_path / "out"
+    args = [command, path] + (["--out", out] if command == "run" else [])
+    res = invoke(*args)
+    assert res.exit_code == 2, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert str(path) in lines[0] and key in lines[0] and reason in lines[0], lines[0]
+    assert "Traceback" not in res.output
+    assert not out.exists()
+
+
+def test_missing_file(tmp_path):
+    res = invoke("run", tmp_path / "nope.yaml", "--out", tmp_path / "o")
+    assert res.exit_code == 2
+    assert "nope.yaml: no such file" in res.stderr
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("item,reason", [
+    ("observer", "KEY.PATH=VALUE"),
+    ("sensors.7.variance=1", "out of range"),
+    ("sensors.x.variance=1", "list index"),
+    ("observer.lam=[1", "not valid YAML"),
+    ("seed.deeper=1", "not a mapping"),
+])
+def test_bad_overrides(tmp_path, item, reason):
+    res = invoke("run", MAIN, "--out", tmp_path / "o", "--set", item)
+    assert res.exit_code == 2
+    assert reason in res.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_override_to_unknown_key_is_an_error(tmp_path):
+    res = invoke("run", MAIN, "--out", tmp_path / "o", "--set", "observer.gain=3")
+    assert res.exit_code == 2 and "observer.gain: unknown key" in res.stderr
+
+
+def test_failed_run_keeps_the_previous_results(tmp_path):
+    out = tmp_path / "out"
+    assert invoke("run", MAIN, "--out", out).exit_code == 0
+    before = (out / "fused_hosm" / "metrics.json").read_bytes()
+    bad = invoke("run", MAIN, "--out", out, "--set", "observer.A22s=2")
+    assert bad.exit_code == 2
+    assert (out / "fused_hosm" / "metrics.json").read_bytes() == before
+    assert [p.name for p in out.iterdir()] == ["fused_hosm"]  # no temporary leftovers
+
+
+# ---------------------------------------------------------------- scenarios
+
+
+@pytest.mark.parametrize("path", [MAIN, SCENARIOS / "open_loop.yaml", *PAPER],
+                         ids=lambda p: Path(p).stem)
+def test_shipped_scenarios_round_trip(path):
+    sc = load_scenario(path)
+    assert sc.name == Path(path).stem
+    again = scenario_from_dict(yaml.safe_load(dump_scenario(sc)))
+    assert again == sc
+
+
+def test_paper_scenarios_differ_only_in_observer_and_input():
+    scs = [load_scenario(p) for p in PAPER]
+    keys = {(s.observer.kind, "fused" if s.fusion.enabled else s.fusion.sensor) for s in scs}
+    assert len(keys) == 6
+    for s in scs:
+        assert s.plant == scs[0].plant and s.sensors == scs[0].sensors
+        assert s.controller == scs[0].controller and s.excitation == scs[0].excitation
+
+
+def test_version():
+    res = invoke("--version")
+    assert res.exit_code == 0 and "smartbeam" in res.stdout

@@ -1,0 +1,81 @@
+"""Reaching-law DSMC: gains from Eq. 19, the reaching law Eq. 15 verified in closed loop."""
+
+import numpy as np
+import pytest
+
+from smartbeam_cli.controllers import ReachingLawDSMC
+from smartbeam_cli.errors import DesignError
+
+C_PAPER = [-0.045, -0.255, -0.05, 1.0]
+
+
+def dsmc(plant, **kw):
+    args = dict(c=C_PAPER, q_tau=0.01, eps_tau=0.001) | kw
+    return ReachingLawDSMC(plant, **args)
+
+
+def test_reaching_law_holds_with_exact_state(plant):
+    # Independent check of Eq. 15: s(k+1) - s(k) = -q tau s(k) - eps tau sgn(s(k)).
+    ctrl = dsmc(plant)
+    c = np.array(C_PAPER)
+    x = np.array([0.02, -0.01, 0.03, 0.01])
+    for _ in range(200):
+        u, s = ctrl.control(x, 0.0)
+        x_next = plant.step(x, u, 0.0)
+        assert c @ x_next - s == pytest.approx(-0.01 * s - 0.001 * np.sign(s), abs=1e-12)
+        x = x_next
+
+
+def test_measured_feedforward_cancels_disturbance_in_s(plant):
+    ctrl = dsmc(plant, feedforward="measured")
+    c = np.array(C_PAPER)
+    x = np.array([0.02, -0.01, 0.03, 0.01])
+    for d in np.linspace(-1, 1, 50):
+        u, s = ctrl.control(x, d)
+        x = plant.step(x, u, d)
+        assert c @ x == pytest.approx(0.99 * s - 0.001 * np.sign(s), abs=1e-12)
+
+
+def test_gains_and_printed_law(plant, paper):
+    ctrl = dsmc(plant)
+    cG = np.array(C_PAPER) @ plant.Gamma[:, 0]
+    assert ctrl.gamma == pytest.approx(-0.001 / cG)
+    # The printed law's s coefficient is 1 - q tau.
+    assert 1 - ctrl.q_tau == pytest.approx(paper["controller"]["printed_law"]["s_coefficient"])
+    # Its d coefficient is not (c E / c Gamma) -- documented in docs/paper-notes.md.
+    printed_d = paper["controller"]["printed_law"]["d_coefficient"]
+    assert abs(abs(ctrl.d_gain) - printed_d) > 0.01
+
+
+def test_closed_loop_eigenvalues_are_sliding_ones_plus_reaching_rate(plant):
+    ctrl = dsmc(plant)
+    cl = np.sort_complex(ctrl.closed_loop_eigenvalues)
+    sliding = ctrl.sliding_eigenvalues
+    # One sliding eigenvalue is 0 (the projection); it is replaced by 1 - q tau.
+    expected = np.sort_complex(np.append(sliding[np.abs(sliding) > 1e-9], 1 - 0.01))
+    np.testing.assert_allclose(cl, expected, atol=1e-9)
+    assert np.all(np.abs(cl) < 1)
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(q_tau=1.0), "1 - q_tau"),
+    (dict(q_tau=-0.1), "q_tau must be > 0"),
+    (dict(eps_tau=0.0), "eps_tau"),
+    (dict(c=[1.0, 0.0, 0.0]), "4 entries"),
+    (dict(feedforward="magic"), "feedforward"),
+], ids=["q_tau-1", "q_tau-negative", "eps-zero", "c-short", "ff-unknown"])
+def test_bad_parameters_are_refused(plant, kw, match):
+    with pytest.raises(DesignError, match=match):
+        dsmc(plant, **kw)
+
+
+def test_c_orthogonal_to_gamma_is_refused(plant):
+    g = plant.Gamma[:, 0]
+    c = np.array([g[1], -g[0], 0.0, 0.0])
+    with pytest.raises(DesignError, match="Gamma_tau = 0"):
+        dsmc(plant, c=c)
+
+
+def test_unstable_sliding_surface_is_refused(plant):
+    with pytest.raises(DesignError, match="unstable design"):
+        dsmc(plant, c=[0.0, 0.0, 0.0, 1.0], q_tau=0.01)
