@@ -11,7 +11,6 @@ from pathlib import Path
 import pandas as pd
 
 from smartbeam_cli.errors import SmartbeamError
-
 from smartbeam_cli.metrics import DEFINITIONS
 
 #: Columns of the paper's tables, in the paper's order.

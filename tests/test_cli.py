@@ -260,3 +260,29 @@ def test_paper_scenarios_differ_only_in_observer_and_input():
 def test_version():
     res = invoke("--version")
     assert res.exit_code == 0 and "smartbeam" in res.stdout
+
+
+def test_custom_second_order_plant_with_complex_poles(tmp_path):
+    # A lightly damped 2-state oscillator: any n works, and complex poles are accepted.
+    def edit(raw):
+        raw["plant"].update(A=[[0.0, 1.0], [-400.0, -0.8]], B=[0.0, 1.0], E=[0.0, 0.5],
+                            C=[1.0, 0.0])
+        raw["observer"] = {"kind": "luenberger", "poles": ["0.5+0.2j", "0.5-0.2j"]}
+        raw["controller"]["c"] = [1.0, 0.5]  # sliding eigenvalue 0.315 in canonical form
+        raw["excitation"] = [{"kind": "sine", "frequency": 3.0, "amplitude": 1.0,
+                              "duration": 1.0}]
+    path = scenario_file(tmp_path, edit)
+    rep = json.loads(invoke("design", path, "--json").stdout)
+    eig = np.sort_complex([complex(*e) if isinstance(e, list) else complex(e)
+                           for e in rep["observer"]["error_eigenvalues"]])
+    np.testing.assert_allclose(eig, [0.5 - 0.2j, 0.5 + 0.2j], atol=1e-9)
+    res = invoke("run", path, "--out", tmp_path / "o", "--json")
+    assert res.exit_code == 0, res.output
+    ts = pd.read_csv(tmp_path / "o" / "fused_hosm" / "timeseries.csv")
+    assert "x2" in ts.columns and "x3" not in ts.columns and len(ts) == 100
+
+
+def test_controller_none_shorthand_runs_open_loop(tmp_path):
+    res = invoke("run", MAIN, "--out", tmp_path, "--json", "--set", "controller=none")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["max_abs_control"] == 0.0

@@ -10,7 +10,7 @@ C_PAPER = [-0.045, -0.255, -0.05, 1.0]
 
 
 def dsmc(plant, **kw):
-    args = dict(c=C_PAPER, q_tau=0.01, eps_tau=0.001) | kw
+    args = {"c": C_PAPER, "q_tau": 0.01, "eps_tau": 0.001} | kw
     return ReachingLawDSMC(plant, **args)
 
 
@@ -58,11 +58,11 @@ def test_closed_loop_eigenvalues_are_sliding_ones_plus_reaching_rate(plant):
 
 
 @pytest.mark.parametrize("kw,match", [
-    (dict(q_tau=1.0), "1 - q_tau"),
-    (dict(q_tau=-0.1), "q_tau must be > 0"),
-    (dict(eps_tau=0.0), "eps_tau"),
-    (dict(c=[1.0, 0.0, 0.0]), "4 entries"),
-    (dict(feedforward="magic"), "feedforward"),
+    ({"q_tau": 1.0}, "1 - q_tau"),
+    ({"q_tau": -0.1}, "q_tau must be > 0"),
+    ({"eps_tau": 0.0}, "eps_tau"),
+    ({"c": [1.0, 0.0, 0.0]}, "4 entries"),
+    ({"feedforward": "magic"}, "feedforward"),
 ], ids=["q_tau-1", "q_tau-negative", "eps-zero", "c-short", "ff-unknown"])
 def test_bad_parameters_are_refused(plant, kw, match):
     with pytest.raises(DesignError, match=match):

@@ -12,7 +12,8 @@ ROW = np.array([1.0, 0, 0, 0])
 
 def array(variances, rows=None):
     rows = rows or [ROW] * len(variances)
-    return SensorArray([Sensor(f"s{i}", r, v) for i, (r, v) in enumerate(zip(rows, variances))])
+    pairs = enumerate(zip(rows, variances, strict=True))
+    return SensorArray([Sensor(f"s{i}", r, v) for i, (r, v) in pairs])
 
 
 @pytest.mark.parametrize("variances", [[0.01, 0.05], [0.02, 0.02, 0.08], [1.0]],

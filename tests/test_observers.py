@@ -121,11 +121,11 @@ def test_hosm_refuses_nonminimum_phase_triple():
 
 
 @pytest.mark.parametrize("kw,match", [
-    (dict(A22s=1.0), "A22s"), (dict(lam=0.0), "lam"), (dict(W=-1.0), "W"),
-    (dict(rho=0.7), "rho"),
+    ({"A22s": 1.0}, "A22s"), ({"lam": 0.0}, "lam"), ({"W": -1.0}, "W"),
+    ({"rho": 0.7}, "rho"),
 ], ids=["A22s-unstable", "lam-zero", "W-negative", "rho-too-large"])
 def test_hosm_refuses_bad_parameters(plant, kw, match):
-    args = dict(A22s=0.05, lam=14, W=4, rho=0.5) | kw
+    args = {"A22s": 0.05, "lam": 14, "W": 4, "rho": 0.5} | kw
     with pytest.raises(DesignError, match=match):
         HOSMObserver(plant, plant.C[0], **args)
 

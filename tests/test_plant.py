@@ -52,8 +52,8 @@ def test_modes_match_table1():
 
 def test_discrete_matrices_match_printed(plant, paper):
     p = paper
-    assert_close_except(plant.Phi[:, 0], p["Phi_tau_first_column"]["value"],
-                        p["Phi_tau_first_column"]["abs_tol"], p["Phi_tau_first_column"]["misprints"])
+    phi = p["Phi_tau_first_column"]
+    assert_close_except(plant.Phi[:, 0], phi["value"], phi["abs_tol"], phi["misprints"])
     assert_close_except(plant.Gamma[:, 0], p["Gamma_tau"]["value"], p["Gamma_tau"]["abs_tol"])
     assert_close_except(plant.E_d[:, 0], p["E_tau"]["value"], p["E_tau"]["abs_tol"],
                         p["E_tau"]["misprints"])
@@ -95,12 +95,12 @@ def test_unobservable_plant_is_refused():
 
 
 @pytest.mark.parametrize("bad", [
-    dict(A=[[1, 2, 3]]),
-    dict(B=[1, 2, 3]),
-    dict(C=[1.0, float("nan")]),
+    {"A": [[1, 2, 3]]},
+    {"B": [1, 2, 3]},
+    {"C": [1.0, float("nan")]},
 ], ids=["A-not-square", "B-wrong-length", "C-nan"])
 def test_bad_continuous_model_is_refused(bad):
-    kw = dict(A=[[0, 1], [-1, -0.1]], B=[0, 1], E=[0, 1], C=[1, 0])
+    kw = {"A": [[0, 1], [-1, -0.1]], "B": [0, 1], "E": [0, 1], "C": [1, 0]}
     kw.update(bad)
     with pytest.raises(DesignError):
         ContinuousPlant(**kw)
