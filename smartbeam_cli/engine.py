@@ -141,7 +141,7 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
     for k in range(N):
         z[k] = loop.sensors.measure(x[k], noise[k])
         y_meas[k] = loop.observer_input.combine(z[k])
-        innovation[k] = state[:n] @ row - y_meas[k]
+        innovation[k] = obs.prior(state) @ row - y_meas[k]
         state, x_hat[k] = obs.correct(state, y_meas[k])
         if k > 0 and obs.has_disturbance_estimate:
             d_hat[k - 1] = obs.disturbance_estimate(state)

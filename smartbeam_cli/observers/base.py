@@ -51,6 +51,10 @@ class Observer(ABC):
     def predict(self, state: np.ndarray, x_hat: np.ndarray, y_meas: float, u: float) -> np.ndarray:
         """Return the state holding the prediction of ``x(k+1)`` given ``u(k)`` (V)."""
 
+    def prior(self, state: np.ndarray) -> np.ndarray:
+        """The prediction :math:`\\hat x(k|k-1)` held in ``state`` before :meth:`correct`."""
+        return state[: self.n]
+
     def disturbance_estimate(self, state: np.ndarray) -> float:
         """Estimate of ``d(k-1)`` (V) available after :meth:`correct` at sample ``k``.
 
