@@ -175,6 +175,32 @@ def design(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False) -
     console.print(checks)
 
 
+@app.command()
+def validate(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML files.")],
+             set_: SetOpt = None) -> None:
+    """Check scenarios (schema and design) without running them; exit 2 if any fails."""
+    failed = 0
+    for path in scenarios:
+        try:
+            _load(path, set_)
+        except SmartbeamError as exc:
+            failed += 1
+            err_console.print(f"[bold red]error:[/] {exc.one_line()}", highlight=False,
+                              soft_wrap=True)
+        else:
+            console.print(f"ok: {path}", highlight=False)
+    if failed:
+        raise typer.Exit(code=2)
+
+
+@app.command()
+def schema() -> None:
+    """Print the JSON Schema of scenario files (for editor autocompletion)."""
+    from smartbeam_cli.scenario import scenario_schema
+
+    print(json.dumps(scenario_schema(), indent=2))
+
+
 def _matrix_text(value) -> str:
     if isinstance(value, list) and value and isinstance(value[0], list) and \
             len(value[0]) > 2:

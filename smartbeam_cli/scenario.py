@@ -8,6 +8,7 @@ is an error, never a silent default. Nothing here simulates; see
 from __future__ import annotations
 
 import copy
+import difflib
 import math
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -200,19 +201,25 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
         raise ScenarioError(f"{where}malformed YAML: {problem}", source=source) from None
     if not isinstance(raw, dict):
         raise ScenarioError("top level must be a mapping of keys", source=source)
-    return scenario_from_dict(raw, source=source, overrides=overrides)
+    return scenario_from_dict(raw, source=source, overrides=overrides, text=text)
 
 
 def scenario_from_dict(raw: dict, source: str = "<scenario>",
-                       overrides: list[str] | None = None) -> Scenario:
-    """Validate an already-parsed scenario mapping, after applying ``overrides``."""
+                       overrides: list[str] | None = None, text: str | None = None) -> Scenario:
+    """Validate an already-parsed scenario mapping, after applying ``overrides``.
+
+    ``text``, the YAML the mapping was read from, lets errors give line and column.
+    """
     raw = copy.deepcopy(raw)
+    overridden = set()
     for item in overrides or []:
         apply_override(raw, item, source)
+        overridden.add(item.partition("=")[0].strip())
     try:
         return Scenario.model_validate(raw)
     except ValidationError as exc:
-        raise ScenarioError(_summarise(exc), source=source) from None
+        root = _compose(text)
+        raise ScenarioError(_summarise(exc, root, overridden), source=source) from None
 
 
 def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
@@ -253,23 +260,78 @@ def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
                                 source="--set", key=where)
 
 
-def _summarise(exc: ValidationError) -> str:
-    """All validation errors of ``exc`` as ``key: reason`` items on one line."""
+def _summarise(exc: ValidationError, root=None, overridden=frozenset()) -> str:
+    """All validation errors of ``exc`` as ``key (line L, column C): reason`` on one line."""
     items = []
     for err in exc.errors():
         # Drop the discriminator tag pydantic inserts into union locations.
-        loc = [str(p) for p in err["loc"] if p not in ("hosm", "luenberger", "dsmc", "none")
+        loc = [p for p in err["loc"] if p not in ("hosm", "luenberger", "dsmc", "none")
                and not str(p).startswith("function-")]
-        key = ".".join(loc) or "<top level>"
+        key = ".".join(str(p) for p in loc) or "<top level>"
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
+            close = difflib.get_close_matches(str(loc[-1]), _FIELD_NAMES, n=1, cutoff=0.6)
+            if close:
+                msg += f" (did you mean {close[0]!r}?)"
         elif err["type"] == "missing":
             msg = "required key is missing"
         elif msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
-        items.append(f"{key}: {msg}")
+        if any(key == o or key.startswith(o + ".") for o in overridden):
+            where = " (from --set)"
+        else:
+            mark = _mark(root, loc)
+            where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+        items.append(f"{key}{where}: {msg}")
     return "; ".join(items)
+
+
+def _compose(text: str | None):
+    """The YAML node tree of ``text`` (with positions), or None."""
+    if text is None:
+        return None
+    try:
+        return yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError:
+        return None
+
+
+def _mark(node, loc):
+    """Start mark of the deepest node of ``loc`` present in the YAML tree."""
+    mark = None
+    for part in loc:
+        if isinstance(node, yaml.MappingNode):
+            match = [(k, v) for k, v in node.value if k.value == str(part)]
+            if not match:
+                break
+            key_node, node = match[0]
+            mark = key_node.start_mark
+        elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) \
+                and -len(node.value) <= part < len(node.value):
+            node = node.value[part]
+            mark = node.start_mark
+        else:
+            break
+    return mark
+
+
+def _field_names() -> list[str]:
+    names = set()
+    for model in _Spec.__subclasses__():
+        names.update(model.model_fields)
+    return sorted(names)
+
+
+_FIELD_NAMES = _field_names()
+
+
+def scenario_schema() -> dict:
+    """JSON Schema of scenario files, for editors' YAML language servers."""
+    schema = Scenario.model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "smartbeam scenario"
+    return schema
 
 
 def dump_scenario(scenario: Scenario) -> str:

@@ -223,7 +223,7 @@ def test_bad_overrides(tmp_path, item, reason):
 
 def test_override_to_unknown_key_is_an_error(tmp_path):
     res = invoke("run", MAIN, "--out", tmp_path / "o", "--set", "observer.gain=3")
-    assert res.exit_code == 2 and "observer.gain: unknown key" in res.stderr
+    assert res.exit_code == 2 and "observer.gain (from --set): unknown key" in res.stderr
 
 
 def test_failed_run_keeps_the_previous_results(tmp_path):
@@ -286,3 +286,47 @@ def test_controller_none_shorthand_runs_open_loop(tmp_path):
     res = invoke("run", MAIN, "--out", tmp_path, "--json", "--set", "controller=none")
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["max_abs_control"] == 0.0
+
+
+# ---------------------------------------------------------------- validate, schema, locations
+
+
+def test_validate_reports_each_file(tmp_path):
+    bad = scenario_file(tmp_path, lambda r: r["observer"].update(lamda=3), name="bad.yaml")
+    res = invoke("validate", MAIN, bad, *PAPER)
+    assert res.exit_code == 2
+    assert f"ok: {MAIN}" in res.stdout and res.stdout.count("ok: ") == 1 + len(PAPER)
+    assert "bad.yaml" in res.stderr and "did you mean 'lam'?" in res.stderr
+    assert invoke("validate", MAIN).exit_code == 0
+
+
+def test_errors_give_yaml_line_and_column(tmp_path):
+    text = MAIN.read_text().replace("  W: 4\n", "  W: four\n").replace("lam: 14", "lamda: 14")
+    path = tmp_path / "typo.yaml"
+    path.write_text(text)
+    lines = text.splitlines()
+    w_line = next(i for i, line in enumerate(lines) if line.startswith("  W: four")) + 1
+    lam_line = next(i for i, line in enumerate(lines) if line.startswith("  lamda:")) + 1
+    res = invoke("validate", path)
+    assert res.exit_code == 2
+    msg = res.stderr
+    # Every error at once, each with its place in the file.
+    assert f"observer.W (line {w_line}, column 3)" in msg
+    assert f"observer.lamda (line {lam_line}, column 3): unknown key (did you mean 'lam'?)" in msg
+    assert "observer.lam: required key is missing" in msg or "observer.lam (line" in msg
+
+
+def test_override_errors_say_they_come_from_set(tmp_path):
+    res = invoke("run", MAIN, "--out", tmp_path / "o", "--set", "observer.W=-1")
+    assert res.exit_code == 2
+    assert "observer.W (from --set): Input should be greater than 0" in res.stderr
+
+
+def test_schema_is_strict_json_schema():
+    res = invoke("schema")
+    assert res.exit_code == 0
+    schema = json.loads(res.stdout)
+    assert schema["additionalProperties"] is False
+    assert {"name", "seed", "plant", "sensors", "fusion", "observer", "controller",
+            "excitation"} <= set(schema["required"])
+    assert schema["$defs"]["HOSMSpec"]["additionalProperties"] is False
