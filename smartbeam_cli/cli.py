@@ -53,14 +53,37 @@ def _load(path: Path, overrides: list[str] | None):
     return build(scenario, source=str(path))
 
 
-def _run_one(path: Path, overrides, seed, out: Path):
+def _load_rerun(path: Path, overrides: list[str] | None):
+    """The experiment and seed recorded in a metrics.json's provenance block."""
+    from smartbeam_cli.errors import ScenarioError
+    from smartbeam_cli.experiment import build
+    from smartbeam_cli.scenario import scenario_from_dict
+
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        recorded = doc["provenance"]
+        raw, seed = recorded["scenario"], int(recorded["seed"])
+    except FileNotFoundError:
+        raise ScenarioError("no such file", source=str(path)) from None
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        raise ScenarioError("not a smartbeam metrics.json with a provenance block",
+                            source=str(path)) from None
+    scenario = scenario_from_dict(raw, source=str(path), overrides=overrides)
+    return build(scenario, source=str(path)), seed
+
+
+def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None):
     """Run one scenario and write its folder; return its metrics document."""
     from smartbeam_cli.experiment import metrics_document, run
     from smartbeam_cli.output import metrics_frame, to_json, write_folder_atomically
 
-    experiment = _load(path, overrides)
+    if rerun is not None:
+        experiment, recorded_seed = _load_rerun(rerun, overrides)
+        seed = recorded_seed if seed is None else seed
+    else:
+        experiment = _load(path, overrides)
     seed = experiment.scenario.seed if seed is None else seed
-    result, metrics = run(experiment, seed)
+    result, metrics = run(experiment, seed, source=str(rerun or path))
     doc = metrics_document(experiment, metrics, seed)
     write_folder_atomically(out / experiment.scenario.name, {
         "metrics.json": to_json(doc),
@@ -88,11 +111,19 @@ def _fmt(v) -> str:
 
 
 @app.command()
-def run(scenario: ScenarioArg, out: OutOpt = Path("results"), seed: SeedOpt = None,
-        set_: SetOpt = None, json_: JsonOpt = False) -> None:
+def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file.",
+                                                       show_default=False)] = None,
+        out: OutOpt = Path("results"), seed: SeedOpt = None,
+        set_: SetOpt = None, json_: JsonOpt = False,
+        from_: Annotated[Path | None, typer.Option(
+            "--from", help="Rerun exactly the run recorded in a metrics.json.",
+            show_default=False)] = None) -> None:
     """Run one scenario; write metrics.json, metrics.csv, timeseries.csv to OUT/<name>/."""
+    if (scenario is None) == (from_ is None):
+        raise _fail(SmartbeamError("give either a SCENARIO file or --from metrics.json",
+                                   source="run"))
     try:
-        experiment, doc = _run_one(scenario, set_, seed, out)
+        experiment, doc = _run_one(scenario, set_, seed, out, rerun=from_)
     except SmartbeamError as exc:
         raise _fail(exc) from None
     if json_:
@@ -117,10 +148,16 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
     """Run several scenarios and lay out the paper's Tables 3-5 side by side."""
     from smartbeam_cli.output import long_frame, paper_tables, table_json, write_files_atomically
 
-    docs = []
-    try:
-        for path in scenarios:
+    docs, failed = [], []
+    for path in scenarios:
+        try:
             docs.append(_run_one(path, None, seed, out)[1])
+        except SmartbeamError as exc:
+            # One failed scenario does not cost the others their results.
+            failed.append(path)
+            err_console.print(f"[bold red]error:[/] {exc.one_line()}", highlight=False,
+                              soft_wrap=True)
+    try:
         tables = paper_tables(docs)
     except SmartbeamError as exc:
         raise _fail(exc) from None
@@ -143,6 +180,10 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
             table.add_row(str(label), *[_fmt(v) for v in row])
         console.print(table)
     console.print(f"wrote {', '.join(sorted(files))} to {out}/", highlight=False)
+    if failed:
+        err_console.print(f"{len(failed)} of {len(scenarios)} scenarios failed: "
+                          f"{', '.join(map(str, failed))}", highlight=False, soft_wrap=True)
+        raise typer.Exit(code=2)
 
 
 @app.command()

@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 
 from smartbeam_cli.controllers.base import Controller
+from smartbeam_cli.errors import SimulationError
 from smartbeam_cli.fusion import MinimumVarianceFusion, ObserverInput
 from smartbeam_cli.observers.base import Observer
 from smartbeam_cli.plant import DiscretePlant
@@ -98,7 +99,8 @@ class SimulationResult:
 
 
 def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
-             x0: np.ndarray | None = None, x_hat0: np.ndarray | None = None) -> SimulationResult:
+             x0: np.ndarray | None = None, x_hat0: np.ndarray | None = None,
+             state_bound: float = np.inf) -> SimulationResult:
     """Simulate ``len(disturbance)`` samples of the loop.
 
     Per sample ``k``: measure, fuse, correct the estimate (current-form
@@ -116,6 +118,14 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
         Source of all measurement noise (drawn once, before the loop).
     x0, x_hat0 : ndarray (n,), optional
         Initial state and initial estimate (zeros by default).
+    state_bound : float, optional
+        Largest allowed ``|x_i|`` and ``|x_hat_i|``; beyond it (or on NaN/inf) the
+        run stops.
+
+    Raises
+    ------
+    SimulationError
+        Naming the sample, its time and the block whose output went wrong.
 
     Returns
     -------
@@ -150,6 +160,7 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
         u[k], s[k] = ctrl.control(x_hat[k], d_ff)
         state = obs.predict(state, x_hat[k], y_meas[k], u[k])
         x[k + 1] = plant.step(x[k], u[k], d[k])
+        _check(k, plant.tau, state_bound, x_hat=x_hat[k], u=u[k], x=x[k + 1])
 
     if obs.has_disturbance_estimate:
         z_last = loop.sensors.measure(x[N], noise[N])
@@ -162,3 +173,19 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
         innovation=innovation, sensor_names=list(loop.sensors.names),
         fused=isinstance(loop.observer_input, MinimumVarianceFusion),
     )
+
+
+_BLOCKS = {"x_hat": "observer (state estimate)", "u": "controller (control input)",
+           "x": "plant (state)"}
+
+
+def _check(k: int, tau: float, bound: float, **signals) -> None:
+    """Stop the run at the first non-finite or out-of-bound signal, naming its block."""
+    for name, value in signals.items():
+        value = np.asarray(value)
+        if not np.all(np.isfinite(value)):
+            raise SimulationError(f"sample {k} (t = {k * tau:.6g} s): {_BLOCKS[name]} became "
+                                  "non-finite", source="simulation")
+        if name != "u" and np.max(np.abs(value)) > bound:
+            raise SimulationError(f"sample {k} (t = {k * tau:.6g} s): {_BLOCKS[name]} exceeds "
+                                  f"the bound {bound:g} (plant.state_bound)", source="simulation")

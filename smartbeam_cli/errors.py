@@ -28,3 +28,7 @@ class ScenarioError(SmartbeamError):
 
 class DesignError(SmartbeamError):
     """A design fails a hard check (existence condition, instability, singular gain)."""
+
+
+class SimulationError(SmartbeamError):
+    """A run became non-finite or left its bound; names the sample, time and block."""

@@ -5,9 +5,13 @@ This is the only module that knows both the scenario schema and the blocks.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import platform
 from dataclasses import dataclass
 
 import numpy as np
+import scipy
 
 from smartbeam_cli import __version__
 from smartbeam_cli._json import complex_list, finite_or_none
@@ -104,18 +108,27 @@ def _vector(values, n: int, key: str) -> np.ndarray:
     return v
 
 
-def run(experiment: Experiment, seed: int | None = None) -> tuple[SimulationResult, dict]:
-    """Simulate with ``seed`` (default: the scenario's) and return the result and its metrics."""
+def run(experiment: Experiment, seed: int | None = None,
+        source: str | None = None) -> tuple[SimulationResult, dict]:
+    """Simulate with ``seed`` (default: the scenario's) and return the result and its metrics.
+
+    Errors name ``source`` (default: the scenario's name).
+    """
+    source = source or experiment.scenario.name
     seed = experiment.scenario.seed if seed is None else seed
     rng = np.random.default_rng(seed)
-    result = simulate(experiment.loop, experiment.disturbance, rng, experiment.x0,
-                      experiment.x_hat0)
+    bound = experiment.scenario.plant.state_bound
+    try:
+        result = simulate(experiment.loop, experiment.disturbance, rng, experiment.x0,
+                          experiment.x_hat0, np.inf if bound is None else bound)
+    except SmartbeamError as exc:
+        raise type(exc)(exc.reason, source=source) from None
     metrics = compute_metrics(result)
     optional = {"disturbance_estimate_rms_error"}  # NaN by definition without dhat
     bad = [k for k, v in metrics.items() if k not in optional and not np.isfinite(v)]
     if bad:
         raise SmartbeamError(f"simulation produced non-finite {', '.join(bad)}: the loop "
-                             "diverged", source=experiment.scenario.name)
+                             "diverged", source=source)
     return result, metrics
 
 
@@ -161,6 +174,8 @@ def _pairs(values) -> list:
 def metrics_document(experiment: Experiment, metrics: dict, seed: int) -> dict:
     """The content of ``metrics.json``: values, definitions and where they came from."""
     sc = experiment.scenario
+    resolved = sc.model_dump(mode="json")
+    canonical = json.dumps(resolved, sort_keys=True, separators=(",", ":"))
     return {
         "scenario": sc.name,
         "observer": sc.observer.kind,
@@ -170,4 +185,13 @@ def metrics_document(experiment: Experiment, metrics: dict, seed: int) -> dict:
         "smartbeam_version": __version__,
         "metrics": {k: finite_or_none(v) for k, v in metrics.items()},
         "definitions": {k: {"unit": u, "definition": d} for k, (u, d) in DEFINITIONS.items()},
+        "provenance": {
+            "smartbeam_version": __version__,
+            "numpy_version": np.__version__,
+            "scipy_version": scipy.__version__,
+            "python_version": platform.python_version(),
+            "seed": seed,
+            "scenario_sha256": hashlib.sha256(canonical.encode()).hexdigest(),
+            "scenario": resolved,
+        },
     }

@@ -46,6 +46,8 @@ class PlantSpec(_Spec):
     C: Vector | None = Field(None, description="controlled-output row, n entries")
     canonical: bool = Field(True, description="transform to observable canonical form")
     initial_state: Vector | None = Field(None, description="x(0) in the simulated coordinates")
+    state_bound: Positive | None = Field(None, description="stop the run when any |x_i| or "
+                                                           "|xhat_i| exceeds this")
 
     @model_validator(mode="after")
     def _all_or_none(self):

@@ -330,3 +330,68 @@ def test_schema_is_strict_json_schema():
     assert {"name", "seed", "plant", "sensors", "fusion", "observer", "controller",
             "excitation"} <= set(schema["required"])
     assert schema["$defs"]["HOSMSpec"]["additionalProperties"] is False
+
+
+# ---------------------------------------------------------------- faults, provenance
+
+
+def test_state_bound_stops_the_run_naming_sample_and_block(tmp_path):
+    out = tmp_path / "o"
+    res = invoke("run", MAIN, "--out", out, "--set", "plant.state_bound=5")
+    assert res.exit_code == 2
+    line = res.stderr.strip()
+    assert len(line.splitlines()) == 1
+    assert str(MAIN) in line and "sample " in line and "t = " in line
+    assert "plant.state_bound" in line and ("plant" in line or "observer" in line)
+    assert not out.exists()
+
+
+def test_engine_names_a_non_finite_block(plant):
+    from smartbeam_cli.engine import simulate
+    from smartbeam_cli.errors import SimulationError
+    from tests.test_engine import paper_loop
+
+    d = np.zeros(50)
+    d[10] = np.inf
+    with pytest.raises(SimulationError, match=r"sample 10 \(t = 0.1 s\): plant \(state\)"):
+        simulate(paper_loop(plant), d, np.random.default_rng(0))
+
+
+def test_compare_goes_on_after_a_failed_scenario(tmp_path):
+    bad = scenario_file(tmp_path, lambda r: (r.update(name="diverges"),
+                                             r["plant"].update(state_bound=5)),
+                        name="diverges.yaml")
+    out = tmp_path / "out"
+    res = invoke("compare", bad, *PAPER, "--out", out)
+    assert res.exit_code == 2
+    assert "diverges.yaml" in res.stderr and "1 of 7 scenarios failed" in res.stderr
+    assert not (out / "diverges").exists()
+    for p in PAPER:
+        assert (out / p.stem / "metrics.json").exists()
+    assert pd.read_csv(out / "table3.csv").shape[0] == 3
+
+
+def test_provenance_and_rerun_from_metrics_json(tmp_path):
+    first = tmp_path / "first"
+    assert invoke("run", MAIN, "--out", first, "--seed", "5",
+                  "--set", "observer.lam=12").exit_code == 0
+    doc = json.loads((first / "fused_hosm" / "metrics.json").read_text())
+    prov = doc["provenance"]
+    assert prov["seed"] == 5 and prov["scenario"]["observer"]["lam"] == 12
+    assert len(prov["scenario_sha256"]) == 64 and prov["numpy_version"] == np.__version__
+    again = tmp_path / "again"
+    res = invoke("run", "--from", first / "fused_hosm" / "metrics.json", "--out", again)
+    assert res.exit_code == 0, res.output
+    for name in ("metrics.json", "metrics.csv", "timeseries.csv"):
+        assert (again / "fused_hosm" / name).read_bytes() == \
+            (first / "fused_hosm" / name).read_bytes()
+
+
+@pytest.mark.parametrize("args,reason", [
+    ([], "either a SCENARIO"),
+    ([MAIN, "--from", MAIN], "either a SCENARIO"),
+    (["--from", MAIN], "provenance block"),
+])
+def test_run_needs_exactly_one_source(tmp_path, args, reason):
+    res = invoke("run", *args, "--out", tmp_path / "o")
+    assert res.exit_code == 2 and reason in res.stderr
