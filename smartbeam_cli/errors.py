@@ -15,7 +15,10 @@ class SmartbeamError(Exception):
     def one_line(self) -> str:
         """Return ``file: key: reason`` with the parts that are known."""
         parts = [p for p in (self.source, self.key) if p]
-        return ": ".join([*parts, self.reason.replace("\n", " ")])
+        text = ": ".join([*parts, self.reason])
+        # Keys and paths come from user files: escape control characters (a newline or a
+        # record separator in a YAML key must not break the message into two lines).
+        return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
     def located(self, source: str | None = None, key: str | None = None) -> SmartbeamError:
         """Return a copy that names ``source`` and ``key`` where this one does not."""

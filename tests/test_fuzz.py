@@ -1,0 +1,93 @@
+"""Fuzzing the scenario loader through the CLI: exit 0, or exit 2 with one line; never a crash."""
+
+import copy
+
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from typer.testing import CliRunner
+
+from smartbeam_cli.cli import app
+from tests.conftest import SCENARIOS
+
+BASE = yaml.safe_load((SCENARIOS / "fused_hosm.yaml").read_text())
+runner = CliRunner()
+
+scalars = st.one_of(
+    st.none(), st.booleans(), st.integers(-10**12, 10**12),
+    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12),
+)
+values = st.recursive(scalars, lambda inner: st.one_of(
+    st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=6), inner, max_size=3)),
+    max_leaves=10)
+
+
+def _paths(node, prefix=()):
+    yield prefix
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _paths(v, (*prefix, k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _paths(v, (*prefix, i))
+
+
+PATHS = [p for p in _paths(BASE) if p]
+
+
+@st.composite
+def mutated(draw):
+    raw = copy.deepcopy(BASE)
+    for _ in range(draw(st.integers(1, 3))):
+        path = draw(st.sampled_from(PATHS))
+        node = raw
+        try:
+            for part in path[:-1]:
+                node = node[part]
+            action = draw(st.sampled_from(["replace", "delete", "add"]))
+            if action == "replace":
+                node[path[-1]] = draw(values)
+            elif action == "delete":
+                del node[path[-1]]
+            elif isinstance(node, dict):
+                node[draw(st.text(min_size=1, max_size=8))] = draw(values)
+        except (KeyError, IndexError, TypeError):
+            pass  # an earlier mutation removed or retyped this path
+    return yaml.safe_dump(raw).encode()
+
+
+documents = st.one_of(mutated(), st.binary(max_size=200),
+                      st.text(max_size=200).map(lambda t: t.encode("utf-8")))
+
+
+def check_cli(tmp_path, data, command):
+    path = tmp_path / "fuzz.yaml"
+    path.write_bytes(data)
+    res = runner.invoke(app, [command, str(path)], env={"COLUMNS": "120"})
+    assert res.exception is None or isinstance(res.exception, SystemExit), repr(res.exception)
+    assert res.exit_code in (0, 2), (res.exit_code, res.output)
+    if res.exit_code == 2:
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert "Traceback" not in res.output
+
+
+@settings(max_examples=150, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(data=documents)
+def test_validate_never_crashes(tmp_path, data):
+    check_cli(tmp_path, data, "validate")
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(data=mutated())
+def test_design_never_crashes(tmp_path, data):
+    check_cli(tmp_path, data, "design")
+
+
+def test_control_characters_in_keys_stay_on_one_line(tmp_path):
+    # Found by the fuzzer: a YAML key "\x1e" split the message into two lines.
+    data = b'"\\x1E": null\n"a\\nb": 1\n' + (SCENARIOS / "fused_hosm.yaml").read_bytes()
+    check_cli(tmp_path, data, "validate")
+    res = runner.invoke(app, ["validate", str(tmp_path / "fuzz.yaml")])
+    assert "\\x1e" in res.stderr and "a\\nb" in res.stderr
