@@ -14,6 +14,9 @@ import numpy as np
 from smartbeam_cli.errors import DesignError
 
 SEGMENT_KINDS = ("sine", "constant", "zero")
+#: Longest run accepted, samples: the engine keeps every signal in memory, about 200 bytes
+#: a sample for the paper's loop, so 10^7 samples is ~2 GB.
+MAX_SAMPLES = 10_000_000
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,10 @@ class Schedule:
 
     def signal(self, tau: float) -> np.ndarray:
         """All samples ``d(0..N-1)``, V."""
+        total = sum(max(seg.samples(tau), 0) for seg in self.segments)
+        if total > MAX_SAMPLES:
+            raise DesignError(f"the schedule has {total} samples at tau = {tau:g} s, more than "
+                              f"the limit of {MAX_SAMPLES}", key="excitation")
         for i, seg in enumerate(self.segments):
             if seg.kind not in SEGMENT_KINDS:
                 raise DesignError(f"kind must be one of {SEGMENT_KINDS}",

@@ -122,3 +122,9 @@ def test_metrics_definitions_by_hand():
     assert m["state_error_rms"] == pytest.approx(np.sqrt(0.02))
     assert m["disturbance_estimate_rms_error"] == pytest.approx(np.sqrt(0.5))
     assert m["n_samples"] == 2
+
+
+def test_overlong_schedule_is_refused_before_allocating():
+    # Found by the fuzzer: a 3.6e7 s segment ran out of memory instead of being refused.
+    with pytest.raises(DesignError, match="more than the limit"):
+        Schedule([Segment("sine", 36449112.0, 0.4, 30.4)]).signal(0.01)
