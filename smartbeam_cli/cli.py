@@ -40,8 +40,12 @@ SeedOpt = Annotated[int | None, typer.Option("--seed", help="Noise seed (default
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON on stdout for scripts.")]
 
 
-def _fail(exc: SmartbeamError) -> typer.Exit:
+def _print_error(exc: SmartbeamError) -> None:
     err_console.print(f"[bold red]error:[/] {exc.one_line()}", highlight=False, soft_wrap=True)
+
+
+def _fail(exc: SmartbeamError) -> typer.Exit:
+    _print_error(exc)
     return typer.Exit(code=2)
 
 
@@ -155,8 +159,7 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         except SmartbeamError as exc:
             # One failed scenario does not cost the others their results.
             failed.append(path)
-            err_console.print(f"[bold red]error:[/] {exc.one_line()}", highlight=False,
-                              soft_wrap=True)
+            _print_error(exc)
     try:
         tables = paper_tables(docs)
     except SmartbeamError as exc:
@@ -226,8 +229,7 @@ def validate(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML
             _load(path, set_)
         except SmartbeamError as exc:
             failed += 1
-            err_console.print(f"[bold red]error:[/] {exc.one_line()}", highlight=False,
-                              soft_wrap=True)
+            _print_error(exc)
         else:
             console.print(f"ok: {path}", highlight=False)
     if failed:

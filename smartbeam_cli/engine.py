@@ -185,7 +185,7 @@ def _check(k: int, tau: float, bound: float, **signals) -> None:
         value = np.asarray(value)
         if not np.all(np.isfinite(value)):
             raise SimulationError(f"sample {k} (t = {k * tau:.6g} s): {_BLOCKS[name]} became "
-                                  "non-finite", source="simulation")
+                                  "non-finite")
         if name != "u" and np.max(np.abs(value)) > bound:
             raise SimulationError(f"sample {k} (t = {k * tau:.6g} s): {_BLOCKS[name]} exceeds "
-                                  f"the bound {bound:g} (plant.state_bound)", source="simulation")
+                                  f"the bound {bound:g} (plant.state_bound)")

@@ -122,14 +122,8 @@ def run(experiment: Experiment, seed: int | None = None,
         result = simulate(experiment.loop, experiment.disturbance, rng, experiment.x0,
                           experiment.x_hat0, np.inf if bound is None else bound)
     except SmartbeamError as exc:
-        raise type(exc)(exc.reason, source=source) from None
-    metrics = compute_metrics(result)
-    optional = {"disturbance_estimate_rms_error"}  # NaN by definition without dhat
-    bad = [k for k, v in metrics.items() if k not in optional and not np.isfinite(v)]
-    if bad:
-        raise SmartbeamError(f"simulation produced non-finite {', '.join(bad)}: the loop "
-                             "diverged", source=source)
-    return result, metrics
+        raise exc.located(source=source) from None
+    return result, compute_metrics(result)
 
 
 def describe(experiment: Experiment) -> dict:
@@ -163,12 +157,6 @@ def describe(experiment: Experiment) -> dict:
         "controller": {k: v for k, v in ctrl.items() if k != "checks"},
         "checks": checks,
     }
-
-
-def _pairs(values) -> list:
-    from smartbeam_cli._json import complex_list
-
-    return complex_list(values)
 
 
 def metrics_document(experiment: Experiment, metrics: dict, seed: int) -> dict:
