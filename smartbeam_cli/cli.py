@@ -76,7 +76,8 @@ def _load_rerun(path: Path, overrides: list[str] | None):
     return build(scenario, source=str(path)), seed
 
 
-def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None):
+def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
+             engine: str = "compiled"):
     """Run one scenario and write its folder; return its metrics document."""
     from smartbeam_cli.experiment import metrics_document, run
     from smartbeam_cli.output import metrics_frame, to_json, write_folder_atomically
@@ -87,7 +88,7 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None):
     else:
         experiment = _load(path, overrides)
     seed = experiment.scenario.seed if seed is None else seed
-    result, metrics = run(experiment, seed, source=str(rerun or path))
+    result, metrics = run(experiment, seed, source=str(rerun or path), engine=engine)
     doc = metrics_document(experiment, metrics, seed)
     write_folder_atomically(out / experiment.scenario.name, {
         "metrics.json": to_json(doc),
@@ -121,13 +122,16 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
         set_: SetOpt = None, json_: JsonOpt = False,
         from_: Annotated[Path | None, typer.Option(
             "--from", help="Rerun exactly the run recorded in a metrics.json.",
-            show_default=False)] = None) -> None:
+            show_default=False)] = None,
+        engine: Annotated[str, typer.Option(
+            "--engine", help="compiled (numba) or reference (plain Python loop, for "
+            "checking).")] = "compiled") -> None:
     """Run one scenario; write metrics.json, metrics.csv, timeseries.csv to OUT/<name>/."""
     if (scenario is None) == (from_ is None):
         raise _fail(SmartbeamError("give either a SCENARIO file or --from metrics.json",
                                    source="run"))
     try:
-        experiment, doc = _run_one(scenario, set_, seed, out, rerun=from_)
+        experiment, doc = _run_one(scenario, set_, seed, out, rerun=from_, engine=engine)
     except SmartbeamError as exc:
         raise _fail(exc) from None
     if json_:

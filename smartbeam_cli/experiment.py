@@ -15,6 +15,7 @@ import scipy
 
 from smartbeam_cli import __version__
 from smartbeam_cli._json import complex_list, finite_or_none
+from smartbeam_cli.batch import LoopCase, simulate_one
 from smartbeam_cli.controllers import OpenLoop, ReachingLawDSMC
 from smartbeam_cli.engine import Loop, SimulationResult, simulate
 from smartbeam_cli.errors import DesignError, SmartbeamError
@@ -108,19 +109,35 @@ def _vector(values, n: int, key: str) -> np.ndarray:
     return v
 
 
-def run(experiment: Experiment, seed: int | None = None,
-        source: str | None = None) -> tuple[SimulationResult, dict]:
+def case(experiment: Experiment) -> LoopCase:
+    """The experiment as a batch-engine case (loop, disturbance, initial conditions, bound)."""
+    bound = experiment.scenario.plant.state_bound
+    return LoopCase(experiment.loop, experiment.disturbance, experiment.x0, experiment.x_hat0,
+                    np.inf if bound is None else bound)
+
+
+ENGINES = ("compiled", "reference")
+
+
+def run(experiment: Experiment, seed: int | None = None, source: str | None = None,
+        engine: str = "compiled") -> tuple[SimulationResult, dict]:
     """Simulate with ``seed`` (default: the scenario's) and return the result and its metrics.
 
-    Errors name ``source`` (default: the scenario's name).
+    ``engine`` is ``"compiled"`` (the batch engine's loop) or ``"reference"`` (the
+    plain Python loop it is tested against); both give the same numbers to ~1e-12
+    relative. Errors name ``source`` (default: the scenario's name).
     """
     source = source or experiment.scenario.name
     seed = experiment.scenario.seed if seed is None else seed
-    rng = np.random.default_rng(seed)
-    bound = experiment.scenario.plant.state_bound
+    c = case(experiment)
     try:
-        result = simulate(experiment.loop, experiment.disturbance, rng, experiment.x0,
-                          experiment.x_hat0, np.inf if bound is None else bound)
+        if engine == "compiled":
+            result = simulate_one(c, seed)
+        elif engine == "reference":
+            result = simulate(c.loop, c.disturbance, np.random.default_rng(seed), c.x0,
+                              c.x_hat0, c.state_bound)
+        else:
+            raise DesignError(f"engine must be one of {ENGINES}, got {engine!r}", key="engine")
     except SmartbeamError as exc:
         raise exc.located(source=source) from None
     return result, compute_metrics(result)

@@ -1,0 +1,243 @@
+"""The batch engine: many independent runs of one or more loops, in one compiled loop.
+
+A *run* is one loop (its blocks and disturbance) with one noise seed. Runs of
+loops that share the number of states, sensors and samples are packed into
+arrays and simulated together by :func:`smartbeam_cli._kernel.run_batch`, in
+parallel over the runs. Each run draws its noise from
+``numpy.random.default_rng(seed)`` exactly as the reference loop
+(:func:`smartbeam_cli.engine.simulate`) does, so any run of a batch can be
+rerun alone, by the reference loop or by ``smartbeam run --seed``.
+
+Only the metrics are kept for a batch; :func:`simulate_one` also records every
+signal of a single run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from smartbeam_cli import _kernel as K
+from smartbeam_cli.controllers import ReachingLawDSMC
+from smartbeam_cli.engine import Loop, SimulationResult
+from smartbeam_cli.errors import DesignError, SimulationError
+from smartbeam_cli.fusion import MinimumVarianceFusion
+from smartbeam_cli.observers import HOSMObserver, LuenbergerObserver
+
+#: Runs simulated per call of the kernel: bounds the memory of the noise draws
+#: (chunk x (N + 1) x m doubles: 16 MB for 1000 samples and 2 sensors).
+CHUNK = 1024
+
+_FF = {"none": K.FF_NONE, "estimated": K.FF_ESTIMATED, "measured": K.FF_MEASURED}
+_BLOCKS = {K.FAIL_OBSERVER: "observer (state estimate)", K.FAIL_CONTROLLER:
+           "controller (control input)", K.FAIL_PLANT: "plant (state)"}
+
+
+@dataclass(frozen=True)
+class LoopCase:
+    """One loop to simulate, with its disturbance, initial conditions and state bound."""
+
+    loop: Loop
+    disturbance: np.ndarray
+    x0: np.ndarray
+    x_hat0: np.ndarray
+    state_bound: float = np.inf
+
+
+@dataclass
+class BatchResult:
+    """Metrics of every run of a batch.
+
+    Attributes
+    ----------
+    metrics : ndarray (B, len(METRICS))
+        One row per run, columns :data:`METRICS` (NaN for a failed run).
+    failed_sample : ndarray (B,) of int
+        Sample at which a run stopped, -1 if it finished.
+    messages : list of str or None
+        Why each failed run stopped (``None`` for a finished run).
+    """
+
+    metrics: np.ndarray
+    failed_sample: np.ndarray
+    messages: list
+
+    def column(self, name: str) -> np.ndarray:
+        """The metric ``name`` of every run."""
+        return self.metrics[:, K.METRICS.index(name)]
+
+    def as_dicts(self) -> list[dict[str, float]]:
+        """One ``{metric: value}`` per run."""
+        return [dict(zip(K.METRICS, map(float, row), strict=True)) for row in self.metrics]
+
+
+METRICS = K.METRICS
+
+
+class _Packed:
+    """Loop-level arrays of a list of LoopCases, first axis the loop."""
+
+    def __init__(self, cases: Sequence[LoopCase]):
+        if not cases:
+            raise DesignError("a batch needs at least one loop")
+        shapes = {(c.loop.plant.n, len(c.loop.sensors), len(c.disturbance)) for c in cases}
+        if len(shapes) != 1:
+            raise DesignError("loops of one batch must share the number of states, sensors "
+                              f"and samples; got (n, m, N) = {sorted(shapes)}")
+        (n, m, N), = shapes
+        L = len(cases)
+        self.n, self.m, self.N = n, m, N
+        z = np.zeros
+        self.Phi, self.Gam, self.Ed, self.Cy = z((L, n, n)), z((L, n)), z((L, n)), z((L, n))
+        self.rows, self.std, self.weights = z((L, m, n)), z((L, m)), z((L, m))
+        self.obs_row, self.obs_kind = z((L, n)), z(L, dtype=np.int64)
+        self.Ke, self.Gl, self.Gn, self.st = z((L, n)), z((L, n)), z((L, n)), z((L, 5))
+        self.ctrl_kind, self.ff = z(L, dtype=np.int64), z(L, dtype=np.int64)
+        self.c, self.F, self.gamma, self.d_gain = z((L, n)), z((L, n)), z(L), z(L)
+        self.x0, self.xh0, self.bound, self.d = z((L, n)), z((L, n)), z(L), z((L, N))
+        for j, case in enumerate(cases):
+            self._fill(j, case)
+
+    def _fill(self, j: int, case: LoopCase) -> None:
+        loop = case.loop
+        p = loop.plant
+        self.Phi[j], self.Gam[j], self.Ed[j], self.Cy[j] = p.Phi, p.Gamma[:, 0], p.E_d[:, 0], p.C[0]
+        self.rows[j] = loop.sensors.rows
+        self.std[j] = np.sqrt(loop.sensors.variances)
+        self.weights[j] = loop.observer_input.weights
+        self.obs_row[j] = loop.observer_input.row
+        obs = loop.observer
+        if isinstance(obs, HOSMObserver):
+            self.obs_kind[j] = K.HOSM
+            self.Gl[j], self.Gn[j] = obs.Gl, obs.Gn
+            self.st[j] = (obs.tau, obs.lam, obs.W, obs.rho, obs.CE)
+        elif isinstance(obs, LuenbergerObserver):
+            self.obs_kind[j] = K.LUENBERGER
+            self.Ke[j] = obs.Ke
+        else:
+            raise DesignError(f"the batch engine has no kernel for {type(obs).__name__}")
+        ctrl = loop.controller
+        if isinstance(ctrl, ReachingLawDSMC):
+            self.ctrl_kind[j] = K.DSMC
+            self.c[j], self.F[j], self.gamma[j], self.d_gain[j] = (
+                ctrl.c, ctrl.F, ctrl.gamma, ctrl.d_gain)
+        else:
+            self.ctrl_kind[j] = K.OPEN
+        self.ff[j] = _FF[ctrl.feedforward]
+        self.x0[j], self.xh0[j] = case.x0, case.x_hat0
+        self.bound[j] = case.state_bound
+        self.d[j] = case.disturbance
+
+    def loop_args(self):
+        return (self.Phi, self.Gam, self.Ed, self.Cy, self.rows, self.std, self.weights,
+                self.obs_row, self.obs_kind, self.Ke, self.Gl, self.Gn, self.st,
+                self.ctrl_kind, self.ff, self.c, self.F, self.gamma, self.d_gain, self.x0,
+                self.xh0, self.bound, self.d)
+
+    def one(self, j: int):
+        return tuple(a[j] for a in self.loop_args())
+
+
+def _draw(seeds, N: int, m: int, out: np.ndarray) -> None:
+    """Standard-normal noise of each seed's run, as ``SensorArray.draw_noise`` draws it."""
+    for b, seed in enumerate(seeds):
+        out[b] = np.random.default_rng(seed).standard_normal((N + 1, m))
+
+
+def _message(k: int, block: int, reason: int, tau: float, bound: float) -> str:
+    what = ("became non-finite" if reason == K.NONFINITE
+            else f"exceeds the bound {bound:g} (plant.state_bound)")
+    return f"sample {k} (t = {k * tau:.6g} s): {_BLOCKS[block]} {what}"
+
+
+def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
+                   loop_index: Sequence[int] | None = None, jobs: int = 1) -> BatchResult:
+    """Simulate run ``b`` = loop ``cases[loop_index[b]]`` with noise seed ``seeds[b]``.
+
+    Parameters
+    ----------
+    cases : sequence of LoopCase
+        The distinct loops; they must share ``n``, the number of sensors and ``N``.
+    seeds : sequence of int
+        One noise seed per run.
+    loop_index : sequence of int, optional
+        Which case each run simulates (default: run ``b`` uses ``cases[0]``).
+    jobs : int
+        Threads drawing the noise while the kernel runs; the kernel itself uses
+        numba's thread pool (``NUMBA_NUM_THREADS``).
+
+    Returns
+    -------
+    BatchResult
+        A failed run (non-finite or out-of-bound signal) has NaN metrics and a
+        message; the others are unaffected.
+    """
+    packed = _Packed(cases)
+    seeds = [int(s) for s in seeds]
+    B = len(seeds)
+    index = np.zeros(B, dtype=np.int64) if loop_index is None else np.asarray(
+        loop_index, dtype=np.int64)
+    if index.shape != (B,) or (B and (index.min() < 0 or index.max() >= len(cases))):
+        raise DesignError("loop_index must give one valid case per seed")
+    metrics = np.empty((B, len(K.METRICS)))
+    status = np.empty((B, 3), dtype=np.int64)
+    N, m = packed.N, packed.m
+    starts = list(range(0, B, CHUNK))
+    buffers = [np.empty((min(CHUNK, B - s), N + 1, m)) for s in starts[:2]]
+
+    def draw(i):
+        s = starts[i]
+        buf = buffers[i % 2][: min(CHUNK, B - s)]
+        _draw(seeds[s: s + CHUNK], N, m, buf)
+        return buf
+
+    # Double buffering: the next chunk's noise is drawn (GIL-free in numpy) while
+    # the kernel runs the current one.
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        pending = pool.submit(draw, 0) if starts else None
+        for i, s in enumerate(starts):
+            noise = pending.result()
+            pending = pool.submit(draw, i + 1) if i + 1 < len(starts) else None
+            e = s + noise.shape[0]
+            K.run_batch(index[s:e], *packed.loop_args(), noise, metrics[s:e], status[s:e])
+    messages = [None if st[0] < 0 else
+                _message(int(st[0]), int(st[1]), int(st[2]), cases[j].loop.plant.tau,
+                         cases[j].state_bound)
+                for st, j in zip(status, index, strict=True)]
+    return BatchResult(metrics, status[:, 0].copy(), messages)
+
+
+def simulate_one(case: LoopCase, seed: int) -> SimulationResult:
+    """Simulate one run with the compiled loop and record every signal.
+
+    Same interface and numbers as :func:`smartbeam_cli.engine.simulate` with
+    ``numpy.random.default_rng(seed)``.
+
+    Raises
+    ------
+    SimulationError
+        Naming the sample, time and block that failed.
+    """
+    packed = _Packed([case])
+    n, m, N = packed.n, packed.m, packed.N
+    noise = np.random.default_rng(seed).standard_normal((N + 1, m))
+    metrics = np.empty(len(K.METRICS))
+    status = np.empty(3, dtype=np.int64)
+    x, x_hat, z = np.zeros((N, n)), np.zeros((N, n)), np.zeros((N, m))
+    y_meas, u, s = np.zeros(N), np.zeros(N), np.full(N, np.nan)
+    d_hat, innovation = np.full(N, np.nan), np.zeros(N)
+    K.run_one(*packed.one(0), noise, metrics, status, True, x, x_hat, z, y_meas, u, s, d_hat,
+              innovation)
+    if status[0] >= 0:
+        raise SimulationError(_message(int(status[0]), int(status[1]), int(status[2]),
+                                       case.loop.plant.tau, case.state_bound))
+    loop = case.loop
+    C = loop.plant.C[0]
+    return SimulationResult(
+        t=np.arange(N) * loop.plant.tau, d=np.asarray(case.disturbance, dtype=float), x=x,
+        x_hat=x_hat, y=x @ C, y_hat=x_hat @ C, y_meas=y_meas, z=z, u=u, s=s, d_hat=d_hat,
+        innovation=innovation, sensor_names=list(loop.sensors.names),
+        fused=isinstance(loop.observer_input, MinimumVarianceFusion))

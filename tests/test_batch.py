@@ -1,0 +1,144 @@
+"""The compiled batch engine against the plain reference loop (engine.simulate)."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from smartbeam_cli import batch
+from smartbeam_cli.batch import METRICS, LoopCase, simulate_batch, simulate_one
+from smartbeam_cli.engine import simulate
+from smartbeam_cli.errors import SimulationError
+from smartbeam_cli.experiment import build
+from smartbeam_cli.metrics import compute_metrics
+from smartbeam_cli.scenario import load_scenario
+
+SCENARIO = "scenarios/paper/hosm_fused.yaml"
+SIGNALS = ("x", "x_hat", "y", "y_hat", "y_meas", "z", "u", "s", "d_hat", "innovation")
+
+
+def case_for(*overrides):
+    exp = build(load_scenario(SCENARIO, list(overrides)))
+    bound = exp.scenario.plant.state_bound
+    return LoopCase(exp.loop, exp.disturbance, exp.x0, exp.x_hat0,
+                    np.inf if bound is None else bound)
+
+
+def reference(case, seed):
+    return simulate(case.loop, case.disturbance, np.random.default_rng(seed), case.x0,
+                    case.x_hat0, case.state_bound)
+
+
+def assert_signals_agree(ref, fast, rtol=1e-9):
+    for name in SIGNALS:
+        a, b = getattr(ref, name), getattr(fast, name)
+        assert np.array_equal(np.isnan(a), np.isnan(b)), name
+        if np.all(np.isnan(a)):
+            continue
+        scale = max(np.nanmax(np.abs(a)), 1e-300)
+        assert np.nanmax(np.abs(a - b)) <= rtol * scale, name
+
+
+def assert_metrics_agree(expected: dict, got: dict, rtol=1e-9):
+    for name in METRICS:
+        e, g = expected[name], got[name]
+        if np.isnan(e):
+            assert np.isnan(g), name
+        else:
+            assert g == pytest.approx(e, rel=rtol, abs=1e-300), name
+
+
+# Every block combination the kernel branches on: observer x observer input x
+# controller / feed-forward mode (estimated needs the HOSM's dhat).
+OBSERVERS = {
+    "hosm": ["observer.kind=hosm"],
+    "hosm_rho": ["observer.kind=hosm", "observer.rho=0.3"],
+    "conventional": ["observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}"],
+}
+INPUTS = {"fused": ["fusion.enabled=true"],
+          "single": ["fusion={enabled: false, sensor: sensor_II}"]}
+CONTROLLERS = {"open": ["controller={kind: none}"],
+               "ff_none": ["controller.feedforward=none"],
+               "ff_measured": ["controller.feedforward=measured"],
+               "ff_estimated": ["controller.feedforward=estimated"]}
+COMBOS = [(o, i, c) for o, i, c in itertools.product(OBSERVERS, INPUTS, CONTROLLERS)
+          if not (c == "ff_estimated" and o == "conventional")]
+
+
+@pytest.mark.parametrize(("obs", "inp", "ctrl"), COMBOS)
+def test_compiled_loop_matches_reference_on_every_block(obs, inp, ctrl):
+    case = case_for(*OBSERVERS[obs], *INPUTS[inp], *CONTROLLERS[ctrl])
+    ref = reference(case, seed=7)
+    fast = simulate_one(case, seed=7)
+    assert_signals_agree(ref, fast)
+    expected = compute_metrics(ref)
+    assert_metrics_agree(expected, compute_metrics(fast))
+    assert_metrics_agree(expected, simulate_batch([case], [7]).as_dicts()[0])
+
+
+def test_noise_free_hosm_matches_reference_to_machine_precision():
+    # Without noise the HOSM estimate is exact to ~1e-15: a strict check of the ST branch.
+    case = case_for("sensors.0.variance=1e-30", "sensors.1.variance=1e-30")
+    ref, fast = reference(case, 0), simulate_one(case, 0)
+    assert_signals_agree(ref, fast, rtol=1e-12)
+    assert np.max(np.abs(fast.x_hat - fast.x)) < 1e-10
+
+
+def test_batch_runs_equal_single_runs_whatever_the_batch():
+    cases = [case_for(), case_for("observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}"),
+             case_for("excitation.0.amplitude=0.2", "sensors.0.variance=0.001")]
+    seeds = [5, 11, 5, 2**31 + 3, 11, 0]
+    index = [0, 1, 2, 0, 0, 1]
+    got = simulate_batch(cases, seeds, index).metrics
+    for b, (seed, j) in enumerate(zip(seeds, index, strict=True)):
+        alone = simulate_batch([cases[j]], [seed]).metrics[0]
+        np.testing.assert_array_equal(got[b], alone)  # bit for bit, not only to 1e-12
+    # Same loop, same seed: same numbers; same loop, other seed: other numbers.
+    np.testing.assert_array_equal(got[0], simulate_batch([cases[0]], [5]).metrics[0])
+    assert got[0, 0] != got[3, 0]
+
+
+def test_chunked_batches_equal_one_chunk(monkeypatch):
+    case = case_for()
+    seeds = list(range(10))
+    whole = simulate_batch([case], seeds).metrics
+    monkeypatch.setattr(batch, "CHUNK", 3)
+    np.testing.assert_array_equal(simulate_batch([case], seeds, jobs=2).metrics, whole)
+
+
+def test_failed_run_is_reported_and_others_are_unaffected():
+    good = case_for()
+    bad = case_for("plant.state_bound=0.01")
+    with pytest.raises(SimulationError) as ref_error:
+        reference(bad, 3)
+    result = simulate_batch([good, bad], [3, 3, 4], [0, 1, 0])
+    assert result.failed_sample[0] == -1 and result.messages[0] is None
+    assert result.messages[1] == ref_error.value.reason
+    assert np.all(np.isnan(result.metrics[1]))
+    np.testing.assert_array_equal(result.metrics[0], simulate_batch([good], [3]).metrics[0])
+    with pytest.raises(SimulationError, match=r"sample \d+ \(t = .* s\): .* exceeds the bound"):
+        simulate_one(bad, 3)
+
+
+def test_loops_of_different_shape_are_refused():
+    from smartbeam_cli.errors import DesignError
+    with pytest.raises(DesignError, match="share the number of states, sensors and samples"):
+        simulate_batch([case_for(), case_for("excitation.0.duration=1.0")], [0, 0], [0, 1])
+
+
+def test_run_command_engines_agree(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from smartbeam_cli.cli import app
+
+    docs = {}
+    for engine in ("compiled", "reference"):
+        out = tmp_path / engine
+        r = CliRunner().invoke(app, ["run", SCENARIO, "--out", str(out), "--engine", engine])
+        assert r.exit_code == 0, r.output
+        docs[engine] = json.loads((out / "hosm_fused" / "metrics.json").read_text())["metrics"]
+    assert_metrics_agree(docs["reference"], docs["compiled"])
+    r = CliRunner().invoke(app, ["run", SCENARIO, "--out", str(tmp_path), "--engine", "fast"])
+    assert r.exit_code == 2 and "engine must be one of" in r.output
