@@ -213,6 +213,260 @@ def run_one(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn,
     metrics[10] = N
 
 
+#: Runs of one loop advanced side by side by :func:`run_lanes`. One run is a chain
+#: of dependent operations (latency-bound, ~70 ns per sample); independent runs in
+#: the inner loop let the CPU overlap them and vectorise across runs.
+LANES = 32
+
+_BIG = np.finfo(np.float64).max
+
+
+@_jit
+def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn, st,
+              ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, metrics, status):
+    """Simulate L runs of one loop together; same arithmetic, in the same order, as run_one.
+
+    ``noise`` has shape (N + 1, m, >= L) (lane last, so the inner loops run over
+    contiguous lanes); ``metrics`` (L, len(METRICS)) and ``status`` (L, 3).
+    """
+    n = Phi.shape[0]
+    m = rows.shape[0]
+    N = d.shape[0]
+    L = metrics.shape[0]
+    tau, lam, W, rho, CE = st[0], st[1], st[2], st[3], st[4]
+    dead = tau * tau * W
+    tl = tau * lam
+    tl2 = tl * tl
+    lim = min(bound, _BIG)
+    x = np.empty((n, L))
+    prior = np.empty((n, L))
+    for i in range(n):
+        for ln in range(L):
+            x[i, ln] = x0[i]
+            prior[i, ln] = xh0[i]
+    x_next = np.empty((n, L))
+    x_hat = np.empty((n, L))
+    z_int = np.zeros(L)
+    d_est = np.zeros(L)
+    y_meas = np.empty(L)
+    inn = np.empty(L)
+    u = np.empty(L)
+    acc = np.empty(L)
+    acc_x = np.empty(L)
+    e_y = np.empty(L)
+    ok = np.ones(L, dtype=np.bool_)
+    ise = np.zeros(L)
+    iae = np.zeros(L)
+    inn_ise = np.zeros(L)
+    inn_iae = np.zeros(L)
+    ex2 = np.zeros(L)
+    out_ise = np.zeros(L)
+    out_iae = np.zeros(L)
+    max_y = np.zeros(L)
+    max_u = np.zeros(L)
+    dh2 = np.zeros(L)
+    for ln in range(L):
+        status[ln, 0] = -1
+    alive = L
+    for k in range(N):
+        dk = d[k]
+        y_meas[:] = 0.0
+        for i in range(m):
+            for ln in range(L):
+                acc[ln] = 0.0
+            for j in range(n):
+                r = rows[i, j]
+                for ln in range(L):
+                    acc[ln] += r * x[j, ln]
+            si, wi = std[i], weights[i]
+            for ln in range(L):
+                y_meas[ln] += (acc[ln] + noise[k, i, ln] * si) * wi
+        for ln in range(L):
+            inn[ln] = 0.0
+        for j in range(n):
+            r = obs_row[j]
+            for ln in range(L):
+                inn[ln] += prior[j, ln] * r
+        for ln in range(L):
+            inn[ln] -= y_meas[ln]
+        if obs_kind == HOSM:
+            # r = |e_new| solves r + tau lam r^rho = excess; closed form for rho = 1/2
+            # in its own loop so that it vectorises across lanes.
+            for ln in range(L):
+                w = inn[ln] + tau * z_int[ln]
+                excess = max(abs(w) - dead, 0.0)
+                if rho == 0.5:
+                    root = 0.5 * (-tl + math.sqrt(tl2 + 4.0 * excess))
+                    e_y[ln] = root * root
+                else:
+                    e_y[ln] = excess
+            if rho != 0.5:
+                for ln in range(L):
+                    lo, hi = 0.0, e_y[ln]
+                    for _ in range(200):
+                        mid = 0.5 * (lo + hi)
+                        if mid + tl * mid**rho > e_y[ln]:
+                            hi = mid
+                        else:
+                            lo = mid
+                    e_y[ln] = 0.5 * (lo + hi)
+            for ln in range(L):
+                e_free = inn[ln]
+                w = e_free + tau * z_int[ln]
+                aw = abs(w)
+                sg = 1.0 if w > 0 else -1.0
+                inside = aw <= dead
+                sigma = w / dead if inside else sg
+                e_new = 0.0 if inside else sg * e_y[ln]
+                v = (e_new - e_free) / tau
+                z_int[ln] = z_int[ln] - tau * W * sigma
+                acc[ln] = tau * v
+            for i in range(n):
+                g = Gn[i]
+                for ln in range(L):
+                    x_hat[i, ln] = prior[i, ln] + acc[ln] * g
+            if k > 0:
+                dprev = d[k - 1]
+                for ln in range(L):
+                    d_hat = tau * z_int[ln] / CE
+                    dh2[ln] += (d_hat - dprev) ** 2
+                    d_est[ln] = d_hat
+        else:
+            for i in range(n):
+                for ln in range(L):
+                    x_hat[i, ln] = prior[i, ln]
+        if ctrl_kind == DSMC:
+            for ln in range(L):
+                acc[ln] = 0.0
+                acc_x[ln] = 0.0
+            for j in range(n):
+                cj, fj = c[j], F[j]
+                for ln in range(L):
+                    acc[ln] += x_hat[j, ln] * cj
+                    acc_x[ln] += x_hat[j, ln] * fj
+            for ln in range(L):
+                s = acc[ln]
+                sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
+                u[ln] = acc_x[ln] + gamma * sgn
+            if ff == FF_MEASURED:
+                for ln in range(L):
+                    u[ln] = u[ln] + d_gain * dk
+            elif ff == FF_ESTIMATED:
+                for ln in range(L):
+                    u[ln] = u[ln] + d_gain * d_est[ln]
+        else:
+            u[:] = 0.0
+        for ln in range(L):
+            e_y[ln] = 0.0
+        for j in range(n):
+            r = obs_row[j]
+            for ln in range(L):
+                e_y[ln] += x_hat[j, ln] * r
+        for ln in range(L):
+            e_y[ln] -= y_meas[ln]
+        for i in range(n):
+            for ln in range(L):
+                acc[ln] = 0.0
+                acc_x[ln] = 0.0
+            for j in range(n):
+                p = Phi[i, j]
+                for ln in range(L):
+                    acc[ln] += p * x_hat[j, ln]
+                    acc_x[ln] += p * x[j, ln]
+            gi, ei = Gam[i], Ed[i]
+            gain = Gl[i] if obs_kind == HOSM else Ke[i]
+            for ln in range(L):
+                prior[i, ln] = acc[ln] + u[ln] * gi - e_y[ln] * gain
+                x_next[i, ln] = acc_x[ln] + u[ln] * gi + dk * ei
+        for ln in range(L):
+            acc[ln] = 0.0
+            acc_x[ln] = 0.0
+        for j in range(n):
+            cy = Cy[j]
+            for ln in range(L):
+                acc[ln] += x[j, ln] * cy
+                acc_x[ln] += x_hat[j, ln] * cy
+        for ln in range(L):
+            y = acc[ln]
+            err = acc_x[ln] - y
+            ise[ln] += err * err
+            iae[ln] += abs(err)
+            inn_ise[ln] += inn[ln] * inn[ln]
+            inn_iae[ln] += abs(inn[ln])
+            out_ise[ln] += y * y
+            out_iae[ln] += abs(y)
+            max_y[ln] = max(max_y[ln], abs(y))
+            max_u[ln] = max(max_u[ln], abs(u[ln]))
+        for i in range(n):
+            for ln in range(L):
+                ex2[ln] += (x_hat[i, ln] - x[i, ln]) ** 2
+        # Cheap per-lane test; NaN fails every comparison. The rare failing lane is
+        # then examined in the reference order to name its block.
+        for ln in range(L):
+            good = abs(u[ln]) <= _BIG
+            for i in range(n):
+                good = good and abs(x_hat[i, ln]) <= lim and abs(x_next[i, ln]) <= lim
+            if not good and ok[ln]:
+                block, reason = _fail(k, x_hat[:, ln].copy(), u[ln], x_next[:, ln].copy(), bound)
+                ok[ln] = False
+                status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
+                alive -= 1
+        if alive == 0:
+            break
+        for i in range(n):
+            for ln in range(L):
+                x[i, ln] = x_next[i, ln]
+    if obs_kind == HOSM and alive > 0:
+        for ln in range(L):
+            yl = 0.0
+            for i in range(m):
+                a = 0.0
+                for j in range(n):
+                    a += rows[i, j] * x[j, ln]
+                yl += (a + noise[N, i, ln] * std[i]) * weights[i]
+            pr = 0.0
+            for j in range(n):
+                pr += prior[j, ln] * obs_row[j]
+            v, zn = _st_step(pr - yl, z_int[ln], tau, lam, W, rho)
+            d_hat = tau * zn / CE
+            dh2[ln] += (d_hat - d[N - 1]) ** 2
+    for ln in range(L):
+        if not ok[ln]:
+            metrics[ln, :] = np.nan
+            continue
+        metrics[ln, 0] = ise[ln]
+        metrics[ln, 1] = iae[ln]
+        metrics[ln, 2] = inn_ise[ln]
+        metrics[ln, 3] = inn_iae[ln]
+        metrics[ln, 4] = math.sqrt(ex2[ln] / N)
+        metrics[ln, 5] = out_ise[ln]
+        metrics[ln, 6] = out_iae[ln]
+        metrics[ln, 7] = max_y[ln]
+        metrics[ln, 8] = max_u[ln]
+        metrics[ln, 9] = math.sqrt(dh2[ln] / N) if obs_kind == HOSM else np.nan
+        metrics[ln, 10] = N
+
+
+@nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
+def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std, weights,
+               obs_row, obs_kind, Ke, Gl, Gn, st, ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0,
+               bound, d, noise, metrics, status):
+    """Run blocks of runs in parallel.
+
+    Block ``i`` is runs ``block_start[i] : block_start[i] + block_size[i]`` of
+    ``metrics`` and ``status``, all of loop ``block_loop[i]``, with noise
+    ``noise[i]`` of shape (N + 1, m, LANES), lane last (see run_lanes).
+    """
+    for i in nb.prange(block_loop.shape[0]):
+        j = block_loop[i]
+        s = block_start[i]
+        e = s + block_size[i]
+        run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], rows[j], std[j], weights[j], obs_row[j],
+                  obs_kind[j], Ke[j], Gl[j], Gn[j], st[j], ctrl_kind[j], ff[j], c[j], F[j],
+                  gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], noise[i], metrics[s:e],
+                  status[s:e])
+
+
 @nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
 def run_batch(loop_index, Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn,
               st, ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, metrics,

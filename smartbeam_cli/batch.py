@@ -14,6 +14,7 @@ signal of a single run.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -142,9 +143,14 @@ class _Packed:
 
 
 def _draw(seeds, N: int, m: int, out: np.ndarray) -> None:
-    """Standard-normal noise of each seed's run, as ``SensorArray.draw_noise`` draws it."""
+    """Standard-normal noise of each seed's run, as ``SensorArray.draw_noise`` draws it.
+
+    ``out`` has shape (blocks, N + 1, m, LANES); seed ``b`` fills block ``b // LANES``,
+    lane ``b % LANES``.
+    """
     for b, seed in enumerate(seeds):
-        out[b] = np.random.default_rng(seed).standard_normal((N + 1, m))
+        out[b // K.LANES, :, :, b % K.LANES] = np.random.default_rng(seed).standard_normal(
+            (N + 1, m))
 
 
 def _message(k: int, block: int, reason: int, tau: float, bound: float) -> str:
@@ -154,7 +160,7 @@ def _message(k: int, block: int, reason: int, tau: float, bound: float) -> str:
 
 
 def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
-                   loop_index: Sequence[int] | None = None, jobs: int = 1) -> BatchResult:
+                   loop_index: Sequence[int] | None = None, jobs: int | None = None) -> BatchResult:
     """Simulate run ``b`` = loop ``cases[loop_index[b]]`` with noise seed ``seeds[b]``.
 
     Parameters
@@ -165,9 +171,10 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
         One noise seed per run.
     loop_index : sequence of int, optional
         Which case each run simulates (default: run ``b`` uses ``cases[0]``).
-    jobs : int
-        Threads drawing the noise while the kernel runs; the kernel itself uses
-        numba's thread pool (``NUMBA_NUM_THREADS``).
+    jobs : int, optional
+        Threads drawing the noise while the compiled loop runs (default: one per
+        core); the loop itself runs on numba's thread pool (``NUMBA_NUM_THREADS``,
+        see :func:`set_threads`). The numbers do not depend on either.
 
     Returns
     -------
@@ -176,33 +183,51 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
         message; the others are unaffected.
     """
     packed = _Packed(cases)
+    jobs = (os.cpu_count() or 1) if jobs is None else jobs
     seeds = [int(s) for s in seeds]
     B = len(seeds)
     index = np.zeros(B, dtype=np.int64) if loop_index is None else np.asarray(
         loop_index, dtype=np.int64)
     if index.shape != (B,) or (B and (index.min() < 0 or index.max() >= len(cases))):
         raise DesignError("loop_index must give one valid case per seed")
+    # Runs of one loop are simulated side by side in blocks of LANES; a block
+    # never mixes loops, so runs are grouped by loop first (order restores them).
+    order = np.argsort(index, kind="stable")
+    sorted_index = index[order]
+    sorted_seeds = [seeds[b] for b in order]
+    blocks = []  # (loop, start, size) over the sorted runs
+    for j in np.unique(sorted_index):
+        first, last = np.searchsorted(sorted_index, [j, j + 1])
+        blocks += [(j, s, min(K.LANES, last - s)) for s in range(first, last, K.LANES)]
     metrics = np.empty((B, len(K.METRICS)))
     status = np.empty((B, 3), dtype=np.int64)
     N, m = packed.N, packed.m
-    starts = list(range(0, B, CHUNK))
-    buffers = [np.empty((min(CHUNK, B - s), N + 1, m)) for s in starts[:2]]
+    per_chunk = max(1, CHUNK // K.LANES)
+    chunks = [blocks[i: i + per_chunk] for i in range(0, len(blocks), per_chunk)]
+    buffers = [np.zeros((min(per_chunk, len(blocks)), N + 1, m, K.LANES)) for _ in range(2)]
 
-    def draw(i):
-        s = starts[i]
-        buf = buffers[i % 2][: min(CHUNK, B - s)]
-        _draw(seeds[s: s + CHUNK], N, m, buf)
-        return buf
+    def draw_block(i, bi):
+        _, start, size = chunks[i][bi]
+        _draw(sorted_seeds[start: start + size], N, m, buffers[i % 2][bi: bi + 1])
 
-    # Double buffering: the next chunk's noise is drawn (GIL-free in numpy) while
-    # the kernel runs the current one.
+    # Double buffering: chunk i + 1's noise is drawn by `jobs` threads (numpy
+    # releases the GIL while it fills) while the compiled loop runs chunk i.
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-        pending = pool.submit(draw, 0) if starts else None
-        for i, s in enumerate(starts):
-            noise = pending.result()
-            pending = pool.submit(draw, i + 1) if i + 1 < len(starts) else None
-            e = s + noise.shape[0]
-            K.run_batch(index[s:e], *packed.loop_args(), noise, metrics[s:e], status[s:e])
+        def submit(i):
+            return [pool.submit(draw_block, i, bi) for bi in range(len(chunks[i]))]
+
+        pending = submit(0) if chunks else []
+        for i, chunk in enumerate(chunks):
+            for f in pending:
+                f.result()
+            noise = buffers[i % 2]
+            pending = submit(i + 1) if i + 1 < len(chunks) else []
+            loops, starts, sizes = (np.array(col, dtype=np.int64)
+                                    for col in zip(*chunk, strict=True))
+            K.run_blocks(loops, starts, sizes, *packed.loop_args(), noise, metrics, status)
+    inverse = np.empty(B, dtype=np.int64)
+    inverse[order] = np.arange(B)
+    metrics, status = metrics[inverse], status[inverse]
     messages = [None if st[0] < 0 else
                 _message(int(st[0]), int(st[1]), int(st[2]), cases[j].loop.plant.tau,
                          cases[j].state_bound)

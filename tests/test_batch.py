@@ -98,12 +98,17 @@ def test_batch_runs_equal_single_runs_whatever_the_batch():
     assert got[0, 0] != got[3, 0]
 
 
-def test_chunked_batches_equal_one_chunk(monkeypatch):
-    case = case_for()
-    seeds = list(range(10))
-    whole = simulate_batch([case], seeds).metrics
-    monkeypatch.setattr(batch, "CHUNK", 3)
-    np.testing.assert_array_equal(simulate_batch([case], seeds, jobs=2).metrics, whole)
+def test_blocks_and_chunks_do_not_change_the_numbers(monkeypatch):
+    # 70 runs of two loops, interleaved: several lane blocks per loop, a partial
+    # last block, and (with a small CHUNK) several double-buffered chunks.
+    cases = [case_for(), case_for("fusion={enabled: false, sensor: sensor_I}")]
+    seeds = list(range(70))
+    index = [b % 2 for b in seeds]
+    whole = simulate_batch(cases, seeds, index).metrics
+    monkeypatch.setattr(batch, "CHUNK", 40)
+    np.testing.assert_array_equal(simulate_batch(cases, seeds, index, jobs=2).metrics, whole)
+    for b in (0, 33, 69):
+        np.testing.assert_array_equal(whole[b], simulate_batch([cases[index[b]]], [b]).metrics[0])
 
 
 def test_failed_run_is_reported_and_others_are_unaffected():
