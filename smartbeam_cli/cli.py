@@ -14,6 +14,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from smartbeam_cli import __version__
@@ -41,7 +42,9 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON on stdout for 
 
 
 def _print_error(exc: SmartbeamError) -> None:
-    err_console.print(f"[bold red]error:[/] {exc.one_line()}", highlight=False, soft_wrap=True)
+    # escape: user text such as "smartbeam[dask]" or a key "[x]" is not Rich markup.
+    err_console.print(f"[bold red]error:[/] {escape(exc.one_line())}", highlight=False,
+                      soft_wrap=True)
 
 
 def _fail(exc: SmartbeamError) -> typer.Exit:
@@ -103,7 +106,7 @@ def _warn_soft_checks(experiment) -> None:
 
     for check in describe(experiment)["checks"]:
         if check.get("soft") and not check["passed"]:
-            err_console.print(f"[yellow]warning:[/] {experiment.scenario.name}: "
+            err_console.print(f"[yellow]warning:[/] {escape(experiment.scenario.name)}: "
                               f"{check['block']}: {check['name']} not met "
                               f"(value {check['value']:.4g}); sufficient condition only",
                               highlight=False, soft_wrap=True)
@@ -190,6 +193,86 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
     if failed:
         err_console.print(f"{len(failed)} of {len(scenarios)} scenarios failed: "
                           f"{', '.join(map(str, failed))}", highlight=False, soft_wrap=True)
+        raise typer.Exit(code=2)
+
+
+@app.command()
+def sweep(
+    scenario: ScenarioArg,
+    grid: Annotated[list[str], typer.Option(
+        "--grid", help="KEY=V1,V2,... or KEY=START:STOP:NUM[:log] (repeatable; the cartesian "
+        "product is swept).", show_default=False)],
+    seeds: Annotated[int, typer.Option("--seeds", min=1, help="Noise realisations per point "
+                                       "(seeds derived from the scenario's seed).")] = 1,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Results folder [default: results/sweep-<scenario name>].",
+        show_default=False)] = None,
+    set_: SetOpt = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Base seed the realisations' seeds "
+                                             "are derived from (default: the scenario's).",
+                                             show_default=False)] = None,
+    jobs: Annotated[int, typer.Option("--jobs", min=1, help="Worker processes.")] = 1,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the unfinished sweep in "
+                                         "OUT without recomputing finished points.")] = False,
+    scheduler: Annotated[str | None, typer.Option(
+        "--scheduler", help="Dask scheduler address (needs smartbeam[dask]).",
+        show_default=False)] = None,
+) -> None:
+    """Sweep scenario fields over a grid x noise seeds; write sweep.csv/.parquet, summary.csv."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TaskProgressColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from smartbeam_cli.sweep import plan_sweep, run_sweep
+
+    try:
+        plan = plan_sweep(scenario, grid, set_, seeds, seed)
+    except SmartbeamError as exc:
+        raise _fail(exc) from None
+    if out is None:
+        out = Path("results") / f"sweep-{plan.raw.get('name', scenario.stem)}"
+    columns = (TextColumn("sweep"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
+               TextColumn("{task.fields[rate]} runs/s"), TimeElapsedColumn(),
+               TextColumn("eta"), TimeRemainingColumn())
+    with Progress(*columns, console=err_console, transient=False) as bar:
+        task = bar.add_task("runs", total=plan.n_runs, rate="-")
+        started = bar.get_time()
+        first = [None]
+
+        def advance(n):
+            if first[0] is None:  # runs restored from a journal are not part of the rate
+                first[0] = n
+                bar.update(task, advance=n)
+                return
+            bar.update(task, advance=n)
+            done = bar.tasks[0].completed - first[0]
+            elapsed = max(bar.get_time() - started, 1e-9)
+            bar.update(task, rate=f"{done / elapsed:,.0f}")
+
+        try:
+            outcome = run_sweep(plan, out, jobs=jobs, resume=resume, scheduler=scheduler,
+                                progress=advance)
+        except SmartbeamError as exc:
+            bar.stop()
+            raise _fail(exc) from None
+        except KeyboardInterrupt:
+            bar.stop()
+            err_console.print(f"interrupted: finished points are kept in {out}/.journal; "
+                              "rerun the same command with --resume", highlight=False)
+            raise typer.Exit(code=130) from None
+    console.print(f"{outcome.n_points} points x {len(plan.seeds)} seeds = {outcome.n_runs} runs"
+                  + (f" ({outcome.resumed_points} points resumed)" if outcome.resumed_points
+                     else "") + f"; wrote sweep.csv, sweep.parquet, summary.csv to {out}/",
+                  highlight=False)
+    if outcome.n_failed:
+        err_console.print(f"{outcome.n_failed} of {outcome.n_runs} runs failed (status and "
+                          "message columns of sweep.csv)", highlight=False)
         raise typer.Exit(code=2)
 
 

@@ -20,8 +20,31 @@ CLOSED_LOOP_METRICS = ("output_ise", "output_iae", "max_abs_output", "max_abs_co
 CLOSED_LOOP_TABLES = {"table4": "hosm", "table5": "luenberger"}
 
 
-def write_folder_atomically(target: Path, files: dict[str, str]) -> None:
-    """Write ``files`` (name -> text) as the folder ``target``, replacing it as a whole.
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+#: Mode of written files: what a plain open() would give (mkstemp's is 0600).
+FILE_MODE = 0o666 & ~_umask()
+
+
+def _write(path, content: str | bytes) -> None:
+    """Write text (UTF-8, no newline translation) or bytes, flush to disk, set FILE_MODE."""
+    if isinstance(content, bytes):
+        fh = open(path, "wb")
+    else:
+        fh = open(path, "w", encoding="utf-8", newline="")
+    with fh:
+        fh.write(content)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.chmod(path, FILE_MODE)
+
+
+def write_folder_atomically(target: Path, files: dict[str, str | bytes]) -> None:
+    """Write ``files`` (name -> text or bytes) as the folder ``target``, replacing it as a whole.
 
     The files are written into a temporary folder beside ``target`` and renamed
     into place, so a reader sees either the old folder or the new one, never a
@@ -31,11 +54,8 @@ def write_folder_atomically(target: Path, files: dict[str, str]) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
     try:
-        for name, text in files.items():
-            with open(staging / name, "w", encoding="utf-8", newline="") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
+        for name, content in files.items():
+            _write(staging / name, content)
         old = None
         if target.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
@@ -48,15 +68,15 @@ def write_folder_atomically(target: Path, files: dict[str, str]) -> None:
         raise
 
 
-def write_files_atomically(folder: Path, files: dict[str, str]) -> None:
+def write_files_atomically(folder: Path, files: dict[str, str | bytes]) -> None:
     """Write each file of ``files`` into ``folder`` by temp file + rename (per file)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    for name, text in files.items():
+    for name, content in files.items():
         fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=folder)
+        os.close(fd)
         try:
-            with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-                fh.write(text)
+            _write(tmp, content)
             os.replace(tmp, folder / name)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

@@ -182,6 +182,18 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
     ScenarioError
         One line naming the file, the key and the reason.
     """
+    raw, text = read_scenario_file(path)
+    return scenario_from_dict(raw, source=str(path), overrides=overrides, text=text)
+
+
+def read_scenario_file(path: str | Path) -> tuple[dict, str]:
+    """Read a scenario file's YAML mapping (not yet validated) and its text.
+
+    Raises
+    ------
+    ScenarioError
+        Missing or unreadable file, not UTF-8, malformed YAML, not a mapping.
+    """
     path = Path(path)
     source = str(path)
     try:
@@ -203,7 +215,7 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
         raise ScenarioError(f"{where}malformed YAML: {problem}", source=source) from None
     if not isinstance(raw, dict):
         raise ScenarioError("top level must be a mapping of keys", source=source)
-    return scenario_from_dict(raw, source=source, overrides=overrides, text=text)
+    return raw, text
 
 
 def scenario_from_dict(raw: dict, source: str = "<scenario>",

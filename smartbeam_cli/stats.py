@@ -1,0 +1,105 @@
+"""Statistics over noise realisations: means, confidence intervals, claim fractions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.stats
+
+
+@dataclass(frozen=True)
+class Interval:
+    """Mean of a sample with a two-sided confidence interval for the mean.
+
+    Attributes
+    ----------
+    mean : float
+        Sample mean (NaN if no finite value).
+    low, high : float
+        Bounds of the interval (equal to the mean for one value; NaN for none).
+    n : int
+        Number of finite values used.
+    confidence : float
+        Confidence level, e.g. 0.95.
+    """
+
+    mean: float
+    low: float
+    high: float
+    n: int
+    confidence: float
+
+    @property
+    def half_width(self) -> float:
+        """``(high - low) / 2``."""
+        return 0.5 * (self.high - self.low)
+
+
+def mean_ci(values, confidence: float = 0.95) -> Interval:
+    """Student-t confidence interval for the mean of independent values.
+
+    Non-finite values (failed runs) are left out; ``n`` says how many remain.
+
+    Parameters
+    ----------
+    values : array_like
+        One value per independent realisation.
+    confidence : float
+        Two-sided confidence level, ``0 < confidence < 1``.
+    """
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    x = np.asarray(values, dtype=float).ravel()
+    x = x[np.isfinite(x)]
+    n = x.size
+    if n == 0:
+        return Interval(np.nan, np.nan, np.nan, 0, confidence)
+    mean = float(x.mean())
+    if n == 1:
+        return Interval(mean, mean, mean, 1, confidence)
+    sem = float(x.std(ddof=1)) / np.sqrt(n)
+    t = float(scipy.stats.t.ppf(0.5 + confidence / 2, df=n - 1))
+    return Interval(mean, mean - t * sem, mean + t * sem, n, confidence)
+
+
+@dataclass(frozen=True)
+class Fraction:
+    """How often a claim held over realisations, with a Wilson score interval.
+
+    Attributes
+    ----------
+    held, n : int
+        Realisations in which the claim held, and realisations compared.
+    low, high : float
+        Wilson score interval for the true fraction at ``confidence``.
+    """
+
+    held: int
+    n: int
+    low: float
+    high: float
+    confidence: float
+
+    @property
+    def value(self) -> float:
+        """``held / n`` (NaN for no realisation)."""
+        return self.held / self.n if self.n else float("nan")
+
+
+def fraction(outcomes, confidence: float = 0.95) -> Fraction:
+    """Fraction of True outcomes with its Wilson score interval.
+
+    The Wilson interval stays inside [0, 1] and is informative at 0 % and 100 %,
+    where the normal approximation collapses to a point.
+    """
+    b = np.asarray(outcomes, dtype=bool).ravel()
+    n, held = int(b.size), int(b.sum())
+    if n == 0:
+        return Fraction(0, 0, np.nan, np.nan, confidence)
+    z = float(scipy.stats.norm.ppf(0.5 + confidence / 2))
+    p = held / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return Fraction(held, n, float(max(0.0, centre - half)), float(min(1.0, centre + half)),
+                    confidence)

@@ -1,0 +1,457 @@
+"""Parameter sweeps: a cartesian grid of scenario fields x noise seeds, batched and resumable.
+
+A sweep is planned (:func:`plan_sweep`: parse the grid, validate every point's
+scenario up front), split into tasks of whole points, and run (:func:`run_sweep`)
+in this process, in worker processes, or on a Dask cluster. Each finished task
+is saved in a journal inside the output folder, so an interrupted sweep resumes
+without recomputing or losing finished points; the tables are written, each
+atomically, once every task is done.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import multiprocessing
+import shutil
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from smartbeam_cli import __version__
+from smartbeam_cli.batch import METRICS, LoopCase, simulate_batch
+from smartbeam_cli.errors import ScenarioError, SmartbeamError
+from smartbeam_cli.scenario import read_scenario_file, scenario_from_dict
+from smartbeam_cli.stats import mean_ci
+
+#: Runs per task: big enough to fill the batch engine, small enough that an
+#: interruption loses little and ``--jobs`` has tasks to share out.
+RUNS_PER_TASK = 4096
+#: Largest grid accepted, in runs (points x seeds).
+MAX_RUNS = 10**8
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One swept scenario field and its values, in grid order."""
+
+    key: str
+    values: tuple
+
+
+def parse_grid(item: str) -> Axis:
+    """Parse one ``--grid`` item.
+
+    Forms
+    -----
+    ``KEY=V1,V2,...``
+        The listed values, each read as YAML (numbers, strings, booleans).
+    ``KEY=START:STOP:NUM``
+        ``NUM`` values evenly spaced from START to STOP, both included
+        (``numpy.linspace``).
+    ``KEY=START:STOP:NUM:log``
+        ``NUM`` values evenly spaced in log from START to STOP, both > 0
+        (``numpy.geomspace``).
+
+    Raises
+    ------
+    ScenarioError
+        On any other form, naming ``--grid`` and the key.
+    """
+    key, sep, spec = item.partition("=")
+    key = key.strip()
+    if not sep or not key or not spec.strip():
+        raise ScenarioError(f"{item!r} must look like KEY=V1,V2,... or KEY=START:STOP:NUM[:log]",
+                            source="--grid")
+    if ":" in spec and "," not in spec:
+        return Axis(key, _parse_range(key, spec))
+    values = []
+    for text in spec.split(","):
+        if not text.strip():
+            raise ScenarioError(f"empty value in {spec!r}", source="--grid", key=key)
+        try:
+            values.append(_scalar(text))
+        except yaml.YAMLError:
+            raise ScenarioError(f"value {text!r} is not valid YAML", source="--grid",
+                                key=key) from None
+    return Axis(key, tuple(values))
+
+
+def _scalar(text: str):
+    """A number if ``text`` is one (YAML 1.1 reads ``1e9`` as a string), else YAML."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return yaml.safe_load(text)
+
+
+def _parse_range(key: str, spec: str) -> tuple:
+    parts = [p.strip() for p in spec.split(":")]
+    log = len(parts) == 4 and parts[3] == "log"
+    if len(parts) not in (3, 4) or (len(parts) == 4 and not log):
+        raise ScenarioError(f"range {spec!r} must be START:STOP:NUM or START:STOP:NUM:log",
+                            source="--grid", key=key)
+    try:
+        start, stop = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ScenarioError(f"START and STOP of {spec!r} must be numbers", source="--grid",
+                            key=key) from None
+    if not (math.isfinite(start) and math.isfinite(stop)):
+        raise ScenarioError(f"START and STOP of {spec!r} must be finite", source="--grid",
+                            key=key)
+    if not parts[2].isdigit() or int(parts[2]) < 1:
+        raise ScenarioError(f"NUM of {spec!r} must be a whole number >= 1", source="--grid",
+                            key=key)
+    num = int(parts[2])
+    if log:
+        if start <= 0 or stop <= 0:
+            raise ScenarioError(f"a log range needs START and STOP > 0, got {spec!r}",
+                                source="--grid", key=key)
+        values = np.geomspace(start, stop, num)
+    else:
+        values = np.linspace(start, stop, num)
+    return tuple(float(v) for v in values)
+
+
+def realisation_seeds(seed: int, n: int) -> list[int]:
+    """``n`` independent noise seeds derived from ``seed`` (``numpy.random.SeedSequence``).
+
+    Each is a plain integer, so any realisation can be rerun alone with
+    ``smartbeam run --seed``.
+    """
+    if n < 1:
+        raise ScenarioError(f"need at least one seed, got {n}", source="--seeds")
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)]
+
+
+@dataclass
+class SweepPlan:
+    """Everything a sweep needs, validated: the scenario, the grid points and the seeds."""
+
+    source: str
+    raw: dict
+    text: str | None
+    overrides: list[str]
+    axes: list[Axis]
+    seeds: list[int]
+    points: list[dict] = field(default_factory=list)
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.points) * len(self.seeds)
+
+    def point_overrides(self, point: dict) -> list[str]:
+        return self.overrides + [f"{k}={json.dumps(v)}" for k, v in point.items()]
+
+    def fingerprint(self) -> str:
+        """Hash of what determines the numbers, to refuse resuming a different sweep."""
+        spec = {"raw": self.raw, "overrides": self.overrides,
+                "axes": [[a.key, list(a.values)] for a in self.axes], "seeds": self.seeds,
+                "version": __version__}
+        return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+
+
+def plan_sweep(path: str | Path, grid: Sequence[str], overrides: Sequence[str] | None = None,
+               n_seeds: int = 1, seed: int | None = None) -> SweepPlan:
+    """Parse the grid and validate the scenario of every point before anything runs.
+
+    Raises
+    ------
+    ScenarioError
+        Bad grid item, repeated key, or a point whose scenario is invalid (the
+        message names the point's values).
+    """
+    raw, text = read_scenario_file(path)
+    source = str(path)
+    axes = [parse_grid(g) for g in grid]
+    if not axes:
+        raise ScenarioError("give at least one --grid KEY=VALUES", source="sweep")
+    keys = [a.key for a in axes]
+    for k in keys:
+        if keys.count(k) > 1:
+            raise ScenarioError("swept twice", source="--grid", key=k)
+    n_points = math.prod(len(a.values) for a in axes)
+    if n_points * n_seeds > MAX_RUNS:
+        raise ScenarioError(f"{n_points} points x {n_seeds} seeds exceeds {MAX_RUNS:.0e} runs",
+                            source="sweep")
+    base = scenario_from_dict(raw, source=source, overrides=list(overrides or []), text=text)
+    seeds = realisation_seeds(base.seed if seed is None else seed, n_seeds)
+    plan = SweepPlan(source, raw, text, list(overrides or []), axes, seeds)
+    for values in np.ndindex(*(len(a.values) for a in axes)):
+        point = {a.key: a.values[i] for a, i in zip(axes, values, strict=True)}
+        try:
+            scenario_from_dict(raw, source=source, overrides=plan.point_overrides(point),
+                               text=text)
+        except ScenarioError as exc:
+            where = ", ".join(f"{k}={v}" for k, v in point.items())
+            raise ScenarioError(f"at grid point {where}: {exc.reason}", source=source) from None
+        plan.points.append(point)
+    return plan
+
+
+def simulate_points(source: str, raw: dict, text: str | None, point_overrides: list[list[str]],
+                    point_ids: list[int], seeds: list[int]) -> list[dict]:
+    """Simulate every seed of the given points; one row per (point, seed).
+
+    A point whose design fails gives failed rows with the reason; a run that
+    fails gives a failed row; the others are unaffected. Module-level so that
+    worker processes and Dask can run it.
+    """
+    from smartbeam_cli.experiment import build, case
+
+    rows: list[dict] = []
+    groups: dict[tuple, list[tuple[int, LoopCase]]] = {}
+    for pid, ovr in zip(point_ids, point_overrides, strict=True):
+        try:
+            exp = build(scenario_from_dict(raw, source=source, overrides=ovr, text=text),
+                        source=source)
+        except SmartbeamError as exc:
+            rows += [_row(pid, r, s, None, f"design: {exc.reason}") for r, s in enumerate(seeds)]
+            continue
+        c = case(exp)
+        groups.setdefault((c.loop.plant.n, len(c.loop.sensors), len(c.disturbance)),
+                          []).append((pid, c))
+    for members in groups.values():
+        cases = [c for _, c in members]
+        index = np.repeat(np.arange(len(cases)), len(seeds))
+        result = simulate_batch(cases, seeds * len(cases), index, jobs=1)
+        for b, (j, r) in enumerate(np.ndindex(len(cases), len(seeds))):
+            rows.append(_row(members[j][0], r, seeds[r], result.metrics[b], result.messages[b]))
+    return rows
+
+
+def _row(point: int, realisation: int, seed: int, metrics, message) -> dict:
+    row = {"point": point, "realisation": realisation, "seed": seed,
+           "status": "ok" if message is None else "failed", "message": message or ""}
+    values = [np.nan] * len(METRICS) if metrics is None else metrics
+    row.update({name: float(v) for name, v in zip(METRICS, values, strict=True)})
+    return row
+
+
+@dataclass
+class SweepOutcome:
+    """What a finished sweep wrote and how many runs failed."""
+
+    folder: Path
+    n_points: int
+    n_runs: int
+    n_failed: int
+    resumed_points: int
+
+
+def _tasks(plan: SweepPlan) -> list[list[int]]:
+    per_task = max(1, RUNS_PER_TASK // len(plan.seeds))
+    ids = list(range(len(plan.points)))
+    return [ids[i: i + per_task] for i in range(0, len(ids), per_task)]
+
+
+class _Journal:
+    """Finished tasks of an unfinished sweep, one CSV each, in ``<out>/.journal``."""
+
+    def __init__(self, out: Path, fingerprint: str, n_tasks: int):
+        self.dir = out / ".journal"
+        self.fingerprint = fingerprint
+        self.n_tasks = n_tasks
+
+    def existing(self) -> dict | None:
+        try:
+            return json.loads((self.dir / "manifest.json").read_text())
+        except (OSError, ValueError):
+            return None
+
+    def start(self) -> None:
+        from smartbeam_cli.output import write_files_atomically
+
+        shutil.rmtree(self.dir, ignore_errors=True)
+        write_files_atomically(self.dir, {"manifest.json": json.dumps(
+            {"fingerprint": self.fingerprint, "tasks": self.n_tasks})})
+
+    def done(self) -> dict[int, pd.DataFrame]:
+        frames = {}
+        for f in sorted(self.dir.glob("task-*.csv")):
+            # Empty cells are NaN in metric columns, empty text in status/message.
+            frames[int(f.stem.split("-")[1])] = pd.read_csv(
+                f, dtype={"status": str, "message": str}, keep_default_na=False,
+                na_values={name: [""] for name in METRICS})
+        return frames
+
+    def save(self, task: int, rows: list[dict]) -> None:
+        from smartbeam_cli.output import write_files_atomically
+
+        frame = pd.DataFrame(rows)
+        write_files_atomically(self.dir, {f"task-{task:06d}.csv": frame.to_csv(
+            index=False, float_format="%.17g")})
+
+    def remove(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
+              scheduler: str | None = None,
+              progress: Callable[[int], None] | None = None) -> SweepOutcome:
+    """Run the plan's tasks and write ``sweep.csv``, ``sweep.parquet``, ``summary.csv``.
+
+    Parameters
+    ----------
+    plan : SweepPlan
+        From :func:`plan_sweep`.
+    out : Path
+        Output folder; it also holds the journal of an unfinished sweep.
+    jobs : int
+        Worker processes (1: run in this process).
+    resume : bool
+        Continue the unfinished sweep journaled in ``out``. Without it, an
+        unfinished sweep there is an error (so it is never discarded by accident).
+    scheduler : str, optional
+        Address of a Dask distributed scheduler to run the tasks on.
+    progress : callable, optional
+        Called with the number of runs each finished task completed.
+
+    Raises
+    ------
+    ScenarioError
+        ``out`` holds an unfinished sweep and ``resume`` is off, or holds a
+        different sweep than the plan and ``resume`` is on.
+    """
+    out = Path(out)
+    tasks = _tasks(plan)
+    journal = _Journal(out, plan.fingerprint(), len(tasks))
+    previous = journal.existing()
+    finished: dict[int, pd.DataFrame] = {}
+    if previous is not None and not resume:
+        raise ScenarioError(f"holds an unfinished sweep ({len(journal.done())} of "
+                            f"{previous.get('tasks', '?')} tasks done); pass --resume to "
+                            "continue it, or choose another --out", source=str(out))
+    if resume and previous is not None:
+        if previous.get("fingerprint") != journal.fingerprint:
+            raise ScenarioError("holds an unfinished sweep of another scenario, grid or seeds; "
+                                "--resume needs the same command", source=str(out))
+        finished = journal.done()
+    else:
+        journal.start()
+    resumed_points = sum(len(tasks[t]) for t in finished)
+    if progress:
+        progress(resumed_points * len(plan.seeds))
+    todo = [t for t in range(len(tasks)) if t not in finished]
+
+    def args(t):
+        ids = tasks[t]
+        return (plan.source, plan.raw, plan.text, [plan.point_overrides(plan.points[i])
+                                                   for i in ids], ids, plan.seeds)
+
+    def finish(t, rows):
+        journal.save(t, rows)
+        finished[t] = pd.DataFrame(rows)
+        if progress:
+            progress(len(rows))
+
+    if scheduler is not None:
+        _run_on_dask(scheduler, todo, args, finish)
+    elif jobs <= 1 or len(todo) <= 1:
+        for t in todo:
+            finish(t, simulate_points(*args(t)))
+    else:
+        # spawn, not fork: numba's OpenMP thread pool does not survive a fork.
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(
+                "spawn"), initializer=_worker_init) as pool:
+            running = {pool.submit(simulate_points, *args(t)): t for t in todo}
+            try:
+                while running:
+                    done, _ = wait(running, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        finish(running.pop(f), f.result())
+            except BaseException:
+                for f in running:
+                    f.cancel()
+                raise
+
+    table = pd.concat([finished[t] for t in sorted(finished)], ignore_index=True)
+    table = _with_axes(plan, table).sort_values(["point", "realisation"], kind="stable")
+    _write_results(plan, out, table.reset_index(drop=True))
+    journal.remove()
+    return SweepOutcome(out, len(plan.points), len(table), int((table.status != "ok").sum()),
+                        resumed_points)
+
+
+def _worker_init() -> None:
+    """One compute thread per worker process: --jobs already spreads the work over cores."""
+    import numba
+
+    numba.set_num_threads(1)
+
+
+def _run_on_dask(address, todo, args, finish) -> None:
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:
+        raise ScenarioError("needs Dask: pip install 'smartbeam[dask]'",
+                            source="--scheduler") from None
+    with Client(address) as client:
+        futures = {client.submit(simulate_points, *args(t), pure=False): t for t in todo}
+        for f in as_completed(futures):
+            finish(futures[f], f.result())
+
+
+def _cell(value):
+    """An axis value as a table cell: numbers and text as they are, lists as JSON."""
+    return value if isinstance(value, int | float | str) else json.dumps(value)
+
+
+def _with_axes(plan: SweepPlan, table: pd.DataFrame) -> pd.DataFrame:
+    axes = pd.DataFrame([{a.key: _cell(plan.points[i][a.key]) for a in plan.axes}
+                         for i in table["point"]])
+    front = table[["point", "realisation", "seed"]].reset_index(drop=True)
+    rest = table.drop(columns=["point", "realisation", "seed"]).reset_index(drop=True)
+    return pd.concat([front, axes, rest], axis=1)
+
+
+def summarise(plan: SweepPlan, table: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
+    """Per point: the axis values, runs finished and failed, each metric's mean and CI."""
+    rows = []
+    for point, group in table.groupby("point", sort=True):
+        row = {"point": point, **{k: _cell(v) for k, v in plan.points[point].items()},
+               "runs": len(group), "failed": int((group.status != "ok").sum())}
+        for name in METRICS:
+            ci = mean_ci(group[name].to_numpy(), confidence)
+            row[f"{name}_mean"], row[f"{name}_ci_low"], row[f"{name}_ci_high"] = (
+                ci.mean, ci.low, ci.high)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _write_results(plan: SweepPlan, out: Path, table: pd.DataFrame) -> None:
+    import io
+
+    from smartbeam_cli.output import to_json, write_files_atomically
+
+    parquet = io.BytesIO()
+    table.to_parquet(parquet, index=False)
+    description = {
+        "scenario": plan.source,
+        "overrides": plan.overrides,
+        "grid": {a.key: list(a.values) for a in plan.axes},
+        "seeds": plan.seeds,
+        "points": len(plan.points),
+        "runs": len(table),
+        "failed_runs": int((table.status != "ok").sum()),
+        "smartbeam_version": __version__,
+        "fingerprint": plan.fingerprint(),
+        "columns": {"point": "grid point index (row-major over the --grid axes)",
+                    "realisation": "index of the seed among the sweep's seeds",
+                    "seed": "noise seed: rerun with smartbeam run --seed SEED --set KEY=VALUE",
+                    "status": "ok or failed", "message": "why a run failed"},
+    }
+    write_files_atomically(out, {
+        "sweep.csv": table.to_csv(index=False, float_format="%.10g"),
+        "sweep.parquet": parquet.getvalue(),
+        "summary.csv": summarise(plan, table).to_csv(index=False, float_format="%.10g"),
+        "sweep.json": to_json(description),
+    })

@@ -1,0 +1,196 @@
+"""smartbeam sweep: grid parsing, batching per structure, resume, parallel workers."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from smartbeam_cli import sweep as sweep_mod
+from smartbeam_cli.batch import METRICS
+from smartbeam_cli.cli import app
+from smartbeam_cli.errors import ScenarioError
+from smartbeam_cli.stats import mean_ci
+from smartbeam_cli.sweep import parse_grid, plan_sweep, realisation_seeds, run_sweep
+
+SCENARIO = "scenarios/paper/hosm_fused.yaml"
+runner = CliRunner()
+
+
+@pytest.mark.parametrize(("item", "key", "values"), [
+    ("observer.lam=10,14,20", "observer.lam", (10, 14, 20)),
+    ("fusion.sensor=sensor_I,sensor_II", "fusion.sensor", ("sensor_I", "sensor_II")),
+    ("fusion.enabled=true,false", "fusion.enabled", (True, False)),
+    ("observer.W=2.5", "observer.W", (2.5,)),
+    ("controller.q_tau=0:0.1:3", "controller.q_tau", (0.0, 0.05, 0.1)),
+    ("sensors.0.variance=1e-4:1e-2:3:log", "sensors.0.variance", (1e-4, 1e-3, 1e-2)),
+    (" observer.lam = 1:2:1", "observer.lam", (1.0,)),
+])
+def test_grid_forms(item, key, values):
+    axis = parse_grid(item)
+    assert axis.key == key
+    assert axis.values == pytest.approx(values) if isinstance(values[0], float) else \
+        axis.values == values
+
+
+@pytest.mark.parametrize(("item", "match"), [
+    ("observer.lam", "must look like"),
+    ("=1,2", "must look like"),
+    ("observer.lam=", "must look like"),
+    ("observer.lam=1,,2", "empty value"),
+    ("observer.lam=1:2", "START:STOP:NUM"),
+    ("observer.lam=1:2:3:lin", "START:STOP:NUM"),
+    ("observer.lam=a:2:3", "must be numbers"),
+    ("observer.lam=1:inf:3", "must be finite"),
+    ("observer.lam=1:2:0", "whole number >= 1"),
+    ("observer.lam=1:2:2.5", "whole number >= 1"),
+    ("observer.lam=0:2:3:log", "START and STOP > 0"),
+    ("observer.lam=[1,2", "not valid YAML"),
+])
+def test_bad_grid_items_are_refused(item, match):
+    with pytest.raises(ScenarioError, match=match) as err:
+        parse_grid(item)
+    assert err.value.one_line().startswith("--grid")
+
+
+def test_bad_points_are_refused_before_anything_runs():
+    with pytest.raises(ScenarioError, match=r"at grid point sensors.0.variance=-1.*greater than 0"):
+        plan_sweep(SCENARIO, ["sensors.0.variance=0.1,-1"])
+    with pytest.raises(ScenarioError, match="swept twice"):
+        plan_sweep(SCENARIO, ["observer.lam=1,2", "observer.lam=3"])
+    with pytest.raises(ScenarioError, match="unknown key"):
+        plan_sweep(SCENARIO, ["observer.lamda=1,2"])
+
+
+def test_realisation_seeds_are_reproducible_and_distinct():
+    a = realisation_seeds(1, 100)
+    assert a == realisation_seeds(1, 100) and len(set(a)) == 100
+    assert a[:10] == realisation_seeds(1, 10)  # a longer study extends a shorter one
+    assert a != realisation_seeds(2, 100)
+
+
+def sweep_cli(tmp_path, *args):
+    r = runner.invoke(app, ["sweep", SCENARIO, "--out", str(tmp_path), *args])
+    return r, (pd.read_csv(tmp_path / "sweep.csv") if (tmp_path / "sweep.csv").exists()
+               else None)
+
+
+def test_each_row_is_the_run_command_with_that_seed_and_point(tmp_path):
+    # Two structures in one sweep (fused: 2-sensor fusion, sensor_II alone) plus a
+    # numeric axis: rows must equal `smartbeam run --seed S --set ...` one by one.
+    r, table = sweep_cli(tmp_path / "s", "--grid", "fusion.enabled=true,false",
+                         "--grid", "observer.lam=10,14", "--seeds", "3",
+                         "--set", "fusion.sensor=sensor_II")
+    assert r.exit_code == 0, r.output
+    assert len(table) == 4 * 3 and (table.status == "ok").all()
+    for _, row in table.iloc[[0, 5, 11]].iterrows():
+        out = tmp_path / f"run{row.point}-{row.realisation}"
+        rr = runner.invoke(app, ["run", SCENARIO, "--out", str(out), "--seed", str(row.seed),
+                                 "--set", "fusion.sensor=sensor_II",
+                                 "--set", f"fusion.enabled={str(row['fusion.enabled']).lower()}",
+                                 "--set", f"observer.lam={row['observer.lam']}"])
+        assert rr.exit_code == 0, rr.output
+        metrics = json.loads((out / "hosm_fused" / "metrics.json").read_text())["metrics"]
+        for name in ("observer_ise", "output_ise", "max_abs_control"):
+            assert row[name] == pytest.approx(metrics[name], rel=1e-9)
+    parquet = pd.read_parquet(tmp_path / "s" / "sweep.parquet")
+    pd.testing.assert_frame_equal(parquet[list(METRICS)], table[list(METRICS)], rtol=1e-9,
+                                  check_dtype=False)
+
+
+def test_summary_is_mean_and_ci_of_the_rows(tmp_path):
+    r, table = sweep_cli(tmp_path, "--grid", "observer.lam=10,14", "--seeds", "5")
+    assert r.exit_code == 0, r.output
+    summary = pd.read_csv(tmp_path / "summary.csv")
+    for point, group in table.groupby("point"):
+        ci = mean_ci(group.output_ise)
+        s = summary[summary.point == point].iloc[0]
+        assert s.output_ise_mean == pytest.approx(ci.mean, rel=1e-9)
+        assert s.output_ise_ci_low == pytest.approx(ci.low, rel=1e-9)
+        assert s.runs == 5 and s.failed == 0
+
+
+def test_failed_points_and_runs_are_reported_and_the_rest_kept(tmp_path):
+    # q_tau = 1.5 breaks the design (1 - q_tau > 0); state_bound 0.05 stops runs.
+    r, table = sweep_cli(tmp_path, "--grid", "controller.q_tau=0.01,1.5",
+                         "--grid", "plant.state_bound=1e9,0.05", "--seeds", "2")
+    assert r.exit_code == 2
+    assert "runs failed" in r.output
+    ok = table[(table["controller.q_tau"] == 0.01) & (table["plant.state_bound"] == 1e9)]
+    assert (ok.status == "ok").all() and ok.output_ise.notna().all()
+    design = table[table["controller.q_tau"] == 1.5]
+    assert (design.status == "failed").all()
+    assert design.message.str.contains("1 - q_tau must be > 0").all()
+    bound = table[(table["controller.q_tau"] == 0.01) & (table["plant.state_bound"] == 0.05)]
+    assert bound.message.str.contains("exceeds the bound").all()
+
+
+def test_interrupted_sweep_resumes_without_recomputing_or_losing(tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep_mod, "RUNS_PER_TASK", 4)  # 2 seeds -> 2 points per task
+    args = ["--grid", "observer.lam=8,10,12,14,16,18", "--seeds", "2"]
+    r, whole = sweep_cli(tmp_path / "whole", *args)
+    assert r.exit_code == 0, r.output
+
+    calls = []
+    real = sweep_mod.simulate_points
+
+    def interrupted(*a):
+        calls.append(a[4])
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a)
+
+    monkeypatch.setattr(sweep_mod, "simulate_points", interrupted)
+    r, _ = sweep_cli(tmp_path / "cut", *args)
+    assert r.exit_code == 130 and "--resume" in r.output
+    assert not (tmp_path / "cut" / "sweep.csv").exists()  # no table from a partial sweep
+    r, _ = sweep_cli(tmp_path / "cut", *args)  # without --resume: refused, nothing lost
+    assert r.exit_code == 2 and "unfinished sweep (1 of 3 tasks done)" in r.output
+    r, _ = sweep_cli(tmp_path / "cut", "--grid", "observer.lam=1,2", "--resume")
+    assert r.exit_code == 2 and "another scenario, grid or seeds" in r.output
+
+    calls.clear()
+    monkeypatch.setattr(sweep_mod, "simulate_points", lambda *a: calls.append(a[4]) or real(*a))
+    r, resumed = sweep_cli(tmp_path / "cut", *args, "--resume")
+    assert r.exit_code == 0, r.output
+    assert calls == [[2, 3], [4, 5]]  # the first task's points were not recomputed
+    assert "2 points resumed" in r.output
+    pd.testing.assert_frame_equal(resumed, whole)
+    assert not (tmp_path / "cut" / ".journal").exists()
+
+
+def test_worker_processes_give_the_same_table(tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep_mod, "RUNS_PER_TASK", 6)
+    plan = plan_sweep(SCENARIO, ["observer.lam=10,12,14", "observer.W=3,4"], n_seeds=3)
+    run_sweep(plan, tmp_path / "one", jobs=1)
+    run_sweep(plan, tmp_path / "two", jobs=2)
+    a, b = (pd.read_csv(tmp_path / d / "sweep.csv") for d in ("one", "two"))
+    pd.testing.assert_frame_equal(a, b)
+    assert np.all(np.isfinite(a.output_ise))
+
+
+def test_dask_local_cluster_gives_the_same_table(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    plan = plan_sweep(SCENARIO, ["observer.lam=10,14"], n_seeds=2)
+    run_sweep(plan, tmp_path / "local")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        run_sweep(plan, tmp_path / "dask", scheduler=cluster.scheduler_address)
+    a, b = (pd.read_csv(tmp_path / d / "sweep.csv") for d in ("local", "dask"))
+    pd.testing.assert_frame_equal(a, b)
+
+
+def test_missing_dask_is_a_clear_error(tmp_path, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_dask(name, *a, **k):
+        if name.startswith("dask"):
+            raise ImportError(name)
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_dask)
+    r, _ = sweep_cli(tmp_path, "--grid", "observer.lam=10", "--scheduler", "tcp://x:1")
+    assert r.exit_code == 2 and "pip install 'smartbeam[dask]'" in r.output
