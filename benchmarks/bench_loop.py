@@ -1,0 +1,205 @@
+"""Benchmark: the paper's closed loop (HOSM + fusion + DSMC) in python-control, in a plain
+per-step numpy loop, and in smartbeam's compiled engine, side by side in one process.
+
+    pip install -e . -r benchmarks/requirements.txt
+    python benchmarks/bench_loop.py            # prints the table, writes benchmarks/last_run.md
+
+All three are fed the same noise sequences and must agree on the metrics before
+anything is timed. Figures are wall-clock seconds on this machine; compare
+ratios within one run, not across machines.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import control as ct
+import numba
+import numpy as np
+
+from smartbeam_cli.batch import LoopCase, simulate_batch, simulate_one
+from smartbeam_cli.engine import simulate
+from smartbeam_cli.experiment import build, case
+from smartbeam_cli.metrics import compute_metrics
+from smartbeam_cli.observers.super_twisting import implicit_super_twisting_step
+from smartbeam_cli.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "scenarios" / "paper" / "hosm_fused.yaml"
+SEED = 1
+CHECKED = ("observer_ise", "output_ise", "output_iae", "max_abs_output", "max_abs_control")
+
+
+def best_of(fn, repeat):
+    """Smallest wall time of ``repeat`` calls (s) and the last result."""
+    best, result = np.inf, None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        result = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, result
+
+
+def python_control_loop(c: LoopCase):
+    """The same loop as NonlinearIOSystem blocks joined by ct.interconnect (discrete time)."""
+    loop = c.loop
+    p, obs, ctrl = loop.plant, loop.observer, loop.controller
+    n, m, tau = p.n, len(loop.sensors), p.tau
+    xs = [f"x{i}" for i in range(n)]
+    xh = [f"xh{i}" for i in range(n)]
+    noise_names = [f"n{i}" for i in range(m)]
+    rows, w = loop.sensors.rows, loop.observer_input.weights
+    row = loop.observer_input.row
+
+    plant = ct.nlsys(lambda t, x, u, _: p.Phi @ x + p.Gamma[:, 0] * u[0] + p.E_d[:, 0] * u[1],
+                     lambda t, x, u, _: x, inputs=["u", "d"], outputs=xs, states=n, dt=tau,
+                     name="plant")
+    # Noise inputs are already scaled by each sensor's standard deviation.
+    sensors = ct.nlsys(None, lambda t, x, u, _: np.array([w @ (rows @ u[:n] + u[n:])]),
+                       inputs=xs + noise_names, outputs=["ym"], dt=tau, name="sensors")
+
+    def corrected(x, ym):
+        prior, z = x[:n], x[n]
+        _, v, z_new = implicit_super_twisting_step(prior @ row - ym, z, tau, obs.lam, obs.W,
+                                                   obs.rho)
+        return prior + tau * float(v) * obs.Gn, float(z_new)
+
+    def obs_update(t, x, u, _):
+        x_hat, z_new = corrected(x, u[0])
+        e_y = x_hat @ row - u[0]
+        return np.concatenate([p.Phi @ x_hat + p.Gamma[:, 0] * u[1] - e_y * obs.Gl, [z_new]])
+
+    observer = ct.nlsys(obs_update, lambda t, x, u, _: corrected(x, u[0])[0],
+                        inputs=["ym", "u"], outputs=xh, states=n + 1, dt=tau, name="observer")
+    controller = ct.nlsys(
+        None, lambda t, x, u, _: np.array([u @ ctrl.F + ctrl.gamma * np.sign(u @ ctrl.c)]),
+        inputs=xh, outputs=["u"], dt=tau, name="controller")
+    closed = ct.interconnect([plant, sensors, observer, controller],
+                             inplist=["d"] + noise_names, outlist=xs + xh + ["u"],
+                             inputs=["d"] + noise_names, outputs=xs + xh + ["u"], dt=tau)
+
+    N = len(c.disturbance)
+    noise = np.random.default_rng(SEED).standard_normal((N + 1, m))[:N] * np.sqrt(
+        loop.sensors.variances)
+    T = np.arange(N) * tau
+    U = np.vstack([c.disturbance, noise.T])
+
+    def run():
+        resp = ct.input_output_response(closed, T, U, X0=np.zeros(2 * n + 1))
+        y = resp.outputs
+        x, x_hat, u = y[:n].T, y[n:2 * n].T, y[2 * n]
+        yy, yh = x @ p.C[0], x_hat @ p.C[0]
+        return {"observer_ise": float(np.sum((yh - yy) ** 2)), "output_ise": float(np.sum(yy**2)),
+                "output_iae": float(np.sum(np.abs(yy))), "max_abs_output": float(np.max(
+                    np.abs(yy))), "max_abs_control": float(np.max(np.abs(u)))}
+    return run
+
+
+def flops_per_step(n: int, m: int) -> dict[str, int]:
+    """Floating-point operations of one sample of HOSM + fusion + DSMC (kernel's run_lanes).
+
+    A dot product of length n counts 2n; sqrt, division, abs, max count one each.
+    """
+    dot = 2 * n
+    return {
+        "measure and fuse (m sensors)": m * (dot + 4),
+        "innovation": dot + 1,
+        "implicit super-twisting step": 18,
+        "correction x_hat = prior + tau v Gn": 2 * n,
+        "dhat and its error": 5,
+        "DSMC (c x_hat, F x_hat, switching)": 2 * dot + 2,
+        "output error for Gl": dot + 1,
+        "observer prediction and plant step": n * (2 * dot + 8),
+        "metrics (y, yhat, sums, maxima, state error)": 2 * dot + 1 + 14 + 3 * n,
+    }
+
+
+def dgemm_flops() -> float:
+    """The machine's practical floating-point rate: BLAS matrix product, all cores (flop/s)."""
+    a = np.random.default_rng(0).standard_normal((2000, 2000))
+    t, _ = best_of(lambda: a @ a, 3)
+    return 2 * 2000**3 / t
+
+
+def main() -> None:
+    exp = build(load_scenario(SCENARIO))
+    c = case(exp)
+    N, n, m = len(c.disturbance), c.loop.plant.n, len(c.loop.sensors)
+
+    # Agreement first: python-control, reference loop, compiled single run and batch.
+    ref = compute_metrics(simulate(c.loop, c.disturbance, np.random.default_rng(SEED)))
+    pc_run = python_control_loop(c)
+    candidates = {
+        "python-control": pc_run(),
+        "compiled, one run": compute_metrics(simulate_one(c, SEED)),
+        "compiled, batch": simulate_batch([c], [SEED, SEED + 1]).as_dicts()[0],
+    }
+    for name, got in candidates.items():
+        for k in CHECKED:
+            if not np.isclose(got[k], ref[k], rtol=1e-7):
+                sys.exit(f"{name} disagrees with the reference loop on {k}: {got[k]} vs {ref[k]}")
+
+    rows = []
+    t_pc, _ = best_of(pc_run, 3)
+    rows.append(("python-control interconnect + input_output_response", 1, t_pc))
+    t_ref, _ = best_of(lambda: simulate(c.loop, c.disturbance, np.random.default_rng(SEED)), 5)
+    rows.append(("plain per-step numpy loop (smartbeam reference)", 1, t_ref))
+    t_one, _ = best_of(lambda: simulate_one(c, SEED), 50)
+    rows.append(("smartbeam compiled, one run, all signals recorded", 1, t_one))
+    for B in (100, 1000, 10_000, 100_000):
+        seeds = list(range(B))
+        t_b, _ = best_of(lambda seeds=seeds: simulate_batch([c], seeds), 2 if B < 10**5 else 1)
+        rows.append((f"smartbeam batch of {B:,} runs (noise drawn per run)", B, t_b))
+
+    # The compiled loop alone, on pre-drawn noise: what the kernel does per core.
+    from smartbeam_cli import _kernel as K
+    from smartbeam_cli.batch import _Packed
+
+    packed = _Packed([c])
+    B = 8192
+    blocks = B // K.LANES
+    noise = np.random.default_rng(0).standard_normal((blocks, N + 1, m, K.LANES))
+    met, st = np.empty((B, len(K.METRICS))), np.empty((B, 3), dtype=np.int64)
+    args = (np.zeros(blocks, dtype=np.int64), np.arange(blocks) * K.LANES,
+            np.full(blocks, K.LANES), *packed.loop_args(), noise, met, st)
+    t_k, _ = best_of(lambda: K.run_blocks(*args), 3)
+    rows.append((f"compiled loop only, {B:,} runs, noise drawn beforehand", B, t_k))
+
+    # Whole command, process start to exit (compiled code cached by the runs above).
+    out = Path(tempfile.mkdtemp(prefix="smartbeam-bench-"))
+    cmd = [sys.executable, "-m", "smartbeam_cli", "run", str(SCENARIO), "--out", str(out)]
+    t_cmd, _ = best_of(lambda: subprocess.run(cmd, check=True, capture_output=True), 3)
+
+    flops = flops_per_step(n, m)
+    per_step = sum(flops.values())
+    peak = dgemm_flops()
+    lines = [
+        f"Machine: {os.cpu_count()} cores, {platform.processor() or platform.machine()}, "
+        f"Python {platform.python_version()}, numpy {np.__version__}, numba {numba.__version__}, "
+        f"python-control {ct.__version__}; numba threads {numba.get_num_threads()}.",
+        f"Loop: HOSM + fusion of {m} sensors + DSMC, n = {n}, N = {N} samples per run; "
+        f"{per_step} flop per sample-step; BLAS dgemm here: {peak / 1e9:.1f} Gflop/s.",
+        "",
+        "| engine | runs | s per run | sample-steps/s | x python-control | % of dgemm flop/s |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for label, runs, t in rows:
+        rate = runs * N / t
+        lines.append(f"| {label} | {runs:,} | {t / runs:.3g} | {rate:.3g} | "
+                     f"{t_pc / (t / runs):,.0f} | {100 * rate * per_step / peak:.2g} |")
+    lines += ["", f"`smartbeam run {SCENARIO.relative_to(ROOT)}`, process start to exit: "
+              f"{t_cmd:.2f} s (best of 3).", "", "Operations counted per sample-step:", ""]
+    lines += [f"- {k}: {v}" for k, v in flops.items()]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    (Path(__file__).parent / "last_run.md").write_text(text)
+
+
+if __name__ == "__main__":
+    main()
