@@ -277,6 +277,48 @@ def sweep(
 
 
 @app.command()
+def reproduce(
+    out: Annotated[Path, typer.Option("--out", help="Results folder (replaced as a whole).")]
+    = Path("results/paper"),
+    seeds: Annotated[int, typer.Option("--seeds", min=2, help="Noise realisations per case "
+                                       "for the tables and claims.")] = 1000,
+    noise_seeds: Annotated[int, typer.Option("--noise-seeds", min=2, help="Realisations per "
+                                             "point of the noise-level study.")] = 200,
+    jobs: Annotated[int | None, typer.Option("--jobs", min=1, help="Threads (default: all "
+                                             "cores).", show_default=False)] = None,
+    scenarios: Annotated[Path, typer.Option("--scenarios", help="Folder with the six cases "
+                                            "of Tables 3-5.")] = Path("scenarios/paper"),
+    open_loop: Annotated[Path, typer.Option("--open-loop", help="Open-loop scenario (Fig. "
+                                            "2).")] = Path("scenarios/open_loop.yaml"),
+    figures: Annotated[bool, typer.Option("--figures/--no-figures",
+                                          help="Draw the figures (matplotlib).")] = True,
+) -> None:
+    """Reproduce the paper: Tables 3-5 with CIs over seeds, claims, noise study, REPORT.md."""
+    from smartbeam_cli.reproduce import evaluate_claims, run_study, write_reproduction
+
+    if jobs is not None:
+        import numba
+
+        numba.set_num_threads(min(jobs, numba.config.NUMBA_NUM_THREADS))
+    command = f"smartbeam reproduce --seeds {seeds} --noise-seeds {noise_seeds}"
+    try:
+        with console.status("simulating the six cases, the open loop and the noise study"):
+            study = run_study(scenarios, open_loop, seeds, noise_seeds)
+        with console.status("writing tables, figures and REPORT.md"):
+            names = write_reproduction(study, out, command, with_figures=figures)
+    except SmartbeamError as exc:
+        raise _fail(exc) from None
+    table = Table(title=f"The paper's claims over {seeds} noise realisations")
+    table.add_column("claim")
+    table.add_column("verdict")
+    table.add_column("holds in", justify="right")
+    for c in evaluate_claims(study.metrics):
+        table.add_row(c["statement"], c["verdict"], f"{100 * c['fraction']:.1f} %")
+    console.print(table)
+    console.print(f"wrote {len(names)} files to {out}/ (see {out}/REPORT.md)", highlight=False)
+
+
+@app.command()
 def design(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False) -> None:
     """Print the derived design (no simulation): matrices, gains, eigenvalues, checks."""
     from smartbeam_cli.experiment import describe

@@ -101,5 +101,7 @@ def fraction(outcomes, confidence: float = 0.95) -> Fraction:
     p = held / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return Fraction(held, n, float(max(0.0, centre - half)), float(min(1.0, centre + half)),
-                    confidence)
+    # At 0 and n the bound is exactly 0 or 1; rounding would leave ~1e-18.
+    low = 0.0 if held == 0 else float(max(0.0, centre - half))
+    high = 1.0 if held == n else float(min(1.0, centre + half))
+    return Fraction(held, n, low, high, confidence)

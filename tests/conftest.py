@@ -2,7 +2,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from smartbeam_cli.plant import paper_beam
 
@@ -12,8 +11,10 @@ SCENARIOS = ROOT / "scenarios"
 
 @pytest.fixture(scope="session")
 def paper():
-    """The paper's printed values (tests/data/paper_values.yaml)."""
-    return yaml.safe_load((Path(__file__).parent / "data" / "paper_values.yaml").read_text())
+    """The paper's printed values (smartbeam_cli/data/paper_values.yaml)."""
+    from smartbeam_cli.paper import paper_values
+
+    return paper_values()
 
 
 @pytest.fixture(scope="session")

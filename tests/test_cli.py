@@ -66,13 +66,15 @@ def test_run_is_deterministic_and_seed_matters(tmp_path):
 
 
 def test_set_overrides_reach_the_run(tmp_path):
+    # The paper's stated covariances are 10^3.5 x the shipped ones: the observer's
+    # error (noise dominated) must grow accordingly.
     res = invoke("run", MAIN, "--out", tmp_path, "--json",
-                 "--set", "sensors.0.variance=1e-8", "--set", "sensors.1.variance=5e-8",
+                 "--set", "sensors.0.variance=1e-2", "--set", "sensors.1.variance=5e-2",
                  "--set", "observer.lam=10")
     assert res.exit_code == 0, res.output
-    quiet = json.loads(res.stdout)
-    loud = json.loads(invoke("run", MAIN, "--out", tmp_path / "x", "--json").stdout)
-    assert quiet["output_ise"] < loud["output_ise"] / 100
+    loud = json.loads(res.stdout)
+    quiet = json.loads(invoke("run", MAIN, "--out", tmp_path / "x", "--json").stdout)
+    assert quiet["observer_ise"] < loud["observer_ise"] / 100
 
 
 def test_open_loop_scenario(tmp_path):
@@ -120,7 +122,8 @@ def test_design_json_reports_every_block():
     assert len(rep["plant"]["Phi_tau"]) == 4
     assert len(rep["observer"]["Gl"]) == 4 and len(rep["controller"]["F"]) == 4
     assert all(c["passed"] for c in rep["checks"])
-    assert rep["observer_input"]["variance"] == pytest.approx(1 / (100 + 20))
+    v = [s["variance"] for s in yaml.safe_load(MAIN.read_text())["sensors"]]
+    assert rep["observer_input"]["variance"] == pytest.approx(1 / (1 / v[0] + 1 / v[1]))  # Eq. 14
 
 
 def test_design_human_output():
@@ -337,7 +340,7 @@ def test_schema_is_strict_json_schema():
 
 def test_state_bound_stops_the_run_naming_sample_and_block(tmp_path):
     out = tmp_path / "o"
-    res = invoke("run", MAIN, "--out", out, "--set", "plant.state_bound=5")
+    res = invoke("run", MAIN, "--out", out, "--set", "plant.state_bound=1e-3")
     assert res.exit_code == 2
     line = res.stderr.strip()
     assert len(line.splitlines()) == 1
@@ -359,7 +362,7 @@ def test_engine_names_a_non_finite_block(plant):
 
 def test_compare_goes_on_after_a_failed_scenario(tmp_path):
     bad = scenario_file(tmp_path, lambda r: (r.update(name="diverges"),
-                                             r["plant"].update(state_bound=5)),
+                                             r["plant"].update(state_bound=1e-3)),
                         name="diverges.yaml")
     out = tmp_path / "out"
     res = invoke("compare", bad, *PAPER, "--out", out)

@@ -112,9 +112,9 @@ def test_summary_is_mean_and_ci_of_the_rows(tmp_path):
 
 
 def test_failed_points_and_runs_are_reported_and_the_rest_kept(tmp_path):
-    # q_tau = 1.5 breaks the design (1 - q_tau > 0); state_bound 0.05 stops runs.
+    # q_tau = 1.5 breaks the design (1 - q_tau > 0); state_bound 1e-3 stops runs.
     r, table = sweep_cli(tmp_path, "--grid", "controller.q_tau=0.01,1.5",
-                         "--grid", "plant.state_bound=1e9,0.05", "--seeds", "2")
+                         "--grid", "plant.state_bound=1e9,1e-3", "--seeds", "2")
     assert r.exit_code == 2
     assert "runs failed" in r.output
     ok = table[(table["controller.q_tau"] == 0.01) & (table["plant.state_bound"] == 1e9)]
@@ -122,7 +122,7 @@ def test_failed_points_and_runs_are_reported_and_the_rest_kept(tmp_path):
     design = table[table["controller.q_tau"] == 1.5]
     assert (design.status == "failed").all()
     assert design.message.str.contains("1 - q_tau must be > 0").all()
-    bound = table[(table["controller.q_tau"] == 0.01) & (table["plant.state_bound"] == 0.05)]
+    bound = table[(table["controller.q_tau"] == 0.01) & (table["plant.state_bound"] == 1e-3)]
     assert bound.message.str.contains("exceeds the bound").all()
 
 

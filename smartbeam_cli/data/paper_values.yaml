@@ -2,7 +2,8 @@
 # improved HOSM observer for smart structure control"), transcribed with their place.
 # Tests compare derived values with these at the printed precision; entries the
 # derivation contradicts are listed under `misprints` and documented in
-# docs/paper-notes.md. The engine never reads this file.
+# docs/paper-notes.md. The engine never reads this file: only the tests and
+# `smartbeam reproduce` (to set smartbeam's numbers beside the paper's) do.
 
 tau: 0.01                         # Section 2, below Eq. 1
 
@@ -47,3 +48,24 @@ excitation:                                    # Section 5
   frequencies_hz: [5.5, 30.4]
   durations_s: [5.0, 5.0]
 natural_frequencies_hz: [5.5, 30.4]           # Table 1
+
+# Tables 3-5 (Section 5), rows = observer input. Indices as printed; the paper does not
+# define them further (smartbeam reads them as sums over the 1000 samples, see
+# docs/paper-notes.md).
+table3:                                        # observer output estimation: ISE, IAE
+  hosm:
+    sensor_I: {observer_ise: 27.8443, observer_iae: 136.5244}
+    sensor_II: {observer_ise: 68.5397, observer_iae: 209.3923}
+    fused: {observer_ise: 24.3319, observer_iae: 128.8671}
+  luenberger:
+    sensor_I: {observer_ise: 27.7668, observer_iae: 136.3279}
+    sensor_II: {observer_ise: 68.4517, observer_iae: 209.3216}
+    fused: {observer_ise: 23.9740, observer_iae: 127.9016}
+table4:                                        # closed loop, HOSM observer
+  sensor_I: {output_ise: 0.0398, output_iae: 5.0074, max_abs_output: 0.0182, max_abs_control: 7.8866}
+  sensor_II: {output_ise: 0.1942, output_iae: 11.0232, max_abs_output: 0.0402, max_abs_control: 17.1623}
+  fused: {output_ise: 0.0175, output_iae: 3.3488, max_abs_output: 0.012, max_abs_control: 5.1165}
+table5:                                        # closed loop, conventional observer
+  sensor_I: {output_ise: 0.0423, output_iae: 5.2023, max_abs_output: 0.0201, max_abs_control: 8.2549}
+  sensor_II: {output_ise: 0.2060, output_iae: 11.4319, max_abs_output: 0.0440, max_abs_control: 17.7734}
+  fused: {output_ise: 0.0271, output_iae: 4.1838, max_abs_output: 0.0162, max_abs_control: 6.6685}

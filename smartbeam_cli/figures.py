@@ -1,0 +1,166 @@
+"""Figures of a reproduction (matplotlib, PNG and SVG, byte-reproducible)."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+from smartbeam_cli.reproduce import INPUTS, OBSERVER_NAMES, OBSERVERS, Study
+
+#: Observer -> line colour, the same in every figure.
+COLOURS = {"hosm": "tab:blue", "luenberger": "tab:orange"}
+INPUT_COLOURS = {"sensor_I": "tab:green", "sensor_II": "tab:red", "fused": "tab:purple"}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    # Reproducible files: no date in the SVG, a fixed id salt, no software tag.
+    plt.rcParams.update({"svg.hashsalt": "smartbeam", "figure.dpi": 100, "font.size": 9})
+    return plt
+
+
+def _save(fig, name: str) -> dict[str, bytes]:
+    files = {}
+    for ext, meta in (("png", {"Software": None}), ("svg", {"Date": None, "Creator": None})):
+        buf = io.BytesIO()
+        fig.savefig(buf, format=ext, metadata=meta, bbox_inches="tight")
+        files[f"{name}.{ext}"] = buf.getvalue()
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return files
+
+
+def open_loop(study: Study) -> dict[str, bytes]:
+    """Paper Fig. 2: the beam's output without control."""
+    plt = _pyplot()
+    r = study.recorded["open_loop"]
+    fig, ax = plt.subplots(figsize=(7, 2.6))
+    ax.plot(r.t, r.y, lw=0.8, color="0.2")
+    ax.set(xlabel="time (s)", ylabel="output y = C x (V)",
+           title="Open loop (paper Fig. 2): 5.5 Hz for 5 s, then 30.4 Hz")
+    ax.grid(alpha=0.3)
+    return _save(fig, "fig2_open_loop")
+
+
+def _per_input(study: Study, signal: str, ylabel: str, title: str, name: str):
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    for ax, i in zip(axes, INPUTS, strict=True):
+        for o in reversed(OBSERVERS):
+            r = study.recorded[(o, i)]
+            ax.plot(r.t, getattr(r, signal), lw=0.7, color=COLOURS[o], label=OBSERVER_NAMES[o],
+                    alpha=0.9)
+        ax.set_ylabel(f"{ylabel}\n{i.replace('_', ' ')}")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", ncols=2)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("time (s)")
+    return _save(fig, name)
+
+
+def closed_loop_output(study: Study) -> dict[str, bytes]:
+    """Paper Fig. 3: closed-loop output for each observer input, both observers."""
+    return _per_input(study, "y", "y (V)", "Closed-loop output (paper Fig. 3)",
+                      "fig3_closed_loop_output")
+
+
+def control_effort(study: Study) -> dict[str, bytes]:
+    """Paper Fig. 4: controller output for each observer input, both observers."""
+    return _per_input(study, "u", "u (V)", "Controller effort (paper Fig. 4)",
+                      "fig4_control_effort")
+
+
+def disturbance_estimate(study: Study) -> dict[str, bytes]:
+    """The true disturbance beside the HOSM observer's estimate (fused input)."""
+    plt = _pyplot()
+    r = study.recorded[("hosm", "fused")]
+    fig, (a, b) = plt.subplots(2, 1, figsize=(7, 4.5), sharex=True,
+                               gridspec_kw={"height_ratios": [2, 1]})
+    a.plot(r.t, r.d, lw=1.2, color="0.6", label="d (true drive)")
+    a.plot(r.t, r.d_hat, lw=0.6, color=COLOURS["hosm"], label="dhat (HOSM, fused)")
+    a.set(ylabel="disturbance (V)", title="Disturbance and its HOSM estimate (not in the paper)")
+    a.legend(loc="upper right", ncols=2)
+    b.plot(r.t, r.d_hat - r.d, lw=0.6, color="0.2")
+    b.set(xlabel="time (s)", ylabel="dhat - d (V)")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    return _save(fig, "fig_disturbance_estimate")
+
+
+def output_ise_boxplot(study: Study) -> dict[str, bytes]:
+    """Closed-loop output ISE over the realisations, six cases."""
+    plt = _pyplot()
+    keys = [(o, i) for o in OBSERVERS for i in INPUTS]
+    data = [study.metrics[k]["output_ise"][np.isfinite(study.metrics[k]["output_ise"])]
+            for k in keys]
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    box = ax.boxplot(data, patch_artist=True, widths=0.6, flierprops={"markersize": 2})
+    ax.set_xticks(range(1, 7), [f"{OBSERVER_NAMES[o]}\n{i.replace('_', ' ')}" for o, i in keys])
+    for patch, (o, _) in zip(box["boxes"], keys, strict=True):
+        patch.set_facecolor(COLOURS[o])
+        patch.set_alpha(0.5)
+    ax.set_yscale("log")
+    ax.set(ylabel="output ISE (V^2)",
+           title=f"Closed-loop output ISE over {len(study.seeds)} noise realisations")
+    ax.grid(alpha=0.3, axis="y")
+    return _save(fig, "fig_output_ise_boxplot")
+
+
+def noise_study(study: Study, summary, chosen: float) -> dict[str, bytes]:
+    """Every closed-loop index and the closeness to the paper against the noise scale."""
+    from smartbeam_cli.paper import printed_cell
+    from smartbeam_cli.reproduce import TABLE_OF
+
+    plt = _pyplot()
+    panels = [("output_ise", "output ISE (V^2)"), ("output_iae", "output IAE (V)"),
+              ("max_abs_output", "max |y| (V)"), ("max_abs_control", "max |u| (V)"),
+              ("observer_ise", "observer ISE (V^2)")]
+    fig, axes = plt.subplots(2, 3, figsize=(11, 6.5))
+    scales = np.asarray(study.noise_scales)
+    for ax, (metric, label) in zip(axes.flat, panels, strict=False):
+        for o in OBSERVERS:
+            for i in INPUTS:
+                values = study.noise_metrics[(o, i)][metric]
+                mean = np.nanmean(values, axis=1)
+                style = "-" if o == "hosm" else "--"
+                ax.plot(scales, mean, style, color=INPUT_COLOURS[i], lw=1,
+                        label=f"{OBSERVER_NAMES[o]} {i.replace('_', ' ')}")
+                table = "table3" if metric == "observer_ise" else TABLE_OF[o]
+                ax.plot([scales[-1] * 1.6], [printed_cell(table, o, i, metric)],
+                        "o" if o == "hosm" else "s", color=INPUT_COLOURS[i], ms=3,
+                        mfc="none")
+        ax.axvline(chosen, color="0.5", lw=0.8, ls=":")
+        ax.set(xscale="log", yscale="log", xlabel="noise scale (x paper's 0.01 / 0.05 V^2)",
+               ylabel=label)
+        ax.grid(alpha=0.3)
+    axes.flat[0].legend(fontsize=6, ncols=2)
+    ax = axes.flat[5]
+    for col, label in (("geometric_mean_ratio", "all 36 cells"),
+                       ("geometric_mean_ratio_table3", "Table 3"),
+                       ("geometric_mean_ratio_closed_loop", "Tables 4-5")):
+        ax.plot(scales, summary[col], label=label, lw=1)
+    ax.axvline(chosen, color="0.5", lw=0.8, ls=":")
+    ax.set(xscale="log", yscale="log", xlabel="noise scale", ylabel="geometric-mean ratio to paper",
+           title="closeness to the paper (1 = equal)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.suptitle("Noise-level study: means over realisations; paper's printed values at the "
+                 "right edge (open markers); dotted: chosen scale", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, "fig_noise_study")
+
+
+def all_figures(study: Study, summary, chosen: float) -> dict[str, bytes]:
+    """Every figure of the report, ``name.ext -> bytes``."""
+    files: dict[str, bytes] = {}
+    for make in (open_loop, closed_loop_output, control_effort, disturbance_estimate,
+                 output_ise_boxplot):
+        files.update(make(study))
+    files.update(noise_study(study, summary, chosen))
+    return files

@@ -1,0 +1,397 @@
+"""Reproduce the paper: its Tables 3-5 over many noise realisations, its claims, a noise study.
+
+:func:`run_study` computes every number (no plotting, no files): the six cases of
+Tables 3-5 and the open loop over ``n_seeds`` realisations, one recorded run of
+each at the scenarios' own seed for the figures, and the noise-level study.
+:func:`tables`, :func:`evaluate_claims` and :func:`noise_summary` turn it into
+results; ``figures.py`` draws them and :func:`report` writes REPORT.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from smartbeam_cli.batch import METRICS, simulate_batch, simulate_one
+from smartbeam_cli.engine import SimulationResult
+from smartbeam_cli.errors import ScenarioError
+from smartbeam_cli.experiment import build, case
+from smartbeam_cli.paper import paper_values, printed_cell
+from smartbeam_cli.scenario import Scenario, load_scenario
+from smartbeam_cli.stats import fraction, mean_ci
+from smartbeam_cli.sweep import realisation_seeds
+
+OBSERVERS = ("hosm", "luenberger")
+OBSERVER_NAMES = {"hosm": "HOSM", "luenberger": "conventional"}
+INPUTS = ("sensor_I", "sensor_II", "fused")
+TABLE3 = ("observer_ise", "observer_iae")
+CLOSED_LOOP = ("output_ise", "output_iae", "max_abs_output", "max_abs_control")
+TABLE_OF = {"hosm": "table4", "luenberger": "table5"}
+#: Noise scales of the study, relative to the paper's stated covariances (0.01, 0.05 V^2):
+#: six decades down from them, four points per decade.
+NOISE_SCALES = tuple(float(s) for s in np.geomspace(1e-6, 1.0, 25))
+
+
+@dataclass
+class Study:
+    """Every number of a reproduction.
+
+    Attributes
+    ----------
+    scenarios : dict
+        ``(observer, input) -> Scenario`` for the six cases, ``"open_loop"`` -> Scenario.
+    seeds : list of int
+        The realisations' noise seeds.
+    metrics : dict
+        ``(observer, input)`` or ``"open_loop"`` -> {metric: ndarray over seeds}.
+    recorded : dict
+        Same keys -> SimulationResult of the scenario's own seed (for the figures).
+    noise_scales : tuple of float
+        Scales of the noise study.
+    noise_metrics : dict
+        ``(observer, input)`` -> {metric: ndarray (scales, noise seeds)}.
+    """
+
+    scenarios: dict
+    seeds: list[int]
+    metrics: dict
+    recorded: dict
+    noise_scales: tuple
+    noise_seeds: list[int]
+    noise_metrics: dict
+    failed: dict = field(default_factory=dict)
+
+
+def _load_cases(folder: Path, open_loop: Path) -> dict:
+    """The six paper scenarios of ``folder`` keyed by (observer, input), and the open loop."""
+    if not folder.is_dir():
+        raise ScenarioError("no such folder (run from a smartbeam checkout, or pass "
+                            "--scenarios)", source=str(folder))
+    found: dict = {}
+    for path in sorted(folder.glob("*.yaml")):
+        sc = load_scenario(path)
+        label = sc.fusion.sensor if not sc.fusion.enabled else "fused"
+        key = (sc.observer.kind, label)
+        if sc.controller.kind != "dsmc" or key[1] not in INPUTS:
+            raise ScenarioError(f"not one of the paper's six closed-loop cases ({key})",
+                                source=str(path))
+        if key in found:
+            raise ScenarioError(f"a second scenario for {key}", source=str(path))
+        found[key] = sc
+    missing = [k for k in ((o, i) for o in OBSERVERS for i in INPUTS) if k not in found]
+    if missing:
+        raise ScenarioError(f"missing the paper's cases {missing}", source=str(folder))
+    found["open_loop"] = load_scenario(open_loop)
+    return found
+
+
+def _with_noise_scale(sc: Scenario, scale: float) -> Scenario:
+    stated = paper_values()["sensor_variances"]
+    if len(sc.sensors) != len(stated):
+        raise ScenarioError(f"the noise study needs the paper's {len(stated)} sensors",
+                            source=sc.name)
+    sensors = [s.model_copy(update={"variance": scale * v})
+               for s, v in zip(sc.sensors, stated, strict=True)]
+    return sc.model_copy(update={"sensors": sensors})
+
+
+def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: int = 200,
+              noise_scales=NOISE_SCALES, seed: int | None = None) -> Study:
+    """Simulate everything a reproduction reports.
+
+    Parameters
+    ----------
+    folder : Path
+        The six scenarios of Tables 3-5 (``scenarios/paper``).
+    open_loop : Path
+        The open-loop scenario (the paper's Fig. 2).
+    n_seeds, noise_seeds : int
+        Realisations for the tables and claims, and per point of the noise study.
+    noise_scales : sequence of float
+        Common noise scales (relative to the paper's 0.01 and 0.05 V^2).
+    seed : int, optional
+        Base seed of the realisations (default: the sensor-I HOSM scenario's seed).
+    """
+    scenarios = _load_cases(folder, open_loop)
+    keys = [(o, i) for o in OBSERVERS for i in INPUTS] + ["open_loop"]
+    base = scenarios[("hosm", "sensor_I")].seed if seed is None else seed
+    seeds = realisation_seeds(base, n_seeds)
+    experiments = {k: build(scenarios[k], source=scenarios[k].name) for k in keys}
+    cases = [case(experiments[k]) for k in keys]
+    result = simulate_batch(cases, seeds * len(keys), np.repeat(np.arange(len(keys)), n_seeds))
+    metrics, failed = {}, {}
+    for j, k in enumerate(keys):
+        rows = result.metrics[j * n_seeds:(j + 1) * n_seeds]
+        metrics[k] = {name: rows[:, c] for c, name in enumerate(METRICS)}
+        bad = [m for m in result.messages[j * n_seeds:(j + 1) * n_seeds] if m]
+        if bad:
+            failed[k] = bad
+    recorded = {k: simulate_one(case(experiments[k]), scenarios[k].seed) for k in keys}
+
+    nseeds = realisation_seeds(base + 1, noise_seeds)
+    study_keys = keys[:-1]
+    ncases = [case(build(_with_noise_scale(scenarios[k], s), source=scenarios[k].name))
+              for s in noise_scales for k in study_keys]
+    nres = simulate_batch(ncases, nseeds * len(ncases),
+                          np.repeat(np.arange(len(ncases)), noise_seeds))
+    cube = nres.metrics.reshape(len(noise_scales), len(study_keys), noise_seeds, len(METRICS))
+    noise_metrics = {k: {name: cube[:, j, :, c] for c, name in enumerate(METRICS)}
+                     for j, k in enumerate(study_keys)}
+    return Study(scenarios, seeds, metrics, recorded, tuple(noise_scales), nseeds,
+                 noise_metrics, failed)
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def _cells():
+    """(table, observer, input, metric) of every printed cell of Tables 3-5."""
+    for o in OBSERVERS:
+        for i in INPUTS:
+            for mt in TABLE3:
+                yield "table3", o, i, mt
+    for o in OBSERVERS:
+        for i in INPUTS:
+            for mt in CLOSED_LOOP:
+                yield TABLE_OF[o], o, i, mt
+
+
+def tables(study: Study) -> dict[str, pd.DataFrame]:
+    """``table3``, ``table4``, ``table5``: one row per printed cell.
+
+    Columns: observer, observer_input, metric, paper (printed), smartbeam (the
+    scenario's own seed), mean, ci_low, ci_high (95 % over the realisations),
+    ratio = mean / paper.
+    """
+    out: dict[str, list] = {"table3": [], "table4": [], "table5": []}
+    for table, o, i, mt in _cells():
+        values = study.metrics[(o, i)][mt]
+        ci = mean_ci(values)
+        paper = printed_cell(table, o, i, mt)
+        own = _metric_of(study.recorded[(o, i)], mt)
+        out[table].append({"observer": OBSERVER_NAMES[o], "observer_input": i, "metric": mt,
+                           "paper": paper, "smartbeam": own, "mean": ci.mean,
+                           "ci_low": ci.low, "ci_high": ci.high, "realisations": ci.n,
+                           "ratio": ci.mean / paper})
+    return {k: pd.DataFrame(v) for k, v in out.items()}
+
+
+def _metric_of(result: SimulationResult, name: str) -> float:
+    from smartbeam_cli.metrics import compute_metrics
+
+    return compute_metrics(result)[name]
+
+
+def geometric_mean_ratio(means: dict, tables_=("table3", "table4", "table5")) -> float:
+    """Closeness to the paper: ``exp(mean |ln(smartbeam / paper)|)`` over the cells.
+
+    1 means every cell equal; 2 means a typical cell is off by a factor of 2
+    (either way). ``means`` maps (table, observer, input, metric) to a value;
+    ``tables_`` selects the tables whose cells count.
+    """
+    logs = [abs(np.log(means[c] / printed_cell(*c))) for c in _cells() if c[0] in tables_]
+    return float(np.exp(np.mean(logs)))
+
+
+# ----------------------------------------------------------------------------- claims
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """``metric`` of case ``better`` is smaller than that of case ``worse``."""
+
+    metric: str
+    better: tuple
+    worse: tuple
+
+    def text(self) -> str:
+        def name(k):
+            return f"{OBSERVER_NAMES[k[0]]}/{k[1]}"
+        return f"{self.metric}: {name(self.better)} < {name(self.worse)}"
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One of the paper's conclusions, as comparisons that must all hold."""
+
+    key: str
+    statement: str
+    source: str
+    comparisons: tuple
+
+
+def _claims() -> list[Claim]:
+    """The paper's conclusions (Section 5 and 6), as paired comparisons."""
+    both = OBSERVERS
+    singles = ("sensor_I", "sensor_II")
+
+    def over(metrics, better, worse):
+        return tuple(Comparison(mt, b, w) for mt in metrics for b, w in zip(better, worse,
+                                                                             strict=True))
+    return [
+        Claim("sensor_order_estimation", "Both observers estimate better from sensor I than "
+              "from the noisier sensor II (observer ISE)", "Section 5, Table 3",
+              over(("observer_ise",), [(o, "sensor_I") for o in both],
+                   [(o, "sensor_II") for o in both])),
+        Claim("fusion_estimation", "Both observers estimate better from the fused data than "
+              "from either sensor alone (observer ISE)", "Section 5, Table 3",
+              over(("observer_ise",), [(o, "fused") for o in both for _ in singles],
+                   [(o, s) for o in both for s in singles])),
+        Claim("sensor_order_suppression", "The closed loop suppresses vibration better with "
+              "sensor I than with sensor II (output ISE and peak output), both observers",
+              "Section 5, Tables 4-5",
+              over(("output_ise", "max_abs_output"), [(o, "sensor_I") for o in both],
+                   [(o, "sensor_II") for o in both])),
+        Claim("fusion_suppression", "The closed loop suppresses vibration better with the "
+              "fused data than with either sensor alone (output ISE and peak output), both "
+              "observers", "Section 5, Tables 4-5, Conclusions",
+              over(("output_ise", "max_abs_output"), [(o, "fused") for o in both for _ in
+                                                      singles],
+                   [(o, s) for o in both for s in singles])),
+        Claim("fusion_effort", "The fused data needs less peak control effort than either "
+              "sensor alone, both observers", "Section 5, Tables 4-5",
+              over(("max_abs_control",), [(o, "fused") for o in both for _ in singles],
+                   [(o, s) for o in both for s in singles])),
+        Claim("hosm_suppression", "The HOSM observer gives better vibration suppression "
+              "than the conventional observer (output ISE and peak output), every observer "
+              "input", "Section 5, Tables 4 vs 5, Conclusions",
+              over(("output_ise", "max_abs_output"), [("hosm", i) for i in INPUTS],
+                   [("luenberger", i) for i in INPUTS])),
+    ]
+
+
+CLAIMS = _claims()
+
+
+def verdict(held_fraction: float) -> str:
+    """``holds`` (>= 95 % of realisations), ``fails`` (<= 5 %), else ``mixed``."""
+    if held_fraction >= 0.95:
+        return "holds"
+    if held_fraction <= 0.05:
+        return "fails"
+    return "mixed"
+
+
+def _table_of(metric: str, key: tuple) -> str:
+    return "table3" if metric in TABLE3 else TABLE_OF[key[0]]
+
+
+def evaluate_claims(metrics: dict, claims=CLAIMS) -> list[dict]:
+    """Fraction of realisations in which each claim (all its comparisons) holds.
+
+    ``metrics`` maps case keys to {metric: ndarray over realisations}; realisation
+    ``r`` of every case shares its noise seed, so comparisons are paired.
+    """
+    out = []
+    for claim in claims:
+        parts, every = [], None
+        for cmp in claim.comparisons:
+            a, b = metrics[cmp.better][cmp.metric], metrics[cmp.worse][cmp.metric]
+            held = np.asarray(a < b)
+            every = held if every is None else every & held
+            paper_holds = (printed_cell(_table_of(cmp.metric, cmp.better), *cmp.better,
+                                        cmp.metric)
+                           < printed_cell(_table_of(cmp.metric, cmp.worse), *cmp.worse,
+                                          cmp.metric))
+            f = fraction(held)
+            parts.append({"comparison": cmp.text(), "fraction": f.value, "low": f.low,
+                          "high": f.high, "n": f.n, "paper": bool(paper_holds)})
+        f = fraction(every)
+        out.append({"key": claim.key, "statement": claim.statement, "source": claim.source,
+                    "fraction": f.value, "low": f.low, "high": f.high, "n": f.n,
+                    "verdict": verdict(f.value), "comparisons": parts})
+    return out
+
+
+# ----------------------------------------------------------------------------- noise study
+
+
+def noise_summary(study: Study) -> pd.DataFrame:
+    """Per noise scale: closeness to the paper and each claim's fraction."""
+    rows = []
+    for s_i, scale in enumerate(study.noise_scales):
+        at = {k: {name: v[s_i] for name, v in m.items()} for k, m in study.noise_metrics.items()}
+        means = {c: float(np.nanmean(at[(c[1], c[2])][c[3]])) for c in _cells()}
+        row = {"scale": scale, "variance_sensor_I": scale * paper_values()["sensor_variances"][0],
+               "variance_sensor_II": scale * paper_values()["sensor_variances"][1],
+               "geometric_mean_ratio": geometric_mean_ratio(means),
+               "geometric_mean_ratio_table3": geometric_mean_ratio(means, ("table3",)),
+               "geometric_mean_ratio_closed_loop": geometric_mean_ratio(means,
+                                                                        ("table4", "table5"))}
+        for c in evaluate_claims(at):
+            row[f"claim_{c['key']}"] = c["fraction"]
+        for o in OBSERVERS:
+            for i in INPUTS:
+                for mt in CLOSED_LOOP + TABLE3:
+                    row[f"{o}_{i}_{mt}"] = means.get((_table_of(mt, (o, i)), o, i, mt))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def best_scale(summary: pd.DataFrame) -> float:
+    """The scale whose tables are closest to the paper's (smallest geometric-mean ratio)."""
+    return float(summary.scale[summary.geometric_mean_ratio.idxmin()])
+
+
+def holding_ranges(summary: pd.DataFrame, claim_key: str) -> list[tuple[float, float]]:
+    """Runs of consecutive study scales at which the claim holds (>= 95 %), as (first, last)."""
+    runs: list[tuple[float, float]] = []
+    start = None
+    scales = summary.scale.to_list()
+    held = (summary[f"claim_{claim_key}"] >= 0.95).to_list()
+    for i, ok in enumerate(held + [False]):
+        if ok and start is None:
+            start = i
+        elif not ok and start is not None:
+            runs.append((float(scales[start]), float(scales[i - 1])))
+            start = None
+    return runs
+
+
+def shipped_scale(study: Study) -> float:
+    """Noise scale of the shipped scenarios, relative to the paper's stated covariances."""
+    stated = paper_values()["sensor_variances"]
+    scales = {round(s.variance / v, 12) for k, sc in study.scenarios.items() if k != "open_loop"
+              for s, v in zip(sc.sensors, stated, strict=True)}
+    if len(scales) != 1:
+        raise ScenarioError(f"the six scenarios do not share one noise scale: {sorted(scales)}",
+                            source="reproduce")
+    return scales.pop()
+
+
+def write_reproduction(study: Study, out: Path, command: str,
+                       with_figures: bool = True) -> list[str]:
+    """Write every table, the claims, the noise study, the figures and REPORT.md to ``out``.
+
+    ``out`` is replaced as a whole (staged, then renamed). Returns the file names.
+    """
+    from smartbeam_cli._json import finite_or_none
+    from smartbeam_cli.output import to_json, write_folder_atomically
+    from smartbeam_cli.report import report
+
+    tabs = tables(study)
+    summary = noise_summary(study)
+    files: dict[str, str | bytes] = {}
+    for name, df in tabs.items():
+        files[f"{name}.csv"] = df.to_csv(index=False, float_format="%.10g")
+        files[f"{name}.json"] = to_json([{k: finite_or_none(v) if isinstance(v, float) else v
+                                          for k, v in row.items()}
+                                         for row in df.to_dict(orient="records")])
+    claims = evaluate_claims(study.metrics)
+    files["claims.json"] = to_json({"realisations": len(study.seeds), "claims": claims})
+    files["noise_study.csv"] = summary.to_csv(index=False, float_format="%.10g")
+    if with_figures:
+        from smartbeam_cli.figures import all_figures
+
+        files.update(all_figures(study, summary, best_scale(summary)))
+    files["REPORT.md"] = report(study, tabs, summary, command)
+    write_folder_atomically(out, files)
+    return sorted(files)
+
+
+__all__ = ["CLAIMS", "Study", "best_scale", "evaluate_claims", "geometric_mean_ratio",
+           "holding_ranges", "noise_summary", "run_study", "shipped_scale", "tables", "verdict",
+           "write_reproduction"]

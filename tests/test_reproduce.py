@@ -1,0 +1,155 @@
+"""smartbeam reproduce: determinism, computed verdicts, closeness measure, files."""
+
+import copy
+import json
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from smartbeam_cli.cli import app
+from smartbeam_cli.paper import printed_cell
+from smartbeam_cli.reproduce import (
+    CLAIMS,
+    _cells,
+    best_scale,
+    evaluate_claims,
+    geometric_mean_ratio,
+    holding_ranges,
+    run_study,
+    tables,
+    verdict,
+    write_reproduction,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER_DIR, OPEN_LOOP = ROOT / "scenarios" / "paper", ROOT / "scenarios" / "open_loop.yaml"
+
+
+@pytest.fixture(scope="module")
+def small_study():
+    return run_study(PAPER_DIR, OPEN_LOOP, n_seeds=6, noise_seeds=3, noise_scales=(1e-4, 1.0))
+
+
+def test_same_seeds_same_files(small_study, tmp_path):
+    again = run_study(PAPER_DIR, OPEN_LOOP, n_seeds=6, noise_seeds=3, noise_scales=(1e-4, 1.0))
+    write_reproduction(small_study, tmp_path / "a", "cmd", with_figures=False)
+    write_reproduction(again, tmp_path / "b", "cmd", with_figures=False)
+    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "b").iterdir())
+    assert {"REPORT.md", "table3.csv", "table4.json", "claims.json",
+            "noise_study.csv"} <= set(names)
+    for name in names:
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+
+
+def test_tables_hold_every_printed_cell_with_its_ratio(small_study):
+    tabs = tables(small_study)
+    assert [len(tabs[t]) for t in ("table3", "table4", "table5")] == [12, 12, 12]
+    t4 = tabs["table4"].set_index(["observer_input", "metric"])
+    assert t4.loc[("fused", "output_ise"), "paper"] == 0.0175  # Table 4, as printed
+    for df in tabs.values():
+        np.testing.assert_allclose(df["ratio"], df["mean"] / df["paper"])
+        assert (df.ci_low <= df["mean"]).all() and (df["mean"] <= df.ci_high).all()
+        assert (df.realisations == 6).all()
+
+
+def synthetic(better_fraction: float, n=200):
+    """Metrics where every 'better' case of every claim wins in better_fraction of runs."""
+    keys = [(o, i) for o in ("hosm", "luenberger") for i in ("sensor_I", "sensor_II", "fused")]
+    rank = {("hosm", "fused"): 0, ("luenberger", "fused"): 1, ("hosm", "sensor_I"): 2,
+            ("luenberger", "sensor_I"): 3, ("hosm", "sensor_II"): 4, ("luenberger", "sensor_II"): 5}
+    wins = np.arange(n) < round(better_fraction * n)
+    metrics = {}
+    for k in keys:
+        # Good order in the winning runs, reversed order in the others.
+        base = np.where(wins, 1.0 + rank[k], 10.0 - rank[k])
+        metrics[k] = {m: base.copy() for m in ("observer_ise", "output_ise", "max_abs_output",
+                                               "max_abs_control")}
+    return metrics
+
+
+@pytest.mark.parametrize(("f", "expected"), [(1.0, "holds"), (0.97, "holds"), (0.5, "mixed"),
+                                             (0.03, "fails"), (0.0, "fails")])
+def test_claim_fractions_and_verdicts_are_computed(f, expected):
+    for claim in evaluate_claims(synthetic(f)):
+        assert claim["fraction"] == pytest.approx(f)
+        assert claim["verdict"] == expected
+        assert claim["low"] <= claim["fraction"] <= claim["high"]
+        assert all(p["fraction"] == pytest.approx(f) for p in claim["comparisons"])
+    assert verdict(0.95) == "holds" and verdict(0.9499) == "mixed" and verdict(0.05) == "fails"
+
+
+def test_claims_are_checked_against_the_paper_s_own_tables():
+    by_key = {c["key"]: c for c in evaluate_claims(synthetic(1.0))}
+    # Table 4 vs 5: HOSM output ISE 0.0398 < conventional 0.0423 (sensor I) etc.
+    assert all(p["paper"] for p in by_key["hosm_suppression"]["comparisons"])
+    assert all(p["paper"] for p in by_key["fusion_estimation"]["comparisons"])
+    assert {c.key for c in CLAIMS} == set(by_key)
+
+
+def test_report_verdicts_follow_the_numbers(small_study):
+    from smartbeam_cli.report import report
+    from smartbeam_cli.reproduce import noise_summary
+
+    summary = noise_summary(small_study)
+    text = report(small_study, tables(small_study), summary, "cmd")
+    flipped = copy.deepcopy(small_study)
+    for i in ("sensor_I", "sensor_II", "fused"):  # make HOSM win everywhere, then lose
+        flipped.metrics[("hosm", i)]["output_ise"] = np.zeros(6)
+        flipped.metrics[("hosm", i)]["max_abs_output"] = np.zeros(6)
+    won = report(flipped, tables(flipped), summary, "cmd")
+    line = next(ln for ln in won.splitlines() if ln.startswith("| The HOSM observer gives"))
+    assert "**holds** | 100.0 % of 6" in line
+    for i in ("sensor_I", "sensor_II", "fused"):
+        flipped.metrics[("hosm", i)]["output_ise"] = np.full(6, 1e9)
+    lost = report(flipped, tables(flipped), summary, "cmd")
+    line = next(ln for ln in lost.splitlines() if ln.startswith("| The HOSM observer gives"))
+    assert "**fails** | 0.0 % of 6" in line
+    assert "Generated by `cmd`" in text
+
+
+def test_geometric_mean_ratio():
+    exact = {c: printed_cell(*c) for c in _cells()}
+    assert geometric_mean_ratio(exact) == pytest.approx(1.0)
+    assert geometric_mean_ratio({c: 2 * v for c, v in exact.items()}) == pytest.approx(2.0)
+    mixed = {c: v * (2 if k % 2 else 0.5) for k, (c, v) in enumerate(exact.items())}
+    assert geometric_mean_ratio(mixed) == pytest.approx(2.0)  # off either way counts the same
+    assert geometric_mean_ratio(mixed, ("table4",)) == pytest.approx(2.0)
+
+
+def test_best_scale_and_holding_ranges():
+    s = pd.DataFrame({"scale": [1e-3, 1e-2, 1e-1, 1.0], "geometric_mean_ratio": [5, 2, 3, 9],
+                      "claim_x": [1.0, 0.2, 0.96, 0.99]})
+    assert best_scale(s) == 1e-2
+    assert holding_ranges(s, "x") == [(1e-3, 1e-3), (1e-1, 1.0)]
+
+
+def test_figures_are_valid_and_reproducible(small_study):
+    from smartbeam_cli.figures import disturbance_estimate, open_loop
+
+    a, b = open_loop(small_study), open_loop(small_study)
+    assert a == b
+    assert a["fig2_open_loop.png"][:8] == b"\x89PNG\r\n\x1a\n"
+    ET.fromstring(a["fig2_open_loop.svg"])  # well-formed SVG
+    assert set(disturbance_estimate(small_study)) == {"fig_disturbance_estimate.png",
+                                                      "fig_disturbance_estimate.svg"}
+
+
+def test_reproduce_command(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "paper"
+    r = runner.invoke(app, ["reproduce", "--out", str(out), "--seeds", "4", "--noise-seeds",
+                            "2", "--scenarios", str(PAPER_DIR), "--open-loop", str(OPEN_LOOP),
+                            "--no-figures"])
+    assert r.exit_code == 0, r.output
+    claims = json.loads((out / "claims.json").read_text())
+    assert claims["realisations"] == 4 and len(claims["claims"]) == len(CLAIMS)
+    assert "# Reproduction" in (out / "REPORT.md").read_text()
+    r = runner.invoke(app, ["reproduce", "--out", str(out), "--scenarios", str(tmp_path / "no")])
+    assert r.exit_code == 2 and "no such folder" in r.output
+    r = runner.invoke(app, ["reproduce", "--seeds", "1"])
+    assert r.exit_code == 2
