@@ -17,6 +17,8 @@ SEGMENT_KINDS = ("sine", "constant", "zero")
 #: Longest run accepted, samples: the engine keeps every signal in memory, about 200 bytes
 #: a sample for the paper's loop, so 10^7 samples is ~2 GB.
 MAX_SAMPLES = 10_000_000
+#: Fraction of the Nyquist rate above which a sine segment gets a warning.
+NEAR_NYQUIST = 0.8
 
 
 @dataclass(frozen=True)
@@ -28,7 +30,8 @@ class Segment:
     kind : {"sine", "constant", "zero"}
         ``amplitude * sin(2 pi frequency t)``, ``amplitude``, or 0.
     duration : float
-        Length, s; rounded to the nearest whole number of samples.
+        Length, s; rounded to the nearest whole number of samples (ties to even,
+        Python's ``round``). :meth:`Schedule.checks` warns when rounding happens.
     amplitude : float
         V (ignored for ``zero``).
     frequency : float
@@ -93,6 +96,37 @@ class Schedule:
                     f"frequency {seg.frequency} Hz is at or above the Nyquist rate "
                     f"{0.5 / tau:g} Hz", key=f"excitation.{i}.frequency")
         return np.concatenate([seg.signal(tau) for seg in self.segments])
+
+    def checks(self, tau: float) -> list[dict]:
+        """Soft checks of the schedule at ``tau``: each a dict with ``name``, ``passed``,
+        ``value``, ``soft`` (True), ``key`` and ``message`` (the warning when not passed).
+
+        - a duration that is not a whole number of samples (it is rounded);
+        - a sine above :data:`NEAR_NYQUIST` of the Nyquist rate (fewer than
+          2 / NEAR_NYQUIST samples a period: the sampled sine is poorly resolved and
+          the ZOH model's phase lag is large).
+        """
+        out = []
+        for i, seg in enumerate(self.segments):
+            exact = seg.duration / tau
+            n = seg.samples(tau)
+            whole = abs(exact - n) <= 1e-9 * max(1.0, abs(exact))
+            out.append({
+                "name": f"excitation {i} duration is a whole number of samples",
+                "passed": bool(whole), "value": float(exact), "soft": True,
+                "key": f"excitation.{i}.duration",
+                "message": f"{seg.duration:g} s is {exact:.6g} samples at tau = {tau:g} s; "
+                           f"rounded to {n} samples ({n * tau:.6g} s)"})
+            if seg.kind == "sine":
+                ratio = seg.frequency / (0.5 / tau)
+                out.append({
+                    "name": f"excitation {i} frequency below {NEAR_NYQUIST:.0%} of Nyquist",
+                    "passed": bool(ratio <= NEAR_NYQUIST), "value": float(ratio),
+                    "soft": True, "key": f"excitation.{i}.frequency",
+                    "message": f"{seg.frequency:g} Hz is {ratio:.0%} of the Nyquist rate "
+                               f"{0.5 / tau:g} Hz ({2 / ratio if ratio else np.inf:.3g} samples "
+                               "a period); the sampled sine is poorly resolved"})
+        return out
 
     def rate_bound(self) -> float:
         """Bound on ``|d'(t)|`` over the schedule, V/s (ignores the jumps between segments)."""

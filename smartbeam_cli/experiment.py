@@ -148,12 +148,17 @@ def describe(experiment: Experiment) -> dict:
     loop = experiment.loop
     plant = loop.plant
     if isinstance(loop.observer, HOSMObserver):
-        obs = loop.observer.design_report(disturbance_rate_bound=experiment.schedule.rate_bound())
+        given = experiment.scenario.observer.disturbance_rate_bound
+        bound = experiment.schedule.rate_bound() if given is None else given
+        obs = loop.observer.design_report(disturbance_rate_bound=bound,
+                                          bound_source="observer.disturbance_rate_bound"
+                                          if given is not None else "excitation")
     else:
         obs = loop.observer.design_report()
     ctrl = loop.controller.design_report()
     checks = [dict(block="observer", **c) for c in obs.get("checks", [])]
     checks += [dict(block="controller", **c) for c in ctrl.get("checks", [])]
+    checks += [dict(block="excitation", **c) for c in experiment.schedule.checks(plant.tau)]
     return {
         "scenario": experiment.scenario.name,
         "plant": {

@@ -81,6 +81,9 @@ class HOSMSpec(_Spec):
     lam: Positive = Field(description="super-twisting gain lambda")
     W: Positive = Field(description="super-twisting gain W")
     rho: Annotated[float, Field(gt=0, le=0.5)] = Field(description="exponent, 0 < rho <= 0.5")
+    disturbance_rate_bound: Positive | None = Field(
+        None, description="bound on |dd/dt|, V/s, for the Eq. 11 check (default: the "
+                          "excitation's largest, 2 pi f A)")
     initial_estimate: Vector | None = None
 
 
@@ -219,16 +222,20 @@ def read_scenario_file(path: str | Path) -> tuple[dict, str]:
 
 
 def scenario_from_dict(raw: dict, source: str = "<scenario>",
-                       overrides: list[str] | None = None, text: str | None = None) -> Scenario:
+                       overrides: list[str] | None = None, text: str | None = None,
+                       origins: dict[str, str] | None = None) -> Scenario:
     """Validate an already-parsed scenario mapping, after applying ``overrides``.
 
-    ``text``, the YAML the mapping was read from, lets errors give line and column.
+    ``text``, the YAML the mapping was read from, lets errors give line and column;
+    an error in an overridden key says where the override came from: ``origins``
+    maps a key to its option (default ``--set``).
     """
     raw = copy.deepcopy(raw)
-    overridden = set()
+    overridden = {}
     for item in overrides or []:
         apply_override(raw, item, source)
-        overridden.add(item.partition("=")[0].strip())
+        key = item.partition("=")[0].strip()
+        overridden[key] = (origins or {}).get(key, "--set")
     try:
         return Scenario.model_validate(raw)
     except ValidationError as exc:
@@ -274,7 +281,7 @@ def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
                                 source="--set", key=where)
 
 
-def _summarise(exc: ValidationError, root=None, overridden=frozenset()) -> str:
+def _summarise(exc: ValidationError, root=None, overridden=None) -> str:
     """All validation errors of ``exc`` as ``key (line L, column C): reason`` on one line."""
     items = []
     for err in exc.errors():
@@ -292,8 +299,10 @@ def _summarise(exc: ValidationError, root=None, overridden=frozenset()) -> str:
             msg = "required key is missing"
         elif msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
-        if any(key == o or key.startswith(o + ".") for o in overridden):
-            where = " (from --set)"
+        origin = next((v for o, v in (overridden or {}).items()
+                       if key == o or key.startswith(o + ".")), None)
+        if origin:
+            where = f" (from {origin})"
         else:
             mark = _mark(root, loc)
             where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""

@@ -189,7 +189,7 @@ def plan_sweep(path: str | Path, grid: Sequence[str], overrides: Sequence[str] |
         point = {a.key: a.values[i] for a, i in zip(axes, values, strict=True)}
         try:
             scenario_from_dict(raw, source=source, overrides=plan.point_overrides(point),
-                               text=text)
+                               text=text, origins=dict.fromkeys(point, "--grid"))
         except ScenarioError as exc:
             where = ", ".join(f"{k}={v}" for k, v in point.items())
             raise ScenarioError(f"at grid point {where}: {exc.reason}", source=source) from None

@@ -160,13 +160,16 @@ class HOSMObserver(Observer):
     def disturbance_estimate(self, state):
         return float(self.tau * state[self.n] / self.CE)
 
-    def design_report(self, disturbance_rate_bound: float | None = None):
+    def design_report(self, disturbance_rate_bound: float | None = None,
+                      bound_source: str = "excitation"):
         """Gains, eigenvalues and checks.
 
         Parameters
         ----------
         disturbance_rate_bound : float, optional
-            Bound on :math:`|\\dot d|` (V/s) of the excitation, for the Eq. 11 check.
+            Bound on :math:`|\\dot d|` (V/s), for the Eq. 11 check.
+        bound_source : str
+            Where that bound comes from, for the report.
         """
         checks = [
             {"name": "rank(C E_tau) = q = 1", "passed": self.rank_CE == 1, "value": self.CE},
@@ -190,9 +193,17 @@ class HOSMObserver(Observer):
             # The integral term tracks f = -C E_tau d / tau; Eq. 11 bounds |df/dt|.
             rate = abs(self.CE) / self.tau * disturbance_rate_bound
             report["eq11_perturbation_rate"] = rate
+            report["eq11_disturbance_rate_bound"] = disturbance_rate_bound
+            report["eq11_bound_source"] = bound_source
             checks.append({
-                "name": "super-twisting sufficient conditions (Eq. 11) for the excitation",
+                "name": "super-twisting sufficient conditions (Eq. 11) for the disturbance bound",
                 "passed": bool(rate <= rate_max), "value": rate, "soft": True,
+                "key": "observer",
+                "message": (f"lam = {self.lam:g}, W = {self.W:g} do not satisfy Eq. 11 for "
+                            f"|dd/dt| <= {disturbance_rate_bound:.4g} V/s (from "
+                            f"{bound_source}): perturbation rate {rate:.4g} > "
+                            f"{rate_max:.4g}; sufficient condition only, the observer may "
+                            "still converge"),
             })
         report["checks"] = checks
         return report
