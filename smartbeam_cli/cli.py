@@ -101,15 +101,20 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
     return experiment, doc
 
 
-def _warn_soft_checks(experiment) -> None:
+def _warn_soft_checks(experiment, source=None) -> None:
+    """One warning line per failed soft check (design still runs)."""
     from smartbeam_cli.experiment import describe
 
+    where = escape(str(source or experiment.scenario.name))
     for check in describe(experiment)["checks"]:
         if check.get("soft") and not check["passed"]:
-            err_console.print(f"[yellow]warning:[/] {escape(experiment.scenario.name)}: "
-                              f"{check['block']}: {check['name']} not met "
-                              f"(value {check['value']:.4g}); sufficient condition only",
-                              highlight=False, soft_wrap=True)
+            if "message" in check:
+                text = f"{check['key']}: {check['message']}"
+            else:
+                text = (f"{check['block']}: {check['name']} not met (value "
+                        f"{check['value']:.4g}); sufficient condition only")
+            err_console.print(f"[yellow]warning:[/] {where}: {escape(text)}", highlight=False,
+                              soft_wrap=True)
 
 
 def _fmt(v) -> str:
@@ -140,7 +145,7 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
     if json_:
         print(json.dumps(doc["metrics"], indent=2))
         return
-    _warn_soft_checks(experiment)
+    _warn_soft_checks(experiment, scenario or from_)
     table = Table(title=f"{doc['scenario']}: {doc['observer']} observer on "
                         f"{doc['observer_input']}, controller {doc['controller']}, "
                         f"seed {doc['seed']}")
@@ -167,6 +172,13 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
             # One failed scenario does not cost the others their results.
             failed.append(path)
             _print_error(exc)
+        except KeyboardInterrupt:
+            # Each result folder is renamed into place whole, so the finished ones are
+            # complete and the interrupted one left nothing; tables need every scenario.
+            err_console.print(f"interrupted: {len(docs)} of {len(scenarios)} scenarios "
+                              f"finished (their folders in {out}/ are complete); no tables "
+                              "written", highlight=False)
+            raise typer.Exit(code=130) from None
     try:
         tables = paper_tables(docs)
     except SmartbeamError as exc:
@@ -355,11 +367,12 @@ def validate(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML
     failed = 0
     for path in scenarios:
         try:
-            _load(path, set_)
+            experiment = _load(path, set_)
         except SmartbeamError as exc:
             failed += 1
             _print_error(exc)
         else:
+            _warn_soft_checks(experiment, path)
             console.print(f"ok: {path}", highlight=False)
     if failed:
         raise typer.Exit(code=2)

@@ -398,3 +398,36 @@ def test_provenance_and_rerun_from_metrics_json(tmp_path):
 def test_run_needs_exactly_one_source(tmp_path, args, reason):
     res = invoke("run", *args, "--out", tmp_path / "o")
     assert res.exit_code == 2 and reason in res.stderr
+
+
+def test_ctrl_c_during_compare_keeps_finished_results_and_leaves_no_partial_files(
+        tmp_path, monkeypatch):
+    import smartbeam_cli.output as output
+
+    out = tmp_path / "out"
+    # A previous complete result of the third scenario must survive the interruption whole.
+    assert invoke("run", PAPER[2], "--out", out).exit_code == 0
+    before = (out / PAPER[2].stem / "metrics.json").read_bytes()
+
+    real_write, writes = output._write, []
+
+    def interrupted_write(path, content):
+        writes.append(Path(path).name)
+        # Third scenario, halfway through its folder (after metrics.json and metrics.csv).
+        if len(writes) == 3 * 3 - 1:
+            raise KeyboardInterrupt
+        real_write(path, content)
+
+    monkeypatch.setattr(output, "_write", interrupted_write)
+    res = invoke("compare", *PAPER, "--out", out)
+    assert res.exit_code == 130
+    assert "interrupted: 2 of 6 scenarios finished" in res.stderr
+    for p in PAPER[:2]:
+        folder = out / p.stem
+        assert sorted(f.name for f in folder.iterdir()) == ["metrics.csv", "metrics.json",
+                                                            "timeseries.csv"]
+        json.loads((folder / "metrics.json").read_text())
+    assert (out / PAPER[2].stem / "metrics.json").read_bytes() == before
+    leftovers = [p.name for p in out.iterdir() if p.name.startswith(".")]
+    assert leftovers == [] and not (out / "table3.csv").exists()
+    assert not (out / PAPER[3].stem).exists()

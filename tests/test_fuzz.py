@@ -1,9 +1,11 @@
 """Fuzzing the scenario loader through the CLI: exit 0, or exit 2 with one line; never a crash."""
 
 import copy
+import tempfile
+from pathlib import Path
 
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
@@ -60,15 +62,27 @@ documents = st.one_of(mutated(), st.binary(max_size=200),
                       st.text(max_size=200).map(lambda t: t.encode("utf-8")))
 
 
-def check_cli(tmp_path, data, command):
+def check_cli(tmp_path, data, command, *extra):
     path = tmp_path / "fuzz.yaml"
     path.write_bytes(data)
-    res = runner.invoke(app, [command, str(path)], env={"COLUMNS": "120"})
+    res = runner.invoke(app, [command, str(path), *extra], env={"COLUMNS": "120"})
     assert res.exception is None or isinstance(res.exception, SystemExit), repr(res.exception)
     assert res.exit_code in (0, 2), (res.exit_code, res.output)
     if res.exit_code == 2:
         assert len(res.stderr.strip().splitlines()) == 1, res.stderr
         assert "Traceback" not in res.output
+    return res
+
+
+def short_enough(data: bytes) -> bool:
+    """Keep `run` examples quick: at most 100 s of excitation (1e4 samples at 10 ms)."""
+    try:
+        raw = yaml.safe_load(data)
+        total = sum(float(seg["duration"]) for seg in raw["excitation"])
+        tau = float(raw["plant"]["tau"])
+    except Exception:  # malformed in some other way: it fails fast
+        return True
+    return not (total > 100 or (tau > 0 and total / tau > 20_000))
 
 
 @settings(max_examples=150, deadline=None,
@@ -83,6 +97,17 @@ def test_validate_never_crashes(tmp_path, data):
 @given(data=mutated())
 def test_design_never_crashes(tmp_path, data):
     check_cli(tmp_path, data, "design")
+
+
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(data=mutated())
+def test_run_never_crashes(tmp_path, data):
+    assume(short_enough(data))
+    out = Path(tempfile.mkdtemp(dir=tmp_path)) / "out"  # tmp_path is shared by examples
+    res = check_cli(tmp_path, data, "run", "--out", str(out))
+    if res.exit_code == 2:  # a failed run writes nothing
+        assert not out.exists() or not any(out.iterdir())
 
 
 def test_control_characters_in_keys_stay_on_one_line(tmp_path):

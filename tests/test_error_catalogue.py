@@ -1,0 +1,185 @@
+"""Every class of bad input and the exact message it gets; generates docs/bad-input.md.
+
+Each case is run through the CLI. The test checks what every error must have (exit 2,
+one line, the file, the key, no traceback, nothing written) and that docs/bad-input.md
+shows exactly these messages. After changing a message, regenerate the page with
+``SMARTBEAM_REGENERATE_DOCS=1 python -m pytest tests/test_error_catalogue.py``.
+"""
+
+import os
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from smartbeam_cli.cli import app
+
+ROOT = Path(__file__).resolve().parent.parent
+DOC = ROOT / "docs" / "bad-input.md"
+BASE = yaml.safe_load((ROOT / "scenarios" / "fused_hosm.yaml").read_text())
+
+
+def edited(edit):
+    def make(tmp):
+        raw = yaml.safe_load(yaml.safe_dump(BASE))
+        edit(raw)
+        (tmp / "case.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    return make
+
+
+def text(content: bytes | str):
+    def make(tmp):
+        data = content.encode() if isinstance(content, str) else content
+        (tmp / "case.yaml").write_bytes(data)
+    return make
+
+
+def base(tmp):
+    edited(lambda r: None)(tmp)
+
+
+def metrics_json(tmp):
+    (tmp / "metrics.json").write_text('{"metrics": {}}')
+
+
+def sub(key, i, field, value):
+    def edit(raw):
+        raw[key][i][field] = value
+    return edit
+
+
+def set_(path, value):
+    def edit(raw):
+        node = raw
+        parts = path.split(".")
+        for p in parts[:-1]:
+            node = node[int(p)] if isinstance(node, list) else node[p]
+        node[parts[-1]] = value
+    return edit
+
+
+# (class of bad input, what the user did, setup, command) ; errors exit 2, warnings 0.
+CASES = [
+    ("missing file", "`run nope.yaml`", None, ["run", "nope.yaml"]),
+    ("not UTF-8", "a Latin-1 byte in the file", text(b"name: caf\xe9\n"),
+     ["validate", "case.yaml"]),
+    ("malformed YAML", "an unclosed bracket", text("name: x\nsensors: [\n"),
+     ["validate", "case.yaml"]),
+    ("not a mapping", "the file is a list", text("- 1\n- 2\n"), ["validate", "case.yaml"]),
+    ("unknown key", "`lamda:` for `lam:`", edited(lambda r: r["observer"].update(lamda=3)),
+     ["validate", "case.yaml"]),
+    ("missing key", "no `tau:`", edited(lambda r: r["plant"].pop("tau")),
+     ["validate", "case.yaml"]),
+    ("wrong type", "`W: four`", edited(set_("observer.W", "four")), ["validate", "case.yaml"]),
+    ("several errors", "both of the above", edited(lambda r: (r["observer"].update(W="four"),
+                                                            r["observer"].update(lamda=3))),
+     ["validate", "case.yaml"]),
+    ("impossible value", "a negative variance", edited(sub("sensors", 0, "variance", -1)),
+     ["validate", "case.yaml"]),
+    ("non-finite number", "`A22s: .nan`", edited(set_("observer.A22s", float("nan"))),
+     ["validate", "case.yaml"]),
+    ("unknown choice", "`kind: kalman`", edited(set_("observer.kind", "kalman")),
+     ["validate", "case.yaml"]),
+    ("inconsistent shape", "three poles for four states",
+     edited(lambda r: r.update(observer={"kind": "luenberger", "poles": [0.1, 0.2, 0.3]})),
+     ["validate", "case.yaml"]),
+    ("unknown sensor", "`fusion.sensor` names no sensor",
+     edited(lambda r: r.update(fusion={"enabled": False, "sensor": "sensor_III"})),
+     ["validate", "case.yaml"]),
+    ("above Nyquist", "a 60 Hz sine at tau = 0.01 s", edited(sub("excitation", 1, "frequency", 60)),
+     ["validate", "case.yaml"]),
+    ("segment too short", "a 1 ms segment at tau = 10 ms",
+     edited(sub("excitation", 0, "duration", 0.001)), ["validate", "case.yaml"]),
+    ("unstable design", "q_tau = 1.5 (Eq. 15 needs 1 - q_tau > 0)",
+     edited(set_("controller.q_tau", 1.5)), ["validate", "case.yaml"]),
+    ("unstable closed loop", "a switching vector that destabilises Phi + Gamma F",
+     edited(set_("controller.c", [0.0, 0.0, 0.0, 1.0])), ["validate", "case.yaml"]),
+    ("observer parameter out of range", "A22s outside the unit circle",
+     edited(set_("observer.A22s", 1.5)), ["validate", "case.yaml"]),
+    ("bad --set", "no `=`", base, ["validate", "case.yaml", "--set", "observer.lam"]),
+    ("--set unknown key", "`--set observer.lamda=3`", base,
+     ["validate", "case.yaml", "--set", "observer.lamda=3"]),
+    ("--set wrong type", "`--set observer.lam=abc`", base,
+     ["validate", "case.yaml", "--set", "observer.lam=abc"]),
+    ("diverging run", "a state bound the run exceeds", base,
+     ["run", "case.yaml", "--out", "out", "--set", "plant.state_bound=1e-3"]),
+    ("not a metrics file", "`run --from` a JSON without provenance", metrics_json,
+     ["run", "--from", "metrics.json", "--out", "out"]),
+    ("bad --grid", "`--grid observer.lam=1:2`", base,
+     ["sweep", "case.yaml", "--grid", "observer.lam=1:2", "--out", "out"]),
+    ("bad grid point", "a grid value the schema refuses", base,
+     ["sweep", "case.yaml", "--grid", "sensors.0.variance=1e-4,-1", "--out", "out"]),
+    ("warning: Eq. 11 not met", "excitation amplitude 2 V (Eq. 11 is sufficient only)",
+     edited(sub("excitation", 1, "amplitude", 2.0)), ["validate", "case.yaml"]),
+    ("warning: near Nyquist", "a 45 Hz, 0.1 V sine at tau = 0.01 s",
+     edited(lambda r: r["excitation"][1].update(frequency=45, amplitude=0.1)),
+     ["validate", "case.yaml"]),
+    ("warning: rounded duration", "5.005 s at tau = 0.01 s",
+     edited(sub("excitation", 0, "duration", 5.005)), ["validate", "case.yaml"]),
+]
+
+
+def run_case(tmp_path, monkeypatch, setup, command):
+    monkeypatch.chdir(tmp_path)
+    if setup:
+        setup(tmp_path)
+    before = {p.name for p in tmp_path.iterdir()}
+    result = CliRunner().invoke(app, command, env={"COLUMNS": "300"})
+    return result, before
+
+
+@pytest.mark.parametrize(("cls", "what", "setup", "command"), CASES, ids=[c[0] for c in CASES])
+def test_each_bad_input_gets_one_clear_line(tmp_path, monkeypatch, cls, what, setup, command):
+    result, before = run_case(tmp_path, monkeypatch, setup, command)
+    lines = [ln for ln in result.stderr.splitlines() if ln.startswith(("error:", "warning:"))]
+    assert result.exception is None or isinstance(result.exception, SystemExit), cls
+    assert "Traceback" not in result.output
+    if cls.startswith("warning"):
+        assert result.exit_code == 0 and lines and lines[0].startswith("warning:")
+    else:
+        assert result.exit_code == 2, result.output
+        assert len(lines) == 1 and lines[0].startswith("error:")
+        assert any(name in lines[0] for name in ("case.yaml", "nope.yaml", "metrics.json",
+                                                 "--set", "--grid"))
+        assert {p.name for p in tmp_path.iterdir()} == before  # nothing written
+
+
+def catalogue(tmp_path_factory) -> str:
+    rows = ["| bad input | example | exit | message |", "|---|---|---:|---|"]
+    for cls, what, setup, command in CASES:
+        tmp = tmp_path_factory.mktemp("case")
+        cwd = os.getcwd()
+        try:
+            os.chdir(tmp)
+            if setup:
+                setup(tmp)
+            result = CliRunner().invoke(app, command, env={"COLUMNS": "300"})
+        finally:
+            os.chdir(cwd)
+        line = next(ln for ln in result.stderr.splitlines()
+                    if ln.startswith(("error:", "warning:")))
+        shown = " ".join(f"`{a}`" if " " in a else a for a in command)
+        rows.append(f"| {cls} | {what}; `smartbeam {shown}` | {result.exit_code} | "
+                    f"`{line.replace('|', '&#124;')}` |")
+    head = (
+        "# Bad input and what smartbeam says\n\n"
+        "Generated by `tests/test_error_catalogue.py` from the messages the CLI really "
+        "prints (the test fails when this page and the program disagree; regenerate with "
+        "`SMARTBEAM_REGENERATE_DOCS=1 python -m pytest tests/test_error_catalogue.py`).\n\n"
+        "Every error is one line on stderr naming the file (or `--set` / `--grid`), the key "
+        "with its YAML line and column where it has one, and the reason; the exit code is "
+        "2 and nothing is written. Warnings (sufficient conditions, near-Nyquist sines, "
+        "rounded durations) do not stop the run. Scenario files here are `case.yaml`, the "
+        "shipped `scenarios/fused_hosm.yaml` with the one change shown.\n\n"
+    )
+    return head + "\n".join(rows) + "\n"
+
+
+def test_docs_table_matches_the_messages(tmp_path_factory):
+    expected = catalogue(tmp_path_factory)
+    if os.environ.get("SMARTBEAM_REGENERATE_DOCS"):
+        DOC.write_text(expected)
+    assert DOC.exists(), "run with SMARTBEAM_REGENERATE_DOCS=1 to create docs/bad-input.md"
+    assert DOC.read_text() == expected, ("docs/bad-input.md is stale: regenerate with "
+                                         "SMARTBEAM_REGENERATE_DOCS=1")
