@@ -23,7 +23,7 @@ import numpy as np
 
 from smartbeam_cli import _kernel as K
 from smartbeam_cli.controllers import ReachingLawDSMC
-from smartbeam_cli.engine import Loop, SimulationResult
+from smartbeam_cli.engine import LoopCase, SimulationResult
 from smartbeam_cli.errors import DesignError, SimulationError
 from smartbeam_cli.fusion import MinimumVarianceFusion
 from smartbeam_cli.observers import HOSMObserver, LuenbergerObserver
@@ -35,17 +35,6 @@ CHUNK = 1024
 _FF = {"none": K.FF_NONE, "estimated": K.FF_ESTIMATED, "measured": K.FF_MEASURED}
 _BLOCKS = {K.FAIL_OBSERVER: "observer (state estimate)", K.FAIL_CONTROLLER:
            "controller (control input)", K.FAIL_PLANT: "plant (state)"}
-
-
-@dataclass(frozen=True)
-class LoopCase:
-    """One loop to simulate, with its disturbance, initial conditions and state bound."""
-
-    loop: Loop
-    disturbance: np.ndarray
-    x0: np.ndarray
-    x_hat0: np.ndarray
-    state_bound: float = np.inf
 
 
 @dataclass

@@ -80,7 +80,7 @@ def _load_rerun(path: Path, overrides: list[str] | None):
 
 
 def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
-             engine: str = "compiled"):
+             engine: str = "auto"):
     """Run one scenario and write its folder; return its metrics document."""
     from smartbeam_cli.experiment import metrics_document, run
     from smartbeam_cli.output import metrics_frame, to_json, write_folder_atomically
@@ -132,8 +132,8 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
             "--from", help="Rerun exactly the run recorded in a metrics.json.",
             show_default=False)] = None,
         engine: Annotated[str, typer.Option(
-            "--engine", help="compiled (numba) or reference (plain Python loop, for "
-            "checking).")] = "compiled") -> None:
+            "--engine", help="auto (plain loop up to 5000 samples, compiled beyond), "
+            "compiled (numba) or reference (plain Python loop).")] = "auto") -> None:
     """Run one scenario; write metrics.json, metrics.csv, timeseries.csv to OUT/<name>/."""
     if (scenario is None) == (from_ is None):
         raise _fail(SmartbeamError("give either a SCENARIO file or --from metrics.json",

@@ -40,6 +40,21 @@ class Loop:
     controller: Controller
 
 
+@dataclass(frozen=True)
+class LoopCase:
+    """One loop to simulate, with its disturbance, initial conditions and state bound.
+
+    What both engines take: :func:`simulate` (this module) and
+    :mod:`smartbeam_cli.batch`.
+    """
+
+    loop: Loop
+    disturbance: np.ndarray
+    x0: np.ndarray
+    x_hat0: np.ndarray
+    state_bound: float = np.inf
+
+
 @dataclass
 class SimulationResult:
     """Named signals of one run, one row per sample ``k = 0..N-1``.

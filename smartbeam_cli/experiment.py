@@ -15,9 +15,8 @@ import scipy
 
 from smartbeam_cli import __version__
 from smartbeam_cli._json import complex_list, finite_or_none
-from smartbeam_cli.batch import LoopCase, simulate_one
 from smartbeam_cli.controllers import OpenLoop, ReachingLawDSMC
-from smartbeam_cli.engine import Loop, SimulationResult, simulate
+from smartbeam_cli.engine import Loop, LoopCase, SimulationResult, simulate
 from smartbeam_cli.errors import DesignError, SmartbeamError
 from smartbeam_cli.excitation import Schedule, Segment
 from smartbeam_cli.fusion import MinimumVarianceFusion, SingleSensor
@@ -116,22 +115,32 @@ def case(experiment: Experiment) -> LoopCase:
                     np.inf if bound is None else bound)
 
 
-ENGINES = ("compiled", "reference")
+ENGINES = ("auto", "compiled", "reference")
+#: Longest run ``auto`` gives the plain loop: it needs ~45 us a sample but starts at
+#: once, while loading the compiled loop costs ~0.3 s (numba import and cache load).
+AUTO_REFERENCE_SAMPLES = 5000
 
 
 def run(experiment: Experiment, seed: int | None = None, source: str | None = None,
-        engine: str = "compiled") -> tuple[SimulationResult, dict]:
+        engine: str = "auto") -> tuple[SimulationResult, dict]:
     """Simulate with ``seed`` (default: the scenario's) and return the result and its metrics.
 
-    ``engine`` is ``"compiled"`` (the batch engine's loop) or ``"reference"`` (the
-    plain Python loop it is tested against); both give the same numbers to ~1e-12
-    relative. Errors name ``source`` (default: the scenario's name).
+    ``engine`` is ``"compiled"`` (the batch engine's loop), ``"reference"`` (the
+    plain Python loop it is tested against; both give the same numbers to ~1e-12
+    relative) or ``"auto"``: the reference loop up to
+    :data:`AUTO_REFERENCE_SAMPLES` samples, where it finishes before the compiled
+    code is even loaded, the compiled loop beyond. Errors name ``source``
+    (default: the scenario's name).
     """
     source = source or experiment.scenario.name
     seed = experiment.scenario.seed if seed is None else seed
     c = case(experiment)
+    if engine == "auto":
+        engine = ("reference" if len(c.disturbance) <= AUTO_REFERENCE_SAMPLES else "compiled")
     try:
         if engine == "compiled":
+            from smartbeam_cli.batch import simulate_one
+
             result = simulate_one(c, seed)
         elif engine == "reference":
             result = simulate(c.loop, c.disturbance, np.random.default_rng(seed), c.x0,

@@ -15,8 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.signal
 
+from smartbeam_cli.cache import cached
 from smartbeam_cli.errors import DesignError
 
 
@@ -90,15 +90,24 @@ class ContinuousPlant:
 
         Both inputs are held over the interval (the disturbance actuator is
         driven by the same sampled hardware), so ``scipy.signal.cont2discrete``
-        is applied to ``[B E]`` at once.
+        is applied to ``[B E]`` at once (its result is cached, see
+        :mod:`smartbeam_cli.cache`).
         """
         if not tau > 0:
             raise DesignError(f"sampling interval must be > 0 s, got {tau}", key="plant.tau")
         BE = np.hstack([self.B, self.E])
-        Phi, Gd, Cd, _, _ = scipy.signal.cont2discrete(
-            (self.A, BE, self.C, np.zeros((1, 2))), tau, method="zoh"
-        )
-        return DiscretePlant(Phi=Phi, Gamma=Gd[:, :1], E_d=Gd[:, 1:], C=Cd, tau=tau)
+
+        def zoh():
+            import scipy.signal
+
+            Phi, Gd, Cd, _, _ = scipy.signal.cont2discrete(
+                (self.A, BE, self.C, np.zeros((1, 2))), tau, method="zoh")
+            return {"Phi": Phi, "Gd": Gd, "Cd": Cd}
+
+        d = cached("cont2discrete-zoh", {"A": self.A, "BE": BE, "C": self.C, "tau": float(tau)},
+                   zoh)
+        return DiscretePlant(Phi=d["Phi"], Gamma=d["Gd"][:, :1], E_d=d["Gd"][:, 1:], C=d["Cd"],
+                             tau=tau)
 
 
 @dataclass(frozen=True)

@@ -33,3 +33,11 @@ def assert_close_except(derived, printed, tol, misprints=()):
             assert abs(derived[i] - printed[i]) > tol[i], f"element {i} is no misprint"
         else:
             assert abs(derived[i] - printed[i]) <= tol[i], (i, derived[i], printed[i])
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_cache(tmp_path_factory):
+    """Keep the tests' scipy-result cache (smartbeam_cli.cache) out of the user's home."""
+    import os
+
+    os.environ["SMARTBEAM_CACHE_DIR"] = str(tmp_path_factory.mktemp("smartbeam-cache"))

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 from smartbeam_cli._json import complex_list
+from smartbeam_cli.cache import cached
 from smartbeam_cli.errors import DesignError
 from smartbeam_cli.observers.base import Observer
 from smartbeam_cli.observers.super_twisting import implicit_super_twisting_step
@@ -22,8 +22,26 @@ def invariant_zeros(Phi: np.ndarray, E: np.ndarray, C: np.ndarray) -> np.ndarray
     p = C.shape[0]
     M = np.block([[Phi, E], [C, np.zeros((p, q))]])
     N = np.block([[np.eye(n), np.zeros((n, q))], [np.zeros((p, n + q))]])
-    z = scipy.linalg.eigvals(M, N)
+
+    def pencil():
+        import scipy.linalg
+
+        return {"z": scipy.linalg.eigvals(M, N)}
+
+    # Cached like the other scipy results (smartbeam_cli.cache): a short run then
+    # does not pay for importing scipy.linalg.
+    z = cached("eigvals-pencil", {"M": M, "N": N}, pencil)["z"]
     return z[np.isfinite(z)]
+
+
+def null_space(A: np.ndarray) -> np.ndarray:
+    """Orthonormal basis of the null space of ``A`` (``scipy.linalg.null_space``, cached)."""
+    def compute():
+        import scipy.linalg
+
+        return {"N": scipy.linalg.null_space(A)}
+
+    return cached("null_space", {"A": np.asarray(A, dtype=float)}, compute)["N"]
 
 
 def supertwisting_rate_bound(lam: float, W: float) -> float:
@@ -125,7 +143,7 @@ class HOSMObserver(Observer):
                 f"outside the unit circle: {np.round(self.zeros, 6).tolist()}", key="observer")
 
         # Eq. 5: T0 puts the output last, T1 removes the disturbance from x1.
-        N = scipy.linalg.null_space(c)  # (n, n-1), orthonormal, c N = 0
+        N = null_space(c)  # (n, n-1), orthonormal, c N = 0
         T0 = np.vstack([N.T, c])
         E0 = T0 @ self.E_d
         T1 = np.eye(n)

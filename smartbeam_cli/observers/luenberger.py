@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-import scipy.signal
 
 from smartbeam_cli._json import complex_list
+from smartbeam_cli.cache import cached
 from smartbeam_cli.errors import DesignError
 from smartbeam_cli.observers.base import Observer
 from smartbeam_cli.plant import DiscretePlant
@@ -51,12 +51,20 @@ class LuenbergerObserver(Observer):
                               key="observer.poles")
         if not np.any(poles.imag):
             poles = poles.real
-        try:
+        def place():
+            import scipy.signal
+
             placed = scipy.signal.place_poles(self.Phi.T, self.row[:, None], poles)
+            return {"gain": placed.gain_matrix}
+
+        try:
+            # Cached (smartbeam_cli.cache): importing scipy.signal dominates a short run.
+            gain = cached("place_poles", {"A": self.Phi.T, "B": self.row[:, None],
+                                          "poles": np.asarray(poles)}, place)["gain"]
         except ValueError as exc:
             raise DesignError(f"pole placement failed: {exc}", key="observer.poles") from None
         self.poles = poles
-        self.Ke = placed.gain_matrix[0]  # (n,)
+        self.Ke = gain[0]  # (n,)
         self.eigenvalues = np.linalg.eigvals(self.Phi - np.outer(self.Ke, self.row))
 
     def initial_state(self, x_hat0):

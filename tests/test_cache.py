@@ -1,0 +1,88 @@
+"""The on-disk cache of scipy results: same bits, recomputed when missing or corrupt."""
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from smartbeam_cli import cache
+from smartbeam_cli.plant import paper_beam
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch):
+    monkeypatch.setenv("SMARTBEAM_CACHE_DIR", str(tmp_path / "c"))
+    monkeypatch.delenv("SMARTBEAM_NO_CACHE", raising=False)
+    return tmp_path / "c"
+
+
+def counting(result):
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return result
+    return compute, calls
+
+
+def test_hit_returns_the_same_bits_and_skips_the_computation(store):
+    value = {"x": np.array([[1.0, np.pi], [np.e, -0.0]]), "z": np.array([1 + 2j])}
+    compute, calls = counting(value)
+    first = cache.cached("k", {"a": np.arange(3.0), "t": 0.01}, compute)
+    second = cache.cached("k", {"a": np.arange(3.0), "t": 0.01}, compute)
+    assert len(calls) == 1
+    for name in value:
+        assert second[name].tobytes() == value[name].tobytes() == first[name].tobytes()
+    cache.cached("k", {"a": np.arange(3.0), "t": 0.02}, compute)  # other input, other entry
+    assert len(calls) == 2 and len(list(store.glob("k-*.npz"))) == 2
+
+
+def test_corrupt_entry_is_recomputed(store):
+    compute, calls = counting({"x": np.ones(2)})
+    cache.cached("k", {"a": 1}, compute)
+    (entry,) = store.glob("k-*.npz")
+    entry.write_bytes(b"not an npz")
+    np.testing.assert_array_equal(cache.cached("k", {"a": 1}, compute)["x"], np.ones(2))
+    assert len(calls) == 2
+
+
+def test_cache_can_be_turned_off_and_an_unwritable_one_costs_only_time(tmp_path, monkeypatch):
+    monkeypatch.setenv("SMARTBEAM_NO_CACHE", "1")
+    compute, calls = counting({"x": np.ones(1)})
+    cache.cached("k", {}, compute)
+    cache.cached("k", {}, compute)
+    assert len(calls) == 2
+    monkeypatch.delenv("SMARTBEAM_NO_CACHE")
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv("SMARTBEAM_CACHE_DIR", str(blocker / "sub"))  # cannot be created
+    assert cache.cached("k", {}, compute)["x"][0] == 1.0
+
+
+def test_cached_discretisation_equals_scipy(store):
+    plant = paper_beam()
+    A, BE = plant.A, np.hstack([plant.B, plant.E])
+    expected = scipy.signal.cont2discrete((A, BE, plant.C, np.zeros((1, 2))), 0.01, method="zoh")
+    for _ in range(2):  # computed, then read back
+        d = plant.discretize(0.01)
+        assert d.Phi.tobytes() == expected[0].tobytes()
+        assert np.hstack([d.Gamma, d.E_d]).tobytes() == expected[1].tobytes()
+    assert list(store.glob("cont2discrete-zoh-*.npz"))
+
+
+def test_auto_engine_uses_the_plain_loop_for_short_runs(monkeypatch):
+    from smartbeam_cli import batch, experiment
+    from smartbeam_cli.scenario import load_scenario
+
+    used = []
+    monkeypatch.setattr(experiment, "simulate",
+                        lambda *a, **k: used.append("reference") or real_ref(*a, **k))
+    real_ref = __import__("smartbeam_cli.engine", fromlist=["simulate"]).simulate
+    real_one = batch.simulate_one
+    monkeypatch.setattr(batch, "simulate_one",
+                        lambda *a, **k: used.append("compiled") or real_one(*a, **k))
+    short = experiment.build(load_scenario("scenarios/fused_hosm.yaml"))
+    experiment.run(short)
+    long = experiment.build(load_scenario("scenarios/fused_hosm.yaml",
+                                          ["excitation.1.duration=60"]))
+    experiment.run(long)
+    assert used == ["reference", "compiled"]
