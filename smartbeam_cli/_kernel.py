@@ -3,9 +3,10 @@
 Each function here is the same per-sample sequence as the reference loop
 :func:`smartbeam_cli.engine.simulate` (measure, fuse, correct, control,
 predict, advance the plant), written out on scalars so that numba compiles it
-into one tight loop per run; :func:`run_batch` runs independent runs in
-parallel over the batch axis. Keep the two in step: ``tests/test_batch.py``
-checks that they agree on every block combination.
+into one tight loop: :func:`run_one` (one run, every signal recorded),
+:func:`run_lanes` (a block of runs of one loop side by side, metrics only) and
+:func:`run_blocks` (blocks in parallel). Keep them in step with the reference:
+``tests/test_batch.py`` checks that they agree on every block combination.
 
 Integer codes (the engine's packing in :mod:`smartbeam_cli.batch` is the only
 caller):
@@ -465,23 +466,3 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
                   obs_kind[j], Ke[j], Gl[j], Gn[j], st[j], ctrl_kind[j], ff[j], c[j], F[j],
                   gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], noise[i], metrics[s:e],
                   status[s:e])
-
-
-@nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
-def run_batch(loop_index, Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn,
-              st, ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, metrics,
-              status):
-    """Run ``len(loop_index)`` runs in parallel; run ``b`` uses loop ``loop_index[b]``.
-
-    Loop-level arrays have the loop as first axis; ``noise`` (B, N + 1, m),
-    ``metrics`` (B, len(METRICS)) and ``status`` (B, 3) the run.
-    """
-    empty1 = np.empty(0)
-    empty2 = np.empty((0, 0))
-    for b in nb.prange(loop_index.shape[0]):
-        j = loop_index[b]
-        run_one(Phi[j], Gam[j], Ed[j], Cy[j], rows[j], std[j], weights[j], obs_row[j],
-                obs_kind[j], Ke[j], Gl[j], Gn[j], st[j], ctrl_kind[j], ff[j], c[j], F[j],
-                gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], noise[b], metrics[b],
-                status[b], False, empty2, empty2, empty2, empty1, empty1, empty1, empty1,
-                empty1)

@@ -2,8 +2,9 @@
 
 A *run* is one loop (its blocks and disturbance) with one noise seed. Runs of
 loops that share the number of states, sensors and samples are packed into
-arrays and simulated together by :func:`smartbeam_cli._kernel.run_batch`, in
-parallel over the runs. Each run draws its noise from
+arrays and simulated together by :func:`smartbeam_cli._kernel.run_blocks`:
+runs of one loop side by side in blocks of ``LANES``, blocks in parallel over
+the cores. Each run draws its noise from
 ``numpy.random.default_rng(seed)`` exactly as the reference loop
 (:func:`smartbeam_cli.engine.simulate`) does, so any run of a batch can be
 rerun alone, by the reference loop or by ``smartbeam run --seed``.

@@ -1,6 +1,7 @@
 """Fuzzing the scenario loader through the CLI: exit 0, or exit 2 with one line; never a crash."""
 
 import copy
+import os
 import tempfile
 from pathlib import Path
 
@@ -12,6 +13,8 @@ from typer.testing import CliRunner
 from smartbeam_cli.cli import app
 from tests.conftest import SCENARIOS
 
+#: CI runs the counts below; SMARTBEAM_FUZZ_SCALE=20 runs twenty times as many locally.
+SCALE = float(os.environ.get("SMARTBEAM_FUZZ_SCALE", "1"))
 BASE = yaml.safe_load((SCENARIOS / "fused_hosm.yaml").read_text())
 runner = CliRunner()
 
@@ -85,21 +88,21 @@ def short_enough(data: bytes) -> bool:
     return not (total > 100 or (tau > 0 and total / tau > 20_000))
 
 
-@settings(max_examples=150, deadline=None,
+@settings(max_examples=int(150 * SCALE), deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(data=documents)
 def test_validate_never_crashes(tmp_path, data):
     check_cli(tmp_path, data, "validate")
 
 
-@settings(max_examples=60, deadline=None,
+@settings(max_examples=int(60 * SCALE), deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(data=mutated())
 def test_design_never_crashes(tmp_path, data):
     check_cli(tmp_path, data, "design")
 
 
-@settings(max_examples=40, deadline=None,
+@settings(max_examples=int(40 * SCALE), deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(data=mutated())
 def test_run_never_crashes(tmp_path, data):
