@@ -170,6 +170,12 @@ def main() -> None:
             np.full(blocks, K.LANES), *packed.loop_args(), noise, met, st)
     t_k, _ = best_of(lambda: K.run_blocks(*args), 3)
     rows.append((f"compiled loop only, {B:,} runs, noise drawn beforehand", B, t_k))
+    # The noise alone, drawn as every engine draws it: the bound on a whole batch.
+    from smartbeam_cli.batch import _draw
+
+    buf = np.empty((B // K.LANES, N + 1, m, K.LANES))
+    t_n, _ = best_of(lambda: _draw(range(B), N, m, buf), 2)
+    rows.append((f"noise draws only, default_rng(seed) per run, {B:,} runs", B, t_n))
 
     # Whole command, process start to exit (compiled code cached by the runs above).
     out = Path(tempfile.mkdtemp(prefix="smartbeam-bench-"))
@@ -191,8 +197,9 @@ def main() -> None:
     ]
     for label, runs, t in rows:
         rate = runs * N / t
+        share = "-" if label.startswith("noise") else f"{100 * rate * per_step / peak:.2g}"
         lines.append(f"| {label} | {runs:,} | {t / runs:.3g} | {rate:.3g} | "
-                     f"{t_pc / (t / runs):,.0f} | {100 * rate * per_step / peak:.2g} |")
+                     f"{t_pc / (t / runs):,.0f} | {share} |")
     lines += ["", f"`smartbeam run {SCENARIO.relative_to(ROOT)}`, process start to exit: "
               f"{t_cmd:.2f} s (best of 3).", "", "Operations counted per sample-step:", ""]
     lines += [f"- {k}: {v}" for k, v in flops.items()]
