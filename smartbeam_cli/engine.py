@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -194,9 +195,14 @@ _BLOCKS = {"x_hat": "observer (state estimate)", "u": "controller (control input
            "x": "plant (state)"}
 
 
-def _check(k: int, tau: float, bound: float, **signals) -> None:
+def _check(k: int, tau: float, bound: float, x_hat, u, x) -> None:
     """Stop the run at the first non-finite or out-of-bound signal, naming its block."""
-    for name, value in signals.items():
+    # One cheap test per sample (NaN fails every comparison); the rare failure is
+    # then located block by block, in loop order.
+    worst = float(np.max(np.abs(np.concatenate((x_hat, x)))))
+    if worst <= bound and math.isfinite(worst) and math.isfinite(u):
+        return
+    for name, value in (("x_hat", x_hat), ("u", u), ("x", x)):
         value = np.asarray(value)
         if not np.all(np.isfinite(value)):
             raise SimulationError(f"sample {k} (t = {k * tau:.6g} s): {_BLOCKS[name]} became "
