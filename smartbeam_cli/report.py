@@ -16,6 +16,7 @@ from smartbeam_cli.reproduce import (
     holding_ranges,
     shipped_scale,
 )
+from smartbeam_cli.stats import mean_ci
 
 #: What smartbeam assumes where the paper is silent (docs/paper-notes.md has the reasoning).
 ASSUMPTIONS = (
@@ -184,6 +185,25 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
               "table5": "Table 5: closed loop, conventional observer"}
     for name, df in tables.items():
         out += [f"### {titles[name]}", "", *_table_md(df), ""]
+    key = ("hosm", "fused")
+    err = mean_ci(study.metrics[key]["disturbance_estimate_rms_error"])
+    amplitude = max(abs(seg.amplitude) for seg in study.scenarios[key].excitation)
+    by_scale = np.nanmean(study.noise_metrics[key]["disturbance_estimate_rms_error"], axis=1)
+    from smartbeam_cli.experiment import build
+
+    hosm = build(study.scenarios[key]).loop.observer
+    gain = hosm.tau / abs(hosm.CE)
+    out += ["## Disturbance estimate (not in the paper)", "",
+            f"The HOSM observer's estimate dhat (fused input) has an RMS error of "
+            f"{_fmt(err.mean)} V [{_fmt(err.low)}, {_fmt(err.high)}] at the shipped noise, "
+            f"against a drive amplitude of {amplitude:g} V; over the noise study it goes from "
+            f"{_fmt(by_scale[0])} V at scale {study.noise_scales[0]:.3g} to "
+            f"{_fmt(by_scale[-1])} V at scale {study.noise_scales[-1]:.3g}. dhat = tau z / "
+            f"(C E_tau) amplifies the super-twisting integral z by tau / |C E_tau| = {gain:.3g}: "
+            f"once the measurement noise exceeds the dead zone tau^2 W = "
+            f"{hosm.tau ** 2 * hosm.W:.3g} V of the implicit step, z moves by up to tau W = "
+            f"{hosm.tau * hosm.W:.3g} every sample, i.e. dhat by {gain * hosm.tau * hosm.W:.3g} V.",
+            "", "![disturbance estimate](fig_disturbance_estimate.png)", ""]
     out += ["![output ISE over realisations](fig_output_ise_boxplot.png)", "",
             "## Figures", "",
             "- [Fig. 2: open loop](fig2_open_loop.png)",
@@ -194,7 +214,6 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
             "- [Noise study](fig_noise_study.png)", "",
             "Every figure is also written as SVG.", "",
             "![closed-loop output](fig3_closed_loop_output.png)", "",
-            "![disturbance estimate](fig_disturbance_estimate.png)", "",
             "## Printed values checked against the derivation", "", *_design_checks(study), "",
             "Misprints that are not numbers in a table (Eq. 13, the printed control law's "
             "missing (c Gamma)^-1 and sign) are described in docs/paper-notes.md.", "",
