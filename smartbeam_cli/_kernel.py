@@ -214,6 +214,18 @@ def run_one(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn,
     metrics[10] = N
 
 
+@_jit
+def _dot_lanes(w, X, out):
+    """``out[l] = sum_j w[j] X[j, l]`` for every lane l, summed in j order as ``_dot``."""
+    L = out.shape[0]
+    for ln in range(L):
+        out[ln] = 0.0
+    for j in range(w.shape[0]):
+        wj = w[j]
+        for ln in range(L):
+            out[ln] += wj * X[j, ln]
+
+
 #: Runs of one loop advanced side by side by :func:`run_lanes`. One run is a chain
 #: of dependent operations (latency-bound, ~70 ns per sample); independent runs in
 #: the inner loop let the CPU overlap them and vectorise across runs.
@@ -273,21 +285,11 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
         dk = d[k]
         y_meas[:] = 0.0
         for i in range(m):
-            for ln in range(L):
-                acc[ln] = 0.0
-            for j in range(n):
-                r = rows[i, j]
-                for ln in range(L):
-                    acc[ln] += r * x[j, ln]
+            _dot_lanes(rows[i], x, acc)
             si, wi = std[i], weights[i]
             for ln in range(L):
                 y_meas[ln] += (acc[ln] + noise[k, i, ln] * si) * wi
-        for ln in range(L):
-            inn[ln] = 0.0
-        for j in range(n):
-            r = obs_row[j]
-            for ln in range(L):
-                inn[ln] += prior[j, ln] * r
+        _dot_lanes(obs_row, prior, inn)
         for ln in range(L):
             inn[ln] -= y_meas[ln]
         if obs_kind == HOSM:
@@ -337,14 +339,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
                 for ln in range(L):
                     x_hat[i, ln] = prior[i, ln]
         if ctrl_kind == DSMC:
-            for ln in range(L):
-                acc[ln] = 0.0
-                acc_x[ln] = 0.0
-            for j in range(n):
-                cj, fj = c[j], F[j]
-                for ln in range(L):
-                    acc[ln] += x_hat[j, ln] * cj
-                    acc_x[ln] += x_hat[j, ln] * fj
+            _dot_lanes(c, x_hat, acc)
+            _dot_lanes(F, x_hat, acc_x)
             for ln in range(L):
                 s = acc[ln]
                 sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
@@ -357,36 +353,19 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
                     u[ln] = u[ln] + d_gain * d_est[ln]
         else:
             u[:] = 0.0
-        for ln in range(L):
-            e_y[ln] = 0.0
-        for j in range(n):
-            r = obs_row[j]
-            for ln in range(L):
-                e_y[ln] += x_hat[j, ln] * r
+        _dot_lanes(obs_row, x_hat, e_y)
         for ln in range(L):
             e_y[ln] -= y_meas[ln]
         for i in range(n):
-            for ln in range(L):
-                acc[ln] = 0.0
-                acc_x[ln] = 0.0
-            for j in range(n):
-                p = Phi[i, j]
-                for ln in range(L):
-                    acc[ln] += p * x_hat[j, ln]
-                    acc_x[ln] += p * x[j, ln]
+            _dot_lanes(Phi[i], x_hat, acc)
+            _dot_lanes(Phi[i], x, acc_x)
             gi, ei = Gam[i], Ed[i]
             gain = Gl[i] if obs_kind == HOSM else Ke[i]
             for ln in range(L):
                 prior[i, ln] = acc[ln] + u[ln] * gi - e_y[ln] * gain
                 x_next[i, ln] = acc_x[ln] + u[ln] * gi + dk * ei
-        for ln in range(L):
-            acc[ln] = 0.0
-            acc_x[ln] = 0.0
-        for j in range(n):
-            cy = Cy[j]
-            for ln in range(L):
-                acc[ln] += x[j, ln] * cy
-                acc_x[ln] += x_hat[j, ln] * cy
+        _dot_lanes(Cy, x, acc)
+        _dot_lanes(Cy, x_hat, acc_x)
         for ln in range(L):
             y = acc[ln]
             err = acc_x[ln] - y
