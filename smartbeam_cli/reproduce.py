@@ -16,7 +16,6 @@ import numpy as np
 import pandas as pd
 
 from smartbeam_cli.batch import METRICS, simulate_batch, simulate_one
-from smartbeam_cli.engine import SimulationResult
 from smartbeam_cli.errors import ScenarioError
 from smartbeam_cli.experiment import build, case
 from smartbeam_cli.paper import paper_values, printed_cell
@@ -166,23 +165,20 @@ def tables(study: Study) -> dict[str, pd.DataFrame]:
     scenario's own seed), mean, ci_low, ci_high (95 % over the realisations),
     ratio = mean / paper.
     """
+    from smartbeam_cli.metrics import compute_metrics
+
     out: dict[str, list] = {"table3": [], "table4": [], "table5": []}
+    recorded = {k: compute_metrics(r) for k, r in study.recorded.items()}
     for table, o, i, mt in _cells():
         values = study.metrics[(o, i)][mt]
         ci = mean_ci(values)
         paper = printed_cell(table, o, i, mt)
-        own = _metric_of(study.recorded[(o, i)], mt)
+        own = recorded[(o, i)][mt]
         out[table].append({"observer": OBSERVER_NAMES[o], "observer_input": i, "metric": mt,
                            "paper": paper, "smartbeam": own, "mean": ci.mean,
                            "ci_low": ci.low, "ci_high": ci.high, "realisations": ci.n,
                            "ratio": ci.mean / paper})
     return {k: pd.DataFrame(v) for k, v in out.items()}
-
-
-def _metric_of(result: SimulationResult, name: str) -> float:
-    from smartbeam_cli.metrics import compute_metrics
-
-    return compute_metrics(result)[name]
 
 
 def geometric_mean_ratio(means: dict, tables_=("table3", "table4", "table5")) -> float:
