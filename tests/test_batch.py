@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from smartbeam_cli import batch
-from smartbeam_cli.batch import METRICS, LoopCase, simulate_batch, simulate_one
+from smartbeam_cli.batch import METRICS, simulate_batch, simulate_one
 from smartbeam_cli.engine import simulate
 from smartbeam_cli.errors import SimulationError
-from smartbeam_cli.experiment import build
+from smartbeam_cli.experiment import build, case
 from smartbeam_cli.metrics import compute_metrics
 from smartbeam_cli.scenario import load_scenario
 
@@ -18,10 +18,7 @@ SIGNALS = ("x", "x_hat", "y", "y_hat", "y_meas", "z", "u", "s", "d_hat", "innova
 
 
 def case_for(*overrides):
-    exp = build(load_scenario(SCENARIO, list(overrides)))
-    bound = exp.scenario.plant.state_bound
-    return LoopCase(exp.loop, exp.disturbance, exp.x0, exp.x_hat0,
-                    np.inf if bound is None else bound)
+    return case(build(load_scenario(SCENARIO, list(overrides))))
 
 
 def reference(case, seed):
