@@ -1,5 +1,6 @@
-"""Benchmark: the paper's closed loop (HOSM + fusion + DSMC) in python-control, in a plain
-per-step numpy loop, and in smartbeam's compiled engine, side by side in one process.
+"""Benchmark the paper's closed loop in python-control, a plain loop and smartbeam's engine.
+
+The loop is HOSM + fusion + DSMC; all three run side by side in one process.
 
     pip install -e . -r benchmarks/requirements.txt
     python benchmarks/bench_loop.py            # prints the table, writes benchmarks/last_run.md

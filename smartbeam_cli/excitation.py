@@ -98,8 +98,10 @@ class Schedule:
         return np.concatenate([seg.signal(tau) for seg in self.segments])
 
     def checks(self, tau: float) -> list[dict]:
-        """Soft checks of the schedule at ``tau``: each a dict with ``name``, ``passed``,
-        ``value``, ``soft`` (True), ``key`` and ``message`` (the warning when not passed).
+        """Soft checks of the schedule at ``tau``.
+
+        Each is a dict with ``name``, ``passed``, ``value``, ``soft`` (True),
+        ``key`` and ``message`` (the warning when not passed):
 
         - a duration that is not a whole number of samples (it is rounded);
         - a sine above :data:`NEAR_NYQUIST` of the Nyquist rate (fewer than

@@ -1,15 +1,15 @@
-"""Measurement fusion: what the observer is given as its one measurement.
+r"""Measurement fusion: what the observer is given as its one measurement.
 
 Minimum-variance measurement fusion (paper, Section 3.2) of N sensors with
 independent noise and the same output row:
 
 .. math::
 
-    \\bar z = \\bar R \\sum_i R_i^{-1} z_i, \\qquad
-    \\bar R = \\Big(\\sum_i R_i^{-1}\\Big)^{-1}
+    \bar z = \bar R \sum_i R_i^{-1} z_i, \qquad
+    \bar R = \Big(\sum_i R_i^{-1}\Big)^{-1}
 
 which is Eq. 14's variance. For two sensors it is
-:math:`\\bar z = z^i + R^i (R^i + R^j)^{-1} (z^j - z^i)`; the paper's printed
+:math:`\bar z = z^i + R^i (R^i + R^j)^{-1} (z^j - z^i)`; the paper's printed
 Eq. 13 starts from :math:`z^j` instead, which would weight the sensors by more
 than one in total and not give Eq. 14 (see ``docs/paper-notes.md``).
 """

@@ -1,13 +1,13 @@
-"""Plant: the continuous model, its zero-order-hold discretisation and canonical form.
+r"""Plant: the continuous model, its zero-order-hold discretisation and canonical form.
 
 Symbols (paper, Section 2, Eqs. 1-2):
 
 - ``A, B, E, C``: continuous state, control-input, disturbance-input and output
-  matrices, :math:`\\dot x = Ax + Bu + Ed`, :math:`y = Cx`.
+  matrices, :math:`\dot x = Ax + Bu + Ed`, :math:`y = Cx`.
 - ``tau``: sampling interval, s.
-- ``Phi`` (:math:`\\Phi_\\tau`), ``Gamma`` (:math:`\\Gamma_\\tau`), ``E_d``
-  (:math:`E_\\tau`): the zero-order-hold discrete model
-  :math:`x(k+1) = \\Phi_\\tau x(k) + \\Gamma_\\tau u(k) + E_\\tau d(k)`.
+- ``Phi`` (:math:`\Phi_\tau`), ``Gamma`` (:math:`\Gamma_\tau`), ``E_d``
+  (:math:`E_\tau`): the zero-order-hold discrete model
+  :math:`x(k+1) = \Phi_\tau x(k) + \Gamma_\tau u(k) + E_\tau d(k)`.
 """
 
 from __future__ import annotations
@@ -112,16 +112,16 @@ class ContinuousPlant:
 
 @dataclass(frozen=True)
 class DiscretePlant:
-    """Discrete LTI plant :math:`x(k+1) = \\Phi x(k) + \\Gamma u(k) + E_d d(k)`, :math:`y = Cx`.
+    r"""Discrete LTI plant :math:`x(k+1) = \Phi x(k) + \Gamma u(k) + E_d d(k)`, :math:`y = Cx`.
 
     Attributes
     ----------
     Phi : ndarray, shape (n, n)
-        State-transition matrix :math:`\\Phi_\\tau` (Eq. 2).
+        State-transition matrix :math:`\Phi_\tau` (Eq. 2).
     Gamma : ndarray, shape (n, 1)
-        Control-input matrix :math:`\\Gamma_\\tau`, per V of u.
+        Control-input matrix :math:`\Gamma_\tau`, per V of u.
     E_d : ndarray, shape (n, 1)
-        Disturbance-input matrix :math:`E_\\tau`, per V of d.
+        Disturbance-input matrix :math:`E_\tau`, per V of d.
     C : ndarray, shape (1, n)
         Controlled-output row.
     tau : float
@@ -156,10 +156,10 @@ class DiscretePlant:
         return np.vstack(rows)
 
     def to_observable_canonical(self) -> DiscretePlant:
-        """Return the same plant in observable canonical form (the paper's Eq. 2 layout).
+        r"""Return the same plant in observable canonical form (the paper's Eq. 2 layout).
 
         In that form the first column of ``Phi`` holds the negated coefficients of
-        the characteristic polynomial :math:`z^n + a_1 z^{n-1} + \\dots + a_n`, the
+        the characteristic polynomial :math:`z^n + a_1 z^{n-1} + \dots + a_n`, the
         super-diagonal is ones and ``C = [1, 0, ..., 0]``.
 
         Raises

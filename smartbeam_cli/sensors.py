@@ -1,7 +1,7 @@
-"""Sensors: noisy measurements of output rows of the plant state.
+r"""Sensors: noisy measurements of output rows of the plant state.
 
 Each sensor ``i`` gives :math:`z_i(k) = c_i x(k) + n_i(k)` with
-:math:`n_i(k) \\sim \\mathcal N(0, R_i)` white and independent of the other
+:math:`n_i(k) \sim \mathcal N(0, R_i)` white and independent of the other
 sensors (paper, Section 4: sensor I has R = 0.01 V^2, sensor II R = 0.05 V^2).
 """
 

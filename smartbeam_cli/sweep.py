@@ -146,9 +146,11 @@ class SweepPlan:
 
     @property
     def n_runs(self) -> int:
+        """Points x seeds."""
         return len(self.points) * len(self.seeds)
 
     def point_overrides(self, point: dict) -> list[str]:
+        """The ``--set`` items, then the point's grid values, as ``KEY=JSON`` overrides."""
         return self.overrides + [f"{k}={json.dumps(v)}" for k, v in point.items()]
 
     def fingerprint(self) -> str:

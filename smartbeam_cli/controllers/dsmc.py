@@ -13,26 +13,26 @@ FEEDFORWARD_MODES = ("none", "estimated", "measured")
 
 
 class ReachingLawDSMC(Controller):
-    """Discrete sliding-mode control by Gao's reaching law.
+    r"""Discrete sliding-mode control by Gao's reaching law.
 
     With the switching function :math:`s(k) = c^T x(k)` (Eq. 16), the reaching law
 
     .. math::
 
-        s(k+1) - s(k) = -q\\tau\\, s(k) - \\varepsilon\\tau\\, \\mathrm{sgn}(s(k))
-        \\qquad \\text{(Eq. 15)}
+        s(k+1) - s(k) = -q\tau\, s(k) - \varepsilon\tau\, \mathrm{sgn}(s(k))
+        \qquad \text{(Eq. 15)}
 
     gives (Eq. 19, and Eq. 20 with the disturbance term)
 
     .. math::
 
-        u(k) = F x(k) + \\gamma\\, \\mathrm{sgn}(s(k))
-               - (c^T\\Gamma_\\tau)^{-1} c^T E_\\tau\\, d(k),
+        u(k) = F x(k) + \gamma\, \mathrm{sgn}(s(k))
+               - (c^T\Gamma_\tau)^{-1} c^T E_\tau\, d(k),
 
-        F = -(c^T\\Gamma_\\tau)^{-1}\\,[c^T\\Phi_\\tau - c^T + q\\tau\\, c^T], \\qquad
-        \\gamma = -(c^T\\Gamma_\\tau)^{-1}\\,\\varepsilon\\tau.
+        F = -(c^T\Gamma_\tau)^{-1}\,[c^T\Phi_\tau - c^T + q\tau\, c^T], \qquad
+        \gamma = -(c^T\Gamma_\tau)^{-1}\,\varepsilon\tau.
 
-    The controller is given the observer's estimate :math:`\\hat x(k)` for
+    The controller is given the observer's estimate :math:`\hat x(k)` for
     :math:`x(k)`. ``sgn(0) = 0``.
 
     Parameters
@@ -42,9 +42,9 @@ class ReachingLawDSMC(Controller):
     c : array_like, shape (n,)
         Switching vector.
     q_tau : float
-        :math:`q\\tau`, with :math:`0 < 1 - q\\tau` required (and ``q_tau > 0``).
+        :math:`q\tau`, with :math:`0 < 1 - q\tau` required (and ``q_tau > 0``).
     eps_tau : float
-        :math:`\\varepsilon\\tau > 0`, V of switching amplitude per unit of ``c^T Gamma``.
+        :math:`\varepsilon\tau > 0`, V of switching amplitude per unit of ``c^T Gamma``.
     feedforward : {"none", "estimated", "measured"}
         Disturbance term of Eq. 20: none, the observer's estimate, or the
         disturbance actuator's drive signal.

@@ -1,10 +1,10 @@
-"""The observer interface shared by every observer kind.
+r"""The observer interface shared by every observer kind.
 
 Each sample ``k`` the engine calls, in this order:
 
 1. ``state, x_hat = correct(state, y_meas)`` -- the estimate of ``x(k)`` that
    the controller uses at sample ``k``. A *prediction-form* observer returns
-   its prediction :math:`\\hat x(k|k-1)` unchanged; a *current-form* observer
+   its prediction :math:`\hat x(k|k-1)` unchanged; a *current-form* observer
    first corrects it with ``y_meas(k)``.
 2. ``state = predict(state, x_hat, y_meas, u)`` -- the prediction of ``x(k+1)``.
 
@@ -52,7 +52,7 @@ class Observer(ABC):
         """Return the state holding the prediction of ``x(k+1)`` given ``u(k)`` (V)."""
 
     def prior(self, state: np.ndarray) -> np.ndarray:
-        """The prediction :math:`\\hat x(k|k-1)` held in ``state`` before :meth:`correct`."""
+        r"""The prediction :math:`\hat x(k|k-1)` held in ``state`` before :meth:`correct`."""
         return state[: self.n]
 
     def disturbance_estimate(self, state: np.ndarray) -> float:

@@ -45,51 +45,51 @@ def null_space(A: np.ndarray) -> np.ndarray:
 
 
 def supertwisting_rate_bound(lam: float, W: float) -> float:
-    """Largest perturbation-rate bound :math:`\\Phi` for which Eq. 11 holds with unit input gain.
+    r"""Largest perturbation-rate bound :math:`\Phi` for which Eq. 11 holds with unit input gain.
 
-    With :math:`\\Gamma_m = \\Gamma_M = 1` Eq. 11 reads :math:`W > \\Phi` and
-    :math:`\\lambda^2 \\ge 4\\Phi (W + \\Phi)/(W - \\Phi)`; the second is the
+    With :math:`\Gamma_m = \Gamma_M = 1` Eq. 11 reads :math:`W > \Phi` and
+    :math:`\lambda^2 \ge 4\Phi (W + \Phi)/(W - \Phi)`; the second is the
     binding one, and its boundary is the positive root of
-    :math:`4\\Phi^2 + (4W + \\lambda^2)\\Phi - \\lambda^2 W = 0`.
+    :math:`4\Phi^2 + (4W + \lambda^2)\Phi - \lambda^2 W = 0`.
     """
     b = 4.0 * W + lam**2
     return float((-b + np.sqrt(b * b + 16.0 * lam**2 * W)) / 8.0)
 
 
 class HOSMObserver(Observer):
-    """Current-form HOSM observer (paper Eqs. 5-8, 12) on the discrete model.
+    r"""Current-form HOSM observer (paper Eqs. 5-8, 12) on the discrete model.
 
     The construction of Eqs. 5-8 is applied to the discrete triple
-    ``(Phi, E_d, c)``. A change of coordinates :math:`x \\mapsto Tx` brings it to
+    ``(Phi, E_d, c)``. A change of coordinates :math:`x \mapsto Tx` brings it to
 
     .. math::
 
-        T \\Phi T^{-1} = \\begin{bmatrix} A_{11} & A_{12} \\\\ A_{21} & A_{22} \\end{bmatrix},
-        \\quad T E_d = \\begin{bmatrix} 0 \\\\ c E_d \\end{bmatrix},
-        \\quad c T^{-1} = [0 \\; 1]
+        T \Phi T^{-1} = \begin{bmatrix} A_{11} & A_{12} \\ A_{21} & A_{22} \end{bmatrix},
+        \quad T E_d = \begin{bmatrix} 0 \\ c E_d \end{bmatrix},
+        \quad c T^{-1} = [0 \; 1]
 
     (Edwards and Spurgeon's canonical form; :math:`A_{11}` has the invariant zeros
     as eigenvalues), and the gains are (Eq. 8)
 
     .. math::
 
-        G_l = T^{-1} \\begin{bmatrix} A_{12} \\\\ A_{22} - A_{22}^s \\end{bmatrix}, \\qquad
-        G_n = T^{-1} \\begin{bmatrix} 0 \\\\ 1 \\end{bmatrix}.
+        G_l = T^{-1} \begin{bmatrix} A_{12} \\ A_{22} - A_{22}^s \end{bmatrix}, \qquad
+        G_n = T^{-1} \begin{bmatrix} 0 \\ 1 \end{bmatrix}.
 
     Each sample ``k``:
 
     .. math::
 
-        \\hat x(k) &= \\hat x^-(k) + \\tau G_n v(k)
-            \\quad\\text{(implicit super-twisting on } e_y = c\\hat x - y(k)) \\\\
-        \\hat x^-(k+1) &= \\Phi \\hat x(k) + \\Gamma u(k) - G_l\\, e_y(k)
-            \\quad\\text{(Eq. 6, discrete)}
+        \hat x(k) &= \hat x^-(k) + \tau G_n v(k)
+            \quad\text{(implicit super-twisting on } e_y = c\hat x - y(k)) \\
+        \hat x^-(k+1) &= \Phi \hat x(k) + \Gamma u(k) - G_l\, e_y(k)
+            \quad\text{(Eq. 6, discrete)}
 
     This is the *current* form: the sample's own measurement corrects the
     estimate before the control of that sample is computed. The error dynamics
     are :math:`e_1(k+1) = A_{11} e_1(k)` and
-    :math:`e_y(k+1) = A_{21} e_1 + A_{22}^s e_y + \\tau v - c E_d\\, d(k)`, so the
-    integral term converges to :math:`c E_d\\, d(k-1)/\\tau`: the equivalent
+    :math:`e_y(k+1) = A_{21} e_1 + A_{22}^s e_y + \tau v - c E_d\, d(k)`, so the
+    integral term converges to :math:`c E_d\, d(k-1)/\tau`: the equivalent
     injection, from which ``d`` is reconstructed.
 
     Parameters
@@ -180,12 +180,12 @@ class HOSMObserver(Observer):
 
     def design_report(self, disturbance_rate_bound: float | None = None,
                       bound_source: str = "excitation"):
-        """Gains, eigenvalues and checks.
+        r"""Gains, eigenvalues and checks.
 
         Parameters
         ----------
         disturbance_rate_bound : float, optional
-            Bound on :math:`|\\dot d|` (V/s), for the Eq. 11 check.
+            Bound on :math:`|\dot d|` (V/s), for the Eq. 11 check.
         bound_source : str
             Where that bound comes from, for the report.
         """

@@ -12,16 +12,16 @@ from smartbeam_cli.plant import DiscretePlant
 
 
 class LuenbergerObserver(Observer):
-    """Prediction-form Luenberger observer.
+    r"""Prediction-form Luenberger observer.
 
     .. math::
 
-        \\hat x(k+1|k) = \\Phi \\hat x(k|k-1) + \\Gamma u(k)
-                        + K_e \\big(y(k) - c\\,\\hat x(k|k-1)\\big)
+        \hat x(k+1|k) = \Phi \hat x(k|k-1) + \Gamma u(k)
+                        + K_e \big(y(k) - c\,\hat x(k|k-1)\big)
 
     with :math:`K_e` placed (``scipy.signal.place_poles`` on the dual pair) so
-    that :math:`\\Phi - K_e c` has the desired eigenvalues. The controller at
-    sample ``k`` uses :math:`\\hat x(k|k-1)`; the disturbance is not modelled,
+    that :math:`\Phi - K_e c` has the desired eigenvalues. The controller at
+    sample ``k`` uses :math:`\hat x(k|k-1)`; the disturbance is not modelled,
     so it shows up as estimation error. With the paper's poles
     (0.3, 0.8, -0.3, -0.8) this reproduces the printed :math:`K_e` (Section 4).
 
@@ -32,7 +32,7 @@ class LuenbergerObserver(Observer):
     row : ndarray, shape (n,)
         Output row of the observer's measurement.
     poles : sequence of complex
-        Desired eigenvalues of :math:`\\Phi - K_e c`, inside the unit circle.
+        Desired eigenvalues of :math:`\Phi - K_e c`, inside the unit circle.
     """
 
     form = "prediction"

@@ -1,34 +1,34 @@
-"""Implicit (backward-Euler) discretisation of the super-twisting algorithm.
+r"""Implicit (backward-Euler) discretisation of the super-twisting algorithm.
 
 The super-twisting algorithm of Eq. 12 (paper, Section 3.1) acting on the
 sliding variable :math:`e` (the output estimation error) is
 
 .. math::
 
-    \\dot e = f(t) + v, \\qquad v = -\\lambda |e|^{\\rho}\\,\\mathrm{sgn}(e) + z,
-    \\qquad \\dot z = -W\\,\\mathrm{sgn}(e).
+    \dot e = f(t) + v, \qquad v = -\lambda |e|^{\rho}\,\mathrm{sgn}(e) + z,
+    \qquad \dot z = -W\,\mathrm{sgn}(e).
 
 An explicit Euler step at tau = 0.01 s with lambda = 14, W = 4 chatters: the
-discrete gain :math:`\\tau\\lambda |e|^{\\rho-1}` exceeds 2 near :math:`e = 0`.
+discrete gain :math:`\tau\lambda |e|^{\rho-1}` exceeds 2 near :math:`e = 0`.
 The implicit step evaluates both discontinuous terms at the *new* error,
-with :math:`\\mathrm{sgn}` the set-valued sign (Acary and Brogliato 2010;
+with :math:`\mathrm{sgn}` the set-valued sign (Acary and Brogliato 2010;
 Brogliato, Polyakov and Efimov, IEEE TAC 2020):
 
 .. math::
 
-    e_{k+1} = \\tilde e_{k+1} + \\tau v_{k+1}, \\quad
-    v_{k+1} = -\\lambda |e_{k+1}|^{\\rho} \\sigma_{k+1} + z_{k+1}, \\quad
-    z_{k+1} = z_k - \\tau W \\sigma_{k+1}, \\quad
-    \\sigma_{k+1} \\in \\mathrm{Sgn}(e_{k+1})
+    e_{k+1} = \tilde e_{k+1} + \tau v_{k+1}, \quad
+    v_{k+1} = -\lambda |e_{k+1}|^{\rho} \sigma_{k+1} + z_{k+1}, \quad
+    z_{k+1} = z_k - \tau W \sigma_{k+1}, \quad
+    \sigma_{k+1} \in \mathrm{Sgn}(e_{k+1})
 
-where :math:`\\tilde e_{k+1}` is the error the step would end with without
-injection. With :math:`w = \\tilde e_{k+1} + \\tau z_k` it has a unique solution:
+where :math:`\tilde e_{k+1}` is the error the step would end with without
+injection. With :math:`w = \tilde e_{k+1} + \tau z_k` it has a unique solution:
 
-- :math:`|w| \\le \\tau^2 W`: :math:`e_{k+1} = 0`, :math:`\\sigma = w/(\\tau^2 W)`
+- :math:`|w| \le \tau^2 W`: :math:`e_{k+1} = 0`, :math:`\sigma = w/(\tau^2 W)`
   (exact sliding in one step, no chattering);
-- otherwise :math:`\\sigma = \\mathrm{sgn}(w)` and :math:`r = |e_{k+1}|` solves
-  :math:`r + \\tau\\lambda r^{\\rho} = |w| - \\tau^2 W`; for
-  :math:`\\rho = 1/2` this is a quadratic in :math:`\\sqrt r`.
+- otherwise :math:`\sigma = \mathrm{sgn}(w)` and :math:`r = |e_{k+1}|` solves
+  :math:`r + \tau\lambda r^{\rho} = |w| - \tau^2 W`; for
+  :math:`\rho = 1/2` this is a quadratic in :math:`\sqrt r`.
 """
 
 from __future__ import annotations
@@ -37,18 +37,18 @@ import numpy as np
 
 
 def implicit_super_twisting_step(e_free, z, tau, lam, W, rho):
-    """One implicit super-twisting step.
+    r"""One implicit super-twisting step.
 
     Parameters
     ----------
     e_free : float or ndarray
-        Error the step would end with without injection, :math:`\\tilde e_{k+1}`.
+        Error the step would end with without injection, :math:`\tilde e_{k+1}`.
     z : float or ndarray
         Integral term :math:`z_k` before the step (units of e per s).
     tau : float
         Step, s.
     lam, W : float
-        Gains :math:`\\lambda` (units of e^(1-rho)/s) and :math:`W` (units of e/s^2).
+        Gains :math:`\lambda` (units of e^(1-rho)/s) and :math:`W` (units of e/s^2).
     rho : float
         Exponent, ``0 < rho <= 0.5``.
 
