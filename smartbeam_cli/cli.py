@@ -187,7 +187,10 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
     for name, df in tables.items():
         files[f"{name}.csv"] = df.to_csv()
         files[f"{name}.json"] = table_json(df)
-    write_files_atomically(out, files)
+    try:
+        write_files_atomically(out, files)
+    except SmartbeamError as exc:
+        raise _fail(exc) from None
     titles = {"table3": "Table 3: observer output-estimation indices",
               "table4": "Table 4: closed loop with the HOSM observer",
               "table5": "Table 5: closed loop with the conventional observer"}

@@ -35,3 +35,7 @@ class DesignError(SmartbeamError):
 
 class SimulationError(SmartbeamError):
     """A run became non-finite or left its bound; names the sample, time and block."""
+
+
+class OutputError(SmartbeamError):
+    """A result could not be written (the folder is a file, not writable, disk full)."""

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from smartbeam_cli.errors import SmartbeamError
+from smartbeam_cli.errors import OutputError, SmartbeamError
 from smartbeam_cli.metrics import DEFINITIONS
 
 #: Columns of the paper's tables, in the paper's order.
@@ -43,6 +43,10 @@ def _write(path, content: str | bytes) -> None:
     os.chmod(path, FILE_MODE)
 
 
+def _output_error(exc: OSError, where: Path) -> OutputError:
+    return OutputError(f"cannot write results: {exc.strerror or exc}", source=str(where))
+
+
 def write_folder_atomically(target: Path, files: dict[str, str | bytes]) -> None:
     """Write ``files`` (name -> text or bytes) as the folder ``target``, replacing it as a whole.
 
@@ -51,8 +55,13 @@ def write_folder_atomically(target: Path, files: dict[str, str | bytes]) -> None
     half-written mix; an interruption leaves only a hidden temporary folder.
     """
     target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    if target.exists() and not target.is_dir():
+        raise OutputError("exists and is not a folder; refusing to replace it", source=str(target))
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    except OSError as exc:
+        raise _output_error(exc, target) from None
     try:
         for name, content in files.items():
             _write(staging / name, content)
@@ -63,6 +72,9 @@ def write_folder_atomically(target: Path, files: dict[str, str | bytes]) -> None
         os.rename(staging, target)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+    except OSError as exc:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise _output_error(exc, target) from None
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -71,13 +83,19 @@ def write_folder_atomically(target: Path, files: dict[str, str | bytes]) -> None
 def write_files_atomically(folder: Path, files: dict[str, str | bytes]) -> None:
     """Write each file of ``files`` into ``folder`` by temp file + rename (per file)."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     for name, content in files.items():
-        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=folder)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=folder)
+        except OSError as exc:
+            raise _output_error(exc, folder) from None
         os.close(fd)
         try:
             _write(tmp, content)
             os.replace(tmp, folder / name)
+        except OSError as exc:
+            Path(tmp).unlink(missing_ok=True)
+            raise _output_error(exc, folder / name) from None
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise

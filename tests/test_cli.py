@@ -431,3 +431,16 @@ def test_ctrl_c_during_compare_keeps_finished_results_and_leaves_no_partial_file
     leftovers = [p.name for p in out.iterdir() if p.name.startswith(".")]
     assert leftovers == [] and not (out / "table3.csv").exists()
     assert not (out / PAPER[3].stem).exists()
+
+
+def test_a_file_where_a_result_folder_should_go_is_refused_not_replaced(tmp_path):
+    from smartbeam_cli.errors import OutputError
+    from smartbeam_cli.output import write_files_atomically, write_folder_atomically
+
+    f = tmp_path / "results"
+    f.write_text("mine")
+    with pytest.raises(OutputError, match="exists and is not a folder"):
+        write_folder_atomically(f, {"a.csv": "x"})
+    with pytest.raises(OutputError, match="cannot write results"):
+        write_files_atomically(f, {"a.csv": "x"})
+    assert f.read_text() == "mine" and [p.name for p in tmp_path.iterdir()] == ["results"]

@@ -39,6 +39,11 @@ def base(tmp):
     edited(lambda r: None)(tmp)
 
 
+def out_is_a_file(tmp):
+    base(tmp)
+    (tmp / "out").write_text("not a folder")
+
+
 def metrics_json(tmp):
     (tmp / "metrics.json").write_text('{"metrics": {}}')
 
@@ -110,6 +115,10 @@ CASES = [
      ["sweep", "case.yaml", "--grid", "observer.lam=1:2", "--out", "out"]),
     ("bad grid point", "a grid value the schema refuses", base,
      ["sweep", "case.yaml", "--grid", "sensors.0.variance=1e-4,-1", "--out", "out"]),
+    ("output path is a file", "`--out` names an existing file", out_is_a_file,
+     ["run", "case.yaml", "--out", "out"]),
+    ("sweep output is a file", "`--out` names an existing file", out_is_a_file,
+     ["sweep", "case.yaml", "--grid", "observer.lam=10,14", "--out", "out"]),
     ("warning: Eq. 11 not met", "excitation amplitude 2 V (Eq. 11 is sufficient only)",
      edited(sub("excitation", 1, "amplitude", 2.0)), ["validate", "case.yaml"]),
     ("warning: near Nyquist", "a 45 Hz, 0.1 V sine at tau = 0.01 s",
@@ -141,8 +150,10 @@ def test_each_bad_input_gets_one_clear_line(tmp_path, monkeypatch, cls, what, se
         assert result.exit_code == 2, result.output
         assert len(lines) == 1 and lines[0].startswith("error:")
         assert any(name in lines[0] for name in ("case.yaml", "nope.yaml", "metrics.json",
-                                                 "--set", "--grid"))
+                                                 "--set", "--grid", "out"))
         assert {p.name for p in tmp_path.iterdir()} == before  # nothing written
+        if (tmp_path / "out").is_file():
+            assert (tmp_path / "out").read_text() == "not a folder"
 
 
 def catalogue(tmp_path_factory) -> str:
