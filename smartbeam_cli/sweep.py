@@ -122,14 +122,25 @@ def _parse_range(key: str, spec: str) -> tuple:
 
 
 def realisation_seeds(seed: int, n: int) -> list[int]:
-    """``n`` independent noise seeds derived from ``seed`` (``numpy.random.SeedSequence``).
+    """``n`` distinct noise seeds derived from ``seed`` (``numpy.random.SeedSequence``).
 
-    Each is a plain integer, so any realisation can be rerun alone with
-    ``smartbeam run --seed``.
+    Each is a plain 64-bit integer, so any realisation can be rerun alone with
+    ``smartbeam run --seed``. The list for ``n`` is a prefix of the list for any
+    larger ``n``. (32-bit seeds would repeat: among 10^5 of them a collision is
+    more likely than not.)
     """
     if n < 1:
         raise ScenarioError(f"need at least one seed, got {n}", source="--seeds")
-    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)]
+    sequence = np.random.SeedSequence(seed)
+    extra = 0
+    while True:
+        # Duplicates (about n^2 / 2^65 of them) are dropped keeping first occurrences,
+        # which keeps the prefix property.
+        state = sequence.generate_state(n + extra, dtype=np.uint64)
+        unique = list(dict.fromkeys(int(s) for s in state))
+        if len(unique) >= n:
+            return unique[:n]
+        extra += n - len(unique)
 
 
 @dataclass
@@ -200,7 +211,7 @@ def plan_sweep(path: str | Path, grid: Sequence[str], overrides: Sequence[str] |
 
 
 def simulate_points(source: str, raw: dict, text: str | None, point_overrides: list[list[str]],
-                    point_ids: list[int], seeds: list[int]) -> list[dict]:
+                    point_ids: list[int], seeds: list[int]) -> pd.DataFrame:
     """Simulate every seed of the given points; one row per (point, seed).
 
     A point whose design fails gives failed rows with the reason; a run that
@@ -209,14 +220,16 @@ def simulate_points(source: str, raw: dict, text: str | None, point_overrides: l
     """
     from smartbeam_cli.experiment import build, case
 
-    rows: list[dict] = []
+    frames: list[pd.DataFrame] = []
     groups: dict[tuple, list[tuple[int, LoopCase]]] = {}
     for pid, ovr in zip(point_ids, point_overrides, strict=True):
         try:
             exp = build(scenario_from_dict(raw, source=source, overrides=ovr, text=text),
                         source=source)
         except SmartbeamError as exc:
-            rows += [_row(pid, r, s, None, f"design: {exc.reason}") for r, s in enumerate(seeds)]
+            nan = np.full((len(seeds), len(METRICS)), np.nan)
+            frames.append(_rows([pid] * len(seeds), np.arange(len(seeds)), seeds, nan,
+                                [f"design: {exc.reason}"] * len(seeds)))
             continue
         c = case(exp)
         groups.setdefault((c.loop.plant.n, len(c.loop.sensors), len(c.disturbance)),
@@ -225,17 +238,24 @@ def simulate_points(source: str, raw: dict, text: str | None, point_overrides: l
         cases = [c for _, c in members]
         index = np.repeat(np.arange(len(cases)), len(seeds))
         result = simulate_batch(cases, seeds * len(cases), index, jobs=1)
-        for b, (j, r) in enumerate(np.ndindex(len(cases), len(seeds))):
-            rows.append(_row(members[j][0], r, seeds[r], result.metrics[b], result.messages[b]))
-    return rows
+        frames.append(_rows(np.repeat([pid for pid, _ in members], len(seeds)),
+                            np.tile(np.arange(len(seeds)), len(cases)), seeds * len(cases),
+                            result.metrics, result.messages))
+    return pd.concat(frames, ignore_index=True)
 
 
-def _row(point: int, realisation: int, seed: int, metrics, message) -> dict:
-    row = {"point": point, "realisation": realisation, "seed": seed,
-           "status": "ok" if message is None else "failed", "message": message or ""}
-    values = [np.nan] * len(METRICS) if metrics is None else metrics
-    row.update({name: float(v) for name, v in zip(METRICS, values, strict=True)})
-    return row
+def _rows(points, realisations, seeds, metrics: np.ndarray, messages) -> pd.DataFrame:
+    """One row per run: the table's columns, built column-wise."""
+    frame = pd.DataFrame({
+        "point": np.asarray(points, dtype=np.int64),
+        "realisation": np.asarray(realisations, dtype=np.int64),
+        "seed": np.asarray(seeds, dtype=np.uint64),
+        "status": ["ok" if m is None else "failed" for m in messages],
+        "message": [m or "" for m in messages],
+    })
+    for c, name in enumerate(METRICS):
+        frame[name] = metrics[:, c]
+    return frame
 
 
 @dataclass
@@ -256,7 +276,7 @@ def _tasks(plan: SweepPlan) -> list[list[int]]:
 
 
 class _Journal:
-    """Finished tasks of an unfinished sweep, one CSV each, in ``<out>/.journal``."""
+    """Finished tasks of an unfinished sweep, one Parquet file each, in ``<out>/.journal``."""
 
     def __init__(self, out: Path, fingerprint: str, n_tasks: int):
         self.dir = out / ".journal"
@@ -278,19 +298,18 @@ class _Journal:
 
     def done(self) -> dict[int, pd.DataFrame]:
         frames = {}
-        for f in sorted(self.dir.glob("task-*.csv")):
-            # Empty cells are NaN in metric columns, empty text in status/message.
-            frames[int(f.stem.split("-")[1])] = pd.read_csv(
-                f, dtype={"status": str, "message": str}, keep_default_na=False,
-                na_values={name: [""] for name in METRICS})
+        for f in sorted(self.dir.glob("task-*.parquet")):
+            frames[int(f.stem.split("-")[1])] = pd.read_parquet(f)
         return frames
 
-    def save(self, task: int, rows: list[dict]) -> None:
+    def save(self, task: int, frame: pd.DataFrame) -> None:
+        import io
+
         from smartbeam_cli.output import write_files_atomically
 
-        frame = pd.DataFrame(rows)
-        write_files_atomically(self.dir, {f"task-{task:06d}.csv": frame.to_csv(
-            index=False, float_format="%.17g")})
+        buf = io.BytesIO()
+        frame.to_parquet(buf, index=False)
+        write_files_atomically(self.dir, {f"task-{task:06d}.parquet": buf.getvalue()})
 
     def remove(self) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)
@@ -349,11 +368,11 @@ def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
         return (plan.source, plan.raw, plan.text, [plan.point_overrides(plan.points[i])
                                                    for i in ids], ids, plan.seeds)
 
-    def finish(t, rows):
-        journal.save(t, rows)
-        finished[t] = pd.DataFrame(rows)
+    def finish(t, frame):
+        journal.save(t, frame)
+        finished[t] = frame
         if progress:
-            progress(len(rows))
+            progress(len(frame))
 
     if scheduler is not None:
         _run_on_dask(scheduler, todo, args, finish)

@@ -63,6 +63,13 @@ def test_bad_points_are_refused_before_anything_runs():
         plan_sweep(SCENARIO, ["observer.lamda=1,2"])
 
 
+def test_realisation_seeds_are_distinct_even_for_large_studies():
+    # With 32-bit seeds, 10^5 realisations repeat some seed with probability ~0.69.
+    assert len(np.unique(np.random.SeedSequence(1).generate_state(100_000))) < 100_000
+    seeds = realisation_seeds(1, 100_000)
+    assert len(set(seeds)) == 100_000 and max(seeds) > 2**32
+
+
 def test_realisation_seeds_are_reproducible_and_distinct():
     a = realisation_seeds(1, 100)
     assert a == realisation_seeds(1, 100) and len(set(a)) == 100
