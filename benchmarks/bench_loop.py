@@ -165,7 +165,7 @@ def main() -> None:
     packed = _Packed([c])
     B = 8192
     blocks = B // K.LANES
-    noise = np.random.default_rng(0).standard_normal((blocks, N + 1, m, K.LANES))
+    noise = np.random.default_rng(0).standard_normal((blocks, K.LANES, N + 1, m))
     met, st = np.empty((B, len(K.METRICS))), np.empty((B, 3), dtype=np.int64)
     args = (np.zeros(blocks, dtype=np.int64), np.arange(blocks) * K.LANES,
             np.full(blocks, K.LANES), *packed.loop_args(), noise, met, st)
@@ -174,7 +174,7 @@ def main() -> None:
     # The noise alone, drawn as every engine draws it: the bound on a whole batch.
     from smartbeam_cli.batch import _draw
 
-    buf = np.empty((B // K.LANES, N + 1, m, K.LANES))
+    buf = np.empty((B // K.LANES, K.LANES, N + 1, m))
     t_n, _ = best_of(lambda: _draw(range(B), N, m, buf), 2)
     rows.append((f"noise draws only, default_rng(seed) per run, {B:,} runs", B, t_n))
 

@@ -239,8 +239,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
               ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, metrics, status):
     """Simulate L runs of one loop together; same arithmetic, in the same order, as run_one.
 
-    ``noise`` has shape (N + 1, m, >= L) (lane last, so the inner loops run over
-    contiguous lanes); ``metrics`` (L, len(METRICS)) and ``status`` (L, 3).
+    ``noise`` has shape (>= L, N + 1, m): each run's draw contiguous, as numpy
+    fills it; ``metrics`` (L, len(METRICS)) and ``status`` (L, 3).
     """
     n = Phi.shape[0]
     m = rows.shape[0]
@@ -288,7 +288,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             _dot_lanes(rows[i], x, acc)
             si, wi = std[i], weights[i]
             for ln in range(L):
-                y_meas[ln] += (acc[ln] + noise[k, i, ln] * si) * wi
+                y_meas[ln] += (acc[ln] + noise[ln, k, i] * si) * wi
         _dot_lanes(obs_row, prior, inn)
         for ln in range(L):
             inn[ln] -= y_meas[ln]
@@ -403,7 +403,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
                 a = 0.0
                 for j in range(n):
                     a += rows[i, j] * x[j, ln]
-                yl += (a + noise[N, i, ln] * std[i]) * weights[i]
+                yl += (a + noise[ln, N, i] * std[i]) * weights[i]
             pr = 0.0
             for j in range(n):
                 pr += prior[j, ln] * obs_row[j]
@@ -435,7 +435,7 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
 
     Block ``i`` is runs ``block_start[i] : block_start[i] + block_size[i]`` of
     ``metrics`` and ``status``, all of loop ``block_loop[i]``, with noise
-    ``noise[i]`` of shape (N + 1, m, LANES), lane last (see run_lanes).
+    ``noise[i]`` of shape (LANES, N + 1, m) (see run_lanes).
     """
     for i in nb.prange(block_loop.shape[0]):
         j = block_loop[i]

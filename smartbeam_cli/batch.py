@@ -135,12 +135,11 @@ class _Packed:
 def _draw(seeds, N: int, m: int, out: np.ndarray) -> None:
     """Standard-normal noise of each seed's run, as ``SensorArray.draw_noise`` draws it.
 
-    ``out`` has shape (blocks, N + 1, m, LANES); seed ``b`` fills block ``b // LANES``,
-    lane ``b % LANES``.
+    ``out`` has shape (blocks, LANES, N + 1, m); seed ``b`` fills block ``b // LANES``,
+    lane ``b % LANES``, in place (contiguous: no temporary, no strided copy).
     """
     for b, seed in enumerate(seeds):
-        out[b // K.LANES, :, :, b % K.LANES] = np.random.default_rng(seed).standard_normal(
-            (N + 1, m))
+        np.random.default_rng(seed).standard_normal(out=out[b // K.LANES, b % K.LANES])
 
 
 def _message(k: int, block: int, reason: int, tau: float, bound: float) -> str:
@@ -194,7 +193,7 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
     N, m = packed.N, packed.m
     per_chunk = max(1, CHUNK // K.LANES)
     chunks = [blocks[i: i + per_chunk] for i in range(0, len(blocks), per_chunk)]
-    buffers = [np.zeros((min(per_chunk, len(blocks)), N + 1, m, K.LANES)) for _ in range(2)]
+    buffers = [np.zeros((min(per_chunk, len(blocks)), K.LANES, N + 1, m)) for _ in range(2)]
 
     def draw_block(i, bi):
         _, start, size = chunks[i][bi]
