@@ -162,7 +162,7 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
         f"- Table 3 alone is closest at scale {best3:.4g} (ratio "
         f"{summary.geometric_mean_ratio_table3.min():.3g}); Tables 4-5 alone at scale "
         f"{best45:.4g} (ratio {summary.geometric_mean_ratio_closed_loop.min():.3g}). No single "
-        f"noise level reproduces both: they are {best3 / best45:.3g}x apart, so the paper's "
+        f"noise level reproduces both: they are {best3 / best45:,.0f}x apart, so the paper's "
         "observer and closed-loop tables cannot come from the same noise as described.",
         f"- At the paper's stated covariances (scale 1) the ratio is "
         f"{paper_row.geometric_mean_ratio:.3g} (Table 3: "
