@@ -11,6 +11,7 @@ atomically, so concurrent runs never see a half-written one.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -33,7 +34,9 @@ def cache_dir() -> Path | None:
     return Path(base) / "smartbeam"
 
 
+@functools.cache
 def _scipy_version() -> str:
+    # importlib.metadata scans site-packages (~5 ms): once per process is enough.
     try:
         return version("scipy")  # without importing scipy
     except PackageNotFoundError:  # pragma: no cover - scipy is a dependency
@@ -54,6 +57,24 @@ def _key(kind: str, inputs: dict) -> str:
     return hashlib.sha256(json.dumps(spec, sort_keys=True, default=plain).encode()).hexdigest()
 
 
+#: Entries already read or computed in this process (a sweep builds thousands of
+#: points on one plant). Arrays are made read-only: they are shared.
+_MEMORY: dict[str, dict[str, np.ndarray]] = {}
+_MEMORY_SIZE = 256
+
+
+def _remember(key: str, result: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    frozen = {}
+    for name, value in result.items():
+        value = np.array(value)  # a private copy, so the caller's array stays writable
+        value.flags.writeable = False
+        frozen[name] = value
+    if len(_MEMORY) >= _MEMORY_SIZE:
+        _MEMORY.pop(next(iter(_MEMORY)))
+    _MEMORY[key] = frozen
+    return frozen
+
+
 def cached(kind: str, inputs: dict, compute: Callable[[], dict[str, np.ndarray]]
            ) -> dict[str, np.ndarray]:
     """``compute()`` (a dict of arrays), from the cache when the same ``inputs`` were seen.
@@ -70,13 +91,16 @@ def cached(kind: str, inputs: dict, compute: Callable[[], dict[str, np.ndarray]]
     folder = cache_dir()
     if folder is None:
         return compute()
-    path = folder / f"{kind}-{_key(kind, inputs)}.npz"
+    key = f"{kind}-{_key(kind, inputs)}"
+    if key in _MEMORY:
+        return _MEMORY[key]
+    path = folder / f"{key}.npz"
     try:
         with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
+            return _remember(key, {k: data[k] for k in data.files})
     except (OSError, ValueError, EOFError, KeyError):
         pass
-    result = compute()
+    result = _remember(key, compute())
     try:
         folder.mkdir(parents=True, exist_ok=True)
         buf = io.BytesIO()

@@ -28,7 +28,6 @@ from smartbeam_cli import __version__
 from smartbeam_cli.batch import METRICS, LoopCase, simulate_batch
 from smartbeam_cli.errors import ScenarioError, SmartbeamError
 from smartbeam_cli.scenario import read_scenario_file, scenario_from_dict
-from smartbeam_cli.stats import mean_ci
 
 #: Runs per task: big enough to fill the batch engine, small enough that an
 #: interruption loses little and ``--jobs`` has tasks to share out.
@@ -427,25 +426,40 @@ def _cell(value):
 
 
 def _with_axes(plan: SweepPlan, table: pd.DataFrame) -> pd.DataFrame:
-    axes = pd.DataFrame([{a.key: _cell(plan.points[i][a.key]) for a in plan.axes}
-                         for i in table["point"]])
     front = table[["point", "realisation", "seed"]].reset_index(drop=True)
     rest = table.drop(columns=["point", "realisation", "seed"]).reset_index(drop=True)
+    point = front["point"].to_numpy()
+    axes = pd.DataFrame({a.key: pd.Series([_cell(p[a.key]) for p in plan.points])
+                         .to_numpy()[point] for a in plan.axes})
     return pd.concat([front, axes, rest], axis=1)
 
 
 def summarise(plan: SweepPlan, table: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
-    """Per point: the axis values, runs finished and failed, each metric's mean and CI."""
-    rows = []
-    for point, group in table.groupby("point", sort=True):
-        row = {"point": point, **{k: _cell(v) for k, v in plan.points[point].items()},
-               "runs": len(group), "failed": int((group.status != "ok").sum())}
-        for name in METRICS:
-            ci = mean_ci(group[name].to_numpy(), confidence)
-            row[f"{name}_mean"], row[f"{name}_ci_low"], row[f"{name}_ci_high"] = (
-                ci.mean, ci.low, ci.high)
-        rows.append(row)
-    return pd.DataFrame(rows)
+    """Per point: the axis values, runs finished and failed, each metric's mean and CI.
+
+    The interval is :func:`smartbeam_cli.stats.mean_ci`'s (Student t over the finite
+    values), computed for all points at once.
+    """
+    import scipy.stats
+
+    values = table[list(METRICS)].replace([np.inf, -np.inf], np.nan)
+    grouped = values.groupby(table["point"], sort=True)
+    mean, std, n = grouped.mean(), grouped.std(ddof=1), grouped.count()
+    t = scipy.stats.t.ppf(0.5 + confidence / 2, df=np.maximum(n.to_numpy() - 1, 1))
+    half = np.where(n.to_numpy() > 1, t * std.to_numpy() / np.sqrt(np.maximum(n, 1)), 0.0)
+    points = mean.index.to_numpy()
+    out = pd.DataFrame({"point": points})
+    for a in plan.axes:
+        out[a.key] = [_cell(plan.points[p][a.key]) for p in points]
+    runs = table.groupby("point", sort=True).size()
+    out["runs"] = runs.to_numpy()
+    out["failed"] = (table.status != "ok").groupby(table["point"], sort=True).sum().to_numpy()
+    for c, name in enumerate(METRICS):
+        m = mean[name].to_numpy()
+        out[f"{name}_mean"] = m
+        out[f"{name}_ci_low"] = m - half[:, c]
+        out[f"{name}_ci_high"] = m + half[:, c]
+    return out
 
 
 def _write_results(plan: SweepPlan, out: Path, table: pd.DataFrame) -> None:

@@ -12,6 +12,7 @@ from smartbeam_cli.plant import paper_beam
 def store(tmp_path, monkeypatch):
     monkeypatch.setenv("SMARTBEAM_CACHE_DIR", str(tmp_path / "c"))
     monkeypatch.delenv("SMARTBEAM_NO_CACHE", raising=False)
+    monkeypatch.setattr(cache, "_MEMORY", {})  # as in a new process
     return tmp_path / "c"
 
 
@@ -41,8 +42,20 @@ def test_corrupt_entry_is_recomputed(store):
     cache.cached("k", {"a": 1}, compute)
     (entry,) = store.glob("k-*.npz")
     entry.write_bytes(b"not an npz")
+    cache._MEMORY.clear()  # a later process reads the corrupt file
     np.testing.assert_array_equal(cache.cached("k", {"a": 1}, compute)["x"], np.ones(2))
     assert len(calls) == 2
+
+
+def test_memory_layer_serves_read_only_copies(store):
+    original = np.arange(3.0)
+    got = cache.cached("m", {"a": 1}, lambda: {"x": original})
+    again = cache.cached("m", {"a": 1}, lambda: {"x": np.zeros(3)})
+    assert again["x"] is got["x"] and np.array_equal(got["x"], original)
+    with pytest.raises(ValueError):
+        got["x"][0] = 5.0  # shared between callers: must not be changed
+    original[0] = 7.0  # the computed array stays the caller's
+    assert got["x"][0] == 0.0
 
 
 def test_cache_can_be_turned_off_and_an_unwritable_one_costs_only_time(tmp_path, monkeypatch):
