@@ -215,12 +215,12 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
 def sweep(
     scenario: ScenarioArg,
     grid: Annotated[list[str], typer.Option(
-        "--grid", help="KEY=V1,V2,... or KEY=START:STOP:NUM[:log] (repeatable; the cartesian "
+        "--grid", help="KEY=V1,V2,... or KEY=START:STOP:NUM\\[:log] (repeatable; the cartesian "
         "product is swept).", show_default=False)],
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="Noise realisations per point "
                                        "(seeds derived from the scenario's seed).")] = 1,
     out: Annotated[Path | None, typer.Option(
-        "--out", help="Results folder [default: results/sweep-<scenario name>].",
+        "--out", help="Results folder (default: results/sweep-<scenario name>).",
         show_default=False)] = None,
     set_: SetOpt = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Base seed the realisations' seeds "
@@ -230,7 +230,8 @@ def sweep(
     resume: Annotated[bool, typer.Option("--resume", help="Continue the unfinished sweep in "
                                          "OUT without recomputing finished points.")] = False,
     scheduler: Annotated[str | None, typer.Option(
-        "--scheduler", help="Dask scheduler address (needs smartbeam[dask]).",
+        "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786 (needs the dask extra: "
+        "pip install 'smartbeam\\[dask]').",
         show_default=False)] = None,
 ) -> None:
     """Sweep scenario fields over a grid x noise seeds; write sweep.csv/.parquet, summary.csv."""

@@ -201,3 +201,9 @@ def test_missing_dask_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_dask)
     r, _ = sweep_cli(tmp_path, "--grid", "observer.lam=10", "--scheduler", "tcp://x:1")
     assert r.exit_code == 2 and "pip install 'smartbeam[dask]'" in r.output
+
+
+def test_help_text_survives_rich_markup():
+    r = runner.invoke(app, ["sweep", "--help"], env={"COLUMNS": "200"})
+    assert "START:STOP:NUM[:log]" in r.output and "smartbeam[dask]" in r.output
+    assert "results/sweep-<scenario name>" in r.output
