@@ -50,7 +50,8 @@ def parse_grid(item: str) -> Axis:
     Forms
     -----
     ``KEY=V1,V2,...``
-        The listed values, each read as YAML (numbers, strings, booleans).
+        The listed values, each read as YAML (numbers, strings, booleans; lists
+        and mappings in flow style, ``observer.poles=[0.3,0.8,-0.3,-0.8],[0.1,0.2,0.3,0.4]``).
     ``KEY=START:STOP:NUM``
         ``NUM`` values evenly spaced from START to STOP, both included
         (``numpy.linspace``).
@@ -68,8 +69,19 @@ def parse_grid(item: str) -> Axis:
     if not sep or not key or not spec.strip():
         raise ScenarioError(f"{item!r} must look like KEY=V1,V2,... or KEY=START:STOP:NUM[:log]",
                             source="--grid")
-    if ":" in spec and "," not in spec:
+    if ":" in spec and "," not in spec and not spec.lstrip().startswith(("[", "{")):
         return Axis(key, _parse_range(key, spec))
+    if any(c in spec for c in "[{"):
+        # Lists or mappings as values ("[0.1, 0.2],[0.3, 0.4]"): read the whole item as
+        # one YAML flow sequence, so commas inside brackets do not split values.
+        try:
+            values = yaml.safe_load(f"[{spec}]")
+        except yaml.YAMLError:
+            raise ScenarioError(f"{spec!r} is not a comma-separated list of YAML values",
+                                source="--grid", key=key) from None
+        if any(v is None for v in values):
+            raise ScenarioError(f"empty value in {spec!r}", source="--grid", key=key)
+        return Axis(key, tuple(_scalar(v) if isinstance(v, str) else v for v in values))
     values = []
     for text in spec.split(","):
         if not text.strip():

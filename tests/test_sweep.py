@@ -26,12 +26,18 @@ runner = CliRunner()
     ("controller.q_tau=0:0.1:3", "controller.q_tau", (0.0, 0.05, 0.1)),
     ("sensors.0.variance=1e-4:1e-2:3:log", "sensors.0.variance", (1e-4, 1e-3, 1e-2)),
     (" observer.lam = 1:2:1", "observer.lam", (1.0,)),
+    ("observer.poles=[0.3, 0.8, -0.3, -0.8],[0.1,0.2,0.3,0.4]", "observer.poles",
+     ([0.3, 0.8, -0.3, -0.8], [0.1, 0.2, 0.3, 0.4])),
+    ("sensors.0={name: a, variance: 1e-5},{name: b, variance: 2}", "sensors.0",
+     ({"name": "a", "variance": "1e-5"}, {"name": "b", "variance": 2})),
 ])
 def test_grid_forms(item, key, values):
     axis = parse_grid(item)
     assert axis.key == key
-    assert axis.values == pytest.approx(values) if isinstance(values[0], float) else \
-        axis.values == values
+    if isinstance(values[0], float):
+        assert axis.values == pytest.approx(values)
+    else:
+        assert axis.values == values
 
 
 @pytest.mark.parametrize(("item", "match"), [
@@ -46,7 +52,8 @@ def test_grid_forms(item, key, values):
     ("observer.lam=1:2:0", "whole number >= 1"),
     ("observer.lam=1:2:2.5", "whole number >= 1"),
     ("observer.lam=0:2:3:log", "START and STOP > 0"),
-    ("observer.lam=[1,2", "not valid YAML"),
+    ("observer.lam=[1,2", "not a comma-separated list of YAML values"),
+    ("observer.poles=[1,2],,[3,4]", "not a comma-separated list"),
 ])
 def test_bad_grid_items_are_refused(item, match):
     with pytest.raises(ScenarioError, match=match) as err:
@@ -207,3 +214,22 @@ def test_help_text_survives_rich_markup():
     r = runner.invoke(app, ["sweep", "--help"], env={"COLUMNS": "200"})
     assert "START:STOP:NUM[:log]" in r.output and "smartbeam[dask]" in r.output
     assert "results/sweep-<scenario name>" in r.output
+
+
+def test_points_of_different_shapes_are_batched_apart_and_match_single_runs(tmp_path):
+    one = "[{name: sensor_I, variance: 1e-5}]"
+    two = "[{name: sensor_I, variance: 1e-5}, {name: sensor_II, variance: 2e-5}]"
+    r, table = sweep_cli(tmp_path / "s", "--grid", "excitation.1.duration=2,5",
+                         "--grid", f"sensors={one},{two}", "--seeds", "2")
+    assert r.exit_code == 0, r.output
+    assert sorted(set(table.n_samples)) == [700, 1000] and (table.status == "ok").all()
+    for _, row in table.iloc[[1, 2, 7]].iterrows():
+        out = tmp_path / f"run{row.point}"
+        sensors = one if row.point % 2 == 0 else two
+        rr = runner.invoke(app, ["run", SCENARIO, "--out", str(out), "--seed", str(row.seed),
+                                 "--set", f"sensors={sensors}",
+                                 "--set", f"excitation.1.duration={row['excitation.1.duration']}"])
+        assert rr.exit_code == 0, rr.output
+        metrics = json.loads((out / "hosm_fused" / "metrics.json").read_text())["metrics"]
+        assert row.output_ise == pytest.approx(metrics["output_ise"], rel=1e-9)
+        assert row.n_samples == metrics["n_samples"]
