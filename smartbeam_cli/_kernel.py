@@ -3,9 +3,9 @@
 Each function here is the same per-sample sequence as the reference loop
 :func:`smartbeam_cli.engine.simulate` (measure, fuse, correct, control,
 predict, advance the plant), written out on scalars so that numba compiles it
-into one tight loop: :func:`run_one` (one run, every signal recorded),
-:func:`run_lanes` (a block of runs of one loop side by side, metrics only) and
-:func:`run_blocks` (blocks in parallel). Keep them in step with the reference:
+into one tight loop: :func:`run_lanes` (a block of runs of one loop side by
+side; also records every signal of a single run) and :func:`run_blocks`
+(blocks in parallel). Keep them in step with the reference:
 ``tests/test_batch.py`` checks that they agree on every block combination.
 
 Integer codes (the engine's packing in :mod:`smartbeam_cli.batch` is the only
@@ -67,14 +67,6 @@ def _st_step(e_free, z, tau, lam, W, rho):
 
 
 @_jit
-def _dot(a, b):
-    acc = 0.0
-    for i in range(a.shape[0]):
-        acc += a[i] * b[i]
-    return acc
-
-
-@_jit
 def _fail(k, x_hat, u, x_next, bound):
     """First failing block at sample k, in the reference loop's order; (block, reason)."""
     n = x_hat.shape[0]
@@ -96,127 +88,8 @@ def _fail(k, x_hat, u, x_next, bound):
 
 
 @_jit
-def run_one(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn, st,
-            ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, metrics, status,
-            record, rec_x, rec_xh, rec_z, rec_ym, rec_u, rec_s, rec_dh, rec_inn):
-    """Simulate one run; fill ``metrics`` (len(METRICS),) and ``status`` (3,).
-
-    ``st`` = (tau, lam, W, rho, C E_tau) of the HOSM observer. ``noise`` is the
-    run's standard-normal draw, shape (N + 1, m), scaled here by ``std``.
-    ``status`` = (failed sample or -1, block, reason). With ``record`` the
-    ``rec_*`` arrays (one row per sample) receive the signals.
-    """
-    n = Phi.shape[0]
-    m = rows.shape[0]
-    N = d.shape[0]
-    tau, lam, W, rho, CE = st[0], st[1], st[2], st[3], st[4]
-    x = x0.copy()
-    x_next = np.empty(n)
-    prior = xh0.copy()
-    x_hat = np.empty(n)
-    z_int = 0.0
-    d_estimate = 0.0
-    zk = np.empty(m)
-    ise = iae = inn_ise = inn_iae = ex2 = out_ise = out_iae = max_y = max_u = 0.0
-    dh2 = 0.0
-    status[0] = -1
-    for k in range(N):
-        y_meas = 0.0
-        for i in range(m):
-            zk[i] = _dot(rows[i], x) + noise[k, i] * std[i]
-            y_meas += zk[i] * weights[i]
-        innovation = _dot(prior, obs_row) - y_meas
-        if obs_kind == HOSM:
-            v, z_int_new = _st_step(innovation, z_int, tau, lam, W, rho)
-            z_int = z_int_new
-            for i in range(n):
-                x_hat[i] = prior[i] + (tau * v) * Gn[i]
-            if k > 0:
-                d_hat = tau * z_int / CE
-                dh2 += (d_hat - d[k - 1]) ** 2
-                d_estimate = d_hat
-                if record:
-                    rec_dh[k - 1] = d_hat
-        else:
-            for i in range(n):
-                x_hat[i] = prior[i]
-        if ctrl_kind == DSMC:
-            s = _dot(x_hat, c)
-            sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
-            u = _dot(x_hat, F) + gamma * sgn
-            if ff == FF_MEASURED:
-                u = u + d_gain * d[k]
-            elif ff == FF_ESTIMATED:
-                u = u + d_gain * d_estimate
-        else:
-            s = np.nan
-            u = 0.0
-        e_y = _dot(x_hat, obs_row) - y_meas
-        for i in range(n):
-            acc = 0.0
-            acc_x = 0.0
-            for j in range(n):
-                acc += Phi[i, j] * x_hat[j]
-                acc_x += Phi[i, j] * x[j]
-            if obs_kind == HOSM:
-                prior[i] = acc + u * Gam[i] - e_y * Gl[i]
-            else:
-                prior[i] = acc + u * Gam[i] - e_y * Ke[i]
-            x_next[i] = acc_x + u * Gam[i] + d[k] * Ed[i]
-        y = _dot(x, Cy)
-        err_y = _dot(x_hat, Cy) - y
-        ise += err_y * err_y
-        iae += abs(err_y)
-        inn_ise += innovation * innovation
-        inn_iae += abs(innovation)
-        for i in range(n):
-            ex2 += (x_hat[i] - x[i]) ** 2
-        out_ise += y * y
-        out_iae += abs(y)
-        max_y = max(max_y, abs(y))
-        max_u = max(max_u, abs(u))
-        if record:
-            for i in range(n):
-                rec_x[k, i] = x[i]
-                rec_xh[k, i] = x_hat[i]
-            for i in range(m):
-                rec_z[k, i] = zk[i]
-            rec_ym[k] = y_meas
-            rec_u[k] = u
-            rec_s[k] = s
-            rec_inn[k] = innovation
-        block, reason = _fail(k, x_hat, u, x_next, bound)
-        if block != FAIL_NONE:
-            status[0], status[1], status[2] = k, block, reason
-            metrics[:] = np.nan
-            return
-        for i in range(n):
-            x[i] = x_next[i]
-    if obs_kind == HOSM:
-        y_meas = 0.0
-        for i in range(m):
-            y_meas += (_dot(rows[i], x) + noise[N, i] * std[i]) * weights[i]
-        v, z_int = _st_step(_dot(prior, obs_row) - y_meas, z_int, tau, lam, W, rho)
-        d_hat = tau * z_int / CE
-        dh2 += (d_hat - d[N - 1]) ** 2
-        if record:
-            rec_dh[N - 1] = d_hat
-    metrics[0] = ise
-    metrics[1] = iae
-    metrics[2] = inn_ise
-    metrics[3] = inn_iae
-    metrics[4] = math.sqrt(ex2 / N)
-    metrics[5] = out_ise
-    metrics[6] = out_iae
-    metrics[7] = max_y
-    metrics[8] = max_u
-    metrics[9] = math.sqrt(dh2 / N) if obs_kind == HOSM else np.nan
-    metrics[10] = N
-
-
-@_jit
 def _dot_lanes(w, X, out):
-    """``out[l] = sum_j w[j] X[j, l]`` for every lane l, summed in j order as ``_dot``."""
+    """``out[l] = sum_j w[j] X[j, l]`` for every lane l, summed in j order."""
     L = out.shape[0]
     for ln in range(L):
         out[ln] = 0.0
@@ -236,11 +109,15 @@ _BIG = np.finfo(np.float64).max
 
 @_jit
 def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn, st,
-              ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, metrics, status):
-    """Simulate L runs of one loop together; same arithmetic, in the same order, as run_one.
+              ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, metrics, status,
+              record, rec_x, rec_xh, rec_z, rec_ym, rec_u, rec_s, rec_dh, rec_inn):
+    """Simulate L runs of one loop together, in the reference loop's order of operations.
 
-    ``noise`` has shape (>= L, N + 1, m): each run's draw contiguous, as numpy
-    fills it; ``metrics`` (L, len(METRICS)) and ``status`` (L, 3).
+    ``st`` = (tau, lam, W, rho, C E_tau) of the HOSM observer. ``noise`` has
+    shape (>= L, N + 1, m), each run's standard-normal draw contiguous as numpy
+    fills it, scaled here by ``std``; ``metrics`` (L, len(METRICS)) and
+    ``status`` (L, 3) = (failed sample or -1, block, reason). With ``record``
+    the ``rec_*`` arrays (one row per sample) receive lane 0's signals.
     """
     n = Phi.shape[0]
     m = rows.shape[0]
@@ -289,6 +166,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             si, wi = std[i], weights[i]
             for ln in range(L):
                 y_meas[ln] += (acc[ln] + noise[ln, k, i] * si) * wi
+            if record:
+                rec_z[k, i] = acc[0] + noise[0, k, i] * si
         _dot_lanes(obs_row, prior, inn)
         for ln in range(L):
             inn[ln] -= y_meas[ln]
@@ -334,6 +213,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
                     d_hat = tau * z_int[ln] / CE
                     dh2[ln] += (d_hat - dprev) ** 2
                     d_est[ln] = d_hat
+                if record:
+                    rec_dh[k - 1] = d_est[0]
         else:
             for i in range(n):
                 for ln in range(L):
@@ -345,6 +226,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
                 s = acc[ln]
                 sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
                 u[ln] = acc_x[ln] + gamma * sgn
+            if record:
+                rec_s[k] = acc[0]
             if ff == FF_MEASURED:
                 for ln in range(L):
                     u[ln] = u[ln] + d_gain * dk
@@ -380,6 +263,13 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
         for i in range(n):
             for ln in range(L):
                 ex2[ln] += (x_hat[i, ln] - x[i, ln]) ** 2
+        if record:
+            for i in range(n):
+                rec_x[k, i] = x[i, 0]
+                rec_xh[k, i] = x_hat[i, 0]
+            rec_ym[k] = y_meas[0]
+            rec_u[k] = u[0]
+            rec_inn[k] = inn[0]
         # Cheap per-lane test; NaN fails every comparison. The rare failing lane is
         # then examined in the reference order to name its block.
         for ln in range(L):
@@ -410,6 +300,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             v, zn = _st_step(pr - yl, z_int[ln], tau, lam, W, rho)
             d_hat = tau * zn / CE
             dh2[ln] += (d_hat - d[N - 1]) ** 2
+            if record and ln == 0:
+                rec_dh[N - 1] = d_hat
     for ln in range(L):
         if not ok[ln]:
             metrics[ln, :] = np.nan
@@ -437,6 +329,8 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
     ``metrics`` and ``status``, all of loop ``block_loop[i]``, with noise
     ``noise[i]`` of shape (LANES, N + 1, m) (see run_lanes).
     """
+    empty1 = np.empty(0)
+    empty2 = np.empty((0, 0))
     for i in nb.prange(block_loop.shape[0]):
         j = block_loop[i]
         s = block_start[i]
@@ -444,4 +338,5 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
         run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], rows[j], std[j], weights[j], obs_row[j],
                   obs_kind[j], Ke[j], Gl[j], Gn[j], st[j], ctrl_kind[j], ff[j], c[j], F[j],
                   gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], noise[i], metrics[s:e],
-                  status[s:e])
+                  status[s:e], False, empty2, empty2, empty2, empty1, empty1, empty1, empty1,
+                  empty1)

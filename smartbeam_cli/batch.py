@@ -237,14 +237,15 @@ def simulate_one(case: LoopCase, seed: int) -> SimulationResult:
     """
     packed = _Packed([case])
     n, m, N = packed.n, packed.m, packed.N
-    noise = np.random.default_rng(seed).standard_normal((N + 1, m))
-    metrics = np.empty(len(K.METRICS))
-    status = np.empty(3, dtype=np.int64)
+    noise = np.random.default_rng(seed).standard_normal((1, N + 1, m))
+    metrics = np.empty((1, len(K.METRICS)))
+    status = np.empty((1, 3), dtype=np.int64)
     x, x_hat, z = np.zeros((N, n)), np.zeros((N, n)), np.zeros((N, m))
     y_meas, u, s = np.zeros(N), np.zeros(N), np.full(N, np.nan)
     d_hat, innovation = np.full(N, np.nan), np.zeros(N)
-    K.run_one(*packed.one(0), noise, metrics, status, True, x, x_hat, z, y_meas, u, s, d_hat,
-              innovation)
+    K.run_lanes(*packed.one(0), noise, metrics, status, True, x, x_hat, z, y_meas, u, s, d_hat,
+                innovation)
+    status = status[0]
     if status[0] >= 0:
         raise SimulationError(_message(int(status[0]), int(status[1]), int(status[2]),
                                        case.loop.plant.tau, case.state_bound))
