@@ -67,23 +67,28 @@ def _st_step(e_free, z, tau, lam, W, rho):
 
 
 @_jit
-def _fail(k, x_hat, u, x_next, bound):
-    """First failing block at sample k, in the reference loop's order; (block, reason)."""
-    n = x_hat.shape[0]
-    for i in range(n):
-        if not math.isfinite(x_hat[i]):
-            return FAIL_OBSERVER, NONFINITE
-    for i in range(n):
-        if abs(x_hat[i]) > bound:
-            return FAIL_OBSERVER, BOUND
+def _vector_fault(v, bound):
+    """NONFINITE or BOUND for the first fault of the vector ``v``, -1 if none."""
+    for i in range(v.shape[0]):
+        if not math.isfinite(v[i]):
+            return NONFINITE
+    for i in range(v.shape[0]):
+        if abs(v[i]) > bound:
+            return BOUND
+    return -1
+
+
+@_jit
+def _fail(x_hat, u, x_next, bound):
+    """First failing block, in the reference loop's order: (block, reason)."""
+    reason = _vector_fault(x_hat, bound)
+    if reason >= 0:
+        return FAIL_OBSERVER, reason
     if not math.isfinite(u):
         return FAIL_CONTROLLER, NONFINITE
-    for i in range(n):
-        if not math.isfinite(x_next[i]):
-            return FAIL_PLANT, NONFINITE
-    for i in range(n):
-        if abs(x_next[i]) > bound:
-            return FAIL_PLANT, BOUND
+    reason = _vector_fault(x_next, bound)
+    if reason >= 0:
+        return FAIL_PLANT, reason
     return FAIL_NONE, NONFINITE
 
 
@@ -277,7 +282,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             for i in range(n):
                 good = good and abs(x_hat[i, ln]) <= lim and abs(x_next[i, ln]) <= lim
             if not good and ok[ln]:
-                block, reason = _fail(k, x_hat[:, ln].copy(), u[ln], x_next[:, ln].copy(), bound)
+                block, reason = _fail(x_hat[:, ln].copy(), u[ln], x_next[:, ln].copy(), bound)
                 ok[ln] = False
                 status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
                 alive -= 1
