@@ -16,7 +16,6 @@ import hashlib
 import io
 import json
 import os
-import tempfile
 from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -101,14 +100,13 @@ def cached(kind: str, inputs: dict, compute: Callable[[], dict[str, np.ndarray]]
     except (OSError, ValueError, EOFError, KeyError):
         pass
     result = _remember(key, compute())
+    from smartbeam_cli.errors import OutputError
+    from smartbeam_cli.output import write_files_atomically
+
+    buf = io.BytesIO()
+    np.savez(buf, **result)
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        buf = io.BytesIO()
-        np.savez(buf, **result)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=folder)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(buf.getvalue())
-        os.replace(tmp, path)
-    except OSError:
+        write_files_atomically(folder, {path.name: buf.getvalue()})
+    except OutputError:
         pass  # an unwritable cache only costs time
     return result
