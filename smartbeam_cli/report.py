@@ -64,11 +64,11 @@ def _table_md(df: pd.DataFrame) -> list[str]:
 
 def _design_checks(study: Study) -> list[str]:
     """Printed design values against smartbeam's derivation, at the printed precision."""
-    from smartbeam_cli.experiment import build, describe
+    from smartbeam_cli.experiment import describe
 
     paper = paper_values()
-    hosm = describe(build(study.scenarios[("hosm", "fused")]))
-    conv = describe(build(study.scenarios[("luenberger", "fused")]))
+    hosm = describe(study.experiments[("hosm", "fused")])
+    conv = describe(study.experiments[("luenberger", "fused")])
     derived = {
         "Phi_tau_first_column": [row[0] for row in hosm["plant"]["Phi_tau"]],
         "Gamma_tau": hosm["plant"]["Gamma_tau"],
@@ -189,9 +189,7 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
     err = mean_ci(study.metrics[key]["disturbance_estimate_rms_error"])
     amplitude = max(abs(seg.amplitude) for seg in study.scenarios[key].excitation)
     by_scale = np.nanmean(study.noise_metrics[key]["disturbance_estimate_rms_error"], axis=1)
-    from smartbeam_cli.experiment import build
-
-    hosm = build(study.scenarios[key]).loop.observer
+    hosm = study.experiments[key].loop.observer
     gain = hosm.tau / abs(hosm.CE)
     out += ["## Disturbance estimate (not in the paper)", "",
             f"The HOSM observer's estimate dhat (fused input) has an RMS error of "

@@ -52,6 +52,10 @@ class Study:
         Scales of the noise study.
     noise_metrics : dict
         ``(observer, input)`` -> {metric: ndarray (scales, noise seeds)}.
+    failed : dict
+        Case key -> messages of its failed realisations.
+    experiments : dict
+        Case key -> the built Experiment (designs, for the report).
     """
 
     scenarios: dict
@@ -62,6 +66,7 @@ class Study:
     noise_seeds: list[int]
     noise_metrics: dict
     failed: dict = field(default_factory=dict)
+    experiments: dict = field(default_factory=dict)
 
 
 def _load_cases(folder: Path, open_loop: Path) -> dict:
@@ -140,7 +145,7 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     noise_metrics = {k: {name: cube[:, j, :, c] for c, name in enumerate(METRICS)}
                      for j, k in enumerate(study_keys)}
     return Study(scenarios, seeds, metrics, recorded, tuple(noise_scales), nseeds,
-                 noise_metrics, failed)
+                 noise_metrics, failed, experiments)
 
 
 # ----------------------------------------------------------------------------- tables
