@@ -224,6 +224,17 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
     return BatchResult(metrics, status[:, 0].copy(), messages)
 
 
+def simulate_product(cases: Sequence[LoopCase], seeds: Sequence[int],
+                     jobs: int | None = None) -> BatchResult:
+    """Every case with every seed: run ``j * len(seeds) + r`` is case j with ``seeds[r]``.
+
+    The same seed for every case pairs the realisations (common random numbers).
+    """
+    seeds = list(seeds)
+    return simulate_batch(cases, seeds * len(cases),
+                          np.repeat(np.arange(len(cases)), len(seeds)), jobs=jobs)
+
+
 def simulate_one(case: LoopCase, seed: int) -> SimulationResult:
     """Simulate one run with the compiled loop and record every signal.
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from smartbeam_cli.batch import METRICS, simulate_batch, simulate_one
+from smartbeam_cli.batch import METRICS, simulate_one, simulate_product
 from smartbeam_cli.errors import ScenarioError
 from smartbeam_cli.experiment import build, case
 from smartbeam_cli.paper import paper_values, printed_cell
@@ -125,7 +125,7 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     seeds = realisation_seeds(base, n_seeds)
     experiments = {k: build(scenarios[k], source=scenarios[k].name) for k in keys}
     cases = [case(experiments[k]) for k in keys]
-    result = simulate_batch(cases, seeds * len(keys), np.repeat(np.arange(len(keys)), n_seeds))
+    result = simulate_product(cases, seeds)
     metrics, failed = {}, {}
     for j, k in enumerate(keys):
         rows = result.metrics[j * n_seeds:(j + 1) * n_seeds]
@@ -133,14 +133,13 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
         bad = [m for m in result.messages[j * n_seeds:(j + 1) * n_seeds] if m]
         if bad:
             failed[k] = bad
-    recorded = {k: simulate_one(case(experiments[k]), scenarios[k].seed) for k in keys}
+    recorded = {k: simulate_one(c, scenarios[k].seed) for k, c in zip(keys, cases, strict=True)}
 
     nseeds = realisation_seeds(base + 1, noise_seeds)
     study_keys = keys[:-1]
     ncases = [case(build(_with_noise_scale(scenarios[k], s), source=scenarios[k].name))
               for s in noise_scales for k in study_keys]
-    nres = simulate_batch(ncases, nseeds * len(ncases),
-                          np.repeat(np.arange(len(ncases)), noise_seeds))
+    nres = simulate_product(ncases, nseeds)
     cube = nres.metrics.reshape(len(noise_scales), len(study_keys), noise_seeds, len(METRICS))
     noise_metrics = {k: {name: cube[:, j, :, c] for c, name in enumerate(METRICS)}
                      for j, k in enumerate(study_keys)}

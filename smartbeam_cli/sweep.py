@@ -25,7 +25,7 @@ import pandas as pd
 import yaml
 
 from smartbeam_cli import __version__
-from smartbeam_cli.batch import METRICS, LoopCase, simulate_batch
+from smartbeam_cli.batch import METRICS, LoopCase, simulate_product
 from smartbeam_cli.errors import ScenarioError, SmartbeamError
 from smartbeam_cli.scenario import read_scenario_file, scenario_from_dict
 
@@ -247,8 +247,7 @@ def simulate_points(source: str, raw: dict, text: str | None, point_overrides: l
                           []).append((pid, c))
     for members in groups.values():
         cases = [c for _, c in members]
-        index = np.repeat(np.arange(len(cases)), len(seeds))
-        result = simulate_batch(cases, seeds * len(cases), index, jobs=1)
+        result = simulate_product(cases, seeds, jobs=1)
         frames.append(_rows(np.repeat([pid for pid, _ in members], len(seeds)),
                             np.tile(np.arange(len(seeds)), len(cases)), seeds * len(cases),
                             result.metrics, result.messages))

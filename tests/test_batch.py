@@ -144,3 +144,14 @@ def test_run_command_engines_agree(tmp_path):
     assert_metrics_agree(docs["reference"], docs["compiled"])
     r = CliRunner().invoke(app, ["run", SCENARIO, "--out", str(tmp_path), "--engine", "fast"])
     assert r.exit_code == 2 and "engine must be one of" in r.output
+
+
+def test_product_pairs_every_case_with_every_seed():
+    from smartbeam_cli.batch import simulate_product
+
+    cases = [case_for(), case_for("observer.lam=10")]
+    got = simulate_product(cases, [3, 8]).metrics
+    for j in range(2):
+        for r, seed in enumerate([3, 8]):
+            np.testing.assert_array_equal(got[2 * j + r],
+                                          simulate_batch([cases[j]], [seed]).metrics[0])
