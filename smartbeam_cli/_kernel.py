@@ -40,30 +40,45 @@ _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 
 
 @_jit
-def _st_step(e_free, z, tau, lam, W, rho):
-    """Implicit super-twisting step (observers/super_twisting.py); returns (v, z_new)."""
-    w = e_free + tau * z
+def _st_lanes(e_free, z_int, tau, lam, W, rho, r, tau_v):
+    """Implicit super-twisting step of every lane (observers/super_twisting.py).
+
+    ``e_free`` is each lane's error without injection; ``z_int`` is updated in
+    place and ``tau_v`` receives tau times the injection; ``r`` is scratch.
+    """
+    L = e_free.shape[0]
     dead = tau * tau * W
-    excess = max(abs(w) - dead, 0.0)
-    if rho == 0.5:
-        root = 0.5 * (-tau * lam + math.sqrt((tau * lam) ** 2 + 4.0 * excess))
-        r = root * root
-    else:
-        lo, hi = 0.0, excess
-        for _ in range(200):
-            mid = 0.5 * (lo + hi)
-            if mid + tau * lam * mid**rho > excess:
-                hi = mid
-            else:
-                lo = mid
-        r = 0.5 * (lo + hi)
-    if abs(w) <= dead:
-        sigma = w / dead
-        e_new = 0.0
-    else:
-        sigma = 1.0 if w > 0 else -1.0
-        e_new = sigma * r
-    return (e_new - e_free) / tau, z - tau * W * sigma
+    tl = tau * lam
+    tl2 = tl * tl
+    # r = |e_new| solves r + tau lam r^rho = excess; closed form for rho = 1/2,
+    # in its own loop so that it vectorises across lanes.
+    for ln in range(L):
+        w = e_free[ln] + tau * z_int[ln]
+        excess = max(abs(w) - dead, 0.0)
+        if rho == 0.5:
+            root = 0.5 * (-tl + math.sqrt(tl2 + 4.0 * excess))
+            r[ln] = root * root
+        else:
+            r[ln] = excess
+    if rho != 0.5:
+        for ln in range(L):
+            lo, hi = 0.0, r[ln]
+            for _ in range(200):
+                mid = 0.5 * (lo + hi)
+                if mid + tl * mid**rho > r[ln]:
+                    hi = mid
+                else:
+                    lo = mid
+            r[ln] = 0.5 * (lo + hi)
+    for ln in range(L):
+        w = e_free[ln] + tau * z_int[ln]
+        sg = 1.0 if w > 0 else -1.0
+        inside = abs(w) <= dead
+        sigma = w / dead if inside else sg
+        e_new = 0.0 if inside else sg * r[ln]
+        v = (e_new - e_free[ln]) / tau
+        z_int[ln] = z_int[ln] - tau * W * sigma
+        tau_v[ln] = tau * v
 
 
 @_jit
@@ -129,9 +144,6 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     N = d.shape[0]
     L = metrics.shape[0]
     tau, lam, W, rho, CE = st[0], st[1], st[2], st[3], st[4]
-    dead = tau * tau * W
-    tl = tau * lam
-    tl2 = tl * tl
     lim = min(bound, _BIG)
     x = np.empty((n, L))
     prior = np.empty((n, L))
@@ -177,37 +189,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
         for ln in range(L):
             inn[ln] -= y_meas[ln]
         if obs_kind == HOSM:
-            # r = |e_new| solves r + tau lam r^rho = excess; closed form for rho = 1/2
-            # in its own loop so that it vectorises across lanes.
-            for ln in range(L):
-                w = inn[ln] + tau * z_int[ln]
-                excess = max(abs(w) - dead, 0.0)
-                if rho == 0.5:
-                    root = 0.5 * (-tl + math.sqrt(tl2 + 4.0 * excess))
-                    e_y[ln] = root * root
-                else:
-                    e_y[ln] = excess
-            if rho != 0.5:
-                for ln in range(L):
-                    lo, hi = 0.0, e_y[ln]
-                    for _ in range(200):
-                        mid = 0.5 * (lo + hi)
-                        if mid + tl * mid**rho > e_y[ln]:
-                            hi = mid
-                        else:
-                            lo = mid
-                    e_y[ln] = 0.5 * (lo + hi)
-            for ln in range(L):
-                e_free = inn[ln]
-                w = e_free + tau * z_int[ln]
-                aw = abs(w)
-                sg = 1.0 if w > 0 else -1.0
-                inside = aw <= dead
-                sigma = w / dead if inside else sg
-                e_new = 0.0 if inside else sg * e_y[ln]
-                v = (e_new - e_free) / tau
-                z_int[ln] = z_int[ln] - tau * W * sigma
-                acc[ln] = tau * v
+            _st_lanes(inn, z_int, tau, lam, W, rho, e_y, acc)
             for i in range(n):
                 g = Gn[i]
                 for ln in range(L):
@@ -292,21 +274,21 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             for ln in range(L):
                 x[i, ln] = x_next[i, ln]
     if obs_kind == HOSM and alive > 0:
+        # One more measurement and correction give the estimate of the last d.
+        y_meas[:] = 0.0
+        for i in range(m):
+            _dot_lanes(rows[i], x, acc)
+            for ln in range(L):
+                y_meas[ln] += (acc[ln] + noise[ln, N, i] * std[i]) * weights[i]
+        _dot_lanes(obs_row, prior, inn)
         for ln in range(L):
-            yl = 0.0
-            for i in range(m):
-                a = 0.0
-                for j in range(n):
-                    a += rows[i, j] * x[j, ln]
-                yl += (a + noise[ln, N, i] * std[i]) * weights[i]
-            pr = 0.0
-            for j in range(n):
-                pr += prior[j, ln] * obs_row[j]
-            v, zn = _st_step(pr - yl, z_int[ln], tau, lam, W, rho)
-            d_hat = tau * zn / CE
+            inn[ln] -= y_meas[ln]
+        _st_lanes(inn, z_int, tau, lam, W, rho, e_y, acc)
+        for ln in range(L):
+            d_hat = tau * z_int[ln] / CE
             dh2[ln] += (d_hat - d[N - 1]) ** 2
-            if record and ln == 0:
-                rec_dh[N - 1] = d_hat
+        if record:
+            rec_dh[N - 1] = tau * z_int[0] / CE
     for ln in range(L):
         if not ok[ln]:
             metrics[ln, :] = np.nan
