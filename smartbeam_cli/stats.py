@@ -36,6 +36,29 @@ class Interval:
         return 0.5 * (self.high - self.low)
 
 
+def t_half_width(std, n, confidence: float = 0.95):
+    """Half-width of the Student-t interval for a mean: ``t(n - 1) std / sqrt(n)``.
+
+    Works elementwise on arrays (one group per element); 0 where ``n == 1``
+    (the interval collapses to the value), NaN where ``n == 0``.
+
+    Parameters
+    ----------
+    std : float or ndarray
+        Sample standard deviation (``ddof=1``) of each group.
+    n : int or ndarray
+        Number of values in each group.
+    confidence : float
+        Two-sided confidence level, ``0 < confidence < 1``.
+    """
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    n = np.asarray(n)
+    t = scipy.stats.t.ppf(0.5 + confidence / 2, df=np.maximum(n - 1, 1))
+    half = np.where(n > 1, t * (np.asarray(std, dtype=float) / np.sqrt(np.maximum(n, 1))), 0.0)
+    return np.where(n > 0, half, np.nan)
+
+
 def mean_ci(values, confidence: float = 0.95) -> Interval:
     """Student-t confidence interval for the mean of independent values.
 
@@ -48,19 +71,13 @@ def mean_ci(values, confidence: float = 0.95) -> Interval:
     confidence : float
         Two-sided confidence level, ``0 < confidence < 1``.
     """
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
     x = np.asarray(values, dtype=float).ravel()
     x = x[np.isfinite(x)]
     n = x.size
-    if n == 0:
-        return Interval(np.nan, np.nan, np.nan, 0, confidence)
-    mean = float(x.mean())
-    if n == 1:
-        return Interval(mean, mean, mean, 1, confidence)
-    sem = float(x.std(ddof=1)) / np.sqrt(n)
-    t = float(scipy.stats.t.ppf(0.5 + confidence / 2, df=n - 1))
-    return Interval(mean, mean - t * sem, mean + t * sem, n, confidence)
+    std = float(x.std(ddof=1)) if n > 1 else np.nan
+    half = float(t_half_width(std, n, confidence))
+    mean = float(x.mean()) if n else np.nan
+    return Interval(mean, mean - half, mean + half, n, confidence)
 
 
 @dataclass(frozen=True)

@@ -451,13 +451,12 @@ def summarise(plan: SweepPlan, table: pd.DataFrame, confidence: float = 0.95) ->
     The interval is :func:`smartbeam_cli.stats.mean_ci`'s (Student t over the finite
     values), computed for all points at once.
     """
-    import scipy.stats
+    from smartbeam_cli.stats import t_half_width
 
     values = table[list(METRICS)].replace([np.inf, -np.inf], np.nan)
     grouped = values.groupby(table["point"], sort=True)
     mean, std, n = grouped.mean(), grouped.std(ddof=1), grouped.count()
-    t = scipy.stats.t.ppf(0.5 + confidence / 2, df=np.maximum(n.to_numpy() - 1, 1))
-    half = np.where(n.to_numpy() > 1, t * std.to_numpy() / np.sqrt(np.maximum(n, 1)), 0.0)
+    half = t_half_width(std.to_numpy(), n.to_numpy(), confidence)
     points = mean.index.to_numpy()
     out = pd.DataFrame({"point": points})
     for a in plan.axes:
