@@ -24,7 +24,8 @@ import control as ct
 import numba
 import numpy as np
 
-from smartbeam_cli.batch import LoopCase, simulate_batch, simulate_one
+from smartbeam_cli import _noise
+from smartbeam_cli.batch import _NO_STATE, _NO_TABLES, LoopCase, simulate_batch, simulate_one
 from smartbeam_cli.engine import simulate
 from smartbeam_cli.experiment import build, case
 from smartbeam_cli.metrics import compute_metrics
@@ -153,10 +154,24 @@ def main() -> None:
     rows.append(("plain per-step numpy loop (smartbeam reference)", 1, t_ref))
     t_one, _ = best_of(lambda: simulate_one(c, SEED), 50)
     rows.append(("smartbeam compiled, one run, all signals recorded", 1, t_one))
+    if _noise.tables() is None:
+        sys.exit("smartbeam_cli._noise cannot reproduce this numpy's normal stream")
     for B in (100, 1000, 10_000, 100_000):
         seeds = list(range(B))
-        t_b, _ = best_of(lambda seeds=seeds: simulate_batch([c], seeds), 2 if B < 10**5 else 1)
-        rows.append((f"smartbeam batch of {B:,} runs (noise drawn per run)", B, t_b))
+        t_b, _ = best_of(lambda seeds=seeds: simulate_batch([c], seeds), 3 if B < 10**5 else 2)
+        rows.append((f"smartbeam batch of {B:,} runs (noise drawn in the loop)", B, t_b))
+    # The same batch with numpy drawing the noise (the engine's fallback; same numbers).
+    B = 10_000
+    seeds = list(range(B))
+    in_loop = simulate_batch([c], seeds).metrics
+    tables, _noise.tables = _noise.tables, lambda: None
+    try:
+        if not np.array_equal(simulate_batch([c], seeds).metrics, in_loop, equal_nan=True):
+            sys.exit("noise drawn in the loop and by numpy give different metrics")
+        t_b, _ = best_of(lambda: simulate_batch([c], seeds), 2)
+    finally:
+        _noise.tables = tables
+    rows.append((f"smartbeam batch of {B:,} runs, noise drawn by numpy in threads", B, t_b))
 
     # The compiled loop alone, on pre-drawn noise: what the kernel does per core.
     from smartbeam_cli import _kernel as K
@@ -168,15 +183,28 @@ def main() -> None:
     noise = np.random.default_rng(0).standard_normal((blocks, K.LANES, N + 1, m))
     met, st = np.empty((B, len(K.METRICS))), np.empty((B, 3), dtype=np.int64)
     args = (np.zeros(blocks, dtype=np.int64), np.arange(blocks) * K.LANES,
-            np.full(blocks, K.LANES), *packed.loop_args(), noise, met, st)
+            np.full(blocks, K.LANES), *packed.loop_args(), noise, _NO_STATE, *_NO_TABLES,
+            met, st)
     t_k, _ = best_of(lambda: K.run_blocks(*args), 3)
     rows.append((f"compiled loop only, {B:,} runs, noise drawn beforehand", B, t_k))
-    # The noise alone, drawn as every engine draws it: the bound on a whole batch.
-    from smartbeam_cli.batch import _draw
+    # The noise alone, one thread: numpy's generator per run, and smartbeam's copy of it.
+    from smartbeam_cli.batch import _draw, _generator_states
 
     buf = np.empty((B // K.LANES, K.LANES, N + 1, m))
     t_n, _ = best_of(lambda: _draw(range(B), N, m, buf), 2)
-    rows.append((f"noise draws only, default_rng(seed) per run, {B:,} runs", B, t_n))
+    rows.append((f"noise only, numpy default_rng(seed) per run, one thread, {B:,} runs", B, t_n))
+
+    def compiled_noise():
+        state = _generator_states(list(range(B)))
+        for blk in range(blocks):
+            lanes = slice(blk * K.LANES, (blk + 1) * K.LANES)
+            _noise.fill_normal(state[:, lanes], *_noise.tables(), buf[blk])
+
+    compiled_noise()
+    if not np.array_equal(buf[0, 1], np.random.default_rng(1).standard_normal((N + 1, m))):
+        sys.exit("smartbeam_cli._noise's stream differs from numpy's")
+    t_g, _ = best_of(compiled_noise, 2)
+    rows.append((f"noise only, smartbeam's compiled copy, one thread, {B:,} runs", B, t_g))
 
     # Whole command, process start to exit (compiled code cached by the runs above).
     out = Path(tempfile.mkdtemp(prefix="smartbeam-bench-"))

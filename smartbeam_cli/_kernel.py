@@ -25,6 +25,8 @@ import math
 import numba as nb
 import numpy as np
 
+from smartbeam_cli._noise import normal_lanes
+
 LUENBERGER, HOSM = 0, 1
 OPEN, DSMC = 0, 1
 FF_NONE, FF_ESTIMATED, FF_MEASURED = 0, 1, 2
@@ -37,9 +39,13 @@ METRICS = ("observer_ise", "observer_iae", "innovation_ise", "innovation_iae", "
            "disturbance_estimate_rms_error", "n_samples")
 
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
+# Helpers called every sample are inlined by numba itself: a compiled call that
+# passes arrays costs reference counting on each, about 30 ns, which summed to
+# ~0.6 us a sample, most of a single run's time.
+_inline = nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
 
-@_jit
+@_inline
 def _st_lanes(e_free, z_int, tau, lam, W, rho, r, tau_v):
     """Implicit super-twisting step of every lane (observers/super_twisting.py).
 
@@ -107,16 +113,29 @@ def _fail(x_hat, u, x_next, bound):
     return FAIL_NONE, NONFINITE
 
 
-@_jit
+@_inline
 def _dot_lanes(w, X, out):
     """``out[l] = sum_j w[j] X[j, l]`` for every lane l, summed in j order."""
     L = out.shape[0]
+    # The first term is assigned, not added to zeros: LLVM turns a loop of zero
+    # stores into a call of memset, which cost a single run ~0.3 us a sample.
+    w0 = w[0]
     for ln in range(L):
-        out[ln] = 0.0
-    for j in range(w.shape[0]):
+        out[ln] = w0 * X[0, ln]
+    for j in range(1, w.shape[0]):
         wj = w[j]
         for ln in range(L):
             out[ln] += wj * X[j, ln]
+
+
+@_inline
+def _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw, eps, scratch, fast):
+    """``eps[l]`` = run l's standard-normal draw for sample k, sensor i (see run_lanes)."""
+    if draw:
+        normal_lanes(rng, zig_w, zig_k, zig_f, eps, scratch, fast)
+    else:
+        for ln in range(eps.shape[0]):
+            eps[ln] = noise[ln, k, i]
 
 
 #: Runs of one loop advanced side by side by :func:`run_lanes`. One run is a chain
@@ -129,15 +148,19 @@ _BIG = np.finfo(np.float64).max
 
 @_jit
 def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn, st,
-              ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, metrics, status,
-              record, rec_x, rec_xh, rec_z, rec_ym, rec_u, rec_s, rec_dh, rec_inn):
+              ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, rng, zig_w, zig_k,
+              zig_f, metrics, status, record, rec_x, rec_xh, rec_z, rec_ym, rec_u, rec_s,
+              rec_dh, rec_inn):
     """Simulate L runs of one loop together, in the reference loop's order of operations.
 
-    ``st`` = (tau, lam, W, rho, C E_tau) of the HOSM observer. ``noise`` has
-    shape (>= L, N + 1, m), each run's standard-normal draw contiguous as numpy
-    fills it, scaled here by ``std``; ``metrics`` (L, len(METRICS)) and
-    ``status`` (L, 3) = (failed sample or -1, block, reason). With ``record``
-    the ``rec_*`` arrays (one row per sample) receive lane 0's signals.
+    ``st`` = (tau, lam, W, rho, C E_tau) of the HOSM observer. The standard-normal
+    noise, scaled here by ``std``, comes from ``noise`` of shape (>= L, N + 1, m),
+    each run's draw contiguous as numpy fills it, or, if ``rng`` has columns, is
+    drawn here from each run's generator (``rng`` (STATE_ROWS, L) and the ziggurat
+    tables ``zig_*``, see :mod:`smartbeam_cli._noise`) in the same order.
+    ``metrics`` (L, len(METRICS)) and ``status`` (L, 3) = (failed sample or -1,
+    block, reason). With ``record`` the ``rec_*`` arrays (one row per sample)
+    receive lane 0's signals.
     """
     n = Phi.shape[0]
     m = rows.shape[0]
@@ -172,19 +195,23 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     max_y = np.zeros(L)
     max_u = np.zeros(L)
     dh2 = np.zeros(L)
+    eps = np.empty(L)
+    scratch = np.empty(L, np.uint64)
+    fast = np.empty(L, np.bool_)
+    draw = rng.shape[1] > 0
     for ln in range(L):
         status[ln, 0] = -1
     alive = L
     for k in range(N):
         dk = d[k]
-        y_meas[:] = 0.0
         for i in range(m):
+            _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw, eps, scratch, fast)
             _dot_lanes(rows[i], x, acc)
             si, wi = std[i], weights[i]
             for ln in range(L):
-                y_meas[ln] += (acc[ln] + noise[ln, k, i] * si) * wi
+                y_meas[ln] = (y_meas[ln] if i > 0 else 0.0) + (acc[ln] + eps[ln] * si) * wi
             if record:
-                rec_z[k, i] = acc[0] + noise[0, k, i] * si
+                rec_z[k, i] = acc[0] + eps[0] * si
         _dot_lanes(obs_row, prior, inn)
         for ln in range(L):
             inn[ln] -= y_meas[ln]
@@ -275,11 +302,12 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
                 x[i, ln] = x_next[i, ln]
     if obs_kind == HOSM and alive > 0:
         # One more measurement and correction give the estimate of the last d.
-        y_meas[:] = 0.0
         for i in range(m):
+            _noise_lanes(noise, N, i, rng, zig_w, zig_k, zig_f, draw, eps, scratch, fast)
             _dot_lanes(rows[i], x, acc)
             for ln in range(L):
-                y_meas[ln] += (acc[ln] + noise[ln, N, i] * std[i]) * weights[i]
+                y_meas[ln] = ((y_meas[ln] if i > 0 else 0.0)
+                              + (acc[ln] + eps[ln] * std[i]) * weights[i])
         _dot_lanes(obs_row, prior, inn)
         for ln in range(L):
             inn[ln] -= y_meas[ln]
@@ -309,12 +337,13 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
 @nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
 def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std, weights,
                obs_row, obs_kind, Ke, Gl, Gn, st, ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0,
-               bound, d, noise, metrics, status):
+               bound, d, noise, rng, zig_w, zig_k, zig_f, metrics, status):
     """Run blocks of runs in parallel.
 
     Block ``i`` is runs ``block_start[i] : block_start[i] + block_size[i]`` of
-    ``metrics`` and ``status``, all of loop ``block_loop[i]``, with noise
-    ``noise[i]`` of shape (LANES, N + 1, m) (see run_lanes).
+    ``metrics``, ``status`` and ``rng``'s columns, all of loop ``block_loop[i]``,
+    with noise ``noise[i]`` of shape (LANES, N + 1, m) or, if ``rng`` has
+    columns, drawn from them (see run_lanes).
     """
     empty1 = np.empty(0)
     empty2 = np.empty((0, 0))
@@ -324,6 +353,7 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
         e = s + block_size[i]
         run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], rows[j], std[j], weights[j], obs_row[j],
                   obs_kind[j], Ke[j], Gl[j], Gn[j], st[j], ctrl_kind[j], ff[j], c[j], F[j],
-                  gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], noise[i], metrics[s:e],
+                  gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], noise[i],
+                  rng[:, s:e], zig_w, zig_k, zig_f, metrics[s:e],
                   status[s:e], False, empty2, empty2, empty2, empty1, empty1, empty1, empty1,
                   empty1)

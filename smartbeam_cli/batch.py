@@ -4,10 +4,12 @@ A *run* is one loop (its blocks and disturbance) with one noise seed. Runs of
 loops that share the number of states, sensors and samples are packed into
 arrays and simulated together by :func:`smartbeam_cli._kernel.run_blocks`:
 runs of one loop side by side in blocks of ``LANES``, blocks in parallel over
-the cores. Each run draws its noise from
-``numpy.random.default_rng(seed)`` exactly as the reference loop
-(:func:`smartbeam_cli.engine.simulate`) does, so any run of a batch can be
-rerun alone, by the reference loop or by ``smartbeam run --seed``.
+the cores. Each run's noise is the stream of
+``numpy.random.default_rng(seed).standard_normal`` exactly, as the reference
+loop (:func:`smartbeam_cli.engine.simulate`) draws it, so any run of a batch
+can be rerun alone, by the reference loop or by ``smartbeam run --seed``. The
+compiled loop draws it itself (:mod:`smartbeam_cli._noise`); where that module
+cannot reproduce numpy's stream, numpy draws it, in threads beside the loop.
 
 Only the metrics are kept for a batch; :func:`simulate_one` also records every
 signal of a single run.
@@ -23,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from smartbeam_cli import _kernel as K
+from smartbeam_cli import _noise
 from smartbeam_cli.controllers import ReachingLawDSMC
 from smartbeam_cli.engine import LoopCase, SimulationResult
 from smartbeam_cli.errors import DesignError, SimulationError
@@ -142,6 +145,25 @@ def _draw(seeds, N: int, m: int, out: np.ndarray) -> None:
         np.random.default_rng(seed).standard_normal(out=out[b // K.LANES, b % K.LANES])
 
 
+def _generator_states(seeds) -> np.ndarray:
+    """PCG64 state of ``default_rng(seed)`` for each seed, shape (STATE_ROWS, len(seeds))."""
+    state = np.empty((_noise.STATE_ROWS, len(seeds)), dtype=np.uint64)
+    small = np.array([s < 2**64 for s in seeds], dtype=bool)
+    if small.all():
+        _noise.seed_lanes(np.array(seeds, dtype=np.uint64), state)
+        return state
+    for b, seed in enumerate(seeds):  # numba's seeding covers 64-bit seeds only
+        pcg = np.random.default_rng(seed).bit_generator.state["state"]
+        for row, word in enumerate((pcg["state"] >> 64, pcg["state"], pcg["inc"] >> 64,
+                                    pcg["inc"])):
+            state[row, b] = word & (2**64 - 1)
+    return state
+
+
+_NO_STATE = np.empty((_noise.STATE_ROWS, 0), dtype=np.uint64)
+_NO_TABLES = (np.zeros(256), np.zeros(256, dtype=np.int64), np.zeros(256))
+
+
 def _message(k: int, block: int, reason: int, tau: float, bound: float) -> str:
     what = ("became non-finite" if reason == K.NONFINITE
             else f"exceeds the bound {bound:g} (plant.state_bound)")
@@ -161,8 +183,9 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
     loop_index : sequence of int, optional
         Which case each run simulates (default: run ``b`` uses ``cases[0]``).
     jobs : int, optional
-        Threads drawing the noise while the compiled loop runs (default: one per
-        core); the loop itself runs on numba's thread pool (``NUMBA_NUM_THREADS``,
+        Threads drawing the noise through numpy while the compiled loop runs,
+        where the loop cannot draw it itself (default: one per core); the loop
+        runs on numba's thread pool (``NUMBA_NUM_THREADS``,
         see :func:`set_threads`). The numbers do not depend on either.
 
     Returns
@@ -193,6 +216,15 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
     N, m = packed.N, packed.m
     per_chunk = max(1, CHUNK // K.LANES)
     chunks = [blocks[i: i + per_chunk] for i in range(0, len(blocks), per_chunk)]
+    tables = _noise.tables()
+    if tables is not None:
+        state = _generator_states(sorted_seeds)
+        for chunk in chunks:
+            loops, starts, sizes = (np.array(col, dtype=np.int64)
+                                    for col in zip(*chunk, strict=True))
+            K.run_blocks(loops, starts, sizes, *packed.loop_args(),
+                         np.empty((len(chunk), 0, 0, 0)), state, *tables, metrics, status)
+        return _result(metrics, status, order, index, cases)
     buffers = [np.zeros((min(per_chunk, len(blocks)), K.LANES, N + 1, m)) for _ in range(2)]
 
     def draw_block(i, bi):
@@ -213,9 +245,15 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
             pending = submit(i + 1) if i + 1 < len(chunks) else []
             loops, starts, sizes = (np.array(col, dtype=np.int64)
                                     for col in zip(*chunk, strict=True))
-            K.run_blocks(loops, starts, sizes, *packed.loop_args(), noise, metrics, status)
-    inverse = np.empty(B, dtype=np.int64)
-    inverse[order] = np.arange(B)
+            K.run_blocks(loops, starts, sizes, *packed.loop_args(), noise, _NO_STATE,
+                         *_NO_TABLES, metrics, status)
+    return _result(metrics, status, order, index, cases)
+
+
+def _result(metrics, status, order, index, cases) -> BatchResult:
+    """The BatchResult of runs simulated in ``order``, put back in the caller's order."""
+    inverse = np.empty(len(order), dtype=np.int64)
+    inverse[order] = np.arange(len(order))
     metrics, status = metrics[inverse], status[inverse]
     messages = [None if st[0] < 0 else
                 _message(int(st[0]), int(st[1]), int(st[2]), cases[j].loop.plant.tau,
@@ -254,8 +292,8 @@ def simulate_one(case: LoopCase, seed: int) -> SimulationResult:
     x, x_hat, z = np.zeros((N, n)), np.zeros((N, n)), np.zeros((N, m))
     y_meas, u, s = np.zeros(N), np.zeros(N), np.full(N, np.nan)
     d_hat, innovation = np.full(N, np.nan), np.zeros(N)
-    K.run_lanes(*packed.one(0), noise, metrics, status, True, x, x_hat, z, y_meas, u, s, d_hat,
-                innovation)
+    K.run_lanes(*packed.one(0), noise, _NO_STATE, *_NO_TABLES, metrics, status, True, x, x_hat,
+                z, y_meas, u, s, d_hat, innovation)
     status = status[0]
     if status[0] >= 0:
         raise SimulationError(_message(int(status[0]), int(status[1]), int(status[2]),
