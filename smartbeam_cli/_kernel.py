@@ -139,9 +139,13 @@ def _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw, eps, scratch, fast
 
 
 #: Runs of one loop advanced side by side by :func:`run_lanes`. One run is a chain
-#: of dependent operations (latency-bound, ~70 ns per sample); independent runs in
-#: the inner loop let the CPU overlap them and vectorise across runs.
-LANES = 32
+#: of dependent operations (latency-bound, 0.25-0.5 us per sample here); independent
+#: runs in the inner loop let the CPU overlap them and vectorise across runs. Each
+#: lane loop costs a fixed ~25 cycles of checks besides its vector work, so wider
+#: blocks pay less of it: 64 lanes took 20.5-21 ns per run-sample on one thread,
+#: 32 took 25.6-32 (same process pairs), 16 fell to scalar code (8-wide vectors,
+#: unrolled 4 times).
+LANES = 64
 
 _BIG = np.finfo(np.float64).max
 
@@ -185,6 +189,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     acc_x = np.empty(L)
     e_y = np.empty(L)
     ok = np.ones(L, dtype=np.bool_)
+    bad = np.zeros(L, dtype=np.bool_)
     ise = np.zeros(L)
     iae = np.zeros(L)
     inn_ise = np.zeros(L)
@@ -284,17 +289,25 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             rec_ym[k] = y_meas[0]
             rec_u[k] = u[0]
             rec_inn[k] = inn[0]
-        # Cheap per-lane test; NaN fails every comparison. The rare failing lane is
-        # then examined in the reference order to name its block.
+        # Cheap per-lane test; NaN fails every comparison. Written without early exits
+        # (`|`, not `and`) so that it vectorises: a quarter of the loop's time before.
+        # The rare failing lane is then examined in the reference order to name its block.
         for ln in range(L):
-            good = abs(u[ln]) <= _BIG
-            for i in range(n):
-                good = good and abs(x_hat[i, ln]) <= lim and abs(x_next[i, ln]) <= lim
-            if not good and ok[ln]:
-                block, reason = _fail(x_hat[:, ln].copy(), u[ln], x_next[:, ln].copy(), bound)
-                ok[ln] = False
-                status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
-                alive -= 1
+            bad[ln] = not abs(u[ln]) <= _BIG
+        for i in range(n):
+            for ln in range(L):
+                bad[ln] = (bad[ln] | (not abs(x_hat[i, ln]) <= lim)
+                           | (not abs(x_next[i, ln]) <= lim))
+        any_bad = False
+        for ln in range(L):
+            any_bad = any_bad | (bad[ln] & ok[ln])
+        if any_bad:
+            for ln in range(L):
+                if bad[ln] and ok[ln]:
+                    block, reason = _fail(x_hat[:, ln].copy(), u[ln], x_next[:, ln].copy(), bound)
+                    ok[ln] = False
+                    status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
+                    alive -= 1
         if alive == 0:
             break
         for i in range(n):
