@@ -20,7 +20,7 @@ module, locating each table by its approximate values, and then checks the
 whole construction against numpy on 131,072 draws. If anything differs (another
 numpy, another algorithm) it returns ``None`` and the batch engine draws the
 noise through numpy as before: slower, never different.
-``tests/test_noise.py`` compares the streams over millions of draws.
+``tests/test_noise.py`` compares the streams over 1.3 million draws.
 """
 
 from __future__ import annotations
