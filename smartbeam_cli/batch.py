@@ -32,8 +32,10 @@ from smartbeam_cli.errors import DesignError, SimulationError
 from smartbeam_cli.fusion import MinimumVarianceFusion
 from smartbeam_cli.observers import HOSMObserver, LuenbergerObserver
 
-#: Runs simulated per call of the kernel: bounds the memory of the noise draws
-#: (chunk x (N + 1) x m doubles: 16 MB for 1000 samples and 2 sensors).
+#: Runs simulated per call of the kernel: bounds the memory of the noise draws where
+#: numpy draws them (chunk x (N + 1) x m doubles: 16 MB for 1000 samples and 2
+#: sensors) and the time a call cannot be interrupted. Where the loop draws its own
+#: noise, 8192 ran no faster than 1024 (three process pairs, within 3 %).
 CHUNK = 1024
 
 _FF = {"none": K.FF_NONE, "estimated": K.FF_ESTIMATED, "measured": K.FF_MEASURED}

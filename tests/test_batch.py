@@ -96,15 +96,19 @@ def test_batch_runs_equal_single_runs_whatever_the_batch():
 
 
 def test_blocks_and_chunks_do_not_change_the_numbers(monkeypatch):
-    # 70 runs of two loops, interleaved: several lane blocks per loop, a partial
-    # last block, and (with a small CHUNK) several double-buffered chunks.
+    # 150 runs of two loops, interleaved: several lane blocks per loop, a partial
+    # last block, and (with small chunks) several kernel calls, double-buffered where
+    # numpy draws the noise.
     cases = [case_for(), case_for("fusion={enabled: false, sensor: sensor_I}")]
-    seeds = list(range(70))
+    seeds = list(range(150))
     index = [b % 2 for b in seeds]
+    assert len(seeds) // 2 > batch.K.LANES  # each loop fills one block and part of another
     whole = simulate_batch(cases, seeds, index).metrics
     monkeypatch.setattr(batch, "CHUNK", 40)
     np.testing.assert_array_equal(simulate_batch(cases, seeds, index, jobs=2).metrics, whole)
-    for b in (0, 33, 69):
+    monkeypatch.setattr(batch._noise, "tables", lambda: None)  # numpy draws the noise
+    np.testing.assert_array_equal(simulate_batch(cases, seeds, index, jobs=2).metrics, whole)
+    for b in (0, 77, 149):
         np.testing.assert_array_equal(whole[b], simulate_batch([cases[index[b]]], [b]).metrics[0])
 
 
