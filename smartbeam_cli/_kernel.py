@@ -39,9 +39,9 @@ METRICS = ("observer_ise", "observer_iae", "innovation_ise", "innovation_iae", "
            "disturbance_estimate_rms_error", "n_samples")
 
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
-# Helpers called every sample are inlined by numba itself: a compiled call that
-# passes arrays costs reference counting on each, about 30 ns, which summed to
-# ~0.6 us a sample, most of a single run's time.
+# Helpers called every sample are inlined by numba itself (a compiled call passes
+# each array as a struct and counts references): a single recorded run took 0.32 ms
+# instead of 0.46, a batch 20.3 ns per run-sample instead of 22.2 (same process).
 _inline = nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
 
