@@ -25,7 +25,7 @@ import numba
 import numpy as np
 
 from smartbeam_cli import _noise
-from smartbeam_cli.batch import _NO_STATE, _NO_TABLES, LoopCase, simulate_batch, simulate_one
+from smartbeam_cli.batch import _NO_TABLES, LoopCase, simulate_batch, simulate_one
 from smartbeam_cli.engine import simulate
 from smartbeam_cli.experiment import build, case
 from smartbeam_cli.metrics import compute_metrics
@@ -183,9 +183,11 @@ def main() -> None:
     noise = np.random.default_rng(0).standard_normal((blocks, K.LANES, N + 1, m))
     met, st = np.empty((B, len(K.METRICS))), np.empty((B, 3), dtype=np.int64)
     args = (np.zeros(blocks, dtype=np.int64), np.arange(blocks) * K.LANES,
-            np.full(blocks, K.LANES), *packed.loop_args(), noise, _NO_STATE, *_NO_TABLES,
+            np.full(blocks, K.LANES), *packed.loop_args(), noise,
+            np.empty((blocks, _noise.STATE_ROWS, 0), dtype=np.uint64), *_NO_TABLES,
             met, st)
-    t_k, _ = best_of(lambda: K.run_blocks(*args), 3)
+    run_blocks = K.kernel(n, m).run_blocks
+    t_k, _ = best_of(lambda: run_blocks(*args), 3)
     rows.append((f"compiled loop only, {B:,} runs, noise drawn beforehand", B, t_k))
     # The noise alone, one thread: numpy's generator per run, and smartbeam's copy of it.
     from smartbeam_cli.batch import _draw, _generator_states

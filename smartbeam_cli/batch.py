@@ -2,7 +2,8 @@
 
 A *run* is one loop (its blocks and disturbance) with one noise seed. Runs of
 loops that share the number of states, sensors and samples are packed into
-arrays and simulated together by :func:`smartbeam_cli._kernel.run_blocks`:
+arrays and simulated together by the compiled loop of their shape
+(:func:`smartbeam_cli._kernel.kernel`):
 runs of one loop side by side in blocks of ``LANES``, blocks in parallel over
 the cores. Each run's noise is the stream of
 ``numpy.random.default_rng(seed).standard_normal`` exactly, as the reference
@@ -219,13 +220,17 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
     per_chunk = max(1, CHUNK // K.LANES)
     chunks = [blocks[i: i + per_chunk] for i in range(0, len(blocks), per_chunk)]
     tables = _noise.tables()
+    run_blocks = K.kernel(packed.n, m).run_blocks
     if tables is not None:
         state = _generator_states(sorted_seeds)
         for chunk in chunks:
             loops, starts, sizes = (np.array(col, dtype=np.int64)
                                     for col in zip(*chunk, strict=True))
-            K.run_blocks(loops, starts, sizes, *packed.loop_args(),
-                         np.empty((len(chunk), 0, 0, 0)), state, *tables, metrics, status)
+            rng = np.zeros((len(chunk), _noise.STATE_ROWS, K.LANES), dtype=np.uint64)
+            for bi, (_, start, size) in enumerate(chunk):
+                rng[bi, :, :size] = state[:, start: start + size]
+            run_blocks(loops, starts, sizes, *packed.loop_args(),
+                       np.empty((len(chunk), 0, 0, 0)), rng, *tables, metrics, status)
         return _result(metrics, status, order, index, cases)
     buffers = [np.zeros((min(per_chunk, len(blocks)), K.LANES, N + 1, m)) for _ in range(2)]
 
@@ -247,8 +252,9 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
             pending = submit(i + 1) if i + 1 < len(chunks) else []
             loops, starts, sizes = (np.array(col, dtype=np.int64)
                                     for col in zip(*chunk, strict=True))
-            K.run_blocks(loops, starts, sizes, *packed.loop_args(), noise, _NO_STATE,
-                         *_NO_TABLES, metrics, status)
+            run_blocks(loops, starts, sizes, *packed.loop_args(), noise,
+                       np.empty((len(chunk), _noise.STATE_ROWS, 0), dtype=np.uint64),
+                       *_NO_TABLES, metrics, status)
     return _result(metrics, status, order, index, cases)
 
 
@@ -294,8 +300,8 @@ def simulate_one(case: LoopCase, seed: int) -> SimulationResult:
     x, x_hat, z = np.zeros((N, n)), np.zeros((N, n)), np.zeros((N, m))
     y_meas, u, s = np.zeros(N), np.zeros(N), np.full(N, np.nan)
     d_hat, innovation = np.full(N, np.nan), np.zeros(N)
-    K.run_lanes(*packed.one(0), noise, _NO_STATE, *_NO_TABLES, metrics, status, True, x, x_hat,
-                z, y_meas, u, s, d_hat, innovation)
+    K.kernel(n, m).run_lanes(*packed.one(0), noise, _NO_STATE, *_NO_TABLES, metrics, status,
+                             True, x, x_hat, z, y_meas, u, s, d_hat, innovation)
     status = status[0]
     if status[0] >= 0:
         raise SimulationError(_message(int(status[0]), int(status[1]), int(status[2]),
