@@ -1,11 +1,11 @@
 """Compiled inner loop of the batch engine (numba).
 
-Each function here is the same per-sample sequence as the reference loop
+The same per-sample sequence as the reference loop
 :func:`smartbeam_cli.engine.simulate` (measure, fuse, correct, control,
-predict, advance the plant), written out on scalars so that numba compiles it
-into one tight loop: :func:`run_lanes` (a block of runs of one loop side by
-side; also records every signal of a single run) and :func:`run_blocks`
-(blocks in parallel). Keep them in step with the reference:
+predict, advance the plant), in the same order of floating-point operations,
+compiled for each loop shape by :func:`kernel`: ``run_lanes`` (a block of runs
+of one loop side by side; also records every signal of a single run) and
+``run_blocks`` (blocks in parallel). Keep it in step with the reference:
 ``tests/test_batch.py`` checks that they agree on every block combination.
 
 Integer codes (the engine's packing in :mod:`smartbeam_cli.batch` is the only
@@ -171,7 +171,6 @@ def _compiled_with_checks(dispatcher):
         with _vectoriser_checks():
             return dispatcher(*args)
 
-    call.dispatcher = dispatcher
     return call
 
 
