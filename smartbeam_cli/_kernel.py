@@ -29,6 +29,7 @@ from typing import NamedTuple
 import llvmlite.binding as llvm
 import numba as nb
 import numpy as np
+from numba.extending import overload
 from numba.np.unsafe.ndarray import to_fixed_tuple
 
 from smartbeam_cli._noise import normal_lanes
@@ -165,15 +166,6 @@ def _vectoriser_checks():
         llvm.set_option("", f"-vectorize-memory-check-threshold={_DEFAULT_CHECKS}")
 
 
-def _compiled_with_checks(dispatcher):
-    @wraps(dispatcher.py_func)
-    def call(*args):
-        with _vectoriser_checks():
-            return dispatcher(*args)
-
-    return call
-
-
 class Kernel(NamedTuple):
     """The compiled loop for one shape of loop (see :func:`kernel`)."""
 
@@ -181,251 +173,284 @@ class Kernel(NamedTuple):
     run_blocks: Callable
 
 
+def _fixed(arr, like):
+    """``arr`` as a tuple of ``len(like)`` floats, a compile-time length (numba only)."""
+    raise NotImplementedError("compiled code only")
+
+
+@overload(_fixed)
+def _fixed_impl(arr, like):
+    count = like.count
+
+    def impl(arr, like):
+        return to_fixed_tuple(arr, count)
+
+    return impl
+
+
+@_inline
+def _measure(x, prior, eps, rows_t, std_t, w_t, obs_t, z, y_meas, inn):
+    """Sensor readings ``z``, observer input ``y_meas`` and innovation of every run."""
+    NS, NM = len(obs_t), len(std_t)
+    for ln in range(y_meas.shape[0]):
+        y = 0.0
+        for i in range(NM):
+            a = rows_t[i * NS] * x[0, ln]
+            for j in range(1, NS):
+                a += rows_t[i * NS + j] * x[j, ln]
+            zi = a + eps[i, ln] * std_t[i]
+            z[i, ln] = zi
+            y = y + zi * w_t[i]
+        y_meas[ln] = y
+        p = obs_t[0] * prior[0, ln]
+        for j in range(1, NS):
+            p += obs_t[j] * prior[j, ln]
+        inn[ln] = p - y
+
+
+@_jit
+def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn, st,
+              ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, rng, zig_w,
+              zig_k, zig_f, metrics, status, record, rec_x, rec_xh, rec_z, rec_ym, rec_u,
+              rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like):
+    """Simulate L runs of one loop together, in the reference loop's order of operations.
+
+    ``st`` = (tau, lam, W, rho, C E_tau) of the HOSM observer. The standard-normal
+    noise, scaled here by ``std``, comes from ``noise`` of shape (>= L, N + 1, m),
+    each run's draw contiguous as numpy fills it, or, if ``rng`` has columns, is
+    drawn here from each run's generator (``rng`` (STATE_ROWS, L) and the ziggurat
+    tables ``zig_*``, see :mod:`smartbeam_cli._noise`) in the same order.
+    ``metrics`` (L, len(METRICS)) and ``status`` (L, 3) = (failed sample or -1,
+    block, reason). With ``record`` the ``rec_*`` arrays (one row per sample)
+    receive lane 0's signals. ``n_like``, ``m_like``, ``nn_like`` and ``mn_like``
+    are tuples of n, m, n * n and m * n zeros: their lengths, part of their types,
+    make the shape a compile-time constant (see :func:`kernel`).
+    """
+    NS, NM = len(n_like), len(m_like)
+    N = d.shape[0]
+    L = metrics.shape[0]
+    tau, lam, W, rho, CE = st[0], st[1], st[2], st[3], st[4]
+    hosm, dsmc = obs_kind == HOSM, ctrl_kind == DSMC
+    lim = min(bound, _BIG)
+    Phi_t, rows_t = _fixed(Phi.ravel(), nn_like), _fixed(rows.ravel(), mn_like)
+    Gam_t, Ed_t, Cy_t = _fixed(Gam, n_like), _fixed(Ed, n_like), _fixed(Cy, n_like)
+    obs_t, c_t, F_t = (_fixed(obs_row, n_like), _fixed(c, n_like),
+                       _fixed(F, n_like))
+    Gn_t = _fixed(Gn, n_like)
+    gain_t = _fixed(Gl if hosm else Ke, n_like)
+    std_t, w_t = _fixed(std, m_like), _fixed(weights, m_like)
+    x = np.empty((NS, L))
+    prior = np.empty((NS, L))
+    for i in range(NS):
+        for ln in range(L):
+            x[i, ln] = x0[i]
+            prior[i, ln] = xh0[i]
+    x_next = np.empty((NS, L))
+    prior_next = np.empty((NS, L))
+    x_hat = np.empty(NS)
+    eps = np.empty((NM, L))
+    z = np.empty((NM, L))
+    z_int = np.zeros(L)
+    d_est = np.zeros(L)
+    y_meas = np.empty(L)
+    inn = np.empty(L)
+    tau_v = np.zeros(L)  # tau times the HOSM injection; stays 0 for Luenberger
+    u = np.empty(L)
+    s_val = np.empty(L)
+    r_tmp = np.empty(L)
+    ok = np.ones(L, dtype=np.bool_)
+    bad = np.zeros(L, dtype=np.bool_)
+    ise = np.zeros(L)
+    iae = np.zeros(L)
+    inn_ise = np.zeros(L)
+    inn_iae = np.zeros(L)
+    ex2 = np.zeros(L)
+    out_ise = np.zeros(L)
+    out_iae = np.zeros(L)
+    max_y = np.zeros(L)
+    max_u = np.zeros(L)
+    dh2 = np.zeros(L)
+    scratch = np.empty(L, np.uint64)
+    fast = np.empty(L, np.bool_)
+    draw = rng.shape[1] > 0
+    for ln in range(L):
+        status[ln, 0] = -1
+    alive = L
+    for k in range(N):
+        dk = d[k]
+        for i in range(NM):
+            _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw, eps[i], scratch, fast)
+        _measure(x, prior, eps, rows_t, std_t, w_t, obs_t, z, y_meas, inn)
+        if hosm:
+            _st_lanes(inn, z_int, tau, lam, W, rho, r_tmp, tau_v)
+            if k > 0:
+                dprev = d[k - 1]
+                for ln in range(L):
+                    d_hat = tau * z_int[ln] / CE
+                    dh2[ln] += (d_hat - dprev) ** 2
+                    d_est[ln] = d_hat
+                if record:
+                    rec_dh[k - 1] = d_est[0]
+        if record:
+            for i in range(NS):
+                rec_x[k, i] = x[i, 0]
+        # Correct, control, predict, advance the plant and accumulate the metrics:
+        # one pass over the runs. It reads x and prior and writes only other arrays
+        # (x_hat is not stored: each use recomputes it from prior), so that the runs
+        # are independent and LLVM vectorises the pass.
+        for ln in range(L):
+            tv = tau_v[ln]
+            s = c_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
+            ux = F_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
+            ey = obs_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
+            for j in range(1, NS):
+                s += c_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
+                ux += F_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
+                ey += obs_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
+            sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
+            feed = (d_gain * dk if ff == FF_MEASURED
+                    else (d_gain * d_est[ln] if ff == FF_ESTIMATED else 0.0))
+            uk = ux + gamma * sgn + feed if dsmc else 0.0
+            u[ln] = uk
+            s_val[ln] = s
+            ey = ey - y_meas[ln]
+            y = Cy_t[0] * x[0, ln]
+            yh = Cy_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
+            for j in range(1, NS):
+                y += Cy_t[j] * x[j, ln]
+                yh += Cy_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
+            err = yh - y
+            ise[ln] += err * err
+            iae[ln] += abs(err)
+            e_in = inn[ln]
+            inn_ise[ln] += e_in * e_in
+            inn_iae[ln] += abs(e_in)
+            out_ise[ln] += y * y
+            out_iae[ln] += abs(y)
+            max_y[ln] = max(max_y[ln], abs(y))
+            max_u[ln] = max(max_u[ln], abs(uk))
+            # NaN fails every comparison; the rare failing run is examined below.
+            flag = not abs(uk) <= _BIG
+            e2 = ex2[ln]
+            for i in range(NS):
+                xh_i = _x_hat(prior, i, ln, tv, Gn_t)
+                e2 += (xh_i - x[i, ln]) ** 2
+                a = Phi_t[i * NS] * _x_hat(prior, 0, ln, tv, Gn_t)
+                b = Phi_t[i * NS] * x[0, ln]
+                for j in range(1, NS):
+                    a += Phi_t[i * NS + j] * _x_hat(prior, j, ln, tv, Gn_t)
+                    b += Phi_t[i * NS + j] * x[j, ln]
+                prior_next[i, ln] = a + uk * Gam_t[i] - ey * gain_t[i]
+                xn = b + uk * Gam_t[i] + dk * Ed_t[i]
+                x_next[i, ln] = xn
+                flag = flag | (not abs(xh_i) <= lim) | (not abs(xn) <= lim)
+            ex2[ln] = e2
+            bad[ln] = flag
+        if record:
+            for i in range(NS):
+                rec_xh[k, i] = _x_hat(prior, i, 0, tau_v[0], Gn_t)
+        if record:
+            for i in range(NM):
+                rec_z[k, i] = z[i, 0]
+            rec_ym[k] = y_meas[0]
+            rec_u[k] = u[0]
+            rec_inn[k] = inn[0]
+            if dsmc:
+                rec_s[k] = s_val[0]
+        any_bad = False
+        for ln in range(L):
+            any_bad = any_bad | (bad[ln] & ok[ln])
+        if any_bad:
+            for ln in range(L):
+                if bad[ln] and ok[ln]:
+                    for i in range(NS):
+                        x_hat[i] = _x_hat(prior, i, ln, tau_v[ln], Gn_t)
+                    block, reason = _fail(x_hat, u[ln], x_next[:, ln].copy(), bound)
+                    ok[ln] = False
+                    status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
+                    alive -= 1
+        if alive == 0:
+            break
+        for i in range(NS):
+            for ln in range(L):
+                x[i, ln] = x_next[i, ln]
+                prior[i, ln] = prior_next[i, ln]
+    if hosm and alive > 0:
+        # One more measurement and correction give the estimate of the last d.
+        for i in range(NM):
+            _noise_lanes(noise, N, i, rng, zig_w, zig_k, zig_f, draw, eps[i], scratch, fast)
+        _measure(x, prior, eps, rows_t, std_t, w_t, obs_t, z, y_meas, inn)
+        _st_lanes(inn, z_int, tau, lam, W, rho, r_tmp, tau_v)
+        for ln in range(L):
+            d_hat = tau * z_int[ln] / CE
+            dh2[ln] += (d_hat - d[N - 1]) ** 2
+        if record:
+            rec_dh[N - 1] = tau * z_int[0] / CE
+    for ln in range(L):
+        if not ok[ln]:
+            metrics[ln, :] = np.nan
+            continue
+        metrics[ln, 0] = ise[ln]
+        metrics[ln, 1] = iae[ln]
+        metrics[ln, 2] = inn_ise[ln]
+        metrics[ln, 3] = inn_iae[ln]
+        metrics[ln, 4] = math.sqrt(ex2[ln] / N)
+        metrics[ln, 5] = out_ise[ln]
+        metrics[ln, 6] = out_iae[ln]
+        metrics[ln, 7] = max_y[ln]
+        metrics[ln, 8] = max_u[ln]
+        metrics[ln, 9] = math.sqrt(dh2[ln] / N) if hosm else np.nan
+        metrics[ln, 10] = N
+
+
+@nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
+def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std, weights,
+               obs_row, obs_kind, Ke, Gl, Gn, st, ctrl_kind, ff, c, F, gamma, d_gain, x0,
+               xh0, bound, d, noise, rng, zig_w, zig_k, zig_f, metrics, status, n_like,
+               m_like, nn_like, mn_like):
+    """Run blocks of runs in parallel.
+
+    Block ``i`` is runs ``block_start[i] : block_start[i] + block_size[i]`` of
+    ``metrics`` and ``status``, all of loop ``block_loop[i]``, with noise
+    ``noise[i]`` of shape (LANES, N + 1, m) or, if ``rng`` (blocks, STATE_ROWS,
+    LANES) has columns, drawn from the generators ``rng[i]`` (see run_lanes, also
+    for the ``*_like`` shape tuples). Each block's generators are contiguous: a
+    strided slice of one array for all runs made the loop 1.45x slower.
+    """
+    empty1 = np.empty(0)
+    empty2 = np.empty((0, 0))
+    for i in nb.prange(block_loop.shape[0]):
+        j = block_loop[i]
+        s = block_start[i]
+        e = s + block_size[i]
+        run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], rows[j], std[j], weights[j], obs_row[j],
+                  obs_kind[j], Ke[j], Gl[j], Gn[j], st[j], ctrl_kind[j], ff[j], c[j], F[j],
+                  gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], noise[i],
+                  rng[i], zig_w, zig_k, zig_f, metrics[s:e], status[s:e], False,
+                  empty2, empty2, empty2, empty1, empty1, empty1, empty1, empty1, n_like, m_like,
+                  nn_like, mn_like)
+
+
+
 @cache
 def kernel(n: int, m: int) -> Kernel:
     """The compiled loop for loops of ``n`` states and ``m`` sensors.
 
-    ``n`` and ``m`` are compile-time constants of the returned functions (closure
-    constants; numba caches each shape on disk). That lets numba unroll the loops
-    over states and sensors and keep the loop's matrices in registers (tuples), so
-    that each stage of a sample is one loop over the runs that LLVM vectorises:
-    3x faster per run-sample than a loop per matrix-vector product, which LLVM
-    could not fuse (``benchmarks/bench_loop.py``).
+    ``n`` and ``m`` are compile-time constants of the compiled code (the lengths of
+    tuples it is passed; numba compiles and caches each shape once). That lets
+    numba unroll the loops over states and sensors and keep the loop's matrices in
+    registers (tuples), so that each stage of a sample is one loop over the runs
+    that LLVM vectorises: 1.4-1.5x faster per run-sample than a loop per
+    matrix-vector product, which LLVM could not fuse.
     """
-    NS, NM, NSQ, NMS = n, m, n * n, m * n
+    like = tuple((0.0,) * k for k in (n, m, n * n, m * n))
 
-    @_inline
-    def measure(x, prior, eps, rows_t, std_t, w_t, obs_t, z, y_meas, inn):
-        """Sensor readings ``z``, observer input ``y_meas`` and innovation of every run."""
-        for ln in range(y_meas.shape[0]):
-            y = 0.0
-            for i in range(NM):
-                a = rows_t[i * NS] * x[0, ln]
-                for j in range(1, NS):
-                    a += rows_t[i * NS + j] * x[j, ln]
-                zi = a + eps[i, ln] * std_t[i]
-                z[i, ln] = zi
-                y = y + zi * w_t[i]
-            y_meas[ln] = y
-            p = obs_t[0] * prior[0, ln]
-            for j in range(1, NS):
-                p += obs_t[j] * prior[j, ln]
-            inn[ln] = p - y
+    def with_shape(dispatcher):
+        @wraps(dispatcher.py_func)
+        def call(*args):
+            with _vectoriser_checks():
+                return dispatcher(*args, *like)
 
-    @_jit
-    def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn, st,
-                  ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, rng, zig_w,
-                  zig_k, zig_f, metrics, status, record, rec_x, rec_xh, rec_z, rec_ym, rec_u,
-                  rec_s, rec_dh, rec_inn):
-        """Simulate L runs of one loop together, in the reference loop's order of operations.
+        return call
 
-        ``st`` = (tau, lam, W, rho, C E_tau) of the HOSM observer. The standard-normal
-        noise, scaled here by ``std``, comes from ``noise`` of shape (>= L, N + 1, m),
-        each run's draw contiguous as numpy fills it, or, if ``rng`` has columns, is
-        drawn here from each run's generator (``rng`` (STATE_ROWS, L) and the ziggurat
-        tables ``zig_*``, see :mod:`smartbeam_cli._noise`) in the same order.
-        ``metrics`` (L, len(METRICS)) and ``status`` (L, 3) = (failed sample or -1,
-        block, reason). With ``record`` the ``rec_*`` arrays (one row per sample)
-        receive lane 0's signals.
-        """
-        N = d.shape[0]
-        L = metrics.shape[0]
-        tau, lam, W, rho, CE = st[0], st[1], st[2], st[3], st[4]
-        hosm, dsmc = obs_kind == HOSM, ctrl_kind == DSMC
-        lim = min(bound, _BIG)
-        Phi_t, rows_t = to_fixed_tuple(Phi.ravel(), NSQ), to_fixed_tuple(rows.ravel(), NMS)
-        Gam_t, Ed_t, Cy_t = to_fixed_tuple(Gam, NS), to_fixed_tuple(Ed, NS), to_fixed_tuple(Cy, NS)
-        obs_t, c_t, F_t = (to_fixed_tuple(obs_row, NS), to_fixed_tuple(c, NS),
-                           to_fixed_tuple(F, NS))
-        Gn_t = to_fixed_tuple(Gn, NS)
-        gain_t = to_fixed_tuple(Gl if hosm else Ke, NS)
-        std_t, w_t = to_fixed_tuple(std, NM), to_fixed_tuple(weights, NM)
-        x = np.empty((NS, L))
-        prior = np.empty((NS, L))
-        for i in range(NS):
-            for ln in range(L):
-                x[i, ln] = x0[i]
-                prior[i, ln] = xh0[i]
-        x_next = np.empty((NS, L))
-        prior_next = np.empty((NS, L))
-        x_hat = np.empty(NS)
-        eps = np.empty((NM, L))
-        z = np.empty((NM, L))
-        z_int = np.zeros(L)
-        d_est = np.zeros(L)
-        y_meas = np.empty(L)
-        inn = np.empty(L)
-        tau_v = np.zeros(L)  # tau times the HOSM injection; stays 0 for Luenberger
-        u = np.empty(L)
-        s_val = np.empty(L)
-        r_tmp = np.empty(L)
-        ok = np.ones(L, dtype=np.bool_)
-        bad = np.zeros(L, dtype=np.bool_)
-        ise = np.zeros(L)
-        iae = np.zeros(L)
-        inn_ise = np.zeros(L)
-        inn_iae = np.zeros(L)
-        ex2 = np.zeros(L)
-        out_ise = np.zeros(L)
-        out_iae = np.zeros(L)
-        max_y = np.zeros(L)
-        max_u = np.zeros(L)
-        dh2 = np.zeros(L)
-        scratch = np.empty(L, np.uint64)
-        fast = np.empty(L, np.bool_)
-        draw = rng.shape[1] > 0
-        for ln in range(L):
-            status[ln, 0] = -1
-        alive = L
-        for k in range(N):
-            dk = d[k]
-            for i in range(NM):
-                _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw, eps[i], scratch, fast)
-            measure(x, prior, eps, rows_t, std_t, w_t, obs_t, z, y_meas, inn)
-            if hosm:
-                _st_lanes(inn, z_int, tau, lam, W, rho, r_tmp, tau_v)
-                if k > 0:
-                    dprev = d[k - 1]
-                    for ln in range(L):
-                        d_hat = tau * z_int[ln] / CE
-                        dh2[ln] += (d_hat - dprev) ** 2
-                        d_est[ln] = d_hat
-                    if record:
-                        rec_dh[k - 1] = d_est[0]
-            if record:
-                for i in range(NS):
-                    rec_x[k, i] = x[i, 0]
-            # Correct, control, predict, advance the plant and accumulate the metrics:
-            # one pass over the runs. It reads x and prior and writes only other arrays
-            # (x_hat is not stored: each use recomputes it from prior), so that the runs
-            # are independent and LLVM vectorises the pass.
-            for ln in range(L):
-                tv = tau_v[ln]
-                s = c_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
-                ux = F_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
-                ey = obs_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
-                for j in range(1, NS):
-                    s += c_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
-                    ux += F_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
-                    ey += obs_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
-                sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
-                feed = (d_gain * dk if ff == FF_MEASURED
-                        else (d_gain * d_est[ln] if ff == FF_ESTIMATED else 0.0))
-                uk = ux + gamma * sgn + feed if dsmc else 0.0
-                u[ln] = uk
-                s_val[ln] = s
-                ey = ey - y_meas[ln]
-                y = Cy_t[0] * x[0, ln]
-                yh = Cy_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
-                for j in range(1, NS):
-                    y += Cy_t[j] * x[j, ln]
-                    yh += Cy_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
-                err = yh - y
-                ise[ln] += err * err
-                iae[ln] += abs(err)
-                e_in = inn[ln]
-                inn_ise[ln] += e_in * e_in
-                inn_iae[ln] += abs(e_in)
-                out_ise[ln] += y * y
-                out_iae[ln] += abs(y)
-                max_y[ln] = max(max_y[ln], abs(y))
-                max_u[ln] = max(max_u[ln], abs(uk))
-                # NaN fails every comparison; the rare failing run is examined below.
-                flag = not abs(uk) <= _BIG
-                e2 = ex2[ln]
-                for i in range(NS):
-                    xh_i = _x_hat(prior, i, ln, tv, Gn_t)
-                    e2 += (xh_i - x[i, ln]) ** 2
-                    a = Phi_t[i * NS] * _x_hat(prior, 0, ln, tv, Gn_t)
-                    b = Phi_t[i * NS] * x[0, ln]
-                    for j in range(1, NS):
-                        a += Phi_t[i * NS + j] * _x_hat(prior, j, ln, tv, Gn_t)
-                        b += Phi_t[i * NS + j] * x[j, ln]
-                    prior_next[i, ln] = a + uk * Gam_t[i] - ey * gain_t[i]
-                    xn = b + uk * Gam_t[i] + dk * Ed_t[i]
-                    x_next[i, ln] = xn
-                    flag = flag | (not abs(xh_i) <= lim) | (not abs(xn) <= lim)
-                ex2[ln] = e2
-                bad[ln] = flag
-            if record:
-                for i in range(NS):
-                    rec_xh[k, i] = _x_hat(prior, i, 0, tau_v[0], Gn_t)
-            if record:
-                for i in range(NM):
-                    rec_z[k, i] = z[i, 0]
-                rec_ym[k] = y_meas[0]
-                rec_u[k] = u[0]
-                rec_inn[k] = inn[0]
-                if dsmc:
-                    rec_s[k] = s_val[0]
-            any_bad = False
-            for ln in range(L):
-                any_bad = any_bad | (bad[ln] & ok[ln])
-            if any_bad:
-                for ln in range(L):
-                    if bad[ln] and ok[ln]:
-                        for i in range(NS):
-                            x_hat[i] = _x_hat(prior, i, ln, tau_v[ln], Gn_t)
-                        block, reason = _fail(x_hat, u[ln], x_next[:, ln].copy(), bound)
-                        ok[ln] = False
-                        status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
-                        alive -= 1
-            if alive == 0:
-                break
-            for i in range(NS):
-                for ln in range(L):
-                    x[i, ln] = x_next[i, ln]
-                    prior[i, ln] = prior_next[i, ln]
-        if hosm and alive > 0:
-            # One more measurement and correction give the estimate of the last d.
-            for i in range(NM):
-                _noise_lanes(noise, N, i, rng, zig_w, zig_k, zig_f, draw, eps[i], scratch, fast)
-            measure(x, prior, eps, rows_t, std_t, w_t, obs_t, z, y_meas, inn)
-            _st_lanes(inn, z_int, tau, lam, W, rho, r_tmp, tau_v)
-            for ln in range(L):
-                d_hat = tau * z_int[ln] / CE
-                dh2[ln] += (d_hat - d[N - 1]) ** 2
-            if record:
-                rec_dh[N - 1] = tau * z_int[0] / CE
-        for ln in range(L):
-            if not ok[ln]:
-                metrics[ln, :] = np.nan
-                continue
-            metrics[ln, 0] = ise[ln]
-            metrics[ln, 1] = iae[ln]
-            metrics[ln, 2] = inn_ise[ln]
-            metrics[ln, 3] = inn_iae[ln]
-            metrics[ln, 4] = math.sqrt(ex2[ln] / N)
-            metrics[ln, 5] = out_ise[ln]
-            metrics[ln, 6] = out_iae[ln]
-            metrics[ln, 7] = max_y[ln]
-            metrics[ln, 8] = max_u[ln]
-            metrics[ln, 9] = math.sqrt(dh2[ln] / N) if hosm else np.nan
-            metrics[ln, 10] = N
-
-    @nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
-    def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std, weights,
-                   obs_row, obs_kind, Ke, Gl, Gn, st, ctrl_kind, ff, c, F, gamma, d_gain, x0,
-                   xh0, bound, d, noise, rng, zig_w, zig_k, zig_f, metrics, status):
-        """Run blocks of runs in parallel.
-
-        Block ``i`` is runs ``block_start[i] : block_start[i] + block_size[i]`` of
-        ``metrics`` and ``status``, all of loop ``block_loop[i]``, with noise
-        ``noise[i]`` of shape (LANES, N + 1, m) or, if ``rng`` (blocks, STATE_ROWS,
-        LANES) has columns, drawn from the generators ``rng[i]`` (see run_lanes).
-        Each block's generators are contiguous: a strided slice of one array for all
-        runs made the loop 1.45x slower.
-        """
-        empty1 = np.empty(0)
-        empty2 = np.empty((0, 0))
-        for i in nb.prange(block_loop.shape[0]):
-            j = block_loop[i]
-            s = block_start[i]
-            e = s + block_size[i]
-            run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], rows[j], std[j], weights[j], obs_row[j],
-                      obs_kind[j], Ke[j], Gl[j], Gn[j], st[j], ctrl_kind[j], ff[j], c[j], F[j],
-                      gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], noise[i],
-                      rng[i], zig_w, zig_k, zig_f, metrics[s:e], status[s:e], False,
-                      empty2, empty2, empty2, empty1, empty1, empty1, empty1, empty1)
-
-    return Kernel(_compiled_with_checks(run_lanes), _compiled_with_checks(run_blocks))
+    return Kernel(with_shape(run_lanes), with_shape(run_blocks))
