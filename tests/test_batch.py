@@ -1,6 +1,8 @@
 """The compiled batch engine against the plain reference loop (engine.simulate)."""
 
 import itertools
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -12,6 +14,8 @@ from smartbeam_cli.errors import SimulationError
 from smartbeam_cli.experiment import build, case
 from smartbeam_cli.metrics import compute_metrics
 from smartbeam_cli.scenario import load_scenario
+
+from .conftest import SCENARIOS
 
 SCENARIO = "scenarios/paper/hosm_fused.yaml"
 SIGNALS = ("x", "x_hat", "y", "y_hat", "y_meas", "z", "u", "s", "d_hat", "innovation")
@@ -159,3 +163,21 @@ def test_product_pairs_every_case_with_every_seed():
         for r, seed in enumerate([3, 8]):
             np.testing.assert_array_equal(got[2 * j + r],
                                           simulate_batch([cases[j]], [seed]).metrics[0])
+
+
+def test_compiled_loop_is_loaded_from_numbas_cache_in_a_new_process():
+    # A loop compiled in one process is reused by the next (a kernel that numba cannot
+    # cache compiles again at every start: 15-18 s before the first batch).
+    script = (
+        "from smartbeam_cli import _kernel\n"
+        "from smartbeam_cli.batch import simulate_batch\n"
+        "from smartbeam_cli.experiment import build, case\n"
+        "from smartbeam_cli.scenario import load_scenario\n"
+        f"c = case(build(load_scenario({str(SCENARIOS / 'fused_hosm.yaml')!r})))\n"
+        "simulate_batch([c], list(range(70)))\n"
+        "print(sum(_kernel.run_blocks.stats.cache_misses.values()),"
+        " sum(_kernel.run_blocks.stats.cache_hits.values()))\n")
+    runs = [subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                           check=True) for _ in range(2)]
+    misses, hits = map(int, runs[1].stdout.split())
+    assert (misses, hits) == (0, 1), runs[1].stdout
