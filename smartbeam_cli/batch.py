@@ -263,10 +263,12 @@ def _result(metrics, status, order, index, cases) -> BatchResult:
     inverse = np.empty(len(order), dtype=np.int64)
     inverse[order] = np.arange(len(order))
     metrics, status = metrics[inverse], status[inverse]
-    messages = [None if st[0] < 0 else
-                _message(int(st[0]), int(st[1]), int(st[2]), cases[j].loop.plant.tau,
-                         cases[j].state_bound)
-                for st, j in zip(status, index, strict=True)]
+    messages = [None] * len(order)
+    for b in np.flatnonzero(status[:, 0] >= 0):  # only failed runs have a message
+        k, block, reason = map(int, status[b])
+        loop_case = cases[index[b]]
+        messages[b] = _message(k, block, reason, loop_case.loop.plant.tau,
+                               loop_case.state_bound)
     return BatchResult(metrics, status[:, 0].copy(), messages)
 
 
