@@ -200,7 +200,9 @@ def main() -> None:
         state = _generator_states(list(range(B)))
         for blk in range(blocks):
             lanes = slice(blk * K.LANES, (blk + 1) * K.LANES)
-            _noise.fill_normal(state[:, lanes], *_noise.tables(), buf[blk])
+            # Contiguous states per block, as the engine packs them.
+            _noise.fill_normal(np.ascontiguousarray(state[:, lanes]), *_noise.tables(),
+                               buf[blk])
 
     compiled_noise()
     if not np.array_equal(buf[0, 1], np.random.default_rng(1).standard_normal((N + 1, m))):

@@ -133,10 +133,9 @@ def _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw, eps, scratch, fast
 #: Runs of one loop advanced side by side by :func:`run_lanes`. One run is a chain
 #: of dependent operations (latency-bound, 0.25-0.5 us per sample here); independent
 #: runs in the inner loop let the CPU overlap them and vectorise across runs. Each
-#: lane loop costs a fixed ~25 cycles of checks besides its vector work, so wider
-#: blocks pay less of it: 64 lanes took 20.5-21 ns per run-sample on one thread,
-#: 32 took 25.6-32 (same process pairs), 16 fell to scalar code (8-wide vectors,
-#: unrolled 4 times).
+#: pass over the runs pays a fixed cost of run-time checks besides its vector work:
+#: on one thread 64 lanes took 12.3 ns per run-sample (noise read from memory), 32
+#: took 35.0 and 128 took 14.7 (same session, one process each).
 LANES = 64
 
 _BIG = np.finfo(np.float64).max
@@ -218,7 +217,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     ``st`` = (tau, lam, W, rho, C E_tau) of the HOSM observer. The standard-normal
     noise, scaled here by ``std``, comes from ``noise`` of shape (>= L, N + 1, m),
     each run's draw contiguous as numpy fills it, or, if ``rng`` has columns, is
-    drawn here from each run's generator (``rng`` (STATE_ROWS, L) and the ziggurat
+    drawn here from each run's generator (``rng`` (STATE_ROWS, >= L) and the ziggurat
     tables ``zig_*``, see :mod:`smartbeam_cli._noise`) in the same order.
     ``metrics`` (L, len(METRICS)) and ``status`` (L, 3) = (failed sample or -1,
     block, reason). With ``record`` the ``rec_*`` arrays (one row per sample)
@@ -349,7 +348,6 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
         if record:
             for i in range(NS):
                 rec_xh[k, i] = _x_hat(prior, i, 0, tau_v[0], Gn_t)
-        if record:
             for i in range(NM):
                 rec_z[k, i] = z[i, 0]
             rec_ym[k] = y_meas[0]
