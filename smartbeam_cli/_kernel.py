@@ -22,11 +22,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from contextlib import contextmanager
 from functools import cache, wraps
 from typing import NamedTuple
 
-import llvmlite.binding as llvm
 import numba as nb
 import numpy as np
 from numba.extending import overload
@@ -53,45 +51,47 @@ _inline = nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
 
 @_inline
-def _st_lanes(e_free, z_int, tau, lam, W, rho, r, tau_v):
+def _st_lanes(S, L, E_FREE, Z_INT, TAU_V, R, tau, lam, W, rho):
     """Implicit super-twisting step of every lane (observers/super_twisting.py).
 
-    ``e_free`` is each lane's error without injection; ``z_int`` is updated in
-    place and ``tau_v`` receives tau times the injection; ``r`` is scratch.
+    Rows of the state buffer ``S``: ``E_FREE`` each lane's error without
+    injection; ``Z_INT`` is updated in place and ``TAU_V`` receives tau times
+    the injection; ``R`` is scratch.
     """
-    L = e_free.shape[0]
     dead = tau * tau * W
     tl = tau * lam
     tl2 = tl * tl
     # r = |e_new| solves r + tau lam r^rho = excess; closed form for rho = 1/2,
     # in its own loop so that it vectorises across lanes.
     for ln in range(L):
-        w = e_free[ln] + tau * z_int[ln]
+        w = S[E_FREE, ln] + tau * S[Z_INT, ln]
         excess = max(abs(w) - dead, 0.0)
         if rho == 0.5:
             root = 0.5 * (-tl + math.sqrt(tl2 + 4.0 * excess))
-            r[ln] = root * root
+            S[R, ln] = root * root
         else:
-            r[ln] = excess
+            S[R, ln] = excess
     if rho != 0.5:
         for ln in range(L):
-            lo, hi = 0.0, r[ln]
+            target = S[R, ln]
+            lo, hi = 0.0, target
             for _ in range(200):
                 mid = 0.5 * (lo + hi)
-                if mid + tl * mid**rho > r[ln]:
+                if mid + tl * mid**rho > target:
                     hi = mid
                 else:
                     lo = mid
-            r[ln] = 0.5 * (lo + hi)
+            S[R, ln] = 0.5 * (lo + hi)
     for ln in range(L):
-        w = e_free[ln] + tau * z_int[ln]
+        e_free = S[E_FREE, ln]
+        w = e_free + tau * S[Z_INT, ln]
         sg = 1.0 if w > 0 else -1.0
         inside = abs(w) <= dead
         sigma = w / dead if inside else sg
-        e_new = 0.0 if inside else sg * r[ln]
-        v = (e_new - e_free[ln]) / tau
-        z_int[ln] = z_int[ln] - tau * W * sigma
-        tau_v[ln] = tau * v
+        e_new = 0.0 if inside else sg * S[R, ln]
+        v = (e_new - e_free) / tau
+        S[Z_INT, ln] = S[Z_INT, ln] - tau * W * sigma
+        S[TAU_V, ln] = tau * v
 
 
 @_jit
@@ -132,37 +132,19 @@ def _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw, eps, scratch, fast
 
 #: Runs of one loop advanced side by side by :func:`run_lanes`. One run is a chain
 #: of dependent operations (latency-bound, 0.25-0.5 us per sample here); independent
-#: runs in the inner loop let the CPU overlap them and vectorise across runs. Each
-#: pass over the runs pays a fixed cost of run-time checks besides its vector work:
-#: on one thread 64 lanes took 12.3 ns per run-sample (noise read from memory), 32
-#: took 35.0 and 128 took 14.7 (same session, one process each).
+#: runs in the inner loop let the CPU overlap them and vectorise across runs. Fewer
+#: lanes pay each pass's fixed cost over fewer runs, more overflow the L1 cache: on
+#: one thread, noise read from memory, 64 lanes took 9.2 ns per run-sample, 16 took
+#: 11.2, 32 took 11.3 and 128 took 12.7 (best of 7, interleaved in one process).
 LANES = 64
 
 _BIG = np.finfo(np.float64).max
 
 
 @_inline
-def _x_hat(prior, i, ln, tau_v, Gn):
+def _x_hat(S, PRIOR, i, ln, tau_v, Gn):
     """State estimate i of run ln: the prior plus tau times the HOSM injection (0 otherwise)."""
-    return prior[i, ln] + tau_v * Gn[i]
-
-
-#: LLVM's loop vectoriser gives up on a loop that needs more run-time alias checks than
-#: this (its ``-vectorize-memory-check-threshold``, 128 by default). The fused pass over
-#: the runs touches ~30 arrays and needs 512-1024: with the limit raised while smartbeam's
-#: kernels compile, a batch ran 7.9e7 sample-steps/s instead of 3.7e7 (same process pair).
-VECTORISER_CHECKS = 1024
-_DEFAULT_CHECKS = 128
-
-
-@contextmanager
-def _vectoriser_checks():
-    """Raise LLVM's run-time check limit for the duration (compilation happens inside)."""
-    llvm.set_option("", f"-vectorize-memory-check-threshold={VECTORISER_CHECKS}")
-    try:
-        yield
-    finally:
-        llvm.set_option("", f"-vectorize-memory-check-threshold={_DEFAULT_CHECKS}")
+    return S[PRIOR + i, ln] + tau_v * Gn[i]
 
 
 class Kernel(NamedTuple):
@@ -188,23 +170,23 @@ def _fixed_impl(arr, like):
 
 
 @_inline
-def _measure(x, prior, eps, rows_t, std_t, w_t, obs_t, z, y_meas, inn):
-    """Sensor readings ``z``, observer input ``y_meas`` and innovation of every run."""
+def _measure(S, L, X, PRIOR, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t):
+    """Sensor readings, observer input and innovation of every run (rows of ``S``)."""
     NS, NM = len(obs_t), len(std_t)
-    for ln in range(y_meas.shape[0]):
+    for ln in range(L):
         y = 0.0
         for i in range(NM):
-            a = rows_t[i * NS] * x[0, ln]
+            a = rows_t[i * NS] * S[X, ln]
             for j in range(1, NS):
-                a += rows_t[i * NS + j] * x[j, ln]
-            zi = a + eps[i, ln] * std_t[i]
-            z[i, ln] = zi
+                a += rows_t[i * NS + j] * S[X + j, ln]
+            zi = a + S[EPS + i, ln] * std_t[i]
+            S[Z + i, ln] = zi
             y = y + zi * w_t[i]
-        y_meas[ln] = y
-        p = obs_t[0] * prior[0, ln]
+        S[Y_MEAS, ln] = y
+        p = obs_t[0] * S[PRIOR, ln]
         for j in range(1, NS):
-            p += obs_t[j] * prior[j, ln]
-        inn[ln] = p - y
+            p += obs_t[j] * S[PRIOR + j, ln]
+        S[INN, ln] = p - y
 
 
 @_jit
@@ -212,7 +194,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
               ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, rng, zig_w,
               zig_k, zig_f, metrics, status, record, rec_x, rec_xh, rec_z, rec_ym, rec_u,
               rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like):
-    """Simulate L runs of one loop together, in the reference loop's order of operations.
+    """Simulate L <= LANES runs of one loop together, in the reference loop's order of operations.
 
     ``st`` = (tau, lam, W, rho, C E_tau) of the HOSM observer. The standard-normal
     noise, scaled here by ``std``, comes from ``noise`` of shape (>= L, N + 1, m),
@@ -228,6 +210,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     NS, NM = len(n_like), len(m_like)
     N = d.shape[0]
     L = metrics.shape[0]
+    if L > LANES:
+        raise ValueError("run_lanes simulates at most LANES runs")
     tau, lam, W, rho, CE = st[0], st[1], st[2], st[3], st[4]
     hosm, dsmc = obs_kind == HOSM, ctrl_kind == DSMC
     lim = min(bound, _BIG)
@@ -238,37 +222,26 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     Gn_t = _fixed(Gn, n_like)
     gain_t = _fixed(Gl if hosm else Ke, n_like)
     std_t, w_t = _fixed(std, m_like), _fixed(weights, m_like)
-    x = np.empty((NS, L))
-    prior = np.empty((NS, L))
+    # Every per-run value is a row of one array S (row, lane), at a row that is a
+    # compile-time constant: LLVM then proves that no pass over the lanes writes a
+    # row it also reads at another lane, and vectorises without run-time alias
+    # checks. With an array per signal the fused pass needed 512-1024 checks, over
+    # LLVM's limit of 128: it stayed scalar unless that limit was raised.
+    X, PRIOR, X_NEXT, PRIOR_NEXT = 0, NS, 2 * NS, 3 * NS  # n rows each
+    EPS, Z = 4 * NS, 4 * NS + NM  # m rows each
+    Y_MEAS = 4 * NS + 2 * NM
+    INN, TAU_V, U, S_VAL = Y_MEAS + 1, Y_MEAS + 2, Y_MEAS + 3, Y_MEAS + 4
+    R_TMP, Z_INT, D_EST, BAD = Y_MEAS + 5, Y_MEAS + 6, Y_MEAS + 7, Y_MEAS + 8
+    ISE, IAE, INN_ISE, INN_IAE = Y_MEAS + 9, Y_MEAS + 10, Y_MEAS + 11, Y_MEAS + 12
+    EX2, OUT_ISE, OUT_IAE = Y_MEAS + 13, Y_MEAS + 14, Y_MEAS + 15
+    MAX_Y, MAX_U, DH2 = Y_MEAS + 16, Y_MEAS + 17, Y_MEAS + 18
+    S = np.zeros((Y_MEAS + 19, LANES))  # TAU_V stays 0 for Luenberger
     for i in range(NS):
         for ln in range(L):
-            x[i, ln] = x0[i]
-            prior[i, ln] = xh0[i]
-    x_next = np.empty((NS, L))
-    prior_next = np.empty((NS, L))
+            S[X + i, ln] = x0[i]
+            S[PRIOR + i, ln] = xh0[i]
     x_hat = np.empty(NS)
-    eps = np.empty((NM, L))
-    z = np.empty((NM, L))
-    z_int = np.zeros(L)
-    d_est = np.zeros(L)
-    y_meas = np.empty(L)
-    inn = np.empty(L)
-    tau_v = np.zeros(L)  # tau times the HOSM injection; stays 0 for Luenberger
-    u = np.empty(L)
-    s_val = np.empty(L)
-    r_tmp = np.empty(L)
     ok = np.ones(L, dtype=np.bool_)
-    bad = np.zeros(L, dtype=np.bool_)
-    ise = np.zeros(L)
-    iae = np.zeros(L)
-    inn_ise = np.zeros(L)
-    inn_iae = np.zeros(L)
-    ex2 = np.zeros(L)
-    out_ise = np.zeros(L)
-    out_iae = np.zeros(L)
-    max_y = np.zeros(L)
-    max_u = np.zeros(L)
-    dh2 = np.zeros(L)
     scratch = np.empty(L, np.uint64)
     fast = np.empty(L, np.bool_)
     draw = rng.shape[1] > 0
@@ -278,92 +251,96 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     for k in range(N):
         dk = d[k]
         for i in range(NM):
-            _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw, eps[i], scratch, fast)
-        _measure(x, prior, eps, rows_t, std_t, w_t, obs_t, z, y_meas, inn)
+            _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw,
+                         S[EPS + i, :L], scratch, fast)
+        _measure(S, L, X, PRIOR, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t)
         if hosm:
-            _st_lanes(inn, z_int, tau, lam, W, rho, r_tmp, tau_v)
+            _st_lanes(S, L, INN, Z_INT, TAU_V, R_TMP, tau, lam, W, rho)
             if k > 0:
                 dprev = d[k - 1]
                 for ln in range(L):
-                    d_hat = tau * z_int[ln] / CE
-                    dh2[ln] += (d_hat - dprev) ** 2
-                    d_est[ln] = d_hat
+                    d_hat = tau * S[Z_INT, ln] / CE
+                    S[DH2, ln] += (d_hat - dprev) ** 2
+                    S[D_EST, ln] = d_hat
                 if record:
-                    rec_dh[k - 1] = d_est[0]
+                    rec_dh[k - 1] = S[D_EST, 0]
         if record:
             for i in range(NS):
-                rec_x[k, i] = x[i, 0]
+                rec_x[k, i] = S[X + i, 0]
         # Correct, control, predict, advance the plant and accumulate the metrics:
-        # one pass over the runs. It reads x and prior and writes only other arrays
-        # (x_hat is not stored: each use recomputes it from prior), so that the runs
+        # one pass over the runs. It reads X and PRIOR and writes only other rows
+        # (x_hat is not stored: each use recomputes it from PRIOR), so that the runs
         # are independent and LLVM vectorises the pass.
         for ln in range(L):
-            tv = tau_v[ln]
-            s = c_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
-            ux = F_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
-            ey = obs_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
+            tv = S[TAU_V, ln]
+            s = c_t[0] * _x_hat(S, PRIOR, 0, ln, tv, Gn_t)
+            ux = F_t[0] * _x_hat(S, PRIOR, 0, ln, tv, Gn_t)
+            ey = obs_t[0] * _x_hat(S, PRIOR, 0, ln, tv, Gn_t)
             for j in range(1, NS):
-                s += c_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
-                ux += F_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
-                ey += obs_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
+                s += c_t[j] * _x_hat(S, PRIOR, j, ln, tv, Gn_t)
+                ux += F_t[j] * _x_hat(S, PRIOR, j, ln, tv, Gn_t)
+                ey += obs_t[j] * _x_hat(S, PRIOR, j, ln, tv, Gn_t)
             sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
             feed = (d_gain * dk if ff == FF_MEASURED
-                    else (d_gain * d_est[ln] if ff == FF_ESTIMATED else 0.0))
+                    else (d_gain * S[D_EST, ln] if ff == FF_ESTIMATED else 0.0))
             uk = ux + gamma * sgn + feed if dsmc else 0.0
-            u[ln] = uk
-            s_val[ln] = s
-            ey = ey - y_meas[ln]
-            y = Cy_t[0] * x[0, ln]
-            yh = Cy_t[0] * _x_hat(prior, 0, ln, tv, Gn_t)
+            S[U, ln] = uk
+            S[S_VAL, ln] = s
+            ey = ey - S[Y_MEAS, ln]
+            y = Cy_t[0] * S[X, ln]
+            yh = Cy_t[0] * _x_hat(S, PRIOR, 0, ln, tv, Gn_t)
             for j in range(1, NS):
-                y += Cy_t[j] * x[j, ln]
-                yh += Cy_t[j] * _x_hat(prior, j, ln, tv, Gn_t)
+                y += Cy_t[j] * S[X + j, ln]
+                yh += Cy_t[j] * _x_hat(S, PRIOR, j, ln, tv, Gn_t)
             err = yh - y
-            ise[ln] += err * err
-            iae[ln] += abs(err)
-            e_in = inn[ln]
-            inn_ise[ln] += e_in * e_in
-            inn_iae[ln] += abs(e_in)
-            out_ise[ln] += y * y
-            out_iae[ln] += abs(y)
-            max_y[ln] = max(max_y[ln], abs(y))
-            max_u[ln] = max(max_u[ln], abs(uk))
+            S[ISE, ln] += err * err
+            S[IAE, ln] += abs(err)
+            e_in = S[INN, ln]
+            S[INN_ISE, ln] += e_in * e_in
+            S[INN_IAE, ln] += abs(e_in)
+            S[OUT_ISE, ln] += y * y
+            S[OUT_IAE, ln] += abs(y)
+            S[MAX_Y, ln] = max(S[MAX_Y, ln], abs(y))
+            S[MAX_U, ln] = max(S[MAX_U, ln], abs(uk))
             # NaN fails every comparison; the rare failing run is examined below.
             flag = not abs(uk) <= _BIG
-            e2 = ex2[ln]
+            e2 = S[EX2, ln]
             for i in range(NS):
-                xh_i = _x_hat(prior, i, ln, tv, Gn_t)
-                e2 += (xh_i - x[i, ln]) ** 2
-                a = Phi_t[i * NS] * _x_hat(prior, 0, ln, tv, Gn_t)
-                b = Phi_t[i * NS] * x[0, ln]
+                xh_i = _x_hat(S, PRIOR, i, ln, tv, Gn_t)
+                e2 += (xh_i - S[X + i, ln]) ** 2
+                a = Phi_t[i * NS] * _x_hat(S, PRIOR, 0, ln, tv, Gn_t)
+                b = Phi_t[i * NS] * S[X, ln]
                 for j in range(1, NS):
-                    a += Phi_t[i * NS + j] * _x_hat(prior, j, ln, tv, Gn_t)
-                    b += Phi_t[i * NS + j] * x[j, ln]
-                prior_next[i, ln] = a + uk * Gam_t[i] - ey * gain_t[i]
+                    a += Phi_t[i * NS + j] * _x_hat(S, PRIOR, j, ln, tv, Gn_t)
+                    b += Phi_t[i * NS + j] * S[X + j, ln]
+                S[PRIOR_NEXT + i, ln] = a + uk * Gam_t[i] - ey * gain_t[i]
                 xn = b + uk * Gam_t[i] + dk * Ed_t[i]
-                x_next[i, ln] = xn
+                S[X_NEXT + i, ln] = xn
                 flag = flag | (not abs(xh_i) <= lim) | (not abs(xn) <= lim)
-            ex2[ln] = e2
-            bad[ln] = flag
+            S[EX2, ln] = e2
+            S[BAD, ln] = 1.0 if flag else 0.0
         if record:
             for i in range(NS):
-                rec_xh[k, i] = _x_hat(prior, i, 0, tau_v[0], Gn_t)
+                rec_xh[k, i] = _x_hat(S, PRIOR, i, 0, S[TAU_V, 0], Gn_t)
             for i in range(NM):
-                rec_z[k, i] = z[i, 0]
-            rec_ym[k] = y_meas[0]
-            rec_u[k] = u[0]
-            rec_inn[k] = inn[0]
+                rec_z[k, i] = S[Z + i, 0]
+            rec_ym[k] = S[Y_MEAS, 0]
+            rec_u[k] = S[U, 0]
+            rec_inn[k] = S[INN, 0]
             if dsmc:
-                rec_s[k] = s_val[0]
+                rec_s[k] = S[S_VAL, 0]
         any_bad = False
         for ln in range(L):
-            any_bad = any_bad | (bad[ln] & ok[ln])
+            any_bad = any_bad | ((S[BAD, ln] != 0.0) & ok[ln])
         if any_bad:
             for ln in range(L):
-                if bad[ln] and ok[ln]:
+                if S[BAD, ln] != 0.0 and ok[ln]:
+                    tv = S[TAU_V, ln]
+                    x_next = np.empty(NS)
                     for i in range(NS):
-                        x_hat[i] = _x_hat(prior, i, ln, tau_v[ln], Gn_t)
-                    block, reason = _fail(x_hat, u[ln], x_next[:, ln].copy(), bound)
+                        x_hat[i] = _x_hat(S, PRIOR, i, ln, tv, Gn_t)
+                        x_next[i] = S[X_NEXT + i, ln]
+                    block, reason = _fail(x_hat, S[U, ln], x_next, bound)
                     ok[ln] = False
                     status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
                     alive -= 1
@@ -371,33 +348,34 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             break
         for i in range(NS):
             for ln in range(L):
-                x[i, ln] = x_next[i, ln]
-                prior[i, ln] = prior_next[i, ln]
+                S[X + i, ln] = S[X_NEXT + i, ln]
+                S[PRIOR + i, ln] = S[PRIOR_NEXT + i, ln]
     if hosm and alive > 0:
         # One more measurement and correction give the estimate of the last d.
         for i in range(NM):
-            _noise_lanes(noise, N, i, rng, zig_w, zig_k, zig_f, draw, eps[i], scratch, fast)
-        _measure(x, prior, eps, rows_t, std_t, w_t, obs_t, z, y_meas, inn)
-        _st_lanes(inn, z_int, tau, lam, W, rho, r_tmp, tau_v)
+            _noise_lanes(noise, N, i, rng, zig_w, zig_k, zig_f, draw,
+                         S[EPS + i, :L], scratch, fast)
+        _measure(S, L, X, PRIOR, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t)
+        _st_lanes(S, L, INN, Z_INT, TAU_V, R_TMP, tau, lam, W, rho)
         for ln in range(L):
-            d_hat = tau * z_int[ln] / CE
-            dh2[ln] += (d_hat - d[N - 1]) ** 2
+            d_hat = tau * S[Z_INT, ln] / CE
+            S[DH2, ln] += (d_hat - d[N - 1]) ** 2
         if record:
-            rec_dh[N - 1] = tau * z_int[0] / CE
+            rec_dh[N - 1] = tau * S[Z_INT, 0] / CE
     for ln in range(L):
         if not ok[ln]:
             metrics[ln, :] = np.nan
             continue
-        metrics[ln, 0] = ise[ln]
-        metrics[ln, 1] = iae[ln]
-        metrics[ln, 2] = inn_ise[ln]
-        metrics[ln, 3] = inn_iae[ln]
-        metrics[ln, 4] = math.sqrt(ex2[ln] / N)
-        metrics[ln, 5] = out_ise[ln]
-        metrics[ln, 6] = out_iae[ln]
-        metrics[ln, 7] = max_y[ln]
-        metrics[ln, 8] = max_u[ln]
-        metrics[ln, 9] = math.sqrt(dh2[ln] / N) if hosm else np.nan
+        metrics[ln, 0] = S[ISE, ln]
+        metrics[ln, 1] = S[IAE, ln]
+        metrics[ln, 2] = S[INN_ISE, ln]
+        metrics[ln, 3] = S[INN_IAE, ln]
+        metrics[ln, 4] = math.sqrt(S[EX2, ln] / N)
+        metrics[ln, 5] = S[OUT_ISE, ln]
+        metrics[ln, 6] = S[OUT_IAE, ln]
+        metrics[ln, 7] = S[MAX_Y, ln]
+        metrics[ln, 8] = S[MAX_U, ln]
+        metrics[ln, 9] = math.sqrt(S[DH2, ln] / N) if hosm else np.nan
         metrics[ln, 10] = N
 
 
@@ -446,8 +424,7 @@ def kernel(n: int, m: int) -> Kernel:
     def with_shape(dispatcher):
         @wraps(dispatcher.py_func)
         def call(*args):
-            with _vectoriser_checks():
-                return dispatcher(*args, *like)
+            return dispatcher(*args, *like)
 
         return call
 
