@@ -148,12 +148,27 @@ def _draw(seeds, N: int, m: int, out: np.ndarray) -> None:
         np.random.default_rng(seed).standard_normal(out=out[b // K.LANES, b % K.LANES])
 
 
+def _seed_array(seeds) -> np.ndarray:
+    """``seeds`` as uint64 if they all lie in [0, 2**64) (the usual case), else Python ints.
+
+    An array, not a list, so that reordering 10^5 seeds is one indexing operation
+    (a list comprehension over them took ~10 ms of a 1e5-run batch's ~0.8 s).
+    """
+    if not hasattr(seeds, "__len__"):
+        seeds = list(seeds)
+    try:
+        return np.fromiter(seeds, dtype=np.uint64, count=len(seeds))
+    except (OverflowError, ValueError, TypeError):
+        return np.array([int(s) for s in seeds], dtype=object)
+
+
 def _generator_states(seeds) -> np.ndarray:
     """PCG64 state of ``default_rng(seed)`` for each seed, shape (STATE_ROWS, len(seeds))."""
+    if not isinstance(seeds, np.ndarray):
+        seeds = _seed_array(seeds)
     state = np.empty((_noise.STATE_ROWS, len(seeds)), dtype=np.uint64)
-    small = np.array([s < 2**64 for s in seeds], dtype=bool)
-    if small.all():
-        _noise.seed_lanes(np.array(seeds, dtype=np.uint64), state)
+    if seeds.dtype == np.uint64:
+        _noise.seed_lanes(seeds, state)
         return state
     for b, seed in enumerate(seeds):  # numba's seeding covers 64-bit seeds only
         pcg = np.random.default_rng(seed).bit_generator.state["state"]
@@ -199,7 +214,7 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
     """
     packed = _Packed(cases)
     jobs = (os.cpu_count() or 1) if jobs is None else jobs
-    seeds = [int(s) for s in seeds]
+    seeds = _seed_array(seeds)
     B = len(seeds)
     index = np.zeros(B, dtype=np.int64) if loop_index is None else np.asarray(
         loop_index, dtype=np.int64)
@@ -209,7 +224,7 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
     # never mixes loops, so runs are grouped by loop first (order restores them).
     order = np.argsort(index, kind="stable")
     sorted_index = index[order]
-    sorted_seeds = [seeds[b] for b in order]
+    sorted_seeds = seeds[order]
     blocks = []  # (loop, start, size) over the sorted runs
     for j in np.unique(sorted_index):
         first, last = np.searchsorted(sorted_index, [j, j + 1])
