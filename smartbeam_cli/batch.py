@@ -275,9 +275,10 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
 
 def _result(metrics, status, order, index, cases) -> BatchResult:
     """The BatchResult of runs simulated in ``order``, put back in the caller's order."""
-    inverse = np.empty(len(order), dtype=np.int64)
-    inverse[order] = np.arange(len(order))
-    metrics, status = metrics[inverse], status[inverse]
+    if np.any(order != np.arange(len(order))):  # runs were regrouped by loop
+        inverse = np.empty(len(order), dtype=np.int64)
+        inverse[order] = np.arange(len(order))
+        metrics, status = metrics[inverse], status[inverse]
     messages = [None] * len(order)
     for b in np.flatnonzero(status[:, 0] >= 0):  # only failed runs have a message
         k, block, reason = map(int, status[b])
