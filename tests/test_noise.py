@@ -88,3 +88,22 @@ def test_batch_without_the_compiled_generator_gives_the_same_numbers(fused_case,
     by_numpy = simulate_batch([fused_case], seeds).metrics
     np.testing.assert_array_equal(in_loop, by_numpy)
 
+
+
+def test_seed_types_do_not_change_the_numbers(fused_case):
+    # 64-bit seeds take the uint64 fast path; a batch with a larger seed holds them as
+    # Python ints and seeds every run through numpy; the numbers must not depend on that.
+    alone = simulate_batch([fused_case], [5, 2**64 - 1]).metrics
+    mixed = simulate_batch([fused_case], [5, 2**64 + 1, 2**64 - 1]).metrics
+    from_array = simulate_batch([fused_case], np.array([5, 2**64 - 1], dtype=np.uint64)).metrics
+    from_range = simulate_batch([fused_case], range(5, 6)).metrics
+    np.testing.assert_array_equal(mixed[[0, 2]], alone)
+    np.testing.assert_array_equal(from_array, alone)
+    np.testing.assert_array_equal(from_range, alone[:1])
+
+
+def test_negative_seed_is_refused_as_numpy_refuses_it(fused_case):
+    with pytest.raises(ValueError):
+        np.random.default_rng(-1)
+    with pytest.raises(ValueError):
+        simulate_batch([fused_case], [3, -1])
