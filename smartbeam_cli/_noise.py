@@ -187,7 +187,7 @@ def normal_lanes(state, wi, ki, fi, out, scratch, fast):
         out[ln] = -x if r & _U64(1) else x
         fast[ln] = rabs < ki[idx]
     for ln in range(L):
-        if not fast[ln]:  # about 0.7 % of draws
+        if not fast[ln]:  # 1.5 % of draws (the mean of 1 - ki / 2**52)
             out[ln] = _normal_slow(state, ln, scratch[ln], wi, ki, fi)
 
 
