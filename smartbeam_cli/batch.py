@@ -18,6 +18,7 @@ signal of a single run.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -297,6 +298,18 @@ def simulate_product(cases: Sequence[LoopCase], seeds: Sequence[int],
     seeds = list(seeds)
     return simulate_batch(cases, seeds * len(cases),
                           np.repeat(np.arange(len(cases)), len(seeds)), jobs=jobs)
+
+
+def prepare(case: LoopCase) -> None:
+    """Compile, or load from numba's cache, the compiled loop of ``case``'s loop shape.
+
+    Runs ``case`` for two samples through the batch engine. The first call after
+    installing compiles (~15 s); later ones load the cached code (~0.3 s). Call it
+    before starting worker processes, so that they load the code instead of each
+    compiling it.
+    """
+    short = dataclasses.replace(case, disturbance=np.asarray(case.disturbance)[:2])
+    simulate_batch([short], [0])
 
 
 def simulate_one(case: LoopCase, seed: int) -> SimulationResult:

@@ -245,12 +245,17 @@ def sweep(
         TimeRemainingColumn,
     )
 
-    from smartbeam_cli.sweep import plan_sweep, run_sweep
+    from smartbeam_cli.sweep import plan_sweep, prepare, run_sweep
 
     try:
         plan = plan_sweep(scenario, grid, set_, seeds, seed)
     except SmartbeamError as exc:
         raise _fail(exc) from None
+    # Before the bar and before any worker starts: the workers then load the
+    # compiled loop from the cache instead of each compiling it.
+    with err_console.status("loading the compiled loop (the first run after installing "
+                            "compiles it, ~15 s)"):
+        prepare(plan)
     if out is None:
         out = Path("results") / f"sweep-{plan.raw.get('name', scenario.stem)}"
     columns = (TextColumn("sweep"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),

@@ -254,6 +254,24 @@ def simulate_points(source: str, raw: dict, text: str | None, point_overrides: l
     return pd.concat(frames, ignore_index=True)
 
 
+def prepare(plan: SweepPlan) -> None:
+    """Compile, or load from numba's cache, the batch engine for the plan's first point.
+
+    See :func:`smartbeam_cli.batch.prepare`. A first point whose design fails is
+    left to :func:`run_sweep` to report.
+    """
+    from smartbeam_cli.batch import prepare as prepare_loop
+    from smartbeam_cli.experiment import build, case
+
+    try:
+        exp = build(scenario_from_dict(plan.raw, source=plan.source, text=plan.text,
+                                       overrides=plan.point_overrides(plan.points[0])),
+                    source=plan.source)
+    except SmartbeamError:
+        return
+    prepare_loop(case(exp))
+
+
 def _rows(points, realisations, seeds, metrics: np.ndarray, messages) -> pd.DataFrame:
     """One row per run: the table's columns, built column-wise."""
     frame = pd.DataFrame({

@@ -167,17 +167,23 @@ def test_product_pairs_every_case_with_every_seed():
 
 def test_compiled_loop_is_loaded_from_numbas_cache_in_a_new_process():
     # A loop compiled in one process is reused by the next (a kernel that numba cannot
-    # cache compiles again at every start: 15-18 s before the first batch).
+    # cache compiles again at every start: 15-18 s before the first batch). prepare()
+    # loads it, and the batch after it neither compiles nor loads it again.
     script = (
         "from smartbeam_cli import _kernel\n"
-        "from smartbeam_cli.batch import simulate_batch\n"
+        "from smartbeam_cli.batch import prepare, simulate_batch\n"
         "from smartbeam_cli.experiment import build, case\n"
         "from smartbeam_cli.scenario import load_scenario\n"
         f"c = case(build(load_scenario({str(SCENARIOS / 'fused_hosm.yaml')!r})))\n"
+        "def stats():\n"
+        "    s = _kernel.run_blocks.stats\n"
+        "    print(sum(s.cache_misses.values()), sum(s.cache_hits.values()))\n"
+        "prepare(c)\n"
+        "stats()\n"
         "simulate_batch([c], list(range(70)))\n"
-        "print(sum(_kernel.run_blocks.stats.cache_misses.values()),"
-        " sum(_kernel.run_blocks.stats.cache_hits.values()))\n")
+        "stats()\n")
     runs = [subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                            check=True) for _ in range(2)]
-    misses, hits = map(int, runs[1].stdout.split())
-    assert (misses, hits) == (0, 1), runs[1].stdout
+    after_prepare, after_batch = runs[1].stdout.split("\n")[:2]
+    assert after_prepare.split() == ["0", "1"], runs[1].stdout
+    assert after_batch.split() == ["0", "1"], runs[1].stdout
