@@ -2,10 +2,13 @@
 
 The same per-sample sequence as the reference loop
 :func:`smartbeam_cli.engine.simulate` (measure, fuse, correct, control,
-predict, advance the plant), in the same order of floating-point operations,
-compiled for each loop shape by :func:`kernel`: ``run_lanes`` (a block of runs
-of one loop side by side; also records every signal of a single run) and
-``run_blocks`` (blocks in parallel). Keep it in step with the reference:
+predict, advance the plant), compiled for each loop shape by :func:`kernel`:
+``run_lanes`` (a block of runs of one loop side by side; also records every
+signal of a single run) and ``run_blocks`` (blocks in parallel). Its products
+are summed left to right, where numpy's may group terms otherwise: the two
+agree to ~5e-13 relative on the metrics. No fused multiply-add: LLVM would fuse
+in the vector code and not in the scalar remainder, and a run's numbers would
+depend on its place in the batch. Keep it in step with the reference:
 ``tests/test_batch.py`` checks that they agree on every block combination.
 
 Integer codes (the engine's packing in :mod:`smartbeam_cli.batch` is the only
@@ -194,7 +197,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
               ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, rng, zig_w,
               zig_k, zig_f, metrics, status, record, rec_x, rec_xh, rec_z, rec_ym, rec_u,
               rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like):
-    """Simulate L <= LANES runs of one loop together, in the reference loop's order of operations.
+    """Simulate L <= LANES runs of one loop together, as the reference loop does one.
 
     ``st`` = (tau, lam, W, rho, C E_tau) of the HOSM observer. The standard-normal
     noise, scaled here by ``std``, comes from ``noise`` of shape (>= L, N + 1, m),
