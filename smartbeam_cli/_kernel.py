@@ -5,7 +5,7 @@ The same per-sample sequence as the reference loop
 predict, advance the plant), compiled for each loop shape by :func:`kernel`:
 ``run_lanes`` (a block of runs of one loop side by side; also records every
 signal of a single run) and ``run_blocks`` (blocks in parallel). Its products
-are summed left to right, where numpy's may group terms otherwise: the two
+are summed left to right, where numpy's (BLAS) may group or fuse terms: the two
 agree to ~5e-13 relative on the metrics. No fused multiply-add: LLVM would fuse
 in the vector code and not in the scalar remainder, and a run's numbers would
 depend on its place in the batch. Keep it in step with the reference:
