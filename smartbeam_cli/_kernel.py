@@ -6,9 +6,9 @@ predict, advance the plant), compiled for each loop shape by :func:`kernel`:
 ``run_lanes`` (a block of runs of one loop side by side; also records every
 signal of a single run) and ``run_blocks`` (blocks in parallel). Its products
 are summed left to right, where numpy's (BLAS) may group or fuse terms: the two
-agree to ~5e-13 relative on the metrics. No fused multiply-add: LLVM would fuse
-in the vector code and not in the scalar remainder, and a run's numbers would
-depend on its place in the batch. Keep it in step with the reference:
+agree to ~5e-13 relative on the metrics. No fused multiply-add: with it (15 %
+faster) a run's numbers depended on its place in the batch, the vector code and
+the scalar remainder loops fusing differently. Keep it in step with the reference:
 ``tests/test_batch.py`` checks that they agree on every block combination.
 
 Integer codes (the engine's packing in :mod:`smartbeam_cli.batch` is the only
