@@ -229,20 +229,16 @@ def simulate_points(source: str, raw: dict, text: str | None, point_overrides: l
     fails gives a failed row; the others are unaffected. Module-level so that
     worker processes and Dask can run it.
     """
-    from smartbeam_cli.experiment import build, case
-
     frames: list[pd.DataFrame] = []
     groups: dict[tuple, list[tuple[int, LoopCase]]] = {}
     for pid, ovr in zip(point_ids, point_overrides, strict=True):
         try:
-            exp = build(scenario_from_dict(raw, source=source, overrides=ovr, text=text),
-                        source=source)
+            c = _point_case(source, raw, text, ovr)
         except SmartbeamError as exc:
             nan = np.full((len(seeds), len(METRICS)), np.nan)
             frames.append(_rows([pid] * len(seeds), np.arange(len(seeds)), seeds, nan,
                                 [f"design: {exc.reason}"] * len(seeds)))
             continue
-        c = case(exp)
         groups.setdefault((c.loop.plant.n, len(c.loop.sensors), len(c.disturbance)),
                           []).append((pid, c))
     for members in groups.values():
@@ -261,15 +257,21 @@ def prepare(plan: SweepPlan) -> None:
     left to :func:`run_sweep` to report.
     """
     from smartbeam_cli.batch import prepare as prepare_loop
-    from smartbeam_cli.experiment import build, case
 
     try:
-        exp = build(scenario_from_dict(plan.raw, source=plan.source, text=plan.text,
-                                       overrides=plan.point_overrides(plan.points[0])),
-                    source=plan.source)
+        first = _point_case(plan.source, plan.raw, plan.text,
+                            plan.point_overrides(plan.points[0]))
     except SmartbeamError:
         return
-    prepare_loop(case(exp))
+    prepare_loop(first)
+
+
+def _point_case(source: str, raw: dict, text: str | None, overrides: list[str]) -> LoopCase:
+    """The loop of one grid point: the scenario with the point's overrides, designed."""
+    from smartbeam_cli.experiment import build, case
+
+    return case(build(scenario_from_dict(raw, source=source, overrides=overrides, text=text),
+                      source=source))
 
 
 def _rows(points, realisations, seeds, metrics: np.ndarray, messages) -> pd.DataFrame:
