@@ -97,6 +97,19 @@ def _st_lanes(S, L, E_FREE, Z_INT, TAU_V, R, tau, lam, W, rho):
         S[TAU_V, ln] = tau * v
 
 
+@_inline
+def _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d_prev):
+    """Disturbance estimate tau z / (C E_tau) of every lane into row ``D_EST``.
+
+    Its squared error against ``d_prev``, the disturbance it estimates (that of
+    the previous sample), is added to row ``DH2``.
+    """
+    for ln in range(L):
+        d_hat = tau * S[Z_INT, ln] / CE
+        S[DH2, ln] += (d_hat - d_prev) ** 2
+        S[D_EST, ln] = d_hat
+
+
 @_jit
 def _vector_fault(v, bound):
     """NONFINITE or BOUND for the first fault of the vector ``v``, -1 if none."""
@@ -260,11 +273,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
         if hosm:
             _st_lanes(S, L, INN, Z_INT, TAU_V, R_TMP, tau, lam, W, rho)
             if k > 0:
-                dprev = d[k - 1]
-                for ln in range(L):
-                    d_hat = tau * S[Z_INT, ln] / CE
-                    S[DH2, ln] += (d_hat - dprev) ** 2
-                    S[D_EST, ln] = d_hat
+                _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[k - 1])
                 if record:
                     rec_dh[k - 1] = S[D_EST, 0]
         if record:
@@ -339,11 +348,9 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             for ln in range(L):
                 if S[BAD, ln] != 0.0 and ok[ln]:
                     tv = S[TAU_V, ln]
-                    x_next = np.empty(NS)
                     for i in range(NS):
                         x_hat[i] = _x_hat(S, PRIOR, i, ln, tv, Gn_t)
-                        x_next[i] = S[X_NEXT + i, ln]
-                    block, reason = _fail(x_hat, S[U, ln], x_next, bound)
+                    block, reason = _fail(x_hat, S[U, ln], S[X_NEXT:X_NEXT + NS, ln], bound)
                     ok[ln] = False
                     status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
                     alive -= 1
@@ -360,11 +367,9 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
                          S[EPS + i, :L], scratch, fast)
         _measure(S, L, X, PRIOR, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t)
         _st_lanes(S, L, INN, Z_INT, TAU_V, R_TMP, tau, lam, W, rho)
-        for ln in range(L):
-            d_hat = tau * S[Z_INT, ln] / CE
-            S[DH2, ln] += (d_hat - d[N - 1]) ** 2
+        _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[N - 1])
         if record:
-            rec_dh[N - 1] = tau * S[Z_INT, 0] / CE
+            rec_dh[N - 1] = S[D_EST, 0]
     for ln in range(L):
         if not ok[ln]:
             metrics[ln, :] = np.nan
