@@ -100,8 +100,8 @@ def cached(kind: str, inputs: dict, compute: Callable[[], dict[str, np.ndarray]]
     except (OSError, ValueError, EOFError, KeyError):
         pass
     result = _remember(key, compute())
+    from smartbeam_cli.atomic import write_files_atomically
     from smartbeam_cli.errors import OutputError
-    from smartbeam_cli.output import write_files_atomically
 
     buf = io.BytesIO()
     np.savez(buf, **result)

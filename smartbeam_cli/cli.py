@@ -82,8 +82,9 @@ def _load_rerun(path: Path, overrides: list[str] | None):
 def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
              engine: str = "auto"):
     """Run one scenario and write its folder; return its metrics document."""
+    from smartbeam_cli.atomic import write_folder_atomically
     from smartbeam_cli.experiment import metrics_document, run
-    from smartbeam_cli.output import metrics_frame, to_json, write_folder_atomically
+    from smartbeam_cli.output import RUN_FILES, metrics_frame, to_json
 
     if rerun is not None:
         experiment, recorded_seed = _load_rerun(rerun, overrides)
@@ -97,7 +98,7 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
         "metrics.json": to_json(doc),
         "metrics.csv": metrics_frame(metrics).to_csv(index=False),
         "timeseries.csv": result.to_pandas().to_csv(index=False, float_format="%.10g"),
-    })
+    }, replaces=RUN_FILES)
     return experiment, doc
 
 
@@ -155,14 +156,15 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
     for name, value in doc["metrics"].items():
         table.add_row(name, _fmt(value), doc["definitions"][name]["unit"])
     console.print(table)
-    console.print(f"wrote {out / doc['scenario']}/", highlight=False)
+    console.print(f"wrote {out / doc['scenario']}/", highlight=False, markup=False)
 
 
 @app.command()
 def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML files.")],
             out: OutOpt = Path("results"), seed: SeedOpt = None) -> None:
     """Run several scenarios and lay out the paper's Tables 3-5 side by side."""
-    from smartbeam_cli.output import long_frame, paper_tables, table_json, write_files_atomically
+    from smartbeam_cli.atomic import write_files_atomically
+    from smartbeam_cli.output import long_frame, paper_tables, table_json
 
     docs, failed = [], []
     for path in scenarios:
@@ -177,7 +179,7 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
             # complete and the interrupted one left nothing; tables need every scenario.
             err_console.print(f"interrupted: {len(docs)} of {len(scenarios)} scenarios "
                               f"finished (their folders in {out}/ are complete); no tables "
-                              "written", highlight=False)
+                              "written", highlight=False, markup=False)
             raise typer.Exit(code=130) from None
     try:
         tables = paper_tables(docs)
@@ -187,10 +189,13 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
     for name, df in tables.items():
         files[f"{name}.csv"] = df.to_csv()
         files[f"{name}.json"] = table_json(df)
-    try:
-        write_files_atomically(out, files)
-    except SmartbeamError as exc:
-        raise _fail(exc) from None
+    if not failed:
+        # Tables of a partial set of scenarios would replace complete ones: written only
+        # when every scenario ran.
+        try:
+            write_files_atomically(out, files)
+        except SmartbeamError as exc:
+            raise _fail(exc) from None
     titles = {"table3": "Table 3: observer output-estimation indices",
               "table4": "Table 4: closed loop with the HOSM observer",
               "table5": "Table 5: closed loop with the conventional observer"}
@@ -204,11 +209,13 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         for label, row in df.iterrows():
             table.add_row(str(label), *[_fmt(v) for v in row])
         console.print(table)
-    console.print(f"wrote {', '.join(sorted(files))} to {out}/", highlight=False)
     if failed:
         err_console.print(f"{len(failed)} of {len(scenarios)} scenarios failed: "
-                          f"{', '.join(map(str, failed))}", highlight=False, soft_wrap=True)
+                          f"{', '.join(map(str, failed))}; tables not written (a partial set "
+                          "never replaces complete tables)", highlight=False, markup=False,
+                          soft_wrap=True)
         raise typer.Exit(code=2)
+    console.print(f"wrote {', '.join(sorted(files))} to {out}/", highlight=False, markup=False)
 
 
 @app.command()
@@ -261,7 +268,7 @@ def sweep(
     columns = (TextColumn("sweep"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
                TextColumn("{task.fields[rate]} runs/s"), TimeElapsedColumn(),
                TextColumn("eta"), TimeRemainingColumn())
-    with Progress(*columns, console=err_console, transient=False) as bar:
+    with Progress(*columns, console=err_console, transient=True) as bar:
         task = bar.add_task("runs", total=plan.n_runs, rate="-")
         started = bar.get_time()
         first = [None]
@@ -285,15 +292,15 @@ def sweep(
         except KeyboardInterrupt:
             bar.stop()
             err_console.print(f"interrupted: finished points are kept in {out}/.journal; "
-                              "rerun the same command with --resume", highlight=False)
+                              "rerun the same command with --resume", highlight=False, markup=False)
             raise typer.Exit(code=130) from None
     console.print(f"{outcome.n_points} points x {len(plan.seeds)} seeds = {outcome.n_runs} runs"
                   + (f" ({outcome.resumed_points} points resumed)" if outcome.resumed_points
                      else "") + f"; wrote sweep.csv, sweep.parquet, summary.csv to {out}/",
-                  highlight=False)
+                  highlight=False, markup=False)
     if outcome.n_failed:
         err_console.print(f"{outcome.n_failed} of {outcome.n_runs} runs failed (status and "
-                          "message columns of sweep.csv)", highlight=False)
+                          "message columns of sweep.csv)", highlight=False, markup=False)
         raise typer.Exit(code=2)
 
 
@@ -315,7 +322,13 @@ def reproduce(
                                           help="Draw the figures (matplotlib).")] = True,
 ) -> None:
     """Reproduce the paper: Tables 3-5 with CIs over seeds, claims, noise study, REPORT.md."""
-    from smartbeam_cli.reproduce import evaluate_claims, run_study, write_reproduction
+    from smartbeam_cli.atomic import check_replaceable
+    from smartbeam_cli.reproduce import (
+        REPRODUCTION_FILES,
+        evaluate_claims,
+        run_study,
+        write_reproduction,
+    )
 
     if jobs is not None:
         import numba
@@ -323,6 +336,8 @@ def reproduce(
         numba.set_num_threads(min(jobs, numba.config.NUMBA_NUM_THREADS))
     command = f"smartbeam reproduce --seeds {seeds} --noise-seeds {noise_seeds}"
     try:
+        # Before minutes of work: is --out a folder reproduce may replace?
+        check_replaceable(out, REPRODUCTION_FILES)
         with console.status("simulating the six cases, the open loop and the noise study"):
             study = run_study(scenarios, open_loop, seeds, noise_seeds)
         with console.status("writing tables, figures and REPORT.md"):
@@ -336,7 +351,8 @@ def reproduce(
     for c in evaluate_claims(study.metrics):
         table.add_row(c["statement"], c["verdict"], f"{100 * c['fraction']:.1f} %")
     console.print(table)
-    console.print(f"wrote {len(names)} files to {out}/ (see {out}/REPORT.md)", highlight=False)
+    console.print(f"wrote {len(names)} files to {out}/ (see {out}/REPORT.md)", highlight=False,
+                  markup=False)
 
 
 @app.command()
@@ -382,7 +398,7 @@ def validate(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML
             _print_error(exc)
         else:
             _warn_soft_checks(experiment, path)
-            console.print(f"ok: {path}", highlight=False)
+            console.print(f"ok: {path}", highlight=False, markup=False)
     if failed:
         raise typer.Exit(code=2)
 

@@ -1,16 +1,12 @@
-"""Writing results: atomic folders and the paper-style tables."""
+"""Result documents and the paper-style tables (pandas); writing them safely is :mod:`atomic`."""
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
-from pathlib import Path
 
 import pandas as pd
 
-from smartbeam_cli.errors import OutputError, SmartbeamError
+from smartbeam_cli.errors import SmartbeamError
 from smartbeam_cli.metrics import DEFINITIONS
 
 #: Columns of the paper's tables, in the paper's order.
@@ -18,87 +14,8 @@ TABLE3_METRICS = ("observer_ise", "observer_iae")
 CLOSED_LOOP_METRICS = ("output_ise", "output_iae", "max_abs_output", "max_abs_control")
 #: Which observer kind fills which closed-loop table (paper: Table 4 HOSM, Table 5 conventional).
 CLOSED_LOOP_TABLES = {"table4": "hosm", "table5": "luenberger"}
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-#: Mode of written files: what a plain open() would give (mkstemp's is 0600).
-FILE_MODE = 0o666 & ~_umask()
-
-
-def _write(path, content: str | bytes) -> None:
-    """Write text (UTF-8, no newline translation) or bytes, flush to disk, set FILE_MODE."""
-    if isinstance(content, bytes):
-        fh = open(path, "wb")
-    else:
-        fh = open(path, "w", encoding="utf-8", newline="")
-    with fh:
-        fh.write(content)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.chmod(path, FILE_MODE)
-
-
-def _output_error(exc: OSError, where: Path) -> OutputError:
-    return OutputError(f"cannot write results: {exc.strerror or exc}", source=str(where))
-
-
-def write_folder_atomically(target: Path, files: dict[str, str | bytes]) -> None:
-    """Write ``files`` (name -> text or bytes) as the folder ``target``, replacing it as a whole.
-
-    The files are written into a temporary folder beside ``target`` and renamed
-    into place, so a reader sees either the old folder or the new one, never a
-    half-written mix; an interruption leaves only a hidden temporary folder.
-    """
-    target = Path(target)
-    if target.exists() and not target.is_dir():
-        raise OutputError("exists and is not a folder; refusing to replace it", source=str(target))
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-    except OSError as exc:
-        raise _output_error(exc, target) from None
-    try:
-        for name, content in files.items():
-            _write(staging / name, content)
-        old = None
-        if target.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
-            os.rename(target, old / target.name)
-        os.rename(staging, target)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except OSError as exc:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise _output_error(exc, target) from None
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-
-
-def write_files_atomically(folder: Path, files: dict[str, str | bytes]) -> None:
-    """Write each file of ``files`` into ``folder`` by temp file + rename (per file)."""
-    folder = Path(folder)
-    for name, content in files.items():
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=folder)
-        except OSError as exc:
-            raise _output_error(exc, folder) from None
-        os.close(fd)
-        try:
-            _write(tmp, content)
-            os.replace(tmp, folder / name)
-        except OSError as exc:
-            Path(tmp).unlink(missing_ok=True)
-            raise _output_error(exc, folder / name) from None
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+#: What a ``run`` result folder holds: the only names it may hold to be replaced.
+RUN_FILES = ("metrics.json", "metrics.csv", "timeseries.csv")
 
 
 def to_json(obj) -> str:

@@ -362,6 +362,11 @@ def shipped_scale(study: Study) -> float:
     return scales.pop()
 
 
+#: What a reproduction folder holds (``fnmatch`` patterns): an existing ``--out`` is replaced
+#: only if it holds nothing else, so a user's own folder is never taken for one.
+REPRODUCTION_FILES = ("REPORT.md", "claims.json", "*.csv", "*.json", "fig*.png", "fig*.svg")
+
+
 def write_reproduction(study: Study, out: Path, command: str,
                        with_figures: bool = True) -> list[str]:
     """Write every table, the claims, the noise study, the figures and REPORT.md to ``out``.
@@ -369,7 +374,8 @@ def write_reproduction(study: Study, out: Path, command: str,
     ``out`` is replaced as a whole (staged, then renamed). Returns the file names.
     """
     from smartbeam_cli._json import finite_or_none
-    from smartbeam_cli.output import to_json, write_folder_atomically
+    from smartbeam_cli.atomic import write_folder_atomically
+    from smartbeam_cli.output import to_json
     from smartbeam_cli.report import report
 
     tabs = tables(study)
@@ -388,10 +394,10 @@ def write_reproduction(study: Study, out: Path, command: str,
 
         files.update(all_figures(study, summary, best_scale(summary)))
     files["REPORT.md"] = report(study, tabs, summary, command)
-    write_folder_atomically(out, files)
+    write_folder_atomically(out, files, replaces=REPRODUCTION_FILES)
     return sorted(files)
 
 
 __all__ = ["CLAIMS", "Study", "best_scale", "evaluate_claims", "geometric_mean_ratio",
            "holding_ranges", "noise_summary", "run_study", "shipped_scale", "tables", "verdict",
-           "write_reproduction"]
+           "write_reproduction", "REPRODUCTION_FILES"]

@@ -29,6 +29,14 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Vector = list[FiniteFloat]
+#: A result folder's name: one safe path component. It cannot be ``.`` or ``..``, hold a
+#: separator or a control character, or start with ``.`` (smartbeam's hidden staging
+#: folders) or ``-`` (read as an option by shell tools).
+ResultName = Annotated[str, Field(min_length=1, max_length=100,
+                                  pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$",
+                                  description="results folder name: letters, digits, _ . -, "
+                                              "not starting with . or -, at most 100 "
+                                              "characters")]
 Matrix = list[list[FiniteFloat]]
 
 
@@ -137,7 +145,7 @@ class SegmentSpec(_Spec):
 class Scenario(_Spec):
     """A whole experiment."""
 
-    name: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")]
+    name: ResultName
     description: str = ""
     seed: Annotated[int, Field(ge=0)] = Field(description="seed of the noise generator")
     plant: PlantSpec

@@ -14,7 +14,7 @@ import hashlib
 import json
 import math
 import multiprocessing
-import shutil
+import re
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -305,44 +305,109 @@ def _tasks(plan: SweepPlan) -> list[list[int]]:
     return [ids[i: i + per_task] for i in range(0, len(ids), per_task)]
 
 
-class _Journal:
-    """Finished tasks of an unfinished sweep, one Parquet file each, in ``<out>/.journal``."""
+#: What a sweep's folder holds: an existing ``--out`` is replaced only if it holds nothing else.
+JOURNAL = ".journal"
+SWEEP_FILES = ("sweep.csv", "sweep.parquet", "summary.csv", "sweep.json", JOURNAL)
+_TASK_FILE = re.compile(r"^task-(\d{6})\.parquet$")
 
-    def __init__(self, out: Path, fingerprint: str, n_tasks: int):
-        self.dir = out / ".journal"
+
+class _Journal:
+    """Finished tasks of an unfinished sweep, one Parquet file each, in ``<out>/.journal``.
+
+    Each task file carries, in its Parquet metadata, the sweep's fingerprint, its task
+    id and its row count; a file that is truncated, from another sweep, misnamed or
+    unknown is refused, never merged. The journal folder is created whole (with its
+    manifest) and removed with the old output folder when the results replace it.
+    """
+
+    def __init__(self, out: Path, fingerprint: str, tasks: list[list[int]], n_seeds: int):
+        self.dir = out / JOURNAL
         self.fingerprint = fingerprint
-        self.n_tasks = n_tasks
+        self.tasks = tasks
+        self.n_seeds = n_seeds
+
+    def _damaged(self, what: str, name: str = "manifest.json") -> ScenarioError:
+        return ScenarioError(f"{what}; the journal is not smartbeam's to repair or discard: "
+                             "remove it yourself or choose another --out",
+                             source=str(self.dir / name))
 
     def existing(self) -> dict | None:
-        try:
-            return json.loads((self.dir / "manifest.json").read_text())
-        except (OSError, ValueError):
+        """The manifest of the journal in the folder, None if there is none.
+
+        Raises
+        ------
+        ScenarioError
+            The journal folder exists but its manifest is missing or garbage.
+        """
+        if not self.dir.exists() and not self.dir.is_symlink():
             return None
+        try:
+            manifest = json.loads((self.dir / "manifest.json").read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise self._damaged("sweep journal without a manifest") from None
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise self._damaged(f"unreadable sweep manifest ({type(exc).__name__})") from None
+        if not (isinstance(manifest, dict) and isinstance(manifest.get("fingerprint"), str)
+                and isinstance(manifest.get("tasks"), int)):
+            raise self._damaged("not a smartbeam sweep manifest")
+        return manifest
 
     def start(self) -> None:
-        from smartbeam_cli.output import write_files_atomically
+        from smartbeam_cli.atomic import write_folder_atomically
 
-        shutil.rmtree(self.dir, ignore_errors=True)
-        write_files_atomically(self.dir, {"manifest.json": json.dumps(
-            {"fingerprint": self.fingerprint, "tasks": self.n_tasks})})
+        write_folder_atomically(self.dir, {"manifest.json": json.dumps(
+            {"fingerprint": self.fingerprint, "tasks": len(self.tasks)})})
 
     def done(self) -> dict[int, pd.DataFrame]:
+        """Every journaled task, checked against this sweep.
+
+        Raises
+        ------
+        ScenarioError
+            Naming the first file that is not a whole task file of this sweep.
+        """
+        import pyarrow.parquet as pq
+
+        from smartbeam_cli.atomic import STAGING_PREFIX
+
         frames = {}
-        for f in sorted(self.dir.glob("task-*.parquet")):
-            frames[int(f.stem.split("-")[1])] = pd.read_parquet(f)
+        for f in sorted(self.dir.iterdir()):
+            if f.name == "manifest.json" or f.name.startswith(STAGING_PREFIX):
+                continue  # a killed writer's temp file: removed by the next write
+            match = _TASK_FILE.match(f.name)
+            if not match or int(match[1]) >= len(self.tasks):
+                raise self._damaged("not a task file of this sweep", f.name)
+            task = int(match[1])
+            try:
+                table = pq.read_table(f)
+                meta = json.loads((table.schema.metadata or {})[b"smartbeam"])
+            except Exception as exc:  # pyarrow raises several unrelated types
+                raise self._damaged(f"unreadable task file ({type(exc).__name__})",
+                                    f.name) from None
+            expected = len(self.tasks[task]) * self.n_seeds
+            if meta.get("fingerprint") != self.fingerprint or meta.get("task") != task:
+                raise self._damaged("task file of another sweep or task", f.name)
+            if table.num_rows != expected or meta.get("rows") != expected:
+                raise self._damaged(f"task file has {table.num_rows} rows, not {expected}",
+                                    f.name)
+            frames[task] = table.to_pandas()
         return frames
 
     def save(self, task: int, frame: pd.DataFrame) -> None:
         import io
 
-        from smartbeam_cli.output import write_files_atomically
+        import pyarrow as pa
+        import pyarrow.parquet as pq
 
+        from smartbeam_cli.atomic import write_files_atomically
+
+        table = pa.Table.from_pandas(frame, preserve_index=False)
+        meta = dict(table.schema.metadata or {})
+        meta[b"smartbeam"] = json.dumps({"fingerprint": self.fingerprint, "task": task,
+                                         "rows": len(frame)}).encode()
         buf = io.BytesIO()
-        frame.to_parquet(buf, index=False)
+        pq.write_table(table.replace_schema_metadata(meta), buf)
         write_files_atomically(self.dir, {f"task-{task:06d}.parquet": buf.getvalue()})
-
-    def remove(self) -> None:
-        shutil.rmtree(self.dir, ignore_errors=True)
 
 
 def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
@@ -372,9 +437,12 @@ def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
         ``out`` holds an unfinished sweep and ``resume`` is off, or holds a
         different sweep than the plan and ``resume`` is on.
     """
+    from smartbeam_cli.atomic import check_replaceable
+
     out = Path(out)
+    check_replaceable(out, SWEEP_FILES)
     tasks = _tasks(plan)
-    journal = _Journal(out, plan.fingerprint(), len(tasks))
+    journal = _Journal(out, plan.fingerprint(), tasks, len(plan.seeds))
     previous = journal.existing()
     finished: dict[int, pd.DataFrame] = {}
     if previous is not None and not resume:
@@ -426,8 +494,8 @@ def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
 
     table = pd.concat([finished[t] for t in sorted(finished)], ignore_index=True)
     table = _with_axes(plan, table).sort_values(["point", "realisation"], kind="stable")
+    # Replaces the whole folder, the journal with it.
     _write_results(plan, out, table.reset_index(drop=True))
-    journal.remove()
     return SweepOutcome(out, len(plan.points), len(table), int((table.status != "ok").sum()),
                         resumed_points)
 
@@ -495,7 +563,8 @@ def summarise(plan: SweepPlan, table: pd.DataFrame, confidence: float = 0.95) ->
 def _write_results(plan: SweepPlan, out: Path, table: pd.DataFrame) -> None:
     import io
 
-    from smartbeam_cli.output import to_json, write_files_atomically
+    from smartbeam_cli.atomic import write_folder_atomically
+    from smartbeam_cli.output import to_json
 
     parquet = io.BytesIO()
     table.to_parquet(parquet, index=False)
@@ -514,9 +583,9 @@ def _write_results(plan: SweepPlan, out: Path, table: pd.DataFrame) -> None:
                     "seed": "noise seed: rerun with smartbeam run --seed SEED --set KEY=VALUE",
                     "status": "ok or failed", "message": "why a run failed"},
     }
-    write_files_atomically(out, {
+    write_folder_atomically(out, {
         "sweep.csv": table.to_csv(index=False, float_format="%.10g"),
         "sweep.parquet": parquet.getvalue(),
         "summary.csv": summarise(plan, table).to_csv(index=False, float_format="%.10g"),
         "sweep.json": to_json(description),
-    })
+    }, replaces=SWEEP_FILES)

@@ -360,18 +360,23 @@ def test_engine_names_a_non_finite_block(plant):
         simulate(paper_loop(plant), d, np.random.default_rng(0))
 
 
-def test_compare_goes_on_after_a_failed_scenario(tmp_path):
+def test_compare_goes_on_after_a_failed_scenario_and_keeps_the_complete_tables(tmp_path):
     bad = scenario_file(tmp_path, lambda r: (r.update(name="diverges"),
                                              r["plant"].update(state_bound=1e-3)),
                         name="diverges.yaml")
     out = tmp_path / "out"
-    res = invoke("compare", bad, *PAPER, "--out", out)
-    assert res.exit_code == 2
-    assert "diverges.yaml" in res.stderr and "1 of 7 scenarios failed" in res.stderr
-    assert not (out / "diverges").exists()
-    for p in PAPER:
-        assert (out / p.stem / "metrics.json").exists()
+    assert invoke("compare", *PAPER, "--out", out).exit_code == 0
+    tables = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     assert pd.read_csv(out / "table3.csv").shape[0] == 3
+    res = invoke("compare", bad, *PAPER[:2], "--out", out)
+    assert res.exit_code == 2
+    assert "diverges.yaml" in res.stderr and "1 of 3 scenarios failed" in res.stderr
+    assert "tables not written" in res.stderr
+    assert not (out / "diverges").exists()
+    for p in PAPER[:2]:
+        assert (out / p.stem / "metrics.json").exists()
+    # The partial set (two scenarios) did not replace the six-scenario tables.
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == tables
 
 
 def test_provenance_and_rerun_from_metrics_json(tmp_path):
@@ -402,7 +407,7 @@ def test_run_needs_exactly_one_source(tmp_path, args, reason):
 
 def test_ctrl_c_during_compare_keeps_finished_results_and_leaves_no_partial_files(
         tmp_path, monkeypatch):
-    import smartbeam_cli.output as output
+    import smartbeam_cli.atomic as output
 
     out = tmp_path / "out"
     # A previous complete result of the third scenario must survive the interruption whole.
@@ -434,13 +439,13 @@ def test_ctrl_c_during_compare_keeps_finished_results_and_leaves_no_partial_file
 
 
 def test_a_file_where_a_result_folder_should_go_is_refused_not_replaced(tmp_path):
+    from smartbeam_cli.atomic import write_files_atomically, write_folder_atomically
     from smartbeam_cli.errors import OutputError
-    from smartbeam_cli.output import write_files_atomically, write_folder_atomically
 
     f = tmp_path / "results"
     f.write_text("mine")
     with pytest.raises(OutputError, match="exists and is not a folder"):
         write_folder_atomically(f, {"a.csv": "x"})
-    with pytest.raises(OutputError, match="cannot write results"):
+    with pytest.raises(OutputError, match="exists and is not a folder"):
         write_files_atomically(f, {"a.csv": "x"})
     assert f.read_text() == "mine" and [p.name for p in tmp_path.iterdir()] == ["results"]

@@ -1,0 +1,349 @@
+"""Writing results safely: locked, atomic replacement of result folders and files.
+
+It imports nothing of smartbeam's but its errors, so every module may use it. What it
+may touch: only the output folder it is given and, inside that folder's parent,
+its own hidden staging entries (``.smartbeam-tmp-*``). It never removes anything it
+did not stage itself, except stale staging entries that a killed smartbeam process left
+(recognised by their name and by nobody holding their lock).
+
+How a result folder is replaced (:func:`write_folder_atomically`):
+
+1. Under an exclusive ``flock`` on the parent folder, a staging folder
+   ``.smartbeam-tmp-<name>.<random>`` is made beside the target and locked by its
+   writer for as long as it lives.
+2. The files are written into it (each flushed to disk), without the parent lock,
+   so concurrent writers of different folders do not wait for each other's I/O.
+3. Under the parent lock again: stale staging entries (whose lock nobody holds:
+   their process died) are removed, the existing folder is checked to hold only
+   files smartbeam writes there, and the staging folder and the target are
+   exchanged in one ``renameat2(RENAME_EXCHANGE)`` (Linux; ``renamex_np(RENAME_SWAP)``
+   on macOS). The old folder, now at the staging path, is removed.
+
+A reader that looks the folder up by its path sees the old folder or the new one,
+complete, and never neither. Writers of one folder are serialised by the lock, so the
+last to finish wins whole. Where no exchange is available (another OS, or a file system
+that refuses it), the old folder is renamed away and the new one renamed in, still
+under the lock: a reader may then find the folder missing for that instant.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import errno
+import fnmatch
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+from smartbeam_cli.errors import OutputError
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - Windows: no advisory locks on folders
+    fcntl = None
+
+#: Prefix of every staging entry (folder or file) smartbeam makes; hidden, and named so
+#: that no result of a user's can be mistaken for one.
+STAGING_PREFIX = ".smartbeam-tmp-"
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+#: Mode of written files: what a plain open() would give (mkstemp's is 0600).
+FILE_MODE = 0o666 & ~_umask()
+#: Mode of written folders: what a plain mkdir() would give (mkdtemp's is 0700).
+FOLDER_MODE = 0o777 & ~_umask()
+
+
+def _write(path, content: str | bytes) -> None:
+    """Write text (UTF-8, no newline translation) or bytes, flush to disk, set FILE_MODE."""
+    if isinstance(content, bytes):
+        fh = open(path, "wb")
+    else:
+        fh = open(path, "w", encoding="utf-8", newline="")
+    with fh:
+        fh.write(content)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.chmod(path, FILE_MODE)
+
+
+def _output_error(exc: OSError, where: Path) -> OutputError:
+    return OutputError(f"cannot write results: {exc.strerror or exc}", source=str(where))
+
+
+# --------------------------------------------------------------------------- locks
+
+
+@contextlib.contextmanager
+def _locked(folder: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``folder`` itself (no lock file is left behind)."""
+    if fcntl is None:  # pragma: no cover
+        yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
+
+
+def _hold(path: Path) -> int | None:
+    """Open ``path`` and lock it for this process's lifetime of the fd; the fd."""
+    if fcntl is None:  # pragma: no cover
+        return None
+    fd = os.open(path, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return fd
+
+
+def _release(fd: int | None) -> None:
+    if fd is not None:
+        os.close(fd)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+
+
+def _clean_stale(folder: Path) -> list[str]:
+    """Remove staging entries in ``folder`` whose writer died; return their names.
+
+    A live writer holds an ``flock`` on its staging entry; the kernel drops it when the
+    process ends, however it ends (SIGKILL included). Call with ``folder`` locked.
+    """
+    removed = []
+    if fcntl is None:  # pragma: no cover - without locks, liveness cannot be told
+        return removed
+    try:
+        entries = [e for e in os.scandir(folder) if e.name.startswith(STAGING_PREFIX)]
+    except OSError:
+        return removed
+    for entry in entries:
+        path = Path(entry.path)
+        try:
+            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue  # a live writer's
+        try:
+            _remove(path)
+            removed.append(entry.name)
+        finally:
+            os.close(fd)
+    return removed
+
+
+# --------------------------------------------------------------------------- exchange
+
+
+def _libc_exchange():
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+    except OSError:  # pragma: no cover
+        return None
+    if sys.platform.startswith("linux") and hasattr(libc, "renameat2"):
+        fn = libc.renameat2
+        fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
+                       ctypes.c_uint]
+        return lambda a, b: fn(-100, a, -100, b, 2)  # AT_FDCWD, RENAME_EXCHANGE
+    if sys.platform == "darwin" and hasattr(libc, "renamex_np"):  # pragma: no cover
+        fn = libc.renamex_np
+        fn.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint]
+        return lambda a, b: fn(a, b, 2)  # RENAME_SWAP
+    return None  # pragma: no cover
+
+
+_EXCHANGE = _libc_exchange()
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two existing paths in one atomic step; False where the system cannot."""
+    if _EXCHANGE is None:  # pragma: no cover
+        return False
+    if _EXCHANGE(os.fsencode(a), os.fsencode(b)) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False  # e.g. a file system without RENAME_EXCHANGE
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _fsync_dir(folder: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+# --------------------------------------------------------------------------- folders
+
+
+def _resolved(target: Path) -> Path:
+    """``target`` with its parent's symbolic links resolved and ``.``/``..`` folded."""
+    target = Path(os.path.abspath(target))
+    if not target.name:
+        raise OutputError("is the file-system root; refusing to replace it", source=str(target))
+    return target.parent.resolve() / target.name
+
+
+def check_replaceable(target: Path, replaces: Iterable[str]) -> None:
+    """Refuse unless ``target`` is absent or a folder holding only names in ``replaces``.
+
+    Parameters
+    ----------
+    target : Path
+        The folder a command would replace as a whole.
+    replaces : iterable of str
+        ``fnmatch`` patterns of the entries smartbeam writes into such a folder.
+
+    Raises
+    ------
+    OutputError
+        ``target`` is a file, a symbolic link, or a folder holding anything else
+        (a user's own folder passed as ``--out``, say): it is never replaced.
+    """
+    target = Path(target)
+    if target.is_symlink():
+        raise OutputError("is a symbolic link; refusing to replace it", source=str(target))
+    if not target.exists():
+        return
+    if not target.is_dir():
+        raise OutputError("exists and is not a folder; refusing to replace it", source=str(target))
+    patterns = tuple(replaces)
+    try:
+        names = sorted(os.listdir(target))
+    except OSError as exc:
+        raise _output_error(exc, target) from None
+    foreign = [n for n in names if not any(fnmatch.fnmatchcase(n, p) for p in patterns)]
+    if foreign:
+        shown = ", ".join(repr(n) for n in foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        noun = "entry" if len(foreign) == 1 else "entries"
+        raise OutputError(f"holds {len(foreign)} {noun} smartbeam does not write there "
+                          f"({shown}); refusing to replace it (choose another --out)",
+                          source=str(target))
+
+
+def write_folder_atomically(target: Path, files: dict[str, str | bytes],
+                            replaces: Iterable[str] | None = None) -> None:
+    """Write ``files`` (name -> text or bytes) as the folder ``target``, replacing it as a whole.
+
+    See the module docstring for how. Safe against concurrent writers (serialised) and
+    readers (never a missing or half-written folder), and against a crash or SIGKILL at
+    any point (the old folder or the new one is in place; staging left by a killed
+    writer is removed by the next write in the same parent folder).
+
+    Parameters
+    ----------
+    target : Path
+        Folder to write.
+    files : dict
+        File name -> content (``str``, written as UTF-8, or ``bytes``).
+    replaces : iterable of str, optional
+        ``fnmatch`` patterns of what an existing ``target`` may hold to be replaced
+        (default: the names in ``files``). Anything else there is a user's, and the
+        folder is then refused, never removed.
+
+    Raises
+    ------
+    OutputError
+        ``target`` cannot be written, or is not smartbeam's to replace.
+    """
+    shown = Path(target)  # errors name the path as the user gave it
+    target = _resolved(target)
+    patterns = tuple(files) if replaces is None else tuple(replaces)
+    check_replaceable(shown, patterns)
+    parent = target.parent
+    _check_ancestors(shown.parent)
+    stage, held = None, None
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        with _locked(parent):
+            stage = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{target.name[:40]}.",
+                                          dir=parent))
+            held = _hold(stage)
+        os.chmod(stage, FOLDER_MODE)
+        for name, content in files.items():
+            _write(stage / name, content)
+        with _locked(parent):
+            _clean_stale(parent)
+            check_replaceable(shown, patterns)  # again: another process may have written
+            if target.exists():
+                if not _exchange(stage, target):  # pragma: no cover - no RENAME_EXCHANGE
+                    old = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{target.name[:40]}.",
+                                                dir=parent))
+                    os.rename(target, old / target.name)
+                    os.rename(stage, target)
+                    stage = old
+                # ``stage`` now holds the old folder: remove it before anyone else can look.
+                _remove(stage)
+            else:
+                os.rename(stage, target)
+            stage = None
+            _fsync_dir(parent)
+    except OSError as exc:
+        raise _output_error(exc, shown) from None
+    finally:
+        _release(held)
+        if stage is not None:
+            _remove(stage)
+
+
+def _check_ancestors(folder: Path) -> None:
+    """Refuse a folder path one of whose existing ancestors is a file."""
+    for p in (folder, *folder.parents):
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                raise OutputError("exists and is not a folder", source=str(p))
+            return
+
+
+def write_files_atomically(folder: Path, files: dict[str, str | bytes]) -> None:
+    """Write each file of ``files`` into ``folder`` by locked temp file + rename (per file).
+
+    Each file is replaced whole; writers of one folder are serialised while they
+    rename, and a temp file left by a killed writer is removed by the next write.
+    """
+    folder = Path(folder)
+    _check_ancestors(folder)
+    for name, content in files.items():
+        tmp, held = None, None
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            with _locked(folder):
+                fd, tmp_name = tempfile.mkstemp(prefix=f"{STAGING_PREFIX}{name[:40]}.",
+                                                dir=folder)
+                os.close(fd)
+                tmp = Path(tmp_name)
+                held = _hold(tmp)
+            _write(tmp, content)
+            with _locked(folder):
+                _clean_stale(folder)
+                os.replace(tmp, folder / name)
+                tmp = None
+        except OSError as exc:
+            raise _output_error(exc, folder / name) from None
+        finally:
+            _release(held)
+            if tmp is not None:
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
