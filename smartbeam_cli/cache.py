@@ -4,9 +4,10 @@ Importing ``scipy.signal`` costs about 0.7 s, most of a ``smartbeam run``. Its
 results depend only on their inputs (and on the scipy version), so they are
 stored, bit for bit, in ``$SMARTBEAM_CACHE_DIR`` (default
 ``$XDG_CACHE_HOME/smartbeam`` or ``~/.cache/smartbeam``) and a later run with the
-same inputs skips the import. ``SMARTBEAM_NO_CACHE=1`` turns the cache off. A
-missing, unreadable or corrupt entry is simply recomputed; entries are written
-atomically, so concurrent runs never see a half-written one.
+same inputs skips the import. ``SMARTBEAM_NO_CACHE=1`` turns the cache off. Each
+entry holds its key and a SHA-256 of its arrays: a missing, truncated, corrupt,
+renamed or edited entry is recomputed and rewritten; entries are written atomically,
+so concurrent runs never see a half-written one.
 """
 
 from __future__ import annotations
@@ -74,6 +75,36 @@ def _remember(key: str, result: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return frozen
 
 
+#: Name of the array in each entry holding its key and a digest of its arrays, so that a
+#: truncated, corrupt, renamed or edited entry is recomputed instead of used.
+_CHECK = "__smartbeam_check__"
+
+
+def _digest(key: str, arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256(key.encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _read_entry(path: Path, key: str) -> dict[str, np.ndarray] | None:
+    """The entry's arrays if the file is whole and is this key's; else None (recompute)."""
+    try:
+        # Our own file object: np.load leaves its own open when the zip is truncated.
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except FileNotFoundError:
+        return None
+    except Exception:  # noqa: BLE001 - numpy and zipfile raise many types on a bad file
+        return None
+    check = arrays.pop(_CHECK, None)
+    if check is None or check.tobytes().decode("ascii", "replace") != _digest(key, arrays):
+        return None
+    return arrays
+
+
 def cached(kind: str, inputs: dict, compute: Callable[[], dict[str, np.ndarray]]
            ) -> dict[str, np.ndarray]:
     """``compute()`` (a dict of arrays), from the cache when the same ``inputs`` were seen.
@@ -94,17 +125,15 @@ def cached(kind: str, inputs: dict, compute: Callable[[], dict[str, np.ndarray]]
     if key in _MEMORY:
         return _MEMORY[key]
     path = folder / f"{key}.npz"
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return _remember(key, {k: data[k] for k in data.files})
-    except (OSError, ValueError, EOFError, KeyError):
-        pass
+    stored = _read_entry(path, key)
+    if stored is not None:
+        return _remember(key, stored)
     result = _remember(key, compute())
     from smartbeam_cli.atomic import write_files_atomically
     from smartbeam_cli.errors import OutputError
 
     buf = io.BytesIO()
-    np.savez(buf, **result)
+    np.savez(buf, **result, **{_CHECK: np.frombuffer(_digest(key, result).encode(), np.uint8)})
     try:
         write_files_atomically(folder, {path.name: buf.getvalue()})
     except OutputError:

@@ -47,6 +47,40 @@ def test_corrupt_entry_is_recomputed(store):
     assert len(calls) == 2
 
 
+def _shape(entry):
+    with np.load(entry) as data:
+        return data["x"].shape
+
+
+def _truncate(entry):
+    entry.write_bytes(entry.read_bytes()[:-40])
+
+
+def _wrong_shape(entry):
+    np.savez(entry, x=np.ones((3, 3)))  # a well-formed npz, but not what was stored
+
+
+def _other_key(entry):
+    other = sorted(entry.parent.glob("k-*.npz"))
+    other = [o for o in other if o != entry][0]
+    entry.write_bytes(other.read_bytes())  # another input's entry under this key
+
+
+@pytest.mark.parametrize("damage", [_truncate, _wrong_shape, _other_key],
+                         ids=["truncated", "wrong-shape", "other-key"])
+def test_a_damaged_or_mismatched_entry_is_recomputed_and_rewritten(store, damage):
+    compute, calls = counting({"x": np.ones(2)})
+    cache.cached("k", {"a": 1}, compute)
+    cache.cached("k", {"a": 2}, lambda: {"x": np.zeros(5)})
+    entry = [e for e in store.glob("k-*.npz") if _shape(e) == (2,)][0]
+    good = entry.read_bytes()
+    damage(entry)
+    cache._MEMORY.clear()
+    got = cache.cached("k", {"a": 1}, compute)["x"]
+    np.testing.assert_array_equal(got, np.ones(2))
+    assert len(calls) == 2 and entry.read_bytes() == good  # rewritten whole
+
+
 def test_memory_layer_serves_read_only_copies(store):
     original = np.arange(3.0)
     got = cache.cached("m", {"a": 1}, lambda: {"x": original})
