@@ -207,8 +207,8 @@ def _measure(S, L, X, PRIOR, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t):
 
 @_jit
 def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn, st,
-              ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, noise, rng, zig_w,
-              zig_k, zig_f, metrics, status, record, rec_x, rec_xh, rec_z, rec_ym, rec_u,
+              ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, seg_end, noise, rng, zig_w,
+              zig_k, zig_f, metrics, seg_ise, status, record, rec_x, rec_xh, rec_z, rec_ym, rec_u,
               rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like):
     """Simulate L <= LANES runs of one loop together, as the reference loop does one.
 
@@ -218,9 +218,12 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     drawn here from each run's generator (``rng`` (STATE_ROWS, >= L) and the ziggurat
     tables ``zig_*``, see :mod:`smartbeam_cli._noise`) in the same order.
     ``metrics`` (L, len(METRICS)) and ``status`` (L, 3) = (failed sample or -1,
-    block, reason). With ``record`` the ``rec_*`` arrays (one row per sample)
-    receive lane 0's signals. ``n_like``, ``m_like``, ``nn_like`` and ``mn_like``
-    are tuples of n, m, n * n and m * n zeros: their lengths, part of their types,
+    block, reason). ``seg_ise`` (L, S) receives each run's sum of y(k)^2 over each
+    excitation segment, whose exclusive end samples are ``seg_end`` (S,) (padded
+    with -1 beyond the loop's segments; those columns are left as they are). With
+    ``record`` the ``rec_*`` arrays (one row per sample) receive lane 0's signals.
+    ``n_like``, ``m_like``, ``nn_like`` and ``mn_like`` are tuples of n, m, n * n
+    and m * n zeros: their lengths, part of their types,
     make the shape a compile-time constant (see :func:`kernel`).
     """
     NS, NM = len(n_like), len(m_like)
@@ -250,8 +253,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     R_TMP, Z_INT, D_EST, BAD = Y_MEAS + 5, Y_MEAS + 6, Y_MEAS + 7, Y_MEAS + 8
     ISE, IAE, INN_ISE, INN_IAE = Y_MEAS + 9, Y_MEAS + 10, Y_MEAS + 11, Y_MEAS + 12
     EX2, OUT_ISE, OUT_IAE = Y_MEAS + 13, Y_MEAS + 14, Y_MEAS + 15
-    MAX_Y, MAX_U, DH2 = Y_MEAS + 16, Y_MEAS + 17, Y_MEAS + 18
-    S = np.zeros((Y_MEAS + 19, LANES))  # TAU_V stays 0 for Luenberger
+    MAX_Y, MAX_U, DH2, SEG = Y_MEAS + 16, Y_MEAS + 17, Y_MEAS + 18, Y_MEAS + 19
+    S = np.zeros((Y_MEAS + 20, LANES))  # TAU_V stays 0 for Luenberger
     for i in range(NS):
         for ln in range(L):
             S[X + i, ln] = x0[i]
@@ -264,6 +267,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     for ln in range(L):
         status[ln, 0] = -1
     alive = L
+    seg = 0  # the excitation segment sample k is in
     for k in range(N):
         dk = d[k]
         for i in range(NM):
@@ -311,6 +315,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             S[INN_ISE, ln] += e_in * e_in
             S[INN_IAE, ln] += abs(e_in)
             S[OUT_ISE, ln] += y * y
+            S[SEG, ln] += y * y
             S[OUT_IAE, ln] += abs(y)
             S[MAX_Y, ln] = max(S[MAX_Y, ln], abs(y))
             S[MAX_U, ln] = max(S[MAX_U, ln], abs(uk))
@@ -341,6 +346,12 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             rec_inn[k] = S[INN, 0]
             if dsmc:
                 rec_s[k] = S[S_VAL, 0]
+        if seg < seg_end.shape[0] and k + 1 == seg_end[seg]:
+            # The segment's last sample: its sum is complete (rare, outside the fused pass).
+            for ln in range(L):
+                seg_ise[ln, seg] = S[SEG, ln]
+                S[SEG, ln] = 0.0
+            seg += 1
         any_bad = False
         for ln in range(L):
             any_bad = any_bad | ((S[BAD, ln] != 0.0) & ok[ln])
@@ -373,6 +384,9 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
     for ln in range(L):
         if not ok[ln]:
             metrics[ln, :] = np.nan
+            for i in range(seg_end.shape[0]):
+                if seg_end[i] >= 0:
+                    seg_ise[ln, i] = np.nan
             continue
         metrics[ln, 0] = S[ISE, ln]
         metrics[ln, 1] = S[IAE, ln]
@@ -390,8 +404,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
 @nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
 def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std, weights,
                obs_row, obs_kind, Ke, Gl, Gn, st, ctrl_kind, ff, c, F, gamma, d_gain, x0,
-               xh0, bound, d, noise, rng, zig_w, zig_k, zig_f, metrics, status, n_like,
-               m_like, nn_like, mn_like):
+               xh0, bound, d, seg_end, noise, rng, zig_w, zig_k, zig_f, metrics, seg_ise,
+               status, n_like, m_like, nn_like, mn_like):
     """Run blocks of runs in parallel.
 
     Block ``i`` is runs ``block_start[i] : block_start[i] + block_size[i]`` of
@@ -409,8 +423,8 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
         e = s + block_size[i]
         run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], rows[j], std[j], weights[j], obs_row[j],
                   obs_kind[j], Ke[j], Gl[j], Gn[j], st[j], ctrl_kind[j], ff[j], c[j], F[j],
-                  gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], noise[i],
-                  rng[i], zig_w, zig_k, zig_f, metrics[s:e], status[s:e], False,
+                  gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], seg_end[j], noise[i],
+                  rng[i], zig_w, zig_k, zig_f, metrics[s:e], seg_ise[s:e], status[s:e], False,
                   empty2, empty2, empty2, empty1, empty1, empty1, empty1, empty1, n_like, m_like,
                   nn_like, mn_like)
 

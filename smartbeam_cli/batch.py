@@ -28,10 +28,12 @@ import numpy as np
 
 from smartbeam_cli import _kernel as K
 from smartbeam_cli import _noise
+from smartbeam_cli.baseline import attenuation, baseline
 from smartbeam_cli.controllers import ReachingLawDSMC
 from smartbeam_cli.engine import LoopCase, SimulationResult
 from smartbeam_cli.errors import DesignError, SimulationError
 from smartbeam_cli.fusion import MinimumVarianceFusion
+from smartbeam_cli.metrics import BASE_METRICS, metric_names
 from smartbeam_cli.observers import HOSMObserver, LuenbergerObserver
 
 #: Runs simulated per call of the kernel: bounds the memory of the noise draws where
@@ -45,34 +47,41 @@ _BLOCKS = {K.FAIL_OBSERVER: "observer (state estimate)", K.FAIL_CONTROLLER:
            "controller (control input)", K.FAIL_PLANT: "plant (state)"}
 
 
+#: The metrics of every run, in file order: the kernel's, then the attenuation against
+#: the open-loop baseline; a batch adds one ``segment_<i>_attenuation_db`` per segment.
+METRICS = BASE_METRICS
+assert METRICS[:len(K.METRICS)] == K.METRICS, "the kernel writes the first metrics in order"
+
+
 @dataclass
 class BatchResult:
     """Metrics of every run of a batch.
 
     Attributes
     ----------
-    metrics : ndarray (B, len(METRICS))
-        One row per run, columns :data:`METRICS` (NaN for a failed run).
+    metrics : ndarray (B, len(names))
+        One row per run, columns ``names`` (NaN for a failed run).
     failed_sample : ndarray (B,) of int
         Sample at which a run stopped, -1 if it finished.
     messages : list of str or None
         Why each failed run stopped (``None`` for a finished run).
+    names : tuple of str
+        :data:`METRICS`, then ``segment_<i>_attenuation_db`` for the most segments of
+        the batch's loops (NaN for a loop with fewer).
     """
 
     metrics: np.ndarray
     failed_sample: np.ndarray
     messages: list
+    names: tuple = METRICS
 
     def column(self, name: str) -> np.ndarray:
         """The metric ``name`` of every run."""
-        return self.metrics[:, K.METRICS.index(name)]
+        return self.metrics[:, self.names.index(name)]
 
     def as_dicts(self) -> list[dict[str, float]]:
         """One ``{metric: value}`` per run."""
-        return [dict(zip(K.METRICS, map(float, row), strict=True)) for row in self.metrics]
-
-
-METRICS = K.METRICS
+        return [dict(zip(self.names, map(float, row), strict=True)) for row in self.metrics]
 
 
 class _Packed:
@@ -96,6 +105,8 @@ class _Packed:
         self.ctrl_kind, self.ff = z(L, dtype=np.int64), z(L, dtype=np.int64)
         self.c, self.F, self.gamma, self.d_gain = z((L, n)), z((L, n)), z(L), z(L)
         self.x0, self.xh0, self.bound, self.d = z((L, n)), z((L, n)), z(L), z((L, N))
+        self.n_segments = max(len(c.segments) for c in cases)
+        self.seg_end = np.full((L, self.n_segments), -1, dtype=np.int64)
         for j, case in enumerate(cases):
             self._fill(j, case)
 
@@ -128,12 +139,16 @@ class _Packed:
         self.x0[j], self.xh0[j] = case.x0, case.x_hat0
         self.bound[j] = case.state_bound
         self.d[j] = case.disturbance
+        ends = np.asarray(case.segments, dtype=np.int64)
+        if len(ends) == 0 or ends[-1] != self.N or np.any(np.diff(ends) < 1) or ends[0] < 1:
+            raise DesignError(f"segment ends {case.segments} do not cover the {self.N} samples")
+        self.seg_end[j, :len(ends)] = ends
 
     def loop_args(self):
         return (self.Phi, self.Gam, self.Ed, self.Cy, self.rows, self.std, self.weights,
                 self.obs_row, self.obs_kind, self.Ke, self.Gl, self.Gn, self.st,
                 self.ctrl_kind, self.ff, self.c, self.F, self.gamma, self.d_gain, self.x0,
-                self.xh0, self.bound, self.d)
+                self.xh0, self.bound, self.d, self.seg_end)
 
     def one(self, j: int):
         return tuple(a[j] for a in self.loop_args())
@@ -231,6 +246,7 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
         first, last = np.searchsorted(sorted_index, [j, j + 1])
         blocks += [(j, s, min(K.LANES, last - s)) for s in range(first, last, K.LANES)]
     metrics = np.empty((B, len(K.METRICS)))
+    seg_ise = np.full((B, packed.n_segments), np.nan)
     status = np.empty((B, 3), dtype=np.int64)
     N, m = packed.N, packed.m
     per_chunk = max(1, CHUNK // K.LANES)
@@ -246,8 +262,8 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
             for bi, (_, start, size) in enumerate(chunk):
                 rng[bi, :, :size] = state[:, start: start + size]
             run_blocks(loops, starts, sizes, *packed.loop_args(),
-                       np.empty((len(chunk), 0, 0, 0)), rng, *tables, metrics, status)
-        return _result(metrics, status, order, index, cases)
+                       np.empty((len(chunk), 0, 0, 0)), rng, *tables, metrics, seg_ise, status)
+        return _result(metrics, seg_ise, status, order, index, cases)
     buffers = [np.zeros((min(per_chunk, len(blocks)), K.LANES, N + 1, m)) for _ in range(2)]
 
     def draw_block(i, bi):
@@ -270,23 +286,42 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
                                     for col in zip(*chunk, strict=True))
             run_blocks(loops, starts, sizes, *packed.loop_args(), noise,
                        np.empty((len(chunk), _noise.STATE_ROWS, 0), dtype=np.uint64),
-                       *_NO_TABLES, metrics, status)
-    return _result(metrics, status, order, index, cases)
+                       *_NO_TABLES, metrics, seg_ise, status)
+    return _result(metrics, seg_ise, status, order, index, cases)
 
 
-def _result(metrics, status, order, index, cases) -> BatchResult:
+def _with_attenuation(metrics, seg_ise, index, cases) -> tuple[np.ndarray, tuple]:
+    """The kernel's metrics with the attenuation against each loop's open-loop baseline."""
+    names = metric_names(seg_ise.shape[1])
+    out = np.full((len(metrics), len(names)), np.nan)
+    out[:, :metrics.shape[1]] = metrics
+    col = {name: c for c, name in enumerate(names)}
+    ise, iae, peak = (metrics[:, K.METRICS.index(name)]
+                      for name in ("output_ise", "output_iae", "max_abs_output"))
+    for j in np.unique(index):
+        runs = np.flatnonzero(index == j)
+        S = len(cases[j].segments)
+        versus = attenuation(ise[runs], iae[runs], peak[runs], seg_ise[runs, :S],
+                             baseline(cases[j]), cases[j].open_loop)
+        for name, values in versus.items():
+            out[runs, col[name]] = values
+    return out, names
+
+
+def _result(metrics, seg_ise, status, order, index, cases) -> BatchResult:
     """The BatchResult of runs simulated in ``order``, put back in the caller's order."""
     if np.any(order != np.arange(len(order))):  # runs were regrouped by loop
         inverse = np.empty(len(order), dtype=np.int64)
         inverse[order] = np.arange(len(order))
-        metrics, status = metrics[inverse], status[inverse]
+        metrics, seg_ise, status = metrics[inverse], seg_ise[inverse], status[inverse]
+    metrics, names = _with_attenuation(metrics, seg_ise, index, cases)
     messages = [None] * len(order)
     for b in np.flatnonzero(status[:, 0] >= 0):  # only failed runs have a message
         k, block, reason = map(int, status[b])
         loop_case = cases[index[b]]
         messages[b] = _message(k, block, reason, loop_case.loop.plant.tau,
                                loop_case.state_bound)
-    return BatchResult(metrics, status[:, 0].copy(), messages)
+    return BatchResult(metrics, status[:, 0].copy(), messages, names)
 
 
 def simulate_product(cases: Sequence[LoopCase], seeds: Sequence[int],
@@ -308,7 +343,8 @@ def prepare(case: LoopCase) -> None:
     before starting worker processes, so that they load the code instead of each
     compiling it.
     """
-    short = dataclasses.replace(case, disturbance=np.asarray(case.disturbance)[:2])
+    short = dataclasses.replace(case, disturbance=np.asarray(case.disturbance)[:2],
+                                segment_ends=())
     simulate_batch([short], [0])
 
 
@@ -327,12 +363,13 @@ def simulate_one(case: LoopCase, seed: int) -> SimulationResult:
     n, m, N = packed.n, packed.m, packed.N
     noise = np.random.default_rng(seed).standard_normal((1, N + 1, m))
     metrics = np.empty((1, len(K.METRICS)))
+    seg_ise = np.full((1, packed.n_segments), np.nan)
     status = np.empty((1, 3), dtype=np.int64)
     x, x_hat, z = np.zeros((N, n)), np.zeros((N, n)), np.zeros((N, m))
     y_meas, u, s = np.zeros(N), np.zeros(N), np.full(N, np.nan)
     d_hat, innovation = np.full(N, np.nan), np.zeros(N)
-    K.kernel(n, m).run_lanes(*packed.one(0), noise, _NO_STATE, *_NO_TABLES, metrics, status,
-                             True, x, x_hat, z, y_meas, u, s, d_hat, innovation)
+    K.kernel(n, m).run_lanes(*packed.one(0), noise, _NO_STATE, *_NO_TABLES, metrics, seg_ise,
+                             status, True, x, x_hat, z, y_meas, u, s, d_hat, innovation)
     status = status[0]
     if status[0] >= 0:
         raise SimulationError(_message(int(status[0]), int(status[1]), int(status[2]),
@@ -342,5 +379,6 @@ def simulate_one(case: LoopCase, seed: int) -> SimulationResult:
     return SimulationResult(
         t=np.arange(N) * loop.plant.tau, d=np.asarray(case.disturbance, dtype=float), x=x,
         x_hat=x_hat, y=x @ C, y_hat=x_hat @ C, y_meas=y_meas, z=z, u=u, s=s, d_hat=d_hat,
-        innovation=innovation, sensor_names=list(loop.sensors.names),
+        innovation=innovation, y_open_loop=baseline(case).y, segment_ends=case.segments,
+        open_loop=case.open_loop, sensor_names=list(loop.sensors.names),
         fused=isinstance(loop.observer_input, MinimumVarianceFusion))

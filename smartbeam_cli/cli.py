@@ -118,10 +118,10 @@ def _warn_soft_checks(experiment, source=None) -> None:
                               soft_wrap=True)
 
 
-def _fmt(v) -> str:
+def _fmt(v, digits: int = 6) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "-"
-    return f"{v:.6g}"
+    return f"{v:.{digits}g}"
 
 
 @app.command()
@@ -156,6 +156,12 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
     for name, value in doc["metrics"].items():
         table.add_row(name, _fmt(value), doc["definitions"][name]["unit"])
     console.print(table)
+    if doc["controller"] != "none":
+        from smartbeam_cli.baseline import verdict
+
+        att = doc["metrics"]["attenuation_db"]
+        console.print(verdict(float("nan") if att is None else att), highlight=False,
+                      markup=False)
     console.print(f"wrote {out / doc['scenario']}/", highlight=False, markup=False)
 
 
@@ -164,7 +170,14 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
             out: OutOpt = Path("results"), seed: SeedOpt = None) -> None:
     """Run several scenarios and lay out the paper's Tables 3-5 side by side."""
     from smartbeam_cli.atomic import write_files_atomically
-    from smartbeam_cli.output import long_frame, paper_tables, table_json
+    from smartbeam_cli.output import (
+        OPEN_LOOP_ROW,
+        long_frame,
+        paper_tables,
+        records,
+        table_json,
+        to_json,
+    )
 
     docs, failed = [], []
     for path in scenarios:
@@ -187,8 +200,12 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         raise _fail(exc) from None
     files = {"metrics_long.csv": long_frame(docs).to_csv(index=False)}
     for name, df in tables.items():
-        files[f"{name}.csv"] = df.to_csv()
-        files[f"{name}.json"] = table_json(df)
+        if name == "attenuation":  # one row per run, not a paper-style table
+            files[f"{name}.csv"] = df.to_csv(index=False)
+            files[f"{name}.json"] = to_json(records(df))
+        else:
+            files[f"{name}.csv"] = df.to_csv()
+            files[f"{name}.json"] = table_json(df)
     if not failed:
         # Tables of a partial set of scenarios would replace complete ones: written only
         # when every scenario ran.
@@ -198,16 +215,28 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
             raise _fail(exc) from None
     titles = {"table3": "Table 3: observer output-estimation indices",
               "table4": "Table 4: closed loop with the HOSM observer",
-              "table5": "Table 5: closed loop with the conventional observer"}
+              "table5": "Table 5: closed loop with the conventional observer",
+              "attenuation": "Attenuation against the open loop, dB (positive: control helps)"}
     for name, df in tables.items():
         if df.empty:
+            continue
+        if name == "attenuation":
+            table = Table(title=titles[name])
+            heads = {"attenuation_db": "output ISE", "peak_attenuation_db": "peak"}
+            for col in ("observer", "observer input", *(heads.get(c) or c.replace(
+                    "_attenuation_db", "").replace("_", " ") for c in df.columns[3:])):
+                table.add_column(col, justify="left" if col.startswith("observer") else "right")
+            for row in df.itertuples(index=False):
+                table.add_row(escape(row[0]), escape(row[1]), *[_fmt(v, 3) for v in row[3:]])
+            console.print(table)
             continue
         table = Table(title=titles[name])
         table.add_column("observer input")
         for col in df.columns:
             table.add_column(col.replace("_", " "), justify="right")
         for label, row in df.iterrows():
-            table.add_row(str(label), *[_fmt(v) for v in row])
+            shown = "open loop (not in the paper)" if label == OPEN_LOOP_ROW else str(label)
+            table.add_row(escape(shown), *[_fmt(v) for v in row])
         console.print(table)
     if failed:
         err_console.print(f"{len(failed)} of {len(scenarios)} scenarios failed: "

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from smartbeam_cli.baseline import open_loop_output
 from smartbeam_cli.controllers.base import Controller
 from smartbeam_cli.errors import SimulationError
 from smartbeam_cli.fusion import MinimumVarianceFusion, ObserverInput
@@ -54,6 +55,18 @@ class LoopCase:
     x0: np.ndarray
     x_hat0: np.ndarray
     state_bound: float = np.inf
+    #: Exclusive end sample of each excitation segment (default: one segment, all N).
+    segment_ends: tuple[int, ...] = ()
+
+    @property
+    def segments(self) -> tuple[int, ...]:
+        """Exclusive end sample of each excitation segment; the last is N."""
+        return tuple(self.segment_ends) or (len(self.disturbance),)
+
+    @property
+    def open_loop(self) -> bool:
+        """The loop has no controller (u = 0): each run is its own open-loop baseline."""
+        return self.loop.controller.kind == "none"
 
 
 @dataclass
@@ -82,6 +95,13 @@ class SimulationResult:
         The observer's estimate of ``d(k)`` (known at sample k+1; NaN if none).
     innovation : ndarray (N,)
         ``c x_hat_prior(k) - y_meas(k)``: prediction error before the sample's correction.
+    y_open_loop : ndarray (N,)
+        The open-loop baseline: the output of the same plant, disturbance and initial
+        state with u = 0 (:mod:`smartbeam_cli.baseline`), V.
+    segment_ends : tuple of int
+        Exclusive end sample of each excitation segment.
+    open_loop : bool
+        The loop has no controller (the run is its own baseline).
     """
 
     t: np.ndarray
@@ -96,13 +116,17 @@ class SimulationResult:
     s: np.ndarray
     d_hat: np.ndarray
     innovation: np.ndarray
+    y_open_loop: np.ndarray
+    segment_ends: tuple[int, ...] = ()
+    open_loop: bool = False
     sensor_names: list[str] = field(default_factory=list)
     fused: bool = False
 
     def to_pandas(self) -> pd.DataFrame:
         """One row per sample with the columns of ``timeseries.csv``."""
-        cols = {"t": self.t, "d": self.d, "y": self.y, "u": self.u, "s": self.s,
-                "yhat": self.y_hat, "dhat": self.d_hat, "y_meas": self.y_meas}
+        cols = {"t": self.t, "d": self.d, "y": self.y, "y_open_loop": self.y_open_loop,
+                "u": self.u, "s": self.s, "yhat": self.y_hat, "dhat": self.d_hat,
+                "y_meas": self.y_meas}
         for i in range(self.x.shape[1]):
             cols[f"x{i + 1}"] = self.x[:, i]
         for i in range(self.x.shape[1]):
@@ -116,7 +140,8 @@ class SimulationResult:
 
 def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
              x0: np.ndarray | None = None, x_hat0: np.ndarray | None = None,
-             state_bound: float = np.inf) -> SimulationResult:
+             state_bound: float = np.inf,
+             segment_ends: tuple[int, ...] = ()) -> SimulationResult:
     """Simulate ``len(disturbance)`` samples of the loop.
 
     Per sample ``k``: measure, fuse, correct the estimate (current-form
@@ -137,6 +162,8 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
     state_bound : float, optional
         Largest allowed ``|x_i|`` and ``|x_hat_i|``; beyond it (or on NaN/inf) the
         run stops.
+    segment_ends : tuple of int, optional
+        Exclusive end sample of each excitation segment (default: one segment).
 
     Raises
     ------
@@ -186,7 +213,11 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
     return SimulationResult(
         t=np.arange(N) * plant.tau, d=d, x=x[:N], x_hat=x_hat, y=x[:N] @ plant.C[0],
         y_hat=x_hat @ plant.C[0], y_meas=y_meas[:N], z=z[:N], u=u, s=s, d_hat=d_hat,
-        innovation=innovation, sensor_names=list(loop.sensors.names),
+        innovation=innovation,
+        y_open_loop=open_loop_output(plant.Phi, plant.E_d, plant.C, d,
+                                     np.zeros(n) if x0 is None else x0),
+        segment_ends=tuple(segment_ends) or (N,), open_loop=ctrl.kind == "none",
+        sensor_names=list(loop.sensors.names),
         fused=isinstance(loop.observer_input, MinimumVarianceFusion),
     )
 

@@ -20,7 +20,7 @@ from smartbeam_cli.engine import Loop, LoopCase, SimulationResult, simulate
 from smartbeam_cli.errors import DesignError, SmartbeamError
 from smartbeam_cli.excitation import Schedule, Segment
 from smartbeam_cli.fusion import MinimumVarianceFusion, SingleSensor
-from smartbeam_cli.metrics import DEFINITIONS, compute_metrics
+from smartbeam_cli.metrics import compute_metrics, definition
 from smartbeam_cli.observers import HOSMObserver, LuenbergerObserver
 from smartbeam_cli.plant import ContinuousPlant, paper_beam
 from smartbeam_cli.scenario import Scenario
@@ -111,8 +111,10 @@ def _vector(values, n: int, key: str) -> np.ndarray:
 def case(experiment: Experiment) -> LoopCase:
     """The experiment as a batch-engine case (loop, disturbance, initial conditions, bound)."""
     bound = experiment.scenario.plant.state_bound
+    ends = np.cumsum([seg.samples(experiment.loop.plant.tau)
+                      for seg in experiment.schedule.segments])
     return LoopCase(experiment.loop, experiment.disturbance, experiment.x0, experiment.x_hat0,
-                    np.inf if bound is None else bound)
+                    np.inf if bound is None else bound, tuple(int(e) for e in ends))
 
 
 ENGINES = ("auto", "compiled", "reference")
@@ -144,7 +146,7 @@ def run(experiment: Experiment, seed: int | None = None, source: str | None = No
             result = simulate_one(c, seed)
         elif engine == "reference":
             result = simulate(c.loop, c.disturbance, np.random.default_rng(seed), c.x0,
-                              c.x_hat0, c.state_bound)
+                              c.x_hat0, c.state_bound, c.segments)
         else:
             raise DesignError(f"engine must be one of {ENGINES}, got {engine!r}", key="engine")
     except SmartbeamError as exc:
@@ -203,7 +205,8 @@ def metrics_document(experiment: Experiment, metrics: dict, seed: int) -> dict:
         "seed": seed,
         "smartbeam_version": __version__,
         "metrics": {k: finite_or_none(v) for k, v in metrics.items()},
-        "definitions": {k: {"unit": u, "definition": d} for k, (u, d) in DEFINITIONS.items()},
+        "definitions": {k: dict(zip(("unit", "definition"), definition(k), strict=True))
+                        for k in metrics},
         "provenance": {
             "smartbeam_version": __version__,
             "numpy_version": np.__version__,

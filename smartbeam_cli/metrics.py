@@ -26,27 +26,69 @@ DEFINITIONS = {
     "max_abs_control": ("V", "max_k |u(k)|"),
     "disturbance_estimate_rms_error": ("V", "sqrt(mean_k (dhat(k) - d(k))^2); NaN without dhat"),
     "n_samples": ("1", "N, number of samples summed"),
+    "open_loop_output_ise": ("V^2", "sum_k y_ol(k)^2, y_ol the output with u = 0 (same plant, "
+                                    "disturbance and initial state)"),
+    "open_loop_output_iae": ("V", "sum_k |y_ol(k)|"),
+    "open_loop_max_abs_output": ("V", "max_k |y_ol(k)|"),
+    "attenuation_db": ("dB", "10 log10(open_loop_output_ise / output_ise); positive: the "
+                             "control reduces the vibration"),
+    "peak_attenuation_db": ("dB", "20 log10(open_loop_max_abs_output / max_abs_output)"),
 }
+#: The metrics every run has, whatever its excitation (those of DEFINITIONS).
+BASE_METRICS = tuple(DEFINITIONS)
+
+
+def segment_metric(i: int) -> str:
+    """Name of the attenuation metric of excitation segment ``i`` (0-based)."""
+    return f"segment_{i}_attenuation_db"
+
+
+def metric_names(n_segments: int) -> tuple[str, ...]:
+    """Every metric of a run whose excitation has ``n_segments`` segments, in file order."""
+    return BASE_METRICS + tuple(segment_metric(i) for i in range(n_segments))
+
+
+def definition(name: str) -> tuple[str, str]:
+    """``(unit, definition)`` of a metric, the per-segment ones included."""
+    if name in DEFINITIONS:
+        return DEFINITIONS[name]
+    i = name.removeprefix("segment_").removesuffix("_attenuation_db")
+    return ("dB", f"10 log10 of the open-loop over the closed-loop sum y(k)^2 over the samples "
+                  f"of excitation segment {i}")
 
 
 def compute_metrics(result: SimulationResult) -> dict[str, float]:
-    """Return every index of :data:`DEFINITIONS` for one run."""
+    """Return every index of :func:`metric_names` for one run.
+
+    The attenuation metrics compare the run with its open-loop baseline
+    ``result.y_open_loop`` (:func:`smartbeam_cli.baseline.attenuation`).
+    """
+    from smartbeam_cli.baseline import attenuation, from_output, segment_bounds
+
     e_y = result.y_hat - result.y
     e_x = result.x_hat - result.x
     if np.all(np.isnan(result.d_hat)):
         d_rms = float("nan")
     else:
         d_rms = float(np.sqrt(np.mean((result.d_hat - result.d) ** 2)))
+    y2 = result.y ** 2
+    segment_ise = [float(np.sum(y2[a:b])) for a, b in segment_bounds(result.segment_ends)]
+    base = from_output(result.y_open_loop, result.segment_ends)
+    output_ise, max_abs_output = float(np.sum(y2)), float(np.max(np.abs(result.y)))
+    output_iae = float(np.sum(np.abs(result.y)))
+    versus = attenuation(output_ise, output_iae, max_abs_output, segment_ise, base,
+                         result.open_loop)
     return {
         "observer_ise": float(np.sum(e_y**2)),
         "observer_iae": float(np.sum(np.abs(e_y))),
         "innovation_ise": float(np.sum(result.innovation**2)),
         "innovation_iae": float(np.sum(np.abs(result.innovation))),
         "state_error_rms": float(np.sqrt(np.mean(np.sum(e_x**2, axis=1)))),
-        "output_ise": float(np.sum(result.y**2)),
-        "output_iae": float(np.sum(np.abs(result.y))),
-        "max_abs_output": float(np.max(np.abs(result.y))),
+        "output_ise": output_ise,
+        "output_iae": output_iae,
+        "max_abs_output": max_abs_output,
         "max_abs_control": float(np.max(np.abs(result.u))),
         "disturbance_estimate_rms_error": d_rms,
         "n_samples": float(len(result.t)),
+        **{k: float(v) for k, v in versus.items()},
     }

@@ -7,13 +7,17 @@ import json
 import pandas as pd
 
 from smartbeam_cli.errors import SmartbeamError
-from smartbeam_cli.metrics import DEFINITIONS
+from smartbeam_cli.metrics import definition
 
 #: Columns of the paper's tables, in the paper's order.
 TABLE3_METRICS = ("observer_ise", "observer_iae")
 CLOSED_LOOP_METRICS = ("output_ise", "output_iae", "max_abs_output", "max_abs_control")
 #: Which observer kind fills which closed-loop table (paper: Table 4 HOSM, Table 5 conventional).
 CLOSED_LOOP_TABLES = {"table4": "hosm", "table5": "luenberger"}
+#: Row label of the open-loop baseline in Tables 4 and 5 (not a row of the paper's).
+OPEN_LOOP_ROW = "open_loop"
+#: Columns of the attenuation table, per observer kind.
+ATTENUATION_METRICS = ("attenuation_db", "peak_attenuation_db")
 #: What a ``run`` result folder holds: the only names it may hold to be replaced.
 RUN_FILES = ("metrics.json", "metrics.csv", "timeseries.csv")
 
@@ -24,10 +28,10 @@ def to_json(obj) -> str:
 
 
 def metrics_frame(metrics: dict[str, float]) -> pd.DataFrame:
-    """``metric, value, unit, definition`` rows in the order of DEFINITIONS."""
+    """``metric, value, unit, definition`` rows in the order of ``metrics``."""
     return pd.DataFrame(
-        [{"metric": k, "value": metrics[k], "unit": DEFINITIONS[k][0],
-          "definition": DEFINITIONS[k][1]} for k in DEFINITIONS]
+        [{"metric": k, "value": v, "unit": definition(k)[0], "definition": definition(k)[1]}
+         for k, v in metrics.items()]
     )
 
 
@@ -47,8 +51,11 @@ def paper_tables(runs: list[dict]) -> dict[str, pd.DataFrame]:
     """Tables 3, 4 and 5 laid out like the paper's: rows = observer input.
 
     Table 3 has one column per (observer kind, index); Tables 4 and 5 hold the
-    closed-loop indices of the HOSM and the conventional observer runs. Open-loop
-    runs appear in none of them (see the long table).
+    closed-loop indices of the HOSM and the conventional observer runs, and a last
+    row :data:`OPEN_LOOP_ROW` (not in the paper) with the open-loop baseline's
+    indices when the table's runs share one baseline (same plant, drive and initial
+    state). ``attenuation`` (:func:`attenuation_frame`) has one row per closed-loop
+    run. Open-loop runs appear in none of them (see the long table).
 
     Raises
     ------
@@ -77,11 +84,40 @@ def paper_tables(runs: list[dict]) -> dict[str, pd.DataFrame]:
     tables = {"table3": _frame(t3, order)}
     for name, kind in CLOSED_LOOP_TABLES.items():
         cols: dict = {}
-        for doc in (d for d in closed if d["observer"] == kind):
+        members = [d for d in closed if d["observer"] == kind]
+        for doc in members:
             for metric in CLOSED_LOOP_METRICS:
                 cols.setdefault(metric, {})[doc["observer_input"]] = doc["metrics"][metric]
-        tables[name] = _frame(cols, order)
+        base = _shared_baseline(members)
+        if base is not None:
+            for metric, value in base.items():
+                cols.setdefault(metric, {})[OPEN_LOOP_ROW] = value
+        tables[name] = _frame(cols, order + ([OPEN_LOOP_ROW] if base is not None else []))
+    tables["attenuation"] = attenuation_frame(closed)
     return tables
+
+
+def attenuation_frame(docs: list[dict]) -> pd.DataFrame:
+    """One row per closed-loop run: observer, observer input, scenario, each attenuation."""
+    segments = sorted({k for d in docs for k in d["metrics"] if k.startswith("segment_")},
+                      key=lambda k: int(k.split("_")[1]))
+    rows = [{"observer": d["observer"], "observer_input": d["observer_input"],
+             "scenario": d["scenario"],
+             **{k: d["metrics"].get(k) for k in (*ATTENUATION_METRICS, *segments)}}
+            for d in docs]
+    columns = ["observer", "observer_input", "scenario", *ATTENUATION_METRICS, *segments]
+    return pd.DataFrame(rows, columns=columns)
+
+
+def _shared_baseline(docs: list[dict]) -> dict | None:
+    """The open-loop row's cells if every run of ``docs`` has the same baseline, else None."""
+    rows = {(m.get("open_loop_output_ise"), m.get("open_loop_output_iae"),
+             m.get("open_loop_max_abs_output")) for m in (d["metrics"] for d in docs)}
+    if len(rows) != 1 or None in next(iter(rows)):
+        return None
+    ise, iae, peak = rows.pop()
+    return {"output_ise": ise, "output_iae": iae, "max_abs_output": peak,
+            "max_abs_control": 0.0}
 
 
 def _input_order(labels: list[str]) -> list[str]:
@@ -95,6 +131,14 @@ def _frame(columns: dict, order: list[str]) -> pd.DataFrame:
     df = df.reindex([o for o in order if o in df.index])
     df.index.name = "observer_input"
     return df
+
+
+def records(df: pd.DataFrame) -> list[dict]:
+    """The rows of ``df`` as JSON-ready dicts (NaN and infinities as null)."""
+    from smartbeam_cli._json import finite_or_none
+
+    return [{k: finite_or_none(v) if isinstance(v, float) else v for k, v in row.items()}
+            for row in df.to_dict(orient="records")]
 
 
 def table_json(df: pd.DataFrame) -> str:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from smartbeam_cli.batch import METRICS, simulate_one, simulate_product
+from smartbeam_cli.batch import simulate_one, simulate_product
 from smartbeam_cli.errors import ScenarioError
 from smartbeam_cli.experiment import build, case
 from smartbeam_cli.paper import paper_values, printed_cell
@@ -129,7 +129,7 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     metrics, failed = {}, {}
     for j, k in enumerate(keys):
         rows = result.metrics[j * n_seeds:(j + 1) * n_seeds]
-        metrics[k] = {name: rows[:, c] for c, name in enumerate(METRICS)}
+        metrics[k] = {name: rows[:, c] for c, name in enumerate(result.names)}
         bad = [m for m in result.messages[j * n_seeds:(j + 1) * n_seeds] if m]
         if bad:
             failed[k] = bad
@@ -140,8 +140,9 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     ncases = [case(build(_with_noise_scale(scenarios[k], s), source=scenarios[k].name))
               for s in noise_scales for k in study_keys]
     nres = simulate_product(ncases, nseeds)
-    cube = nres.metrics.reshape(len(noise_scales), len(study_keys), noise_seeds, len(METRICS))
-    noise_metrics = {k: {name: cube[:, j, :, c] for c, name in enumerate(METRICS)}
+    cube = nres.metrics.reshape(len(noise_scales), len(study_keys), noise_seeds,
+                                len(nres.names))
+    noise_metrics = {k: {name: cube[:, j, :, c] for c, name in enumerate(nres.names)}
                      for j, k in enumerate(study_keys)}
     return Study(scenarios, seeds, metrics, recorded, tuple(noise_scales), nseeds,
                  noise_metrics, failed, experiments)

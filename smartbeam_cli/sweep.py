@@ -246,7 +246,7 @@ def simulate_points(source: str, raw: dict, text: str | None, point_overrides: l
         result = simulate_product(cases, seeds, jobs=1)
         frames.append(_rows(np.repeat([pid for pid, _ in members], len(seeds)),
                             np.tile(np.arange(len(seeds)), len(cases)), seeds * len(cases),
-                            result.metrics, result.messages))
+                            result.metrics, result.messages, result.names))
     return pd.concat(frames, ignore_index=True)
 
 
@@ -274,7 +274,8 @@ def _point_case(source: str, raw: dict, text: str | None, overrides: list[str]) 
                       source=source))
 
 
-def _rows(points, realisations, seeds, metrics: np.ndarray, messages) -> pd.DataFrame:
+def _rows(points, realisations, seeds, metrics: np.ndarray, messages,
+          names=METRICS) -> pd.DataFrame:
     """One row per run: the table's columns, built column-wise."""
     frame = pd.DataFrame({
         "point": np.asarray(points, dtype=np.int64),
@@ -283,9 +284,14 @@ def _rows(points, realisations, seeds, metrics: np.ndarray, messages) -> pd.Data
         "status": ["ok" if m is None else "failed" for m in messages],
         "message": [m or "" for m in messages],
     })
-    for c, name in enumerate(METRICS):
+    for c, name in enumerate(names):
         frame[name] = metrics[:, c]
     return frame
+
+
+def _metric_columns(table: pd.DataFrame) -> list[str]:
+    """The metric columns of a sweep table: METRICS, then any per-segment attenuation."""
+    return list(METRICS) + [c for c in table.columns if c.startswith("segment_")]
 
 
 @dataclass
@@ -541,7 +547,8 @@ def summarise(plan: SweepPlan, table: pd.DataFrame, confidence: float = 0.95) ->
     """
     from smartbeam_cli.stats import t_half_width
 
-    values = table[list(METRICS)].replace([np.inf, -np.inf], np.nan)
+    names = _metric_columns(table)
+    values = table[names].replace([np.inf, -np.inf], np.nan)
     grouped = values.groupby(table["point"], sort=True)
     mean, std, n = grouped.mean(), grouped.std(ddof=1), grouped.count()
     half = t_half_width(std.to_numpy(), n.to_numpy(), confidence)
@@ -552,7 +559,7 @@ def summarise(plan: SweepPlan, table: pd.DataFrame, confidence: float = 0.95) ->
     runs = table.groupby("point", sort=True).size()
     out["runs"] = runs.to_numpy()
     out["failed"] = (table.status != "ok").groupby(table["point"], sort=True).sum().to_numpy()
-    for c, name in enumerate(METRICS):
+    for c, name in enumerate(names):
         m = mean[name].to_numpy()
         out[f"{name}_mean"] = m
         out[f"{name}_ci_low"] = m - half[:, c]

@@ -27,7 +27,7 @@ def case_for(*overrides):
 
 def reference(case, seed):
     return simulate(case.loop, case.disturbance, np.random.default_rng(seed), case.x0,
-                    case.x_hat0, case.state_bound)
+                    case.x_hat0, case.state_bound, case.segments)
 
 
 def assert_signals_agree(ref, fast, rtol=1e-9):
@@ -41,7 +41,8 @@ def assert_signals_agree(ref, fast, rtol=1e-9):
 
 
 def assert_metrics_agree(expected: dict, got: dict, rtol=1e-9):
-    for name in METRICS:
+    assert set(got) == set(expected) and set(METRICS) <= set(expected)
+    for name in expected:
         e, g = expected[name], got[name]
         if np.isnan(e):
             assert np.isnan(g), name

@@ -97,7 +97,7 @@ def test_compare_writes_paper_tables(tmp_path):
         t = pd.read_csv(tmp_path / f"{name}.csv", index_col=0)
         assert list(t.columns) == ["output_ise", "output_iae", "max_abs_output",
                                    "max_abs_control"]
-        assert t.shape == (3, 4)
+        assert t.shape == (4, 4) and list(t.index)[-1] == "open_loop"
         j = json.loads((tmp_path / f"{name}.json").read_text())
         assert j["fused"]["output_ise"] == pytest.approx(t.loc["fused", "output_ise"])
     long = pd.read_csv(tmp_path / "metrics_long.csv")

@@ -110,8 +110,22 @@ def test_metrics_definitions_by_hand():
         d = np.array([1.0, 1.0])
         d_hat = np.array([1.0, 0.0])
         innovation = np.array([0.5, -0.5])
+        y_open_loop = np.array([0.3, 0.4])  # sum of squares 0.25, peak 0.4
+        segment_ends = (1, 2)
+        open_loop = False
     m = compute_metrics(R)
-    assert set(m) == set(DEFINITIONS)
+    assert set(m) == set(DEFINITIONS) | {"segment_0_attenuation_db", "segment_1_attenuation_db"}
+    assert m["open_loop_output_ise"] == pytest.approx(0.25)
+    assert m["open_loop_max_abs_output"] == pytest.approx(0.4)
+    assert m["open_loop_output_iae"] == pytest.approx(0.7)
+    assert m["attenuation_db"] == pytest.approx(10 * np.log10(0.25 / 0.05))  # 6.99 dB
+    assert m["peak_attenuation_db"] == pytest.approx(20 * np.log10(0.4 / 0.2))  # 6.02 dB
+    assert m["segment_0_attenuation_db"] == pytest.approx(10 * np.log10(0.09 / 0.01))
+    assert m["segment_1_attenuation_db"] == pytest.approx(10 * np.log10(0.16 / 0.04))
+    R.open_loop = True  # an open loop is its own baseline: 0 dB exactly
+    m = compute_metrics(R)
+    assert m["attenuation_db"] == m["peak_attenuation_db"] == m["segment_1_attenuation_db"] == 0
+    assert m["open_loop_output_ise"] == m["output_ise"]
     assert m["observer_ise"] == pytest.approx(0.04)
     assert m["observer_iae"] == pytest.approx(0.2)
     assert m["output_ise"] == pytest.approx(0.05)

@@ -12,10 +12,13 @@ class Controller(ABC):
 
     Attributes
     ----------
+    kind : str
+        The scenario's ``controller.kind`` (``"none"`` for no control).
     feedforward : {"none", "estimated", "measured"}
         Which disturbance signal the engine passes as ``d_ff`` to :meth:`control`.
     """
 
+    kind: str = ""
     feedforward: str = "none"
 
     @abstractmethod
@@ -29,6 +32,8 @@ class Controller(ABC):
 
 class OpenLoop(Controller):
     """No control: ``u = 0`` (the paper's Fig. 2)."""
+
+    kind = "none"
 
     def control(self, x_hat, d_ff):
         return 0.0, float("nan")

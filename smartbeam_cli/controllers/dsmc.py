@@ -50,6 +50,8 @@ class ReachingLawDSMC(Controller):
         disturbance actuator's drive signal.
     """
 
+    kind = "dsmc"
+
     def __init__(self, plant: DiscretePlant, c, q_tau: float, eps_tau: float,
                  feedforward: str = "none"):
         n = plant.n

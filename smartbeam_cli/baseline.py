@@ -1,0 +1,179 @@
+r"""The open-loop baseline and the attenuation of a run against it.
+
+Vibration control is judged against the uncontrolled structure: the same plant,
+the same disturbance drive d(k) and initial state, and u = 0,
+
+.. math:: x(k+1) = \Phi_\tau x(k) + E_\tau d(k), \quad y_{ol}(k) = C x(k).
+
+It does not depend on the sensor noise, so it is computed once per loop and
+disturbance (by :func:`scipy.signal.dlsim`, an implementation independent of both
+engines; the result is cached like every scipy result, see :mod:`.cache`), and every
+run of that loop is compared with it:
+
+- ``attenuation_db = 10 log10(open_loop_output_ise / output_ise)``: the output ISE
+  reduction in dB, positive when the control helps;
+- ``peak_attenuation_db = 20 log10(open_loop_max_abs_output / max_abs_output)``;
+- ``segment_<i>_attenuation_db``: the ISE ratio over the samples of excitation
+  segment i (0-based), in dB.
+
+A run of an open loop *is* its baseline: it reports 0 dB exactly. This module may
+touch only numbers; it imports the plant model's type and the cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from smartbeam_cli.cache import cached
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """The uncontrolled response of one loop to its disturbance.
+
+    Attributes
+    ----------
+    y : ndarray (N,)
+        Open-loop controlled output ``y_ol(k)``, V.
+    output_ise : float
+        ``sum_k y_ol(k)^2``, V^2.
+    output_iae : float
+        ``sum_k |y_ol(k)|``, V.
+    max_abs_output : float
+        ``max_k |y_ol(k)|``, V.
+    segment_ise : ndarray (S,)
+        ``sum y_ol(k)^2`` over the samples of each excitation segment, V^2.
+    """
+
+    y: np.ndarray
+    output_ise: float
+    output_iae: float
+    max_abs_output: float
+    segment_ise: np.ndarray
+
+
+def segment_bounds(ends) -> list[tuple[int, int]]:
+    """``(start, stop)`` sample ranges of segments whose exclusive ends are ``ends``."""
+    ends = [int(e) for e in ends]
+    return list(zip([0, *ends[:-1]], ends, strict=True))
+
+
+def open_loop_output(Phi, E_d, C, d, x0) -> np.ndarray:
+    """``y_ol(k)``, k = 0..N-1, of ``x(k+1) = Phi x + E_d d``, ``y = C x``, ``x(0) = x0``.
+
+    Computed by :func:`scipy.signal.dlsim` (cached bit for bit, keyed by the exact
+    inputs).
+    """
+    Phi = np.asarray(Phi, dtype=float)
+    E_d = np.asarray(E_d, dtype=float).reshape(-1, 1)
+    C = np.asarray(C, dtype=float).reshape(1, -1)
+    d = np.ascontiguousarray(d, dtype=float)
+    x0 = np.asarray(x0, dtype=float)
+
+    def compute():
+        from scipy.signal import dlsim
+
+        if len(d) == 1:  # dlsim needs two samples; one sample's output is C x0
+            return {"y": np.array([float(C[0] @ x0)])}
+        _, y, _ = dlsim((Phi, E_d, C, np.zeros((1, 1)), 1.0), d.reshape(-1, 1), x0=x0)
+        return {"y": np.asarray(y[:, 0], dtype=float)}
+
+    # The drive enters the key by its digest: a 10^7-sample drive as hex would be 160 MB.
+    key = {"Phi": Phi, "E": E_d, "C": C, "x0": x0, "N": len(d),
+           "d_sha256": hashlib.sha256(d.tobytes()).hexdigest()}
+    return cached("dlsim", key, compute)["y"]
+
+
+def baseline(case) -> Baseline:
+    """The open-loop baseline of a :class:`~smartbeam_cli.engine.LoopCase`."""
+    p = case.loop.plant
+    y = open_loop_output(p.Phi, p.E_d, p.C, case.disturbance, case.x0)
+    return from_output(y, case.segments)
+
+
+def from_output(y, segment_ends) -> Baseline:
+    """The baseline numbers of the open-loop output ``y`` (N,); segments end at ``segment_ends``."""
+    y = np.asarray(y, dtype=float)
+    seg = np.array([np.sum(y[a:b] ** 2) for a, b in segment_bounds(segment_ends)])
+    return Baseline(y, float(np.sum(y**2)), float(np.sum(np.abs(y))), float(np.max(np.abs(y))),
+                    seg)
+
+
+def ratio_db(reference, value, power: float = 10.0):
+    """``power * log10(reference / value)``, element-wise, as float arrays.
+
+    0 / 0 is 0 dB (nothing to attenuate, nothing left); x / 0 with x > 0 is +inf;
+    NaN stays NaN (a failed run).
+    """
+    reference = np.asarray(reference, dtype=float)
+    value = np.asarray(value, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = power * np.log10(reference / value)
+    both_zero = (reference == 0) & (value == 0)
+    return np.where(both_zero, 0.0, out)
+
+
+def attenuation(output_ise, output_iae, max_abs_output, segment_ise, base: Baseline,
+                open_loop: bool) -> dict[str, np.ndarray]:
+    """Attenuation metrics of runs (arrays over runs, or scalars) against ``base``.
+
+    Parameters
+    ----------
+    output_ise, output_iae, max_abs_output : array_like
+        The runs' closed-loop ``output_ise`` (V^2), ``output_iae`` and
+        ``max_abs_output`` (V).
+    segment_ise : array_like (..., S)
+        The runs' output ISE over each excitation segment, V^2.
+    base : Baseline
+        The loop's open-loop baseline.
+    open_loop : bool
+        The loop has no controller: each run is its own baseline (0 dB exactly).
+
+    Returns
+    -------
+    dict
+        ``open_loop_output_ise``, ``open_loop_output_iae``, ``open_loop_max_abs_output``,
+        ``attenuation_db``,
+        ``peak_attenuation_db`` and ``segment_<i>_attenuation_db``.
+    """
+    output_ise = np.asarray(output_ise, dtype=float)
+    output_iae = np.asarray(output_iae, dtype=float)
+    max_abs_output = np.asarray(max_abs_output, dtype=float)
+    segment_ise = np.asarray(segment_ise, dtype=float)
+    if open_loop:
+        ol_ise, ol_iae, ol_max, ol_seg = output_ise, output_iae, max_abs_output, segment_ise
+    else:
+        ol_ise = np.full(output_ise.shape, base.output_ise)
+        ol_iae = np.full(output_ise.shape, base.output_iae)
+        ol_max = np.full(output_ise.shape, base.max_abs_output)
+        ol_seg = np.broadcast_to(base.segment_ise, segment_ise.shape)
+    failed = np.isnan(output_ise)
+    out = {
+        "open_loop_output_ise": np.where(failed, np.nan, ol_ise),
+        "open_loop_output_iae": np.where(failed, np.nan, ol_iae),
+        "open_loop_max_abs_output": np.where(failed, np.nan, ol_max),
+        "attenuation_db": ratio_db(ol_ise, output_ise),
+        "peak_attenuation_db": ratio_db(ol_max, max_abs_output, power=20.0),
+    }
+    seg_db = ratio_db(ol_seg, segment_ise)
+    for i in range(segment_ise.shape[-1]):
+        out[f"segment_{i}_attenuation_db"] = seg_db[..., i]
+    return out
+
+
+def verdict(attenuation_db: float) -> str:
+    """One line saying whether, and by how much, the control helps (output ISE)."""
+    if not np.isfinite(attenuation_db):
+        if attenuation_db > 0:
+            return "control removes the output entirely against the open loop"
+        return "no attenuation: the run failed"
+    if abs(attenuation_db) < 0.05:
+        return (f"control changes the output ISE by {attenuation_db:+.2f} dB against the open "
+                "loop: no measurable effect")
+    if attenuation_db > 0:
+        return f"control reduces the output ISE by {attenuation_db:.1f} dB against the open loop"
+    return (f"control INCREASES the output ISE by {-attenuation_db:.1f} dB against the open "
+            "loop")

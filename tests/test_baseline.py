@@ -1,0 +1,176 @@
+"""The open-loop baseline and the attenuation metrics, against independent references.
+
+The baseline (scipy.signal.dlsim) is checked against the convolution of the drive with
+the plant's Markov parameters, computed here from matrix powers; the attenuation of
+both engines against the same formulas; an open loop against itself (0 dB exactly).
+"""
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from smartbeam_cli.baseline import attenuation, baseline, open_loop_output, ratio_db, verdict
+from smartbeam_cli.batch import simulate_batch, simulate_one
+from smartbeam_cli.cli import app
+from smartbeam_cli.engine import simulate
+from smartbeam_cli.experiment import build, case
+from smartbeam_cli.metrics import compute_metrics
+from smartbeam_cli.scenario import load_scenario
+from tests.conftest import SCENARIOS
+
+MAIN = SCENARIOS / "fused_hosm.yaml"
+
+
+def case_for(*overrides, path=MAIN):
+    return case(build(load_scenario(path, list(overrides))))
+
+
+def markov_response(Phi, E, C, d, x0):
+    """y(k) = C Phi^k x0 + sum_{j<k} C Phi^(k-1-j) E d(j), by explicit matrix powers."""
+    N = len(d)
+    h = np.zeros(N)
+    free = np.zeros(N)
+    P = np.eye(len(Phi))
+    for k in range(N):
+        free[k] = C @ P @ x0
+        if k + 1 < N:
+            h[k + 1] = C @ P @ E
+        P = P @ Phi
+    return free + np.convolve(d, h)[:N]
+
+
+def test_baseline_equals_the_convolution_with_the_markov_parameters():
+    c = case_for("plant.initial_state=[0.01, -0.02, 0.0, 0.005]")
+    p = c.loop.plant
+    got = open_loop_output(p.Phi, p.E_d, p.C, c.disturbance, c.x0)
+    want = markov_response(p.Phi, p.E_d[:, 0], p.C[0], c.disturbance, c.x0)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.max(np.abs(want)))
+
+
+def test_open_loop_run_is_its_own_baseline_and_reports_zero_db():
+    c = case_for(path=SCENARIOS / "open_loop.yaml")
+    m = compute_metrics(simulate_one(c, 3))
+    for name in ("attenuation_db", "peak_attenuation_db", "segment_0_attenuation_db",
+                 "segment_1_attenuation_db"):
+        assert m[name] == 0.0
+    # The run (our engine) and the baseline (scipy) are two computations of one signal.
+    assert m["output_ise"] == pytest.approx(baseline(c).output_ise, rel=1e-12)
+    assert m["open_loop_output_ise"] == m["output_ise"]
+
+
+@pytest.mark.parametrize("engine", ["reference", "compiled", "batch"])
+def test_attenuation_of_each_engine_follows_its_definition(engine):
+    c = case_for()
+    if engine == "reference":
+        r = simulate(c.loop, c.disturbance, np.random.default_rng(5), c.x0, c.x_hat0,
+                     c.state_bound, c.segments)
+        m = compute_metrics(r)
+    elif engine == "compiled":
+        r = simulate_one(c, 5)
+        m = compute_metrics(r)
+    else:
+        r = simulate_one(c, 5)
+        m = simulate_batch([c], [5]).as_dicts()[0]
+    y, y_ol = r.y, markov_response(c.loop.plant.Phi, c.loop.plant.E_d[:, 0],
+                                   c.loop.plant.C[0], c.disturbance, c.x0)
+    half = c.segments[0]
+    assert half == 500 and c.segments == (500, 1000)
+    want = {
+        "open_loop_output_ise": np.sum(y_ol**2),
+        "open_loop_max_abs_output": np.max(np.abs(y_ol)),
+        "open_loop_output_iae": np.sum(np.abs(y_ol)),
+        "attenuation_db": 10 * np.log10(np.sum(y_ol**2) / np.sum(y**2)),
+        "peak_attenuation_db": 20 * np.log10(np.max(np.abs(y_ol)) / np.max(np.abs(y))),
+        "segment_0_attenuation_db": 10 * np.log10(np.sum(y_ol[:half]**2) / np.sum(y[:half]**2)),
+        "segment_1_attenuation_db": 10 * np.log10(np.sum(y_ol[half:]**2) / np.sum(y[half:]**2)),
+    }
+    for name, value in want.items():
+        assert m[name] == pytest.approx(value, rel=1e-9, abs=1e-12), name
+    # At the shipped settings the HOSM/fused loop does help: 7.2 dB (see README).
+    assert m["attenuation_db"] > 3
+
+
+def test_each_loop_of_a_batch_is_compared_with_its_own_baseline():
+    closed = case_for()
+    louder = case_for("excitation.0.amplitude=0.8", "excitation.1.amplitude=0.8")
+    opened = case_for("controller=none")
+    res = simulate_batch([closed, louder, opened], [1, 1, 2, 2], [0, 1, 2, 0])
+    ol = res.column("open_loop_output_ise")
+    assert ol[0] == ol[3] == pytest.approx(baseline(closed).output_ise, rel=1e-14)
+    # Twice the drive, four times the open-loop ISE (the baseline is linear in d).
+    assert ol[1] == pytest.approx(4 * ol[0], rel=1e-12)
+    assert res.column("attenuation_db")[2] == 0.0
+    assert ol[2] == res.column("output_ise")[2]
+    assert ol[2] == pytest.approx(ol[0], rel=1e-12)  # same plant and drive as `closed`
+
+
+def test_a_failed_run_has_no_attenuation():
+    bad = case_for("plant.state_bound=1e-4")
+    res = simulate_batch([bad], [0])
+    assert res.messages[0] and np.all(np.isnan(res.metrics[0]))
+
+
+def test_ratio_db_edge_cases():
+    got = ratio_db([1.0, 0.0, 1.0, np.nan, 100.0], [1.0, 0.0, 0.0, 1.0, 1.0])
+    np.testing.assert_array_equal(got, [0.0, 0.0, np.inf, np.nan, 20.0])
+    assert ratio_db(100.0, 1.0, power=20.0) == 40.0
+
+
+def test_attenuation_of_scalars_and_arrays_agree():
+    base = baseline(case_for())
+    one = attenuation(0.01, 1.0, 0.005, [0.004, 0.006], base, open_loop=False)
+    many = attenuation([0.01, 0.02], [1.0, 2.0], [0.005, 0.005], [[0.004, 0.006], [0.01, 0.01]],
+                       base, open_loop=False)
+    for name, value in one.items():
+        assert many[name][0] == value
+    assert many["attenuation_db"][1] == pytest.approx(10 * np.log10(base.output_ise / 0.02))
+
+
+@pytest.mark.parametrize("db,words", [(4.7, "reduces the output ISE by 4.7 dB"),
+                                      (-3.2, "INCREASES the output ISE by 3.2 dB"),
+                                      (0.01, "no measurable effect"),
+                                      (float("nan"), "run failed")])
+def test_verdict_words(db, words):
+    assert words in verdict(db)
+
+
+def test_run_prints_the_verdict_and_writes_the_baseline_column(tmp_path):
+    runner = CliRunner()
+    res = runner.invoke(app, ["run", str(MAIN), "--out", str(tmp_path)], env={"COLUMNS": "120"})
+    assert res.exit_code == 0, res.output
+    assert "control reduces the output ISE by" in res.stdout
+    import pandas as pd
+
+    ts = pd.read_csv(tmp_path / "fused_hosm" / "timeseries.csv")
+    c = case_for()
+    np.testing.assert_allclose(ts["y_open_loop"], baseline(c).y, rtol=1e-9, atol=1e-15)
+    metrics = pd.read_csv(tmp_path / "fused_hosm" / "metrics.csv").set_index("metric")
+    assert metrics.loc["attenuation_db", "unit"] == "dB"
+    assert "segment 1" in metrics.loc["segment_1_attenuation_db", "definition"]
+
+
+def test_compare_adds_the_open_loop_row_and_the_attenuation_table(tmp_path):
+    import json
+
+    import pandas as pd
+
+    runner = CliRunner()
+    paper = sorted((SCENARIOS / "paper").glob("*.yaml"))
+    res = runner.invoke(app, ["compare", *map(str, paper), str(SCENARIOS / "open_loop.yaml"),
+                              "--out", str(tmp_path)], env={"COLUMNS": "150"})
+    assert res.exit_code == 0, res.output
+    assert "open loop (not in the paper)" in res.stdout
+    ol = json.loads((tmp_path / "open_loop" / "metrics.json").read_text())["metrics"]
+    for table in ("table4", "table5"):
+        t = pd.read_csv(tmp_path / f"{table}.csv", index_col=0)
+        assert list(t.index)[-1] == "open_loop" and len(t) == 4
+        # The simulated open loop (our engine) against the baseline (scipy), per cell.
+        for metric in ("output_ise", "output_iae", "max_abs_output"):
+            assert t.loc["open_loop", metric] == pytest.approx(ol[metric], rel=1e-12)
+        assert t.loc["open_loop", "max_abs_control"] == 0
+    att = pd.read_csv(tmp_path / "attenuation.csv")
+    assert len(att) == 6 and set(att.observer) == {"hosm", "luenberger"}
+    for row in att.itertuples():
+        doc = json.loads((tmp_path / row.scenario / "metrics.json").read_text())["metrics"]
+        assert row.attenuation_db == pytest.approx(
+            10 * np.log10(doc["open_loop_output_ise"] / doc["output_ise"]), rel=1e-12)
