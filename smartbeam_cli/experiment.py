@@ -9,6 +9,7 @@ import hashlib
 import json
 import platform
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import scipy
@@ -18,7 +19,7 @@ from smartbeam_cli._json import complex_list, finite_or_none
 from smartbeam_cli.controllers import OpenLoop, ReachingLawDSMC
 from smartbeam_cli.engine import Loop, LoopCase, SimulationResult, simulate
 from smartbeam_cli.errors import DesignError, SmartbeamError
-from smartbeam_cli.excitation import Schedule, Segment
+from smartbeam_cli.excitation import Chirp, FileSignal, RandomNoise, Schedule, Segment
 from smartbeam_cli.fusion import MinimumVarianceFusion, SingleSensor
 from smartbeam_cli.metrics import compute_metrics, definition
 from smartbeam_cli.observers import HOSMObserver, LuenbergerObserver
@@ -90,13 +91,33 @@ def _build(sc: Scenario) -> Experiment:
     else:
         controller = OpenLoop()
 
-    schedule = Schedule([Segment(s.kind, s.duration, s.amplitude, s.frequency)
-                         for s in sc.excitation])
+    schedule = Schedule([_segment(s, i, sc.seed) for i, s in enumerate(sc.excitation)])
     disturbance = schedule.signal(p.tau)
     x0 = _vector(p.initial_state, n, "plant.initial_state")
     x_hat0 = _vector(o.initial_estimate, n, "observer.initial_estimate")
     loop = Loop(plant, array, observer_input, observer, controller)
     return Experiment(sc, loop, disturbance, schedule, x0, x_hat0)
+
+
+#: Second word of a random segment's default seed: the segment's stream differs from the
+#: sensor noise's (seeded by the run's seed alone) and from every other segment's.
+DRIVE_STREAM = 0x64726976  # "driv"
+
+
+def _segment(spec, i: int, scenario_seed: int):
+    """The excitation segment of a segment spec (``i``: its index in the schedule)."""
+    if spec.kind == "chirp":
+        return Chirp(spec.duration, spec.f0, spec.f1, spec.amplitude, spec.method)
+    if spec.kind == "random":
+        # Derived from the scenario's ``seed:``, not the run's noise seed: the drive is
+        # the same in every noise realisation, so the open-loop baseline is too.
+        seed = (scenario_seed, DRIVE_STREAM, i) if spec.seed is None else spec.seed
+        return RandomNoise(spec.duration, spec.rms, tuple(spec.band), seed)
+    if spec.kind == "file":
+        return FileSignal(Path(spec.path), spec.column, spec.time_column, spec.duration, i)
+    if spec.kind == "impulse":
+        return Segment("impulse", 0.0, spec.amplitude)
+    return Segment(spec.kind, spec.duration, spec.amplitude, spec.frequency)
 
 
 def _vector(values, n: int, key: str) -> np.ndarray:
@@ -111,10 +132,9 @@ def _vector(values, n: int, key: str) -> np.ndarray:
 def case(experiment: Experiment) -> LoopCase:
     """The experiment as a batch-engine case (loop, disturbance, initial conditions, bound)."""
     bound = experiment.scenario.plant.state_bound
-    ends = np.cumsum([seg.samples(experiment.loop.plant.tau)
-                      for seg in experiment.schedule.segments])
     return LoopCase(experiment.loop, experiment.disturbance, experiment.x0, experiment.x_hat0,
-                    np.inf if bound is None else bound, tuple(int(e) for e in ends))
+                    np.inf if bound is None else bound,
+                    experiment.schedule.ends(experiment.loop.plant.tau))
 
 
 ENGINES = ("auto", "compiled", "reference")
@@ -160,7 +180,7 @@ def describe(experiment: Experiment) -> dict:
     plant = loop.plant
     if isinstance(loop.observer, HOSMObserver):
         given = experiment.scenario.observer.disturbance_rate_bound
-        bound = experiment.schedule.rate_bound() if given is None else given
+        bound = experiment.schedule.rate_bound(plant.tau) if given is None else given
         obs = loop.observer.design_report(disturbance_rate_bound=bound,
                                           bound_source="observer.disturbance_rate_bound"
                                           if given is not None else "excitation")

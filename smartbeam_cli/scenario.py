@@ -133,13 +133,86 @@ class OpenLoopSpec(_Spec):
     kind: Literal["none"]
 
 
-class SegmentSpec(_Spec):
-    """One excitation segment."""
+class SineSpec(_Spec):
+    """A sine segment: ``amplitude sin(2 pi frequency t)``."""
 
-    kind: Literal["sine", "constant", "zero"]
+    kind: Literal["sine"]
     duration: Positive = Field(description="s, rounded to whole samples")
     amplitude: FiniteFloat = Field(0.0, description="V")
-    frequency: NonNegative = Field(0.0, description="Hz (sine)")
+    frequency: NonNegative = Field(0.0, description="Hz")
+
+
+class ConstantSpec(_Spec):
+    """A constant (``constant`` or ``step``) segment: ``amplitude`` held for ``duration``."""
+
+    kind: Literal["constant", "step"]
+    duration: Positive = Field(description="s, rounded to whole samples")
+    amplitude: FiniteFloat = Field(0.0, description="V")
+    frequency: NonNegative = Field(0.0, description="unused (kept for older files)")
+
+
+class ZeroSpec(_Spec):
+    """No drive for ``duration``."""
+
+    kind: Literal["zero"]
+    duration: Positive = Field(description="s, rounded to whole samples")
+    amplitude: FiniteFloat = Field(0.0, description="unused (kept for older files)")
+    frequency: NonNegative = Field(0.0, description="unused (kept for older files)")
+
+
+class ImpulseSpec(_Spec):
+    """``amplitude`` for one sample."""
+
+    kind: Literal["impulse"]
+    amplitude: FiniteFloat = Field(description="V")
+
+
+class ChirpSpec(_Spec):
+    """A swept sine (scipy.signal.chirp's parameters)."""
+
+    kind: Literal["chirp"]
+    f0: NonNegative = Field(description="frequency at the segment's start, Hz")
+    f1: NonNegative = Field(description="frequency at its end, Hz")
+    amplitude: FiniteFloat = Field(description="V")
+    duration: Positive = Field(description="s, rounded to whole samples")
+    method: Literal["linear", "logarithmic"] = "linear"
+
+    @model_validator(mode="after")
+    def _log_needs_positive(self):
+        if self.method == "logarithmic" and (self.f0 <= 0 or self.f1 <= 0):
+            raise ValueError("a logarithmic chirp needs f0 > 0 and f1 > 0")
+        return self
+
+
+class RandomSpec(_Spec):
+    """Band-limited Gaussian noise with its own seed."""
+
+    kind: Literal["random"]
+    rms: NonNegative = Field(description="RMS of the segment, V")
+    band: Annotated[list[NonNegative], Field(min_length=2, max_length=2)] = Field(
+        description="[f_lo, f_hi], Hz")
+    duration: Positive = Field(description="s, rounded to whole samples")
+    seed: Annotated[int, Field(ge=0, lt=2**64)] | None = Field(
+        None, description="seed of this segment's noise (default: derived from the scenario's "
+                          "seed and the segment's index, independent of the sensor noise)")
+
+
+class FileSpec(_Spec):
+    """A measured drive from a CSV file."""
+
+    kind: Literal["file"]
+    path: Annotated[str, Field(min_length=1)] = Field(
+        description="CSV file, relative to the scenario file")
+    column: Annotated[str, Field(min_length=1)] = Field(description="column of the drive, V")
+    time_column: Annotated[str, Field(min_length=1)] = Field(description="column of its time, s")
+    duration: Positive | None = Field(None, description="s (default: the file's time span)")
+
+
+SegmentSpec = Annotated[SineSpec | ConstantSpec | ZeroSpec | ImpulseSpec | ChirpSpec | RandomSpec
+                        | FileSpec, Field(discriminator="kind")]
+#: Discriminator tags pydantic puts into error locations (dropped when naming a key).
+_TAGS = {"hosm", "luenberger", "dsmc", "none", "sine", "constant", "step", "zero", "impulse",
+         "chirp", "random", "file"}
 
 
 class Scenario(_Spec):
@@ -245,10 +318,26 @@ def scenario_from_dict(raw: dict, source: str = "<scenario>",
         key = item.partition("=")[0].strip()
         overridden[key] = (origins or {}).get(key, "--set")
     try:
-        return Scenario.model_validate(raw)
+        scenario = Scenario.model_validate(raw)
     except ValidationError as exc:
         root = _compose(text)
         raise ScenarioError(_summarise(exc, root, overridden), source=source) from None
+    return _with_absolute_paths(scenario, source)
+
+
+def _with_absolute_paths(scenario: Scenario, source: str) -> Scenario:
+    """Drive files' paths made absolute, relative to the scenario file's folder.
+
+    A scenario read from a file (``source``) names its CSV files relative to that
+    file; the resolved scenario (and so a run's provenance) carries absolute paths.
+    """
+    if not any(isinstance(seg, FileSpec) for seg in scenario.excitation):
+        return scenario
+    src = Path(source)
+    base = src.parent if src.is_file() else Path.cwd()
+    segments = [seg.model_copy(update={"path": str((base / seg.path).resolve())})
+                if isinstance(seg, FileSpec) else seg for seg in scenario.excitation]
+    return scenario.model_copy(update={"excitation": segments})
 
 
 def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
@@ -294,8 +383,7 @@ def _summarise(exc: ValidationError, root=None, overridden=None) -> str:
     items = []
     for err in exc.errors():
         # Drop the discriminator tag pydantic inserts into union locations.
-        loc = [p for p in err["loc"] if p not in ("hosm", "luenberger", "dsmc", "none")
-               and not str(p).startswith("function-")]
+        loc = [p for p in err["loc"] if p not in _TAGS and not str(p).startswith("function-")]
         key = ".".join(str(p) for p in loc) or "<top level>"
         msg = err["msg"]
         if err["type"] == "extra_forbidden":

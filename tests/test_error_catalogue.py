@@ -54,6 +54,26 @@ def sub(key, i, field, value):
     return edit
 
 
+def seg(i, **spec):
+    def edit(raw):
+        raw["excitation"][i] = spec
+    return edit
+
+
+def seg_file(path, column="v", duration=None):
+    spec = {"kind": "file", "path": path, "column": column, "time_column": "t"}
+    if duration is not None:
+        spec["duration"] = duration
+    return seg(1, **spec)
+
+
+def with_csv(content, edit):
+    def make(tmp):
+        (tmp / "drive.csv").write_text(content)
+        edited(edit)(tmp)
+    return make
+
+
 def set_(path, value):
     def edit(raw):
         node = raw
@@ -119,6 +139,32 @@ CASES = [
      ["run", "case.yaml", "--out", "out"]),
     ("sweep output is a file", "`--out` names an existing file", out_is_a_file,
      ["sweep", "case.yaml", "--grid", "observer.lam=10,14", "--out", "out"]),
+    ("drive file missing", "`kind: file` naming no file", edited(seg_file("nope.csv")),
+     ["validate", "case.yaml"]),
+    ("drive file column missing", "`column: force` not in the CSV",
+     with_csv("t,v\n0,0\n1,1\n", seg_file("drive.csv", column="force")),
+     ["validate", "case.yaml"]),
+    ("drive file time not increasing", "a time that goes back (CSV line 4)",
+     with_csv("t,v\n0,0\n0.5,1\n0.4,2\n9,0\n", seg_file("drive.csv")),
+     ["validate", "case.yaml"]),
+    ("drive file NaN", "a NaN on CSV line 3", with_csv("t,v\n0,0\n0.5,nan\n9,0\n",
+                                                      seg_file("drive.csv")),
+     ["validate", "case.yaml"]),
+    ("drive file too short", "a 1 s file for a 5 s segment",
+     with_csv("t,v\n0,0\n1,1\n", seg_file("drive.csv", duration=5.0)),
+     ["validate", "case.yaml"]),
+    ("chirp above Nyquist", "`f1: 60` at tau = 0.01 s",
+     edited(seg(1, kind="chirp", f0=1, f1=60, amplitude=0.4, duration=5.0)),
+     ["validate", "case.yaml"]),
+    ("logarithmic chirp from 0 Hz", "`method: logarithmic, f0: 0`",
+     edited(seg(1, kind="chirp", f0=0, f1=20, amplitude=0.4, duration=5.0,
+                method="logarithmic")), ["validate", "case.yaml"]),
+    ("random band above Nyquist", "`band: [1, 80]` at tau = 0.01 s",
+     edited(seg(1, kind="random", rms=0.1, band=[1, 80], duration=5.0)),
+     ["validate", "case.yaml"]),
+    ("random band reversed", "`band: [20, 10]`",
+     edited(seg(1, kind="random", rms=0.1, band=[20, 10], duration=5.0)),
+     ["validate", "case.yaml"]),
     ("warning: Eq. 11 not met", "excitation amplitude 2 V (Eq. 11 is sufficient only)",
      edited(sub("excitation", 1, "amplitude", 2.0)), ["validate", "case.yaml"]),
     ("warning: near Nyquist", "a 45 Hz, 0.1 V sine at tau = 0.01 s",
@@ -126,6 +172,12 @@ CASES = [
      ["validate", "case.yaml"]),
     ("warning: rounded duration", "5.005 s at tau = 0.01 s",
      edited(sub("excitation", 0, "duration", 5.005)), ["validate", "case.yaml"]),
+    ("warning: chirp near Nyquist", "a chirp up to 45 Hz at tau = 0.01 s",
+     edited(seg(1, kind="chirp", f0=1, f1=45, amplitude=0.05, duration=5.0)),
+     ["validate", "case.yaml"]),
+    ("warning: random band near Nyquist", "`band: [1, 45]` at tau = 0.01 s",
+     edited(seg(1, kind="random", rms=0.02, band=[1, 45], duration=5.0)),
+     ["validate", "case.yaml"]),
 ]
 
 
