@@ -348,11 +348,12 @@ def prepare(case: LoopCase) -> None:
     simulate_batch([short], [0])
 
 
-def simulate_one(case: LoopCase, seed: int) -> SimulationResult:
+def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> SimulationResult:
     """Simulate one run with the compiled loop and record every signal.
 
     Same interface and numbers as :func:`smartbeam_cli.engine.simulate` with
-    ``numpy.random.default_rng(seed)``.
+    ``numpy.random.default_rng(seed)``. Without ``with_baseline`` the open-loop
+    baseline ``y_open_loop`` is left NaN (the frequency response simulates its own).
 
     Raises
     ------
@@ -379,6 +380,8 @@ def simulate_one(case: LoopCase, seed: int) -> SimulationResult:
     return SimulationResult(
         t=np.arange(N) * loop.plant.tau, d=np.asarray(case.disturbance, dtype=float), x=x,
         x_hat=x_hat, y=x @ C, y_hat=x_hat @ C, y_meas=y_meas, z=z, u=u, s=s, d_hat=d_hat,
-        innovation=innovation, y_open_loop=baseline(case).y, segment_ends=case.segments,
+        innovation=innovation,
+        y_open_loop=baseline(case).y if with_baseline else np.full(N, np.nan),
+        segment_ends=case.segments,
         open_loop=case.open_loop, sensor_names=list(loop.sensors.names),
         fused=isinstance(loop.observer_input, MinimumVarianceFusion))

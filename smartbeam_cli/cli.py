@@ -385,6 +385,90 @@ def reproduce(
 
 
 @app.command()
+def frf(
+    scenario: ScenarioArg,
+    method: Annotated[str, typer.Option("--method", help="stepped-sine (one run per "
+                                        "frequency), chirp or random (H1 with coherence).")]
+    = "stepped-sine",
+    fmin: Annotated[float, typer.Option("--fmin", help="Lowest frequency, Hz.")] = 1.0,
+    fmax: Annotated[float | None, typer.Option(
+        "--fmax", help="Highest frequency, Hz (default: 90 % of Nyquist).",
+        show_default=False)] = None,
+    points: Annotated[int, typer.Option("--points", help="Stepped-sine frequencies (log "
+                                        "spaced).")] = 100,
+    amplitude: Annotated[float | None, typer.Option(
+        "--amplitude", help="Drive amplitude, V (default: the scenario drive's peak).",
+        show_default=False)] = None,
+    noise: Annotated[bool, typer.Option("--noise/--no-noise", help="Keep the sensor noise.")]
+    = False,
+    set_: SetOpt = None,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Results folder (default: results/frf-<scenario name>).",
+        show_default=False)] = None,
+) -> None:
+    """Frequency response d -> y, open and closed loop: frf.csv, frf.json, bode.png/svg."""
+    from smartbeam_cli.atomic import write_folder_atomically
+    from smartbeam_cli.errors import ScenarioError
+    from smartbeam_cli.experiment import case
+    from smartbeam_cli.frf import measure, table
+    from smartbeam_cli.output import to_json
+
+    try:
+        if not 3 <= points <= 10_000:
+            raise ScenarioError(f"must be from 3 to 10000, got {points}", source="--points")
+        if amplitude is not None and not (math.isfinite(amplitude) and amplitude > 0):
+            raise ScenarioError(f"must be a positive number of volts, got {amplitude}",
+                                source="--amplitude")
+        experiment = _load(scenario, set_)
+        name = experiment.scenario.name
+        target = out if out is not None else Path("results") / f"frf-{name}"
+        from smartbeam_cli.atomic import check_replaceable
+
+        check_replaceable(target, FRF_FILES)
+        with err_console.status(f"measuring the frequency response ({method})"):
+            study = measure(case(experiment), method, fmin, fmax, points, amplitude, noise,
+                            experiment.scenario.seed)
+            files = _frf_files(study, name, table, to_json)
+        write_folder_atomically(target, files, replaces=FRF_FILES)
+    except SmartbeamError as exc:
+        raise _fail(exc.located(source=str(scenario))) from None
+    out_table = Table(title=f"{name}: resonances of the open loop and the closed loop there "
+                            f"({study.method}, {study.amplitude:g} V)")
+    for col in ("open-loop peak, Hz", "open loop, dB", "closed loop, dB", "attenuation, dB"):
+        out_table.add_column(col, justify="right")
+    for m in study.modes:
+        out_table.add_row(f"{m['open_loop_peak_hz']:.3f}", f"{m['open_loop_peak_db']:.2f}",
+                          f"{m['closed_loop_db']:.2f}", f"{m['attenuation_db']:+.2f}")
+    console.print(out_table)
+    worst = study.largest_amplification
+    word = "amplifies" if worst["db"] > 0 else "attenuates everywhere; least"
+    console.print(f"the closed loop {word} {abs(worst['db']):.1f} dB at "
+                  f"{worst['frequency_hz']:.2f} Hz (largest closed/open-loop ratio in "
+                  f"{study.open_loop.frequency[0]:g}-{study.open_loop.frequency[-1]:g} Hz)",
+                  highlight=False, markup=False)
+    console.print(f"wrote {', '.join(sorted(files))} to {target}/", highlight=False,
+                  markup=False)
+
+
+#: What a frequency-response folder holds.
+FRF_FILES = ("frf.csv", "frf.json", "bode.png", "bode.svg")
+
+
+def _frf_files(study, name, table, to_json) -> dict:
+    from smartbeam_cli.figures import bode
+
+    doc = {"scenario": name, "method": study.method, "amplitude_v": study.amplitude,
+           "settling_samples": study.settling_samples,
+           "analytic": {"open_loop": study.analytic_open_loop is not None,
+                        "closed_loop": study.analytic_closed_loop is not None},
+           "modes": study.modes, "largest_amplification": study.largest_amplification}
+    files = {"frf.csv": table(study).to_csv(index=False, float_format="%.10g"),
+             "frf.json": to_json(doc)}
+    files.update(bode(study, f"{name}: d -> y"))
+    return files
+
+
+@app.command()
 def design(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False) -> None:
     """Print the derived design (no simulation): matrices, gains, eigenvalues, checks."""
     from smartbeam_cli.experiment import describe

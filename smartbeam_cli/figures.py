@@ -164,3 +164,33 @@ def all_figures(study: Study, summary, chosen: float) -> dict[str, bytes]:
         files.update(make(study))
     files.update(noise_study(study, summary, chosen))
     return files
+
+
+def bode(study, title: str) -> dict[str, bytes]:
+    """Bode plot of a :class:`smartbeam_cli.frf.Study`: open loop grey, closed loop coloured."""
+    plt = _pyplot()
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=(7, 5.5))
+    curves = [("open loop", study.open_loop, {"color": "0.55", "lw": 1.6}),
+              ("closed loop", study.closed_loop, {"color": "tab:blue", "lw": 1.4})]
+    for label, frf, style in curves:
+        ax_m.semilogx(frf.frequency, frf.magnitude_db, label=f"{label} ({study.method})",
+                      **style)
+        ax_p.semilogx(frf.frequency, frf.phase_deg, **style)
+    for label, frf in (("open loop, analytic", study.analytic_open_loop),
+                       ("closed loop, analytic", study.analytic_closed_loop)):
+        if frf is not None:
+            ax_m.semilogx(frf.frequency, frf.magnitude_db, "k--", lw=0.8, label=label)
+            ax_p.semilogx(frf.frequency, frf.phase_deg, "k--", lw=0.8)
+    for mode in study.modes:
+        ax_m.annotate(f"{mode['open_loop_peak_hz']:.2f} Hz\n{mode['attenuation_db']:+.1f} dB",
+                      (mode["open_loop_peak_hz"], mode["open_loop_peak_db"]),
+                      textcoords="offset points", xytext=(-8, 6), fontsize=8, ha="right")
+    ax_m.margins(y=0.18)
+    ax_m.set_ylabel("|y / d|, dB")
+    ax_p.set_ylabel("phase, deg")
+    ax_p.set_xlabel("frequency, Hz")
+    fig.suptitle(title)
+    ax_m.legend(fontsize=8, loc="lower left")
+    for ax in (ax_m, ax_p):
+        ax.grid(True, which="both", lw=0.3)
+    return _save(fig, "bode")

@@ -123,7 +123,8 @@ class DSMCSpec(_Spec):
     kind: Literal["dsmc"]
     c: Vector = Field(description="switching vector, n entries (canonical coordinates)")
     q_tau: Positive = Field(description="q * tau, with 1 - q*tau > 0")
-    eps_tau: Positive = Field(description="epsilon * tau")
+    eps_tau: NonNegative = Field(description="epsilon * tau (0: no switching, a linear "
+                                             "state feedback)")
     feedforward: Literal["none", "estimated", "measured"] = "none"
 
 

@@ -7,6 +7,7 @@ sensors (paper, Section 4: sensor I has R = 0.01 V^2, sensor II R = 0.05 V^2).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +60,19 @@ class SensorArray:
 
     def __len__(self) -> int:
         return len(self.sensors)
+
+    def without_noise(self) -> SensorArray:
+        """The same sensors with zero noise variance (noise-free frequency responses).
+
+        Designs already built on this array (fusion weights, observer gains) are kept
+        by their owners; only the noise the engines add becomes zero.
+        """
+        quiet = object.__new__(SensorArray)
+        quiet.sensors = [dataclasses.replace(s, variance=0.0) for s in self.sensors]
+        quiet.names = list(self.names)
+        quiet.rows = self.rows.copy()
+        quiet.variances = np.zeros(len(self.sensors))
+        return quiet
 
     def index(self, name: str) -> int:
         """Position of the sensor called ``name``."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from smartbeam_cli._json import complex_list
@@ -44,7 +46,8 @@ class ReachingLawDSMC(Controller):
     q_tau : float
         :math:`q\tau`, with :math:`0 < 1 - q\tau` required (and ``q_tau > 0``).
     eps_tau : float
-        :math:`\varepsilon\tau > 0`, V of switching amplitude per unit of ``c^T Gamma``.
+        :math:`\varepsilon\tau \ge 0`, V of switching amplitude per unit of ``c^T Gamma``
+        (0: no switching term, the controller is the linear state feedback ``F x``).
     feedforward : {"none", "estimated", "measured"}
         Disturbance term of Eq. 20: none, the observer's estimate, or the
         disturbance actuator's drive signal.
@@ -63,8 +66,8 @@ class ReachingLawDSMC(Controller):
         if not 1 - q_tau > 0:
             raise DesignError(f"1 - q_tau must be > 0 (Eq. 15), got q_tau = {q_tau}",
                               key="controller.q_tau")
-        if not eps_tau > 0:
-            raise DesignError(f"eps_tau must be > 0, got {eps_tau}", key="controller.eps_tau")
+        if not (eps_tau >= 0 and math.isfinite(eps_tau)):
+            raise DesignError(f"eps_tau must be >= 0, got {eps_tau}", key="controller.eps_tau")
         if feedforward not in FEEDFORWARD_MODES:
             raise DesignError(f"feedforward must be one of {FEEDFORWARD_MODES}",
                               key="controller.feedforward")

@@ -1,0 +1,121 @@
+"""Frequency responses: simulated (stepped sine, chirp, random H1) against the analytic FRF."""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from smartbeam_cli import frf
+from smartbeam_cli.cli import app
+from smartbeam_cli.experiment import build, case
+from smartbeam_cli.scenario import load_scenario
+from tests.conftest import SCENARIOS
+
+MAIN = SCENARIOS / "fused_hosm.yaml"
+LINEAR = ["observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}",
+          "controller.eps_tau=0", "controller.feedforward=none"]
+F30 = np.linspace(1.0, 45.0, 30)
+
+
+def quiet_case(*overrides):
+    return frf.without_noise(case(build(load_scenario(MAIN, list(overrides)))))
+
+
+def wrapped_deg(a, b):
+    return np.degrees(np.abs(np.angle(a / b)))
+
+
+def test_analytic_frf_equals_scipy_dfreqresp():
+    from scipy.signal import StateSpace, dfreqresp
+
+    for c in (frf.open_loop_case(quiet_case()), quiet_case(*LINEAR)):
+        A, B, C = frf.linear_loop(c.loop)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # scipy goes through a transfer function
+            _, h = dfreqresp(StateSpace(A, B, C, np.zeros((1, 1)), dt=0.01),
+                             w=2 * np.pi * F30 * 0.01)
+        np.testing.assert_allclose(frf.analytic(c, F30).response, np.ravel(h), rtol=1e-6)
+
+
+def test_open_loop_stepped_sine_matches_the_analytic_frf():
+    ol = frf.open_loop_case(quiet_case())
+    got, want = frf.stepped_sine(ol, F30, 0.4), frf.analytic(ol, F30)
+    assert np.max(np.abs(got.magnitude_db - want.magnitude_db)) < 0.05
+    assert np.max(wrapped_deg(got.response, want.response)) < 0.5
+
+
+def test_linear_closed_loop_stepped_sine_matches_the_analytic_frf():
+    cl = quiet_case(*LINEAR)
+    assert frf.linear_loop(cl.loop) is not None
+    got, want = frf.stepped_sine(cl, F30, 0.4), frf.analytic(cl, F30)
+    assert np.max(np.abs(got.magnitude_db - want.magnitude_db)) < 0.1
+    assert np.max(wrapped_deg(got.response, want.response)) < 1.0
+    # The closed loop really differs from the open loop (the test is not vacuous).
+    ol = frf.analytic(frf.open_loop_case(cl), F30)
+    assert np.max(np.abs(want.magnitude_db - ol.magnitude_db)) > 3
+
+
+@pytest.mark.parametrize("method", ["chirp", "random"])
+def test_h1_matches_the_analytic_frf_where_coherent(method):
+    ol = frf.open_loop_case(quiet_case())
+    got = frf.h1(ol, 1.0, 45.0, method, 0.4)
+    want = frf.analytic(ol, got.frequency)
+    good = got.coherence > 0.95
+    assert good.mean() > 0.9
+    assert np.max(np.abs(got.magnitude_db[good] - want.magnitude_db[good])) < 1.0
+
+
+def test_nonlinear_loops_have_no_analytic_frf():
+    assert frf.linear_loop(quiet_case().loop) is None  # HOSM + switching DSMC
+    assert frf.linear_loop(quiet_case(*LINEAR[:1]).loop) is None  # switching gain > 0
+
+
+def test_open_loop_peaks_at_the_models_modes():
+    study = frf.measure(quiet_case(), points=60)
+    peaks = [m["open_loop_peak_hz"] for m in study.modes]
+    # The continuous model's damped natural frequencies (eigenvalues of A / 2 pi).
+    from smartbeam_cli.plant import paper_beam
+
+    modes = sorted({round(abs(ev.imag) / (2 * np.pi), 3)
+                    for ev in np.linalg.eigvals(paper_beam().A)})
+    assert modes == pytest.approx([5.540, 30.389], abs=1e-3)
+    assert peaks == pytest.approx(modes, abs=0.1)
+    for m in study.modes:
+        assert m["attenuation_db"] == pytest.approx(m["open_loop_peak_db"]
+                                                    - m["closed_loop_db"])
+    assert study.analytic_open_loop is not None and study.analytic_closed_loop is None
+
+
+def test_settling_follows_the_slowest_pole():
+    ol = frf.open_loop_case(quiet_case())
+    rho = np.max(np.abs(np.linalg.eigvals(ol.loop.plant.Phi)))
+    n = frf.settling_samples(ol.loop, 1e-5)
+    assert rho ** n <= 1e-5 < rho ** (n - 1)
+
+
+def test_frf_command_writes_its_files(tmp_path):
+    res = CliRunner().invoke(app, ["frf", str(MAIN), "--points", "40", "--out",
+                                   str(tmp_path / "f")], env={"COLUMNS": "120"})
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (tmp_path / "f").iterdir()) == ["bode.png", "bode.svg",
+                                                                   "frf.csv", "frf.json"]
+    doc = json.loads((tmp_path / "f" / "frf.json").read_text())
+    assert len(doc["modes"]) == 2 and doc["amplitude_v"] == 0.4
+    import pandas as pd
+
+    t = pd.read_csv(tmp_path / "f" / "frf.csv")
+    assert len(t) == 40 and "analytic_open_loop_magnitude_db" in t
+    assert "closed loop amplifies" in res.stdout or "attenuates everywhere" in res.stdout
+
+
+@pytest.mark.parametrize("args,reason", [
+    (["--fmax", "60"], "Nyquist"), (["--fmin", "0"], "0 < fmin"),
+    (["--method", "sweep"], "must be one of"), (["--points", "2"], "from 3 to 10000"),
+    (["--amplitude", "-1"], "positive number"),
+])
+def test_frf_bad_options_get_one_line(tmp_path, args, reason):
+    res = CliRunner().invoke(app, ["frf", str(MAIN), "--out", str(tmp_path / "f"), *args])
+    assert res.exit_code == 2 and reason in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "f").exists()
