@@ -60,13 +60,22 @@ def test_closed_loop_eigenvalues_are_sliding_ones_plus_reaching_rate(plant):
 @pytest.mark.parametrize("kw,match", [
     ({"q_tau": 1.0}, "1 - q_tau"),
     ({"q_tau": -0.1}, "q_tau must be > 0"),
-    ({"eps_tau": 0.0}, "eps_tau"),
+    ({"eps_tau": -1e-3}, "eps_tau must be >= 0"),
     ({"c": [1.0, 0.0, 0.0]}, "4 entries"),
     ({"feedforward": "magic"}, "feedforward"),
-], ids=["q_tau-1", "q_tau-negative", "eps-zero", "c-short", "ff-unknown"])
+], ids=["q_tau-1", "q_tau-negative", "eps-negative", "c-short", "ff-unknown"])
 def test_bad_parameters_are_refused(plant, kw, match):
     with pytest.raises(DesignError, match=match):
         dsmc(plant, **kw)
+
+
+def test_zero_switching_gain_is_the_linear_state_feedback(plant):
+    # eps_tau = 0 (allowed: the loop is then linear, see smartbeam frf): u = F x exactly.
+    ctrl = dsmc(plant, eps_tau=0.0)
+    assert ctrl.gamma == 0
+    x = np.array([0.3, -0.1, 0.02, 0.5])
+    u, s = ctrl.control(x, 0.0)
+    assert u == pytest.approx(ctrl.F @ x, rel=1e-15) and s == pytest.approx(ctrl.c @ x)
 
 
 def test_c_orthogonal_to_gamma_is_refused(plant):
