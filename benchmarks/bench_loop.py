@@ -214,6 +214,11 @@ def main() -> None:
     out = Path(tempfile.mkdtemp(prefix="smartbeam-bench-"))
     cmd = [sys.executable, "-m", "smartbeam_cli", "run", str(SCENARIO), "--out", str(out)]
     t_cmd, _ = best_of(lambda: subprocess.run(cmd, check=True, capture_output=True), 3)
+    frf_scenario = ROOT / "scenarios" / "fused_hosm.yaml"
+    frf_cmd = [sys.executable, "-m", "smartbeam_cli", "frf", str(frf_scenario), "--points",
+               "200", "--out", str(out / "frf")]
+    subprocess.run(frf_cmd, check=True, capture_output=True)  # compiles on a fresh install
+    t_frf, _ = best_of(lambda: subprocess.run(frf_cmd, check=True, capture_output=True), 3)
 
     flops = flops_per_step(n, m)
     per_step = sum(flops.values())
@@ -234,7 +239,11 @@ def main() -> None:
         lines.append(f"| {label} | {runs:,} | {t / runs:.3g} | {rate:.3g} | "
                      f"{t_pc / (t / runs):,.0f} | {share} |")
     lines += ["", f"`smartbeam run {SCENARIO.relative_to(ROOT)}`, process start to exit: "
-              f"{t_cmd:.2f} s (best of 3).", "", "Operations counted per sample-step:", ""]
+              f"{t_cmd:.2f} s (best of 3).",
+              f"`smartbeam frf {frf_scenario.relative_to(ROOT)} --points 200` (stepped sine, "
+              f"open and closed loop, 2 x 200 runs + the resonance zoom), process start to exit: "
+              f"{t_frf:.2f} s (best of 3), {t_frf / t_cmd:.1f}x the run above.",
+              "", "Operations counted per sample-step:", ""]
     lines += [f"- {k}: {v}" for k, v in flops.items()]
     text = "\n".join(lines) + "\n"
     print(text)
