@@ -182,10 +182,11 @@ def main() -> None:
     blocks = B // K.LANES
     noise = np.random.default_rng(0).standard_normal((blocks, K.LANES, N + 1, m))
     met, st = np.empty((B, len(K.METRICS))), np.empty((B, 3), dtype=np.int64)
+    seg = np.empty((B, packed.n_segments))
     args = (np.zeros(blocks, dtype=np.int64), np.arange(blocks) * K.LANES,
             np.full(blocks, K.LANES), *packed.loop_args(), noise,
             np.empty((blocks, _noise.STATE_ROWS, 0), dtype=np.uint64), *_NO_TABLES,
-            met, st)
+            met, seg, st)
     run_blocks = K.kernel(n, m).run_blocks
     t_k, _ = best_of(lambda: run_blocks(*args), 3)
     rows.append((f"compiled loop only, {B:,} runs, noise drawn beforehand", B, t_k))

@@ -349,6 +349,11 @@ def reproduce(
                                             "2).")] = Path("scenarios/open_loop.yaml"),
     figures: Annotated[bool, typer.Option("--figures/--no-figures",
                                           help="Draw the figures (matplotlib).")] = True,
+    amplitude_seeds: Annotated[int, typer.Option(
+        "--amplitude-seeds", min=0, help="Realisations per point of the amplitude study "
+        "(drive amplitude x noise scale); 0 leaves it out.")] = 20,
+    frf: Annotated[bool, typer.Option("--frf/--no-frf", help="Measure the six cases' "
+                                      "frequency responses.")] = True,
 ) -> None:
     """Reproduce the paper: Tables 3-5 with CIs over seeds, claims, noise study, REPORT.md."""
     from smartbeam_cli.atomic import check_replaceable
@@ -363,12 +368,15 @@ def reproduce(
         import numba
 
         numba.set_num_threads(min(jobs, numba.config.NUMBA_NUM_THREADS))
-    command = f"smartbeam reproduce --seeds {seeds} --noise-seeds {noise_seeds}"
+    command = (f"smartbeam reproduce --seeds {seeds} --noise-seeds {noise_seeds} "
+               f"--amplitude-seeds {amplitude_seeds}" + ("" if frf else " --no-frf"))
     try:
         # Before minutes of work: is --out a folder reproduce may replace?
         check_replaceable(out, REPRODUCTION_FILES)
-        with console.status("simulating the six cases, the open loop and the noise study"):
-            study = run_study(scenarios, open_loop, seeds, noise_seeds)
+        with console.status("simulating the six cases, the open loop, the noise and amplitude "
+                            "studies and the frequency responses"):
+            study = run_study(scenarios, open_loop, seeds, noise_seeds,
+                              amplitude_seeds=amplitude_seeds, with_frf=frf)
         with console.status("writing tables, figures and REPORT.md"):
             names = write_reproduction(study, out, command, with_figures=figures)
     except SmartbeamError as exc:

@@ -40,25 +40,40 @@ def open_loop(study: Study) -> dict[str, bytes]:
     """Paper Fig. 2: the beam's output without control."""
     plt = _pyplot()
     r = study.recorded["open_loop"]
-    fig, ax = plt.subplots(figsize=(7, 2.6))
+    fig, (ax, zoom) = plt.subplots(2, 1, figsize=(7, 4.6),
+                                   gridspec_kw={"height_ratios": [3, 2]})
     ax.plot(r.t, r.y, lw=0.8, color="0.2")
     ax.set(xlabel="time (s)", ylabel="output y = C x (V)",
            title="Open loop (paper Fig. 2): 5.5 Hz for 5 s, then 30.4 Hz")
     ax.grid(alpha=0.3)
+    # 30.4 Hz has ~3 samples a period at 100 Hz: a zoom on half a second shows its shape.
+    t0 = r.t[len(r.t) // 2] + 2.0
+    keep = (r.t >= t0) & (r.t <= t0 + 0.5)
+    zoom.plot(r.t[keep], r.y[keep], "-o", lw=0.8, ms=2.5, color="0.2")
+    zoom.set(xlabel="time (s)", ylabel="y (V)",
+             title=f"zoom: {t0:.1f}-{t0 + 0.5:.1f} s of the 30.4 Hz segment (every sample)")
+    zoom.grid(alpha=0.3)
+    ax.axvspan(t0, t0 + 0.5, color="tab:orange", alpha=0.2, lw=0)
+    fig.tight_layout()
     return _save(fig, "fig2_open_loop")
 
 
-def _per_input(study: Study, signal: str, ylabel: str, title: str, name: str):
+def _per_input(study: Study, signal: str, ylabel: str, title: str, name: str,
+               open_loop: bool = False):
     plt = _pyplot()
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True, sharey=True)
     for ax, i in zip(axes, INPUTS, strict=True):
+        if open_loop:
+            r = study.recorded["open_loop"]
+            ax.plot(r.t, getattr(r, signal), lw=0.9, color="0.75", label="open loop",
+                    zorder=0)
         for o in reversed(OBSERVERS):
             r = study.recorded[(o, i)]
             ax.plot(r.t, getattr(r, signal), lw=0.7, color=COLOURS[o], label=OBSERVER_NAMES[o],
                     alpha=0.9)
         ax.set_ylabel(f"{ylabel}\n{i.replace('_', ' ')}")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", ncols=2)
+    axes[0].legend(loc="upper right", ncols=3, fontsize=8)
     axes[0].set_title(title)
     axes[-1].set_xlabel("time (s)")
     return _save(fig, name)
@@ -66,14 +81,14 @@ def _per_input(study: Study, signal: str, ylabel: str, title: str, name: str):
 
 def closed_loop_output(study: Study) -> dict[str, bytes]:
     """Paper Fig. 3: closed-loop output for each observer input, both observers."""
-    return _per_input(study, "y", "y (V)", "Closed-loop output (paper Fig. 3)",
-                      "fig3_closed_loop_output")
+    return _per_input(study, "y", "y (V)", "Closed-loop output (paper Fig. 3), open loop in "
+                      "grey", "fig3_closed_loop_output", open_loop=True)
 
 
 def control_effort(study: Study) -> dict[str, bytes]:
     """Paper Fig. 4: controller output for each observer input, both observers."""
-    return _per_input(study, "u", "u (V)", "Controller effort (paper Fig. 4)",
-                      "fig4_control_effort")
+    return _per_input(study, "u", "u (V)", "Controller effort (paper Fig. 4; the open "
+                      "loop's is 0)", "fig4_control_effort")
 
 
 def disturbance_estimate(study: Study) -> dict[str, bytes]:
@@ -139,7 +154,7 @@ def noise_study(study: Study, summary, chosen: float) -> dict[str, bytes]:
         ax.set(xscale="log", yscale="log", xlabel="noise scale (x paper's 0.01 / 0.05 V^2)",
                ylabel=label)
         ax.grid(alpha=0.3)
-    axes.flat[0].legend(fontsize=6, ncols=2)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
     ax = axes.flat[5]
     for col, label in (("geometric_mean_ratio", "all 36 cells"),
                        ("geometric_mean_ratio_table3", "Table 3"),
@@ -152,17 +167,69 @@ def noise_study(study: Study, summary, chosen: float) -> dict[str, bytes]:
     ax.grid(alpha=0.3)
     fig.suptitle("Noise-level study: means over realisations; paper's printed values at the "
                  "right edge (open markers); dotted: chosen scale", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.legend(handles, labels, loc="lower center", ncols=6, fontsize=8, frameon=False)
     return _save(fig, "fig_noise_study")
 
 
-def all_figures(study: Study, summary, chosen: float) -> dict[str, bytes]:
+def amplitude_study(study: Study, amp) -> dict[str, bytes]:
+    """Heat maps of the mean attenuation (dB) over drive amplitude x noise scale."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    amps, scales = np.asarray(study.amplitudes), np.asarray(study.noise_scales)
+    limit = 0.0
+    grids = {}
+    for o in OBSERVERS:
+        g = amp.pivot(index="amplitude", columns="scale",
+                      values=f"{o}_fused_attenuation_db").to_numpy()
+        grids[o] = g
+        limit = max(limit, float(np.nanmax(np.abs(g))))
+    for ax, o in zip(axes, OBSERVERS, strict=True):
+        mesh = ax.pcolormesh(scales, amps, grids[o], cmap="RdBu", vmin=-limit, vmax=limit,
+                             shading="nearest")
+        ax.contour(scales, amps, grids[o], levels=[0.0], colors="k", linewidths=1)
+        ax.set(xscale="log", yscale="log", xlabel="noise scale (x paper's 0.01 / 0.05 V^2)",
+               title=f"{OBSERVER_NAMES[o]} observer, fused input")
+        ax.plot([1.0], [0.4], "k*", ms=8)
+    axes[0].set_ylabel("drive amplitude (V)")
+    fig.colorbar(mesh, ax=axes, label="mean attenuation (dB; blue: control helps)")
+    fig.suptitle("Attenuation against the open loop; black line 0 dB; star: stated noise, "
+                 "0.4 V", fontsize=9)
+    return _save(fig, "fig_amplitude_study")
+
+
+def frf_cases(study: Study) -> dict[str, bytes]:
+    """Closed-loop FRF magnitude of the six cases over the open loop's (grey)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    for ax, o in zip(axes, OBSERVERS, strict=True):
+        first = study.frf[(o, INPUTS[0])]
+        ax.semilogx(first.open_loop.frequency, first.open_loop.magnitude_db, color="0.6",
+                    lw=1.8, label="open loop")
+        for i in INPUTS:
+            st = study.frf[(o, i)]
+            ax.semilogx(st.closed_loop.frequency, st.closed_loop.magnitude_db, lw=1,
+                        color=INPUT_COLOURS[i], label=i.replace("_", " "))
+        ax.set(xlabel="frequency (Hz)", title=f"{OBSERVER_NAMES[o]} observer (noise-free, "
+               f"{first.amplitude:g} V)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("|y / d| (dB)")
+    fig.tight_layout()
+    return _save(fig, "fig_frf_cases")
+
+
+def all_figures(study: Study, summary, chosen: float, amp=None) -> dict[str, bytes]:
     """Every figure of the report, ``name.ext -> bytes``."""
     files: dict[str, bytes] = {}
     for make in (open_loop, closed_loop_output, control_effort, disturbance_estimate,
                  output_ise_boxplot):
         files.update(make(study))
     files.update(noise_study(study, summary, chosen))
+    if amp is not None:
+        files.update(amplitude_study(study, amp))
+    if study.frf:
+        files.update(frf_cases(study))
     return files
 
 

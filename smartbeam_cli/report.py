@@ -9,8 +9,12 @@ from smartbeam_cli import __version__
 from smartbeam_cli.paper import paper_values
 from smartbeam_cli.reproduce import (
     CLAIMS,
+    INPUTS,
     OBSERVER_NAMES,
+    OBSERVERS,
+    PAPER_CLAIMS,
     Study,
+    attenuation_rows,
     best_scale,
     evaluate_claims,
     holding_ranges,
@@ -95,8 +99,65 @@ def _design_checks(study: Study) -> list[str]:
     return lines
 
 
+def _case(o: str, i: str) -> str:
+    return f"{OBSERVER_NAMES[o]}/{i.replace('_', ' ')}"
+
+
+def _db(v: float) -> str:
+    return "-" if v is None or not np.isfinite(v) else f"{v:+.1f} dB"
+
+
+def _summary(study: Study, claims: list[dict], summary: pd.DataFrame, amp) -> list[str]:
+    """At most five lines: what reproduces, what does not, whether the control helps."""
+    paper = [c for c in claims if c["in_paper"]]
+    held = [c["name"] for c in paper if c["verdict"] == "holds"]
+    not_held = [f"{c['name']} ({c['verdict']}, {_pct(c['fraction'])})" for c in paper
+                if c["verdict"] != "holds"]
+    rows = {(r["observer"], r["observer_input"]): r for r in attenuation_rows(study)}
+    helps = [f"{o}/{i.replace('_', ' ')} {_db(r['attenuation_db_mean'])}"
+             for (o, i), r in rows.items() if r["attenuation_db_mean"] > 0]
+    stated = [f"{o}/{i.replace('_', ' ')} {_db(r['attenuation_db_at_stated_noise_mean'])}"
+              for (o, i), r in rows.items() if r["attenuation_db_at_stated_noise_mean"] > 0]
+    g = summary.geometric_mean_ratio.min()
+    lines = [
+        f"- **Reproduces** (at the shipped noise, {len(study.seeds)} realisations): "
+        f"{len(held)} of the paper's {len(paper)} claims hold: {', '.join(held) or 'none'}; "
+        f"the tables come within a typical factor of {g:.2g} of the printed ones at best.",
+        f"- **Does not reproduce**: {'; '.join(not_held) or 'nothing'}.",
+        f"- **Does the control help?** At the shipped noise {len(helps)} of the 6 closed loops "
+        f"vibrate less than the open loop (mean output-ISE attenuation): "
+        f"{', '.join(helps) or 'none'}; the others amplify.",
+        f"- At the paper's **stated** noise (0.01 / 0.05 V^2) {len(stated)} of 6 help"
+        + (f": {', '.join(stated)}." if stated else ": every closed loop vibrates more than "
+           "the open loop."),
+    ]
+    if amp is not None:
+        together = _together(amp)
+        lines.append(f"- Over drive amplitude x noise ({len(amp)} points): the paper's claims "
+                     f"and a positive HOSM/fused attenuation hold together at "
+                     f"{_region(together)}.")
+    return lines
+
+
+def _together(amp: pd.DataFrame) -> pd.DataFrame:
+    """Amplitude-study points where every paper claim holds and HOSM/fused attenuates."""
+    ok = amp.hosm_fused_attenuation_db > 0
+    for c in PAPER_CLAIMS:
+        ok &= amp[f"claim_{c.key}"] >= 0.95
+    return amp[ok]
+
+
+def _region(points: pd.DataFrame) -> str:
+    """The amplitudes and noise scales of a set of amplitude-study points, in words."""
+    if points.empty:
+        return "no point of the study"
+    return (f"{len(points)} points, amplitudes {points.amplitude.min():.3g} to "
+            f"{points.amplitude.max():.3g} V and noise scales {points.scale.min():.3g} to "
+            f"{points.scale.max():.3g}")
+
+
 def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
-           command: str) -> str:
+           command: str, amp: pd.DataFrame | None = None) -> str:
     """The text of REPORT.md."""
     claims = evaluate_claims(study.metrics)
     shipped = shipped_scale(study)
@@ -117,6 +178,8 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
         "Derived-versus-printed details and the reasoning behind each assumption: "
         "[docs/paper-notes.md](../../docs/paper-notes.md).",
         "",
+        *_summary(study, claims, summary, amp),
+        "",
         "## Claims",
         "",
         f"At the shipped noise level (variances {shipped * stated[0]:.4g} and "
@@ -133,8 +196,11 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
         runs = holding_ranges(summary, c["key"])
         where = ", ".join(f"{a:.3g}" if a == b else f"{a:.3g} to {b:.3g}" for a, b in runs)
         where = where or "none of the study's"
-        own = all(p["paper"] for p in c["comparisons"])
-        out.append(f"| {c['statement']} | {c['source']} | {'yes' if own else '**no**'} | "
+        if c["in_paper"]:
+            own = "yes" if all(p["paper"] for p in c["comparisons"]) else "**no**"
+        else:
+            own = "not tested"
+        out.append(f"| {c['statement']} | {c['source']} | {own} | "
                    f"**{c['verdict']}** | {_pct(c['fraction'])} of {c['n']} "
                    f"[{_pct(c['low'])}, {_pct(c['high'])}] | {where} |")
     out += ["", "Each comparison on its own (fraction of realisations in which it is true):", ""]
@@ -142,12 +208,15 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
         out.append(f"- {c['statement']}:")
         for p in c["comparisons"]:
             out.append(f"  - {p['comparison']}: {_pct(p['fraction'])}"
-                       + ("" if p["paper"] else " (false in the paper's own tables)"))
+                       + (" (false in the paper's own tables)" if p["paper"] is False else ""))
     out += [
         "",
         "At the paper's stated covariances (scale 1) the claims hold in: "
-        + ", ".join(f"{c.key} {_pct(paper_row[f'claim_{c.key}'])}" for c in CLAIMS) + ".",
+        + "; ".join(f"{c.name} {_pct(paper_row[f'claim_{c.key}'])}" for c in CLAIMS) + ".",
         "",
+        *_attenuation_section(study),
+        *(_amplitude_section(study, amp) if amp is not None else []),
+        *(_frf_section(study) if study.frf else []),
         "## Noise level",
         "",
         "The paper states sensor noise variances of 0.01 and 0.05 V^2 but prints closed-loop "
@@ -184,7 +253,8 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
               "table4": "Table 4: closed loop, HOSM observer",
               "table5": "Table 5: closed loop, conventional observer"}
     for name, df in tables.items():
-        out += [f"### {titles[name]}", "", *_table_md(df), ""]
+        if name in titles:
+            out += [f"### {titles[name]}", "", *_table_md(df), ""]
     key = ("hosm", "fused")
     err = mean_ci(study.metrics[key]["disturbance_estimate_rms_error"])
     amplitude = max(abs(seg.amplitude) for seg in study.scenarios[key].excitation)
@@ -202,16 +272,14 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
             f"{hosm.tau ** 2 * hosm.W:.3g} V of the implicit step, z moves by up to tau W = "
             f"{hosm.tau * hosm.W:.3g} every sample, i.e. dhat by {gain * hosm.tau * hosm.W:.3g} V.",
             "", "![disturbance estimate](fig_disturbance_estimate.png)", ""]
-    out += ["![output ISE over realisations](fig_output_ise_boxplot.png)", "",
-            "## Figures", "",
-            "- [Fig. 2: open loop](fig2_open_loop.png)",
-            "- [Fig. 3: closed-loop output](fig3_closed_loop_output.png)",
-            "- [Fig. 4: controller effort](fig4_control_effort.png)",
-            "- [Disturbance and its HOSM estimate](fig_disturbance_estimate.png)",
-            "- [Output ISE over realisations](fig_output_ise_boxplot.png)",
-            "- [Noise study](fig_noise_study.png)", "",
-            "Every figure is also written as SVG.", "",
+    out += ["## Figures", "", "Every figure is also written as SVG.", "",
+            "### Fig. 2: open loop", "", "![open loop](fig2_open_loop.png)", "",
+            "### Fig. 3: closed-loop output, open loop in grey", "",
             "![closed-loop output](fig3_closed_loop_output.png)", "",
+            "### Fig. 4: controller effort", "",
+            "![controller effort](fig4_control_effort.png)", "",
+            "### Output ISE over the realisations", "",
+            "![output ISE over realisations](fig_output_ise_boxplot.png)", "",
             "## Printed values checked against the derivation", "", *_design_checks(study), "",
             "Misprints that are not numbers in a table (Eq. 13, the printed control law's "
             "missing (c Gamma)^-1 and sign) are described in docs/paper-notes.md.", "",
@@ -223,3 +291,84 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
             name = k if isinstance(k, str) else f"{OBSERVER_NAMES[k[0]]}/{k[1]}"
             out.append(f"- {name}: {len(msgs)} runs, e.g. {msgs[0]}")
     return "\n".join(out) + "\n"
+
+
+def _attenuation_section(study: Study) -> list[str]:
+    rows = attenuation_rows(study)
+    out = ["## Does the control help? Attenuation against the open loop (not in the paper)", "",
+           "attenuation = 10 log10(open-loop output ISE / closed-loop output ISE), the open loop "
+           "being the same beam, drive and initial state with u = 0; positive: the control "
+           "reduces the vibration. Segment 0 is the 5.5 Hz drive (0-5 s), segment 1 the 30.4 Hz "
+           "drive (5-10 s). Mean [95 % CI] over the realisations.", "",
+           "| case | output ISE, shipped noise | helps in | peak | 5.5 Hz segment | 30.4 Hz "
+           "segment | output ISE, stated noise | helps in (stated) |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        out.append(
+            f"| {r['observer']}/{r['observer_input'].replace('_', ' ')} | "
+            f"{_db(r['attenuation_db_mean'])} [{_fmt(r['attenuation_db_ci_low'])}, "
+            f"{_fmt(r['attenuation_db_ci_high'])}] | {_pct(r['fraction_positive'])} | "
+            f"{_db(r['peak_attenuation_db_mean'])} | {_db(r['segment_0_attenuation_db_mean'])} | "
+            f"{_db(r['segment_1_attenuation_db_mean'])} | "
+            f"{_db(r['attenuation_db_at_stated_noise_mean'])} | "
+            f"{_pct(r['fraction_positive_at_stated_noise'])} |")
+    return out + [""]
+
+
+def _amplitude_section(study: Study, amp: pd.DataFrame) -> list[str]:
+    n = len(study.amplitude_seeds)
+    out = ["## Amplitude study: drive amplitude x noise level (not in the paper)", "",
+           f"Both excitation segments at each of {len(study.amplitudes)} amplitudes from "
+           f"{min(study.amplitudes):g} to {max(study.amplitudes):g} V, at each of the noise "
+           f"study's {len(study.noise_scales)} scales, {n} realisations per point and case. "
+           "Where does each claim hold (>= 95 % of the realisations)?", "",
+           "| claim | points where it holds | region |", "|---|---:|---|"]
+    for c in CLAIMS:
+        pts = amp[amp[f"claim_{c.key}"] >= 0.95]
+        out.append(f"| {c.name} | {len(pts)} of {len(amp)} | {_region(pts)} |")
+    helps = amp[amp.hosm_fused_attenuation_db > 0]
+    together = _together(amp)
+    all_six = together
+    for o in OBSERVERS:
+        for i in INPUTS:
+            all_six = all_six[all_six[f"claim_control_helps_{o}_{i}"] >= 0.95]
+    counts = sum((amp[f"claim_{c.key}"] >= 0.95).astype(int) for c in PAPER_CLAIMS)
+    best = amp[(amp.hosm_fused_attenuation_db > 0)].assign(held=counts)
+    if not best.empty:
+        top = best[best.held == best.held.max()]
+        names = [c.name for c in PAPER_CLAIMS if (top[f"claim_{c.key}"] >= 0.95).all()]
+        most = (f"{int(top.held.iloc[0])} of the paper's {len(PAPER_CLAIMS)} claims ("
+                f"{', '.join(names)}) at {_region(top)}")
+    else:
+        most = "none: HOSM/fused attenuates nowhere"
+    out += ["", f"- HOSM/fused attenuates (mean > 0 dB) at {_region(helps)}.",
+            f"- Most paper claims holding where HOSM/fused attenuates: {most}.",
+            f"- Every paper claim and a positive HOSM/fused attenuation together: "
+            f"{_region(together)}.",
+            f"- Every paper claim and all six closed loops beating the open loop together: "
+            f"{_region(all_six)}.",
+            "", "![amplitude study](fig_amplitude_study.png)", ""]
+    return out
+
+
+def _frf_section(study: Study) -> list[str]:
+    out = ["## Frequency response of the six cases (not in the paper)", "",
+           "Stepped sine (`smartbeam frf --noise`: with the shipped sensor noise, at each "
+           "scenario's seed), drive amplitude "
+           f"{next(iter(study.frf.values())).amplitude:g} V: the closed loop's first-harmonic "
+           "magnitude at each open-loop resonance, and where the closed loop exceeds the open "
+           "loop most. Without noise the three inputs measure the same output and give the "
+           "same response: the differences between inputs are the noise's. The fit also picks "
+           "up the noise the loop feeds back; where the open loop barely responds (the band's "
+           "ends) that dominates the largest amplification.",
+           "", "| case | mode 1 (Hz) | attenuation there | mode 2 (Hz) | attenuation there | "
+           "largest amplification |", "|---|---:|---:|---:|---:|---:|"]
+    for (o, i), st in study.frf.items():
+        cells = []
+        for m in st.modes[:2]:
+            cells += [f"{m['open_loop_peak_hz']:.3f}", _db(m["attenuation_db"])]
+        cells += ["-"] * (4 - len(cells))
+        worst = st.largest_amplification
+        out.append(f"| {_case(o, i)} | {' | '.join(cells)} | {_db(worst['db'])} at "
+                   f"{worst['frequency_hz']:.2f} Hz |")
+    return out + ["", "![frequency responses](fig_frf_cases.png)", ""]

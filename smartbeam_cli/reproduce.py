@@ -32,6 +32,8 @@ TABLE_OF = {"hosm": "table4", "luenberger": "table5"}
 #: Noise scales of the study, relative to the paper's stated covariances (0.01, 0.05 V^2):
 #: six decades down from them, four points per decade.
 NOISE_SCALES = tuple(float(s) for s in np.geomspace(1e-6, 1.0, 25))
+#: Drive amplitudes of the amplitude study, V: 0.1 to 10, four points per decade.
+AMPLITUDES = tuple(float(a) for a in np.geomspace(0.1, 10.0, 9))
 
 
 @dataclass
@@ -56,6 +58,11 @@ class Study:
         Case key -> messages of its failed realisations.
     experiments : dict
         Case key -> the built Experiment (designs, for the report).
+    amplitudes, amplitude_seeds, amplitude_metrics
+        The amplitude study (empty if not run): ``(observer, input)`` ->
+        {metric: ndarray (amplitudes, noise scales, seeds)}.
+    frf : dict
+        ``(observer, input)`` -> :class:`smartbeam_cli.frf.Study` (empty if not run).
     """
 
     scenarios: dict
@@ -67,6 +74,10 @@ class Study:
     noise_metrics: dict
     failed: dict = field(default_factory=dict)
     experiments: dict = field(default_factory=dict)
+    amplitudes: tuple = ()
+    amplitude_seeds: list = field(default_factory=list)
+    amplitude_metrics: dict = field(default_factory=dict)
+    frf: dict = field(default_factory=dict)
 
 
 def _load_cases(folder: Path, open_loop: Path) -> dict:
@@ -92,6 +103,13 @@ def _load_cases(folder: Path, open_loop: Path) -> dict:
     return found
 
 
+def _with_amplitude(sc: Scenario, amplitude: float) -> Scenario:
+    """Every excitation segment's amplitude set to ``amplitude``, V."""
+    segments = [seg.model_copy(update={"amplitude": amplitude}) if hasattr(seg, "amplitude")
+                else seg for seg in sc.excitation]
+    return sc.model_copy(update={"excitation": segments})
+
+
 def _with_noise_scale(sc: Scenario, scale: float) -> Scenario:
     stated = paper_values()["sensor_variances"]
     if len(sc.sensors) != len(stated):
@@ -103,7 +121,8 @@ def _with_noise_scale(sc: Scenario, scale: float) -> Scenario:
 
 
 def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: int = 200,
-              noise_scales=NOISE_SCALES, seed: int | None = None) -> Study:
+              noise_scales=NOISE_SCALES, seed: int | None = None, amplitude_seeds: int = 0,
+              amplitudes=AMPLITUDES, with_frf: bool = False, frf_points: int = 80) -> Study:
     """Simulate everything a reproduction reports.
 
     Parameters
@@ -118,6 +137,14 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
         Common noise scales (relative to the paper's 0.01 and 0.05 V^2).
     seed : int, optional
         Base seed of the realisations (default: the sensor-I HOSM scenario's seed).
+    amplitude_seeds : int
+        Realisations per point of the amplitude study (drive amplitude x noise scale,
+        every case); 0 leaves it out.
+    amplitudes : sequence of float
+        Drive amplitudes of the amplitude study, V (both segments).
+    with_frf : bool
+        Also measure each case's stepped-sine FRF with its sensor noise (``frf_points``
+        frequencies).
     """
     scenarios = _load_cases(folder, open_loop)
     keys = [(o, i) for o in OBSERVERS for i in INPUTS] + ["open_loop"]
@@ -144,8 +171,29 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
                                 len(nres.names))
     noise_metrics = {k: {name: cube[:, j, :, c] for c, name in enumerate(nres.names)}
                      for j, k in enumerate(study_keys)}
-    return Study(scenarios, seeds, metrics, recorded, tuple(noise_scales), nseeds,
-                 noise_metrics, failed, experiments)
+    study = Study(scenarios, seeds, metrics, recorded, tuple(noise_scales), nseeds,
+                  noise_metrics, failed, experiments)
+    if amplitude_seeds:
+        aseeds = realisation_seeds(base + 2, amplitude_seeds)
+        acases = [case(build(_with_amplitude(_with_noise_scale(scenarios[k], s), a),
+                             source=scenarios[k].name))
+                  for a in amplitudes for s in noise_scales for k in study_keys]
+        ares = simulate_product(acases, aseeds)
+        cube = ares.metrics.reshape(len(amplitudes), len(noise_scales), len(study_keys),
+                                    amplitude_seeds, len(ares.names))
+        study.amplitudes = tuple(float(a) for a in amplitudes)
+        study.amplitude_seeds = aseeds
+        study.amplitude_metrics = {k: {name: cube[:, :, j, :, c]
+                                       for c, name in enumerate(ares.names)}
+                                   for j, k in enumerate(study_keys)}
+    if with_frf:
+        from smartbeam_cli.frf import measure
+
+        # With the shipped sensor noise: noise-free, the three inputs would measure the
+        # same y and give the same response.
+        study.frf = {k: measure(case(experiments[k]), points=frf_points, noise=True,
+                                seed=scenarios[k].seed) for k in study_keys}
+    return study
 
 
 # ----------------------------------------------------------------------------- tables
@@ -183,7 +231,50 @@ def tables(study: Study) -> dict[str, pd.DataFrame]:
                            "paper": paper, "smartbeam": own, "mean": ci.mean,
                            "ci_low": ci.low, "ci_high": ci.high, "realisations": ci.n,
                            "ratio": ci.mean / paper})
+    # The open loop (not in the paper): the baseline every closed-loop row is judged by.
+    own = recorded["open_loop"]
+    for table in ("table4", "table5"):
+        for mt in CLOSED_LOOP:
+            ci = mean_ci(study.metrics["open_loop"][mt])
+            out[table].append({"observer": "open loop (not in the paper)",
+                               "observer_input": "-", "metric": mt, "paper": float("nan"),
+                               "smartbeam": own[mt], "mean": ci.mean, "ci_low": ci.low,
+                               "ci_high": ci.high, "realisations": ci.n, "ratio": float("nan")})
+    out["attenuation"] = attenuation_rows(study)
     return {k: pd.DataFrame(v) for k, v in out.items()}
+
+
+ATTENUATION = ("attenuation_db", "peak_attenuation_db", "segment_0_attenuation_db",
+               "segment_1_attenuation_db")
+
+
+def attenuation_rows(study: Study) -> list[dict]:
+    """Per case: the attenuation metrics' means and 95 % intervals, and the fraction > 0 dB.
+
+    At the shipped noise (the realisations of the tables) and at the paper's stated
+    noise (the noise study's scale nearest 1).
+    """
+    scales = np.asarray(study.noise_scales)
+    stated = int(np.argmin(np.abs(np.log(scales))))
+    rows = []
+    for o in OBSERVERS:
+        for i in INPUTS:
+            row = {"observer": OBSERVER_NAMES[o], "observer_input": i}
+            for mt in ATTENUATION:
+                if mt not in study.metrics[(o, i)]:
+                    continue
+                ci = mean_ci(study.metrics[(o, i)][mt])
+                row |= {f"{mt}_mean": ci.mean, f"{mt}_ci_low": ci.low,
+                        f"{mt}_ci_high": ci.high}
+                values = study.noise_metrics[(o, i)][mt][stated]
+                row[f"{mt}_at_stated_noise_mean"] = mean_ci(values).mean
+            helps = study.metrics[(o, i)]["attenuation_db"] > 0
+            row["fraction_positive"] = fraction(helps).value
+            row["fraction_positive_at_stated_noise"] = fraction(
+                study.noise_metrics[(o, i)]["attenuation_db"][stated] > 0).value
+            row["stated_noise_scale"] = float(scales[stated])
+            rows.append(row)
+    return rows
 
 
 def geometric_mean_ratio(means: dict, tables_=("table3", "table4", "table5")) -> float:
@@ -202,26 +293,45 @@ def geometric_mean_ratio(means: dict, tables_=("table3", "table4", "table5")) ->
 
 @dataclass(frozen=True)
 class Comparison:
-    """``metric`` of case ``better`` is smaller than that of case ``worse``."""
+    """``metric`` of case ``better`` is smaller than ``worse_metric`` of case ``worse``.
+
+    ``worse_metric`` defaults to ``metric``; the control-helps claims compare a case's
+    ``output_ise`` with its own ``open_loop_output_ise``.
+    """
 
     metric: str
     better: tuple
     worse: tuple
+    worse_metric: str | None = None
+
+    @property
+    def other(self) -> str:
+        """The metric of the ``worse`` side."""
+        return self.worse_metric or self.metric
 
     def text(self) -> str:
         def name(k):
             return f"{OBSERVER_NAMES[k[0]]}/{k[1]}"
+        if self.worse_metric:
+            return f"{self.metric} of {name(self.better)} < its {self.worse_metric}"
         return f"{self.metric}: {name(self.better)} < {name(self.worse)}"
 
 
 @dataclass(frozen=True)
 class Claim:
-    """One of the paper's conclusions, as comparisons that must all hold."""
+    """A conclusion, as comparisons that must all hold.
+
+    ``name`` is its short readable name for prose and tables; ``in_paper`` is False
+    for the claims smartbeam adds (the closed loop vibrates less than the open loop),
+    which the paper never tests: its tables have no open-loop row.
+    """
 
     key: str
     statement: str
     source: str
     comparisons: tuple
+    name: str = ""
+    in_paper: bool = True
 
 
 def _claims() -> list[Claim]:
@@ -236,35 +346,44 @@ def _claims() -> list[Claim]:
         Claim("sensor_order_estimation", "Both observers estimate better from sensor I than "
               "from the noisier sensor II (observer ISE)", "Section 5, Table 3",
               over(("observer_ise",), [(o, "sensor_I") for o in both],
-                   [(o, "sensor_II") for o in both])),
+                   [(o, "sensor_II") for o in both]), "sensor I estimates better"),
         Claim("fusion_estimation", "Both observers estimate better from the fused data than "
               "from either sensor alone (observer ISE)", "Section 5, Table 3",
               over(("observer_ise",), [(o, "fused") for o in both for _ in singles],
-                   [(o, s) for o in both for s in singles])),
+                   [(o, s) for o in both for s in singles]), "fusion estimates better"),
         Claim("sensor_order_suppression", "The closed loop suppresses vibration better with "
               "sensor I than with sensor II (output ISE and peak output), both observers",
               "Section 5, Tables 4-5",
               over(("output_ise", "max_abs_output"), [(o, "sensor_I") for o in both],
-                   [(o, "sensor_II") for o in both])),
+                   [(o, "sensor_II") for o in both]), "sensor I suppresses better"),
         Claim("fusion_suppression", "The closed loop suppresses vibration better with the "
               "fused data than with either sensor alone (output ISE and peak output), both "
               "observers", "Section 5, Tables 4-5, Conclusions",
               over(("output_ise", "max_abs_output"), [(o, "fused") for o in both for _ in
                                                       singles],
-                   [(o, s) for o in both for s in singles])),
+                   [(o, s) for o in both for s in singles]), "fusion suppresses better"),
         Claim("fusion_effort", "The fused data needs less peak control effort than either "
               "sensor alone, both observers", "Section 5, Tables 4-5",
               over(("max_abs_control",), [(o, "fused") for o in both for _ in singles],
-                   [(o, s) for o in both for s in singles])),
+                   [(o, s) for o in both for s in singles]), "fusion needs less effort"),
         Claim("hosm_suppression", "The HOSM observer gives better vibration suppression "
               "than the conventional observer (output ISE and peak output), every observer "
               "input", "Section 5, Tables 4 vs 5, Conclusions",
               over(("output_ise", "max_abs_output"), [("hosm", i) for i in INPUTS],
-                   [("luenberger", i) for i in INPUTS])),
+                   [("luenberger", i) for i in INPUTS]), "HOSM suppresses better"),
+        *(Claim(f"control_helps_{o}_{i}", f"With the {OBSERVER_NAMES[o]} observer on "
+                f"{i.replace('_', ' ')}, the closed loop vibrates less than the open loop "
+                "(output ISE)", "not in the paper (its tables have no open-loop row)",
+                (Comparison("output_ise", (o, i), (o, i), "open_loop_output_ise"),),
+                f"{OBSERVER_NAMES[o]}/{i.replace('_', ' ')} beats the open loop",
+                in_paper=False)
+          for o in OBSERVERS for i in INPUTS),
     ]
 
 
 CLAIMS = _claims()
+#: The paper's own claims (those it states and its tables can test).
+PAPER_CLAIMS = tuple(c for c in CLAIMS if c.in_paper)
 
 
 def verdict(held_fraction: float) -> str:
@@ -290,18 +409,18 @@ def evaluate_claims(metrics: dict, claims=CLAIMS) -> list[dict]:
     for claim in claims:
         parts, every = [], None
         for cmp in claim.comparisons:
-            a, b = metrics[cmp.better][cmp.metric], metrics[cmp.worse][cmp.metric]
+            a, b = metrics[cmp.better][cmp.metric], metrics[cmp.worse][cmp.other]
             held = np.asarray(a < b)
             every = held if every is None else every & held
-            paper_holds = (printed_cell(_table_of(cmp.metric, cmp.better), *cmp.better,
-                                        cmp.metric)
-                           < printed_cell(_table_of(cmp.metric, cmp.worse), *cmp.worse,
-                                          cmp.metric))
+            paper_holds = None if cmp.worse_metric else bool(
+                printed_cell(_table_of(cmp.metric, cmp.better), *cmp.better, cmp.metric)
+                < printed_cell(_table_of(cmp.metric, cmp.worse), *cmp.worse, cmp.metric))
             f = fraction(held)
             parts.append({"comparison": cmp.text(), "fraction": f.value, "low": f.low,
-                          "high": f.high, "n": f.n, "paper": bool(paper_holds)})
+                          "high": f.high, "n": f.n, "paper": paper_holds})
         f = fraction(every)
-        out.append({"key": claim.key, "statement": claim.statement, "source": claim.source,
+        out.append({"key": claim.key, "name": claim.name, "in_paper": claim.in_paper,
+                    "statement": claim.statement, "source": claim.source,
                     "fraction": f.value, "low": f.low, "high": f.high, "n": f.n,
                     "verdict": verdict(f.value), "comparisons": parts})
     return out
@@ -329,6 +448,22 @@ def noise_summary(study: Study) -> pd.DataFrame:
                 for mt in CLOSED_LOOP + TABLE3:
                     row[f"{o}_{i}_{mt}"] = means.get((_table_of(mt, (o, i)), o, i, mt))
         rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def amplitude_summary(study: Study) -> pd.DataFrame:
+    """Per (amplitude, noise scale): each case's mean attenuation and each claim's fraction."""
+    rows = []
+    for a_i, amp in enumerate(study.amplitudes):
+        for s_i, scale in enumerate(study.noise_scales):
+            at = {k: {name: v[a_i, s_i] for name, v in m.items()}
+                  for k, m in study.amplitude_metrics.items()}
+            row = {"amplitude": amp, "scale": scale}
+            for (o, i), m in at.items():
+                row[f"{o}_{i}_attenuation_db"] = float(np.nanmean(m["attenuation_db"]))
+            for c in evaluate_claims(at):
+                row[f"claim_{c['key']}"] = c["fraction"]
+            rows.append(row)
     return pd.DataFrame(rows)
 
 
@@ -368,6 +503,27 @@ def shipped_scale(study: Study) -> float:
 REPRODUCTION_FILES = ("REPORT.md", "claims.json", "*.csv", "*.json", "fig*.png", "fig*.svg")
 
 
+def frf_table(study: Study) -> pd.DataFrame:
+    """The six cases' closed-loop FRF magnitudes beside the open loop's (noise-free)."""
+    first = next(iter(study.frf.values()))
+    cols = {"frequency_hz": first.open_loop.frequency,
+            "open_loop_magnitude_db": first.open_loop.magnitude_db}
+    for (o, i), st in study.frf.items():
+        cols[f"{o}_{i}_magnitude_db"] = st.closed_loop.magnitude_db
+    return pd.DataFrame(cols)
+
+
+def frf_modes(study: Study) -> pd.DataFrame:
+    """Per case and open-loop resonance: the attenuation there, and the worst amplification."""
+    rows = []
+    for (o, i), st in study.frf.items():
+        for m in st.modes:
+            rows.append({"observer": OBSERVER_NAMES[o], "observer_input": i, **m,
+                         "largest_amplification_db": st.largest_amplification["db"],
+                         "largest_amplification_hz": st.largest_amplification["frequency_hz"]})
+    return pd.DataFrame(rows)
+
+
 def write_reproduction(study: Study, out: Path, command: str,
                        with_figures: bool = True) -> list[str]:
     """Write every table, the claims, the noise study, the figures and REPORT.md to ``out``.
@@ -390,15 +546,22 @@ def write_reproduction(study: Study, out: Path, command: str,
     claims = evaluate_claims(study.metrics)
     files["claims.json"] = to_json({"realisations": len(study.seeds), "claims": claims})
     files["noise_study.csv"] = summary.to_csv(index=False, float_format="%.10g")
+    amp = amplitude_summary(study) if study.amplitude_metrics else None
+    if amp is not None:
+        files["amplitude_study.csv"] = amp.to_csv(index=False, float_format="%.10g")
+    if study.frf:
+        files["frf_cases.csv"] = frf_table(study).to_csv(index=False, float_format="%.10g")
+        files["frf_modes.csv"] = frf_modes(study).to_csv(index=False, float_format="%.10g")
     if with_figures:
         from smartbeam_cli.figures import all_figures
 
-        files.update(all_figures(study, summary, best_scale(summary)))
-    files["REPORT.md"] = report(study, tabs, summary, command)
+        files.update(all_figures(study, summary, best_scale(summary), amp))
+    files["REPORT.md"] = report(study, tabs, summary, command, amp)
     write_folder_atomically(out, files, replaces=REPRODUCTION_FILES)
     return sorted(files)
 
 
-__all__ = ["CLAIMS", "Study", "best_scale", "evaluate_claims", "geometric_mean_ratio",
+__all__ = ["AMPLITUDES", "CLAIMS", "PAPER_CLAIMS", "Study", "amplitude_summary",
+           "attenuation_rows", "best_scale", "evaluate_claims", "geometric_mean_ratio",
            "holding_ranges", "noise_summary", "run_study", "shipped_scale", "tables", "verdict",
            "write_reproduction", "REPRODUCTION_FILES"]

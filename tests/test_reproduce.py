@@ -48,13 +48,36 @@ def test_same_seeds_same_files(small_study, tmp_path):
 
 def test_tables_hold_every_printed_cell_with_its_ratio(small_study):
     tabs = tables(small_study)
-    assert [len(tabs[t]) for t in ("table3", "table4", "table5")] == [12, 12, 12]
+    # 12 printed cells each; Tables 4-5 add the open loop's 4 (not in the paper).
+    assert [len(tabs[t]) for t in ("table3", "table4", "table5")] == [12, 16, 16]
     t4 = tabs["table4"].set_index(["observer_input", "metric"])
     assert t4.loc[("fused", "output_ise"), "paper"] == 0.0175  # Table 4, as printed
-    for df in tabs.values():
-        np.testing.assert_allclose(df["ratio"], df["mean"] / df["paper"])
+    for name in ("table3", "table4", "table5"):
+        df = tabs[name]
+        printed = df[df.paper.notna()]
+        assert len(printed) == 12
+        np.testing.assert_allclose(printed["ratio"], printed["mean"] / printed["paper"])
         assert (df.ci_low <= df["mean"]).all() and (df["mean"] <= df.ci_high).all()
         assert (df.realisations == 6).all()
+    # The open-loop rows are the open-loop scenario's own runs.
+    ol = tabs["table5"][tabs["table5"].observer.str.startswith("open loop")].set_index("metric")
+    assert ol.loc["output_ise", "mean"] == pytest.approx(
+        np.mean(small_study.metrics["open_loop"]["output_ise"]), rel=1e-12)
+    assert ol.loc["max_abs_control", "mean"] == 0
+
+
+def test_control_helps_claims_follow_the_attenuation(small_study):
+    by_key = {c["key"]: c for c in evaluate_claims(small_study.metrics)}
+    rows = {(r["observer"], r["observer_input"]): r
+            for r in tables(small_study)["attenuation"].to_dict(orient="records")}
+    for o, name in (("hosm", "HOSM"), ("luenberger", "conventional")):
+        for i in ("sensor_I", "sensor_II", "fused"):
+            claim = by_key[f"control_helps_{o}_{i}"]
+            db = small_study.metrics[(o, i)]["attenuation_db"]
+            assert claim["fraction"] == pytest.approx(np.mean(db > 0))
+            assert not claim["in_paper"] and claim["comparisons"][0]["paper"] is None
+            assert rows[(name, i)]["attenuation_db_mean"] == pytest.approx(np.mean(db))
+            assert rows[(name, i)]["fraction_positive"] == pytest.approx(np.mean(db > 0))
 
 
 def synthetic(better_fraction: float, n=200):
@@ -69,6 +92,8 @@ def synthetic(better_fraction: float, n=200):
         base = np.where(wins, 1.0 + rank[k], 10.0 - rank[k])
         metrics[k] = {m: base.copy() for m in ("observer_ise", "output_ise", "max_abs_output",
                                                "max_abs_control")}
+        # The closed loop beats its open loop exactly in the winning runs.
+        metrics[k]["open_loop_output_ise"] = np.where(wins, 100.0, 0.0)
     return metrics
 
 
@@ -153,3 +178,29 @@ def test_reproduce_command(tmp_path):
     assert r.exit_code == 2 and "no such folder" in r.output
     r = runner.invoke(app, ["reproduce", "--seeds", "1"])
     assert r.exit_code == 2
+
+
+def test_amplitude_study_and_frequency_responses(tmp_path):
+    from smartbeam_cli.reproduce import amplitude_summary
+
+    st = run_study(PAPER_DIR, OPEN_LOOP, n_seeds=3, noise_seeds=2, noise_scales=(1e-4, 1.0),
+                   amplitude_seeds=2, amplitudes=(0.1, 1.0), with_frf=True, frf_points=12)
+    amp = amplitude_summary(st)
+    assert len(amp) == 4 and set(amp.amplitude) == {0.1, 1.0}
+    m = st.amplitude_metrics[("hosm", "fused")]
+    # The open loop is linear in the drive: ten times the amplitude, 100 times the ISE.
+    ol = m["open_loop_output_ise"]
+    np.testing.assert_allclose(ol[1], 100 * ol[0], rtol=1e-10)
+    row = amp[(amp.amplitude == 1.0) & (amp.scale == 1.0)].iloc[0]
+    assert row.hosm_fused_attenuation_db == pytest.approx(np.mean(m["attenuation_db"][1, 1]))
+    assert 0 <= row.claim_fusion_estimation <= 1
+    assert set(st.frf) == {(o, i) for o in ("hosm", "luenberger")
+                           for i in ("sensor_I", "sensor_II", "fused")}
+    names = write_reproduction(st, tmp_path / "r", "cmd", with_figures=True)
+    assert {"amplitude_study.csv", "frf_cases.csv", "frf_modes.csv", "attenuation.csv",
+            "fig_amplitude_study.png", "fig_frf_cases.svg"} <= set(names)
+    text = (tmp_path / "r" / "REPORT.md").read_text()
+    head = text.split("## Claims")[0].strip().splitlines()
+    assert sum(ln.startswith("- ") for ln in head) <= 5  # the summary
+    assert "## Amplitude study" in text and "## Frequency response of the six cases" in text
+    assert "hosm_suppression" not in text and "control_helps" not in text  # readable names
