@@ -106,7 +106,9 @@ def test_each_row_is_the_run_command_with_that_seed_and_point(tmp_path):
                                  "--set", f"observer.lam={row['observer.lam']}"])
         assert rr.exit_code == 0, rr.output
         metrics = json.loads((out / "hosm_fused" / "metrics.json").read_text())["metrics"]
-        for name in ("observer_ise", "output_ise", "max_abs_control"):
+        for name in ("observer_ise", "output_ise", "max_abs_control", "attenuation_db",
+                     "open_loop_output_ise", "segment_0_attenuation_db",
+                     "segment_1_attenuation_db"):
             assert row[name] == pytest.approx(metrics[name], rel=1e-9)
     parquet = pd.read_parquet(tmp_path / "s" / "sweep.parquet")
     pd.testing.assert_frame_equal(parquet[list(METRICS)], table[list(METRICS)], rtol=1e-9,
@@ -123,6 +125,8 @@ def test_summary_is_mean_and_ci_of_the_rows(tmp_path):
         assert s.output_ise_mean == pytest.approx(ci.mean, rel=1e-9)
         assert s.output_ise_ci_low == pytest.approx(ci.low, rel=1e-9)
         assert s.runs == 5 and s.failed == 0
+        att = mean_ci(group.segment_1_attenuation_db)
+        assert s.segment_1_attenuation_db_mean == pytest.approx(att.mean, rel=1e-9)
 
 
 def test_failed_points_and_runs_are_reported_and_the_rest_kept(tmp_path):
