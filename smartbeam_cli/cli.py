@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -16,11 +17,42 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
+from typer.core import TyperGroup
 
 from smartbeam_cli import __version__
 from smartbeam_cli.errors import SmartbeamError
 
+# Typer 0.2x ships its own copy of click: its exceptions are found through a public one.
+_CLICK = sys.modules[typer.BadParameter.__module__]
+
+
+class _OneLineErrors(TyperGroup):
+    """Usage errors (a bad option value, a missing argument) as one line, like every other.
+
+    Click and Typer print them in a box of five or six lines; smartbeam's promise is one
+    line naming the option and the reason, exit code 2.
+    """
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True,
+             **extra):
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except _CLICK.NoArgsIsHelpError as exc:
+            print(exc.ctx.get_help())
+            code = 2
+        except _CLICK.ClickException as exc:
+            text = " ".join(exc.format_message().split())
+            err_console.print(f"error: {text}", markup=False, highlight=False, soft_wrap=True)
+            code = 2
+        except typer.Abort:
+            code = 130
+        if not standalone_mode:
+            return code
+        sys.exit(code if isinstance(code, int) else 0)
+
+
 app = typer.Typer(
+    cls=_OneLineErrors,
     add_completion=False,
     no_args_is_help=True,
     help="Simulate active vibration control of a piezo-actuated smart structure.",
@@ -36,8 +68,13 @@ SetOpt = Annotated[
     typer.Option("--set", help="Override a scenario field: KEY.PATH=VALUE (repeatable).",
                  show_default=False),
 ]
-SeedOpt = Annotated[int | None, typer.Option("--seed", help="Noise seed (default: the "
-                                             "scenario's).", show_default=False)]
+#: Seeds are integers in [0, 2**64), wherever they come from (numpy's SeedSequence words).
+SEED_MAX = 2**64 - 1
+#: Largest counts accepted before any work (documented in README).
+MAX_SEEDS = 10**6
+SeedOpt = Annotated[int | None, typer.Option("--seed", min=0, max=SEED_MAX,
+                                             help="Noise seed (default: the scenario's).",
+                                             show_default=False)]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON on stdout for scripts.")]
 
 
@@ -253,16 +290,18 @@ def sweep(
     grid: Annotated[list[str], typer.Option(
         "--grid", help="KEY=V1,V2,... or KEY=START:STOP:NUM\\[:log] (repeatable; the cartesian "
         "product is swept).", show_default=False)],
-    seeds: Annotated[int, typer.Option("--seeds", min=1, help="Noise realisations per point "
-                                       "(seeds derived from the scenario's seed).")] = 1,
+    seeds: Annotated[int, typer.Option("--seeds", min=1, max=MAX_SEEDS,
+                                       help="Noise realisations per point (seeds derived from "
+                                       "the scenario's seed).")] = 1,
     out: Annotated[Path | None, typer.Option(
         "--out", help="Results folder (default: results/sweep-<scenario name>).",
         show_default=False)] = None,
     set_: SetOpt = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="Base seed the realisations' seeds "
-                                             "are derived from (default: the scenario's).",
+    seed: Annotated[int | None, typer.Option("--seed", min=0, max=SEED_MAX,
+                                             help="Base seed the realisations' seeds are "
+                                             "derived from (default: the scenario's).",
                                              show_default=False)] = None,
-    jobs: Annotated[int, typer.Option("--jobs", min=1, help="Worker processes.")] = 1,
+    jobs: Annotated[int, typer.Option("--jobs", min=1, max=256, help="Worker processes.")] = 1,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the unfinished sweep in "
                                          "OUT without recomputing finished points.")] = False,
     scheduler: Annotated[str | None, typer.Option(
@@ -337,12 +376,14 @@ def sweep(
 def reproduce(
     out: Annotated[Path, typer.Option("--out", help="Results folder (replaced as a whole).")]
     = Path("results/paper"),
-    seeds: Annotated[int, typer.Option("--seeds", min=2, help="Noise realisations per case "
-                                       "for the tables and claims.")] = 1000,
-    noise_seeds: Annotated[int, typer.Option("--noise-seeds", min=2, help="Realisations per "
-                                             "point of the noise-level study.")] = 200,
-    jobs: Annotated[int | None, typer.Option("--jobs", min=1, help="Threads (default: all "
-                                             "cores).", show_default=False)] = None,
+    seeds: Annotated[int, typer.Option("--seeds", min=2, max=MAX_SEEDS,
+                                       help="Noise realisations per case for the tables and "
+                                       "claims.")] = 1000,
+    noise_seeds: Annotated[int, typer.Option("--noise-seeds", min=2, max=100_000,
+                                             help="Realisations per point of the noise-level "
+                                             "study.")] = 200,
+    jobs: Annotated[int | None, typer.Option("--jobs", min=1, max=256, help="Threads (default: "
+                                             "all cores).", show_default=False)] = None,
     scenarios: Annotated[Path, typer.Option("--scenarios", help="Folder with the six cases "
                                             "of Tables 3-5.")] = Path("scenarios/paper"),
     open_loop: Annotated[Path, typer.Option("--open-loop", help="Open-loop scenario (Fig. "
@@ -350,8 +391,8 @@ def reproduce(
     figures: Annotated[bool, typer.Option("--figures/--no-figures",
                                           help="Draw the figures (matplotlib).")] = True,
     amplitude_seeds: Annotated[int, typer.Option(
-        "--amplitude-seeds", min=0, help="Realisations per point of the amplitude study "
-        "(drive amplitude x noise scale); 0 leaves it out.")] = 20,
+        "--amplitude-seeds", min=0, max=10_000, help="Realisations per point of the amplitude "
+        "study (drive amplitude x noise scale); 0 leaves it out.")] = 20,
     frf: Annotated[bool, typer.Option("--frf/--no-frf", help="Measure the six cases' "
                                       "frequency responses.")] = True,
 ) -> None:

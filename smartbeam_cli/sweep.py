@@ -34,6 +34,8 @@ from smartbeam_cli.scenario import read_scenario_file, scenario_from_dict
 RUNS_PER_TASK = 4096
 #: Largest grid accepted, in runs (points x seeds).
 MAX_RUNS = 10**8
+#: Largest number of grid points (each is validated up front, ~0.3 ms a point).
+MAX_POINTS = 10**5
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,9 @@ def _parse_range(key: str, spec: str) -> tuple:
         raise ScenarioError(f"NUM of {spec!r} must be a whole number >= 1", source="--grid",
                             key=key)
     num = int(parts[2])
+    if num > MAX_POINTS:
+        raise ScenarioError(f"NUM of {spec!r} exceeds the limit of {MAX_POINTS:,} grid points",
+                            source="--grid", key=key)
     if log:
         if start <= 0 or stop <= 0:
             raise ScenarioError(f"a log range needs START and STOP > 0, got {spec!r}",
@@ -203,6 +208,9 @@ def plan_sweep(path: str | Path, grid: Sequence[str], overrides: Sequence[str] |
         if keys.count(k) > 1:
             raise ScenarioError("swept twice", source="--grid", key=k)
     n_points = math.prod(len(a.values) for a in axes)
+    if n_points > MAX_POINTS:
+        raise ScenarioError(f"{n_points:,} grid points exceed the limit of {MAX_POINTS:,} (every "
+                            "point is validated before anything runs)", source="--grid")
     if n_points * n_seeds > MAX_RUNS:
         raise ScenarioError(f"{n_points} points x {n_seeds} seeds exceeds {MAX_RUNS:.0e} runs",
                             source="sweep")
