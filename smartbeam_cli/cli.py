@@ -97,40 +97,66 @@ def _load(path: Path, overrides: list[str] | None):
     return build(scenario, source=str(path))
 
 
-def _load_rerun(path: Path, overrides: list[str] | None):
-    """The experiment and seed recorded in a metrics.json's provenance block."""
-    from smartbeam_cli.errors import ScenarioError
-    from smartbeam_cli.experiment import build
-    from smartbeam_cli.scenario import scenario_from_dict
+#: Largest metrics.json read by ``run --from``, bytes.
+MAX_PROVENANCE_BYTES = 16 * 2**20
 
+
+def _load_rerun(path: Path, overrides: list[str] | None, force: bool = False):
+    """The experiment, seed and engine recorded in a metrics.json's provenance block.
+
+    The recorded scenario must match its recorded SHA-256 (an edited file is refused
+    unless ``force``); the seed must be an integer in [0, 2**64).
+    """
+    from smartbeam_cli.errors import ScenarioError
+    from smartbeam_cli.experiment import ENGINES, build, scenario_sha256
+    from smartbeam_cli.scenario import check_depth, read_limited, scenario_from_dict
+
+    source = str(path)
+    data = read_limited(path, MAX_PROVENANCE_BYTES)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = json.loads(data.decode("utf-8"))
+        check_depth(doc, source)
         recorded = doc["provenance"]
-        raw, seed = recorded["scenario"], int(recorded["seed"])
-    except FileNotFoundError:
-        raise ScenarioError("no such file", source=str(path)) from None
-    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        raw, seed = recorded["scenario"], recorded["seed"]
+    except ScenarioError:
+        raise
+    except (UnicodeDecodeError, ValueError, KeyError, TypeError, RecursionError):
         raise ScenarioError("not a smartbeam metrics.json with a provenance block",
-                            source=str(path)) from None
-    scenario = scenario_from_dict(raw, source=str(path), overrides=overrides)
-    return build(scenario, source=str(path)), seed
+                            source=source) from None
+    if not isinstance(raw, dict):
+        raise ScenarioError("provenance.scenario is not a mapping", source=source)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**64:
+        raise ScenarioError(f"provenance.seed must be an integer in [0, 2**64), got {seed!r}",
+                            source=source)
+    engine = recorded.get("engine", "auto")
+    if engine not in ENGINES:
+        raise ScenarioError(f"provenance.engine must be one of {ENGINES}, got {engine!r}",
+                            source=source)
+    as_recorded = scenario_from_dict(raw, source=source)
+    if scenario_sha256(as_recorded) != recorded.get("scenario_sha256") and not force:
+        raise ScenarioError("provenance.scenario does not match its scenario_sha256 (the file "
+                            "was edited); pass --force to rerun it anyway", source=source)
+    scenario = scenario_from_dict(raw, source=source, overrides=overrides)
+    return build(scenario, source=source), seed, engine
 
 
 def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
-             engine: str = "auto"):
+             engine: str | None = None, force: bool = False):
     """Run one scenario and write its folder; return its metrics document."""
     from smartbeam_cli.atomic import write_folder_atomically
-    from smartbeam_cli.experiment import metrics_document, run
+    from smartbeam_cli.experiment import metrics_document, resolve_engine, run
     from smartbeam_cli.output import RUN_FILES, metrics_frame, to_json
 
     if rerun is not None:
-        experiment, recorded_seed = _load_rerun(rerun, overrides)
+        experiment, recorded_seed, recorded_engine = _load_rerun(rerun, overrides, force)
         seed = recorded_seed if seed is None else seed
+        engine = recorded_engine if engine is None else engine
     else:
         experiment = _load(path, overrides)
     seed = experiment.scenario.seed if seed is None else seed
+    engine = resolve_engine(experiment, engine or "auto")
     result, metrics = run(experiment, seed, source=str(rerun or path), engine=engine)
-    doc = metrics_document(experiment, metrics, seed)
+    doc = metrics_document(experiment, metrics, seed, engine)
     write_folder_atomically(out / experiment.scenario.name, {
         "metrics.json": to_json(doc),
         "metrics.csv": metrics_frame(metrics).to_csv(index=False),
@@ -169,15 +195,20 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
         from_: Annotated[Path | None, typer.Option(
             "--from", help="Rerun exactly the run recorded in a metrics.json.",
             show_default=False)] = None,
-        engine: Annotated[str, typer.Option(
+        engine: Annotated[str | None, typer.Option(
             "--engine", help="auto (plain loop up to 5000 samples, compiled beyond), "
-            "compiled (numba) or reference (plain Python loop).")] = "auto") -> None:
+            "compiled (numba) or reference (plain Python loop); default auto, or with --from "
+            "the recorded one.", show_default=False)] = None,
+        force: Annotated[bool, typer.Option(
+            "--force", help="With --from: rerun even if the recorded scenario does not match "
+            "its recorded SHA-256.")] = False) -> None:
     """Run one scenario; write metrics.json, metrics.csv, timeseries.csv to OUT/<name>/."""
     if (scenario is None) == (from_ is None):
         raise _fail(SmartbeamError("give either a SCENARIO file or --from metrics.json",
                                    source="run"))
     try:
-        experiment, doc = _run_one(scenario, set_, seed, out, rerun=from_, engine=engine)
+        experiment, doc = _run_one(scenario, set_, seed, out, rerun=from_, engine=engine,
+                                   force=force)
     except SmartbeamError as exc:
         raise _fail(exc) from None
     if json_:

@@ -5,6 +5,7 @@ This is the only module that knows both the scenario schema and the blocks.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import platform
@@ -55,13 +56,36 @@ def build(scenario: Scenario, source: str | None = None) -> Experiment:
         raise exc.located(source=source) from None
 
 
+@contextlib.contextmanager
+def _designing(key: str):
+    """Numerical failures while designing the block at ``key`` as a DesignError naming it.
+
+    Floating-point overflow, division by zero and invalid operations raise here (they
+    would otherwise pass as inf or NaN into the loop, or as a numpy warning).
+    """
+    try:
+        with np.errstate(over="raise", divide="raise", invalid="raise"):
+            yield
+    except SmartbeamError:
+        raise
+    except (FloatingPointError, OverflowError, ZeroDivisionError, np.linalg.LinAlgError,
+            ValueError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise DesignError(f"the design fails numerically ({reason}); check the values of "
+                          f"{key}", key=key) from None
+
+
 def _build(sc: Scenario) -> Experiment:
     p = sc.plant
-    continuous = paper_beam() if p.A is None else ContinuousPlant(p.A, p.B, p.E, p.C)
-    n = continuous.n
-    discrete = continuous.discretize(p.tau)
-    plant = discrete.to_observable_canonical() if p.canonical else discrete
-    T_inv = np.linalg.inv(plant.transform)
+    with _designing("plant"):
+        continuous = paper_beam() if p.A is None else ContinuousPlant(p.A, p.B, p.E, p.C)
+        n = continuous.n
+        discrete = continuous.discretize(p.tau)
+        plant = discrete.to_observable_canonical() if p.canonical else discrete
+        T_inv = np.linalg.inv(plant.transform)
+        if not (np.all(np.isfinite(plant.Phi)) and np.all(np.isfinite(T_inv))):
+            raise DesignError("the discrete model is not finite (tau too large for A?)",
+                              key="plant.tau")
 
     sensors = []
     for i, s in enumerate(sc.sensors):
@@ -76,15 +100,17 @@ def _build(sc: Scenario) -> Experiment:
                       else SingleSensor(array, sc.fusion.sensor))
 
     o = sc.observer
-    if o.kind == "hosm":
-        observer = HOSMObserver(plant, observer_input.row, o.A22s, o.lam, o.W, o.rho)
-    else:
-        poles = [complex(x.replace(" ", "")) if isinstance(x, str) else x for x in o.poles]
-        observer = LuenbergerObserver(plant, observer_input.row, poles)
+    with _designing("observer"):
+        if o.kind == "hosm":
+            observer = HOSMObserver(plant, observer_input.row, o.A22s, o.lam, o.W, o.rho)
+        else:
+            poles = [complex(x.replace(" ", "")) if isinstance(x, str) else x for x in o.poles]
+            observer = LuenbergerObserver(plant, observer_input.row, poles)
 
     c = sc.controller
     if c.kind == "dsmc":
-        controller = ReachingLawDSMC(plant, c.c, c.q_tau, c.eps_tau, c.feedforward)
+        with _designing("controller"):
+            controller = ReachingLawDSMC(plant, c.c, c.q_tau, c.eps_tau, c.feedforward)
         if c.feedforward == "estimated" and not observer.has_disturbance_estimate:
             raise DesignError(f"the {o.kind} observer gives no disturbance estimate; use "
                               "feedforward: none or measured", key="controller.feedforward")
@@ -143,6 +169,29 @@ ENGINES = ("auto", "compiled", "reference")
 AUTO_REFERENCE_SAMPLES = 5000
 
 
+def resolve_engine(experiment: Experiment, engine: str = "auto") -> str:
+    """``"reference"`` or ``"compiled"``: what ``engine`` (possibly ``"auto"``) runs.
+
+    Raises
+    ------
+    DesignError
+        ``engine`` is not one of :data:`ENGINES`.
+    """
+    if engine not in ENGINES:
+        raise DesignError(f"engine must be one of {ENGINES}, got {engine!r}", key="--engine")
+    if engine == "auto":
+        n = len(experiment.disturbance)
+        return "reference" if n <= AUTO_REFERENCE_SAMPLES else "compiled"
+    return engine
+
+
+def scenario_sha256(scenario: Scenario) -> str:
+    """SHA-256 of the resolved scenario's canonical JSON (sorted keys, no spaces)."""
+    resolved = scenario.model_dump(mode="json")
+    canonical = json.dumps(resolved, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
+
+
 def run(experiment: Experiment, seed: int | None = None, source: str | None = None,
         engine: str = "auto") -> tuple[SimulationResult, dict]:
     """Simulate with ``seed`` (default: the scenario's) and return the result and its metrics.
@@ -157,9 +206,8 @@ def run(experiment: Experiment, seed: int | None = None, source: str | None = No
     source = source or experiment.scenario.name
     seed = experiment.scenario.seed if seed is None else seed
     c = case(experiment)
-    if engine == "auto":
-        engine = ("reference" if len(c.disturbance) <= AUTO_REFERENCE_SAMPLES else "compiled")
     try:
+        engine = resolve_engine(experiment, engine)
         if engine == "compiled":
             from smartbeam_cli.batch import simulate_one
 
@@ -212,11 +260,15 @@ def describe(experiment: Experiment) -> dict:
     }
 
 
-def metrics_document(experiment: Experiment, metrics: dict, seed: int) -> dict:
-    """The content of ``metrics.json``: values, definitions and where they came from."""
+def metrics_document(experiment: Experiment, metrics: dict, seed: int,
+                     engine: str = "reference") -> dict:
+    """The content of ``metrics.json``: values, definitions and where they came from.
+
+    ``engine`` (``reference`` or ``compiled``) is recorded: the two agree to ~1e-12
+    relative, not bit for bit, so ``run --from`` reruns on the same one.
+    """
     sc = experiment.scenario
     resolved = sc.model_dump(mode="json")
-    canonical = json.dumps(resolved, sort_keys=True, separators=(",", ":"))
     return {
         "scenario": sc.name,
         "observer": sc.observer.kind,
@@ -233,7 +285,8 @@ def metrics_document(experiment: Experiment, metrics: dict, seed: int) -> dict:
             "scipy_version": scipy.__version__,
             "python_version": platform.python_version(),
             "seed": seed,
-            "scenario_sha256": hashlib.sha256(canonical.encode()).hexdigest(),
+            "engine": engine,
+            "scenario_sha256": scenario_sha256(sc),
             "scenario": resolved,
         },
     }

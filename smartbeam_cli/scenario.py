@@ -10,14 +10,18 @@ from __future__ import annotations
 import copy
 import difflib
 import math
+import os
+import stat
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
+    StrictStr,
     ValidationError,
     field_validator,
     model_validator,
@@ -25,19 +29,37 @@ from pydantic import (
 
 from smartbeam_cli.errors import ScenarioError
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Vector = list[FiniteFloat]
+
+def _not_bool(value):
+    # YAML's true/false would otherwise pass as 1.0 / 0.0.
+    if isinstance(value, bool):
+        raise ValueError("a boolean is not a number")
+    return value
+
+
+#: Every number of a scenario lies in [-BIG, BIG] unless its own range is narrower: far
+#: beyond any physical beam, and small enough that no design overflows a double.
+BIG = 1e12
+_NUMBER = BeforeValidator(_not_bool)
+FiniteFloat = Annotated[float, _NUMBER, Field(allow_inf_nan=False, ge=-BIG, le=BIG)]
+Positive = Annotated[float, _NUMBER, Field(gt=0, allow_inf_nan=False, le=BIG)]
+NonNegative = Annotated[float, _NUMBER, Field(ge=0, allow_inf_nan=False, le=BIG)]
+Vector = Annotated[list[FiniteFloat], Field(max_length=64)]
+#: Seeds: integers in [0, 2**64) (numpy SeedSequence words), never booleans.
+Seed = Annotated[int, _NUMBER, Field(ge=0, lt=2**64, strict=True)]
+Text = Annotated[StrictStr, Field(max_length=10_000)]
 #: A result folder's name: one safe path component. It cannot be ``.`` or ``..``, hold a
 #: separator or a control character, or start with ``.`` (smartbeam's hidden staging
 #: folders) or ``-`` (read as an option by shell tools).
-ResultName = Annotated[str, Field(min_length=1, max_length=100,
+ResultName = Annotated[StrictStr, Field(min_length=1, max_length=100,
                                   pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$",
                                   description="results folder name: letters, digits, _ . -, "
                                               "not starting with . or -, at most 100 "
                                               "characters")]
-Matrix = list[list[FiniteFloat]]
+Matrix = Annotated[list[Vector], Field(max_length=64)]
+#: Most sensors and states a scenario may have: the compiled engine unrolls its loops
+#: over them (it compiled up to ~250 sensors; 64 keeps the compile time short).
+MAX_DIMENSION = 64
 
 
 class _Spec(BaseModel):
@@ -47,7 +69,8 @@ class _Spec(BaseModel):
 class PlantSpec(_Spec):
     """Plant model. Omit ``A, B, E, C`` for the paper's beam (Section 2, Eq. 1)."""
 
-    tau: Positive = Field(description="sampling interval, s (paper: 0.01)")
+    tau: Annotated[float, _NUMBER, Field(gt=0, le=10.0, allow_inf_nan=False)] = Field(
+        description="sampling interval, s, at most 10 (paper: 0.01)")
     A: Matrix | None = Field(None, description="continuous system matrix, n x n, 1/s")
     B: Vector | None = Field(None, description="control-input column, n entries")
     E: Vector | None = Field(None, description="disturbance-input column, n entries")
@@ -62,13 +85,23 @@ class PlantSpec(_Spec):
         given = [m is not None for m in (self.A, self.B, self.E, self.C)]
         if any(given) and not all(given):
             raise ValueError("give all of A, B, E, C or none of them (the paper's beam)")
+        if self.A is not None:
+            n = len(self.A)
+            if n == 0 or any(len(row) != n for row in self.A):
+                raise ValueError(f"A must be square: {n} rows of {n} entries, got rows of "
+                                 f"{sorted({len(r) for r in self.A})} entries")
+            for name in ("B", "E", "C"):
+                if len(getattr(self, name)) != n:
+                    raise ValueError(f"{name} must have {n} entries to match A, got "
+                                     f"{len(getattr(self, name))}")
         return self
 
 
 class SensorSpec(_Spec):
     """One sensor."""
 
-    name: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")]
+    name: Annotated[StrictStr, Field(min_length=1, max_length=100,
+                                     pattern=r"^[A-Za-z0-9_.-]+$")]
     variance: Positive = Field(description="measurement-noise variance R, V^2")
     row: Vector | None = Field(None, description="output row in the model's coordinates "
                                                  "(default: the plant's C)")
@@ -78,7 +111,7 @@ class FusionSpec(_Spec):
     """What the observer reads: the fused measurement or one sensor."""
 
     enabled: bool = Field(description="minimum-variance fusion of all sensors")
-    sensor: str | None = Field(None, description="sensor read when fusion is off")
+    sensor: StrictStr | None = Field(None, description="sensor read when fusion is off")
 
 
 class HOSMSpec(_Spec):
@@ -88,7 +121,8 @@ class HOSMSpec(_Spec):
     A22s: FiniteFloat = Field(description="stable design parameter, |A22s| < 1")
     lam: Positive = Field(description="super-twisting gain lambda")
     W: Positive = Field(description="super-twisting gain W")
-    rho: Annotated[float, Field(gt=0, le=0.5)] = Field(description="exponent, 0 < rho <= 0.5")
+    rho: Annotated[float, _NUMBER, Field(gt=0, le=0.5)] = Field(
+        description="exponent, 0 < rho <= 0.5")
     disturbance_rate_bound: Positive | None = Field(
         None, description="bound on |dd/dt|, V/s, for the Eq. 11 check (default: the "
                           "excitation's largest, 2 pi f A)")
@@ -99,8 +133,9 @@ class LuenbergerSpec(_Spec):
     """Conventional observer by pole placement."""
 
     kind: Literal["luenberger"]
-    poles: list[FiniteFloat | str] = Field(description="desired eigenvalues, e.g. 0.3 or "
-                                                       "'0.5+0.2j'")
+    poles: Annotated[list[FiniteFloat | Annotated[StrictStr, Field(max_length=100)]],
+                     Field(max_length=MAX_DIMENSION)] = Field(
+        description="desired eigenvalues, e.g. 0.3 or '0.5+0.2j'")
     initial_estimate: Vector | None = None
 
     @field_validator("poles")
@@ -193,7 +228,7 @@ class RandomSpec(_Spec):
     band: Annotated[list[NonNegative], Field(min_length=2, max_length=2)] = Field(
         description="[f_lo, f_hi], Hz")
     duration: Positive = Field(description="s, rounded to whole samples")
-    seed: Annotated[int, Field(ge=0, lt=2**64)] | None = Field(
+    seed: Seed | None = Field(
         None, description="seed of this segment's noise (default: derived from the scenario's "
                           "seed and the segment's index, independent of the sensor noise)")
 
@@ -202,10 +237,12 @@ class FileSpec(_Spec):
     """A measured drive from a CSV file."""
 
     kind: Literal["file"]
-    path: Annotated[str, Field(min_length=1)] = Field(
+    path: Annotated[StrictStr, Field(min_length=1, max_length=4096)] = Field(
         description="CSV file, relative to the scenario file")
-    column: Annotated[str, Field(min_length=1)] = Field(description="column of the drive, V")
-    time_column: Annotated[str, Field(min_length=1)] = Field(description="column of its time, s")
+    column: Annotated[StrictStr, Field(min_length=1, max_length=1000)] = Field(
+        description="column of the drive, V")
+    time_column: Annotated[StrictStr, Field(min_length=1, max_length=1000)] = Field(
+        description="column of its time, s")
     duration: Positive | None = Field(None, description="s (default: the file's time span)")
 
 
@@ -220,14 +257,14 @@ class Scenario(_Spec):
     """A whole experiment."""
 
     name: ResultName
-    description: str = ""
-    seed: Annotated[int, Field(ge=0)] = Field(description="seed of the noise generator")
+    description: Text = ""
+    seed: Seed = Field(description="seed of the noise generator, 0 <= seed < 2**64")
     plant: PlantSpec
-    sensors: Annotated[list[SensorSpec], Field(min_length=1)]
+    sensors: Annotated[list[SensorSpec], Field(min_length=1, max_length=MAX_DIMENSION)]
     fusion: FusionSpec
     observer: Annotated[HOSMSpec | LuenbergerSpec, Field(discriminator="kind")]
     controller: Annotated[DSMCSpec | OpenLoopSpec, Field(discriminator="kind")]
-    excitation: Annotated[list[SegmentSpec], Field(min_length=1)]
+    excitation: Annotated[list[SegmentSpec], Field(min_length=1, max_length=10_000)]
 
     @field_validator("controller", mode="before")
     @classmethod
@@ -271,33 +308,143 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
     return scenario_from_dict(raw, source=str(path), overrides=overrides, text=text)
 
 
+#: Largest scenario file read, bytes (a scenario is a few kB; drive signals go in CSV files).
+MAX_SCENARIO_BYTES = 1 * 2**20
+#: Deepest nesting of lists and mappings accepted in a scenario or a provenance block.
+MAX_DEPTH = 32
+#: Most values (numbers, strings, lists, mappings) in one parsed document.
+MAX_NODES = 1_000_000
+
+
+def read_limited(path: str | Path, limit: int) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes.
+
+    Only regular files are read: a FIFO would block, a device (``/dev/zero``) never
+    ends.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the file: missing, a folder, not a regular file, unreadable, too large.
+    """
+    source = str(path)
+    try:
+        st = os.stat(path)
+        if stat.S_ISDIR(st.st_mode):
+            raise ScenarioError("is a directory, not a scenario file", source=source)
+        if not stat.S_ISREG(st.st_mode):
+            raise ScenarioError("is not a regular file (a FIFO, device or socket is never "
+                                "read)", source=source)
+        if st.st_size > limit:
+            raise ScenarioError(f"is {st.st_size:,} bytes, more than the limit of {limit:,}",
+                                source=source)
+        with open(path, "rb") as fh:
+            data = fh.read(limit + 1)
+    except FileNotFoundError:
+        raise ScenarioError("no such file", source=source) from None
+    except OSError as exc:
+        raise ScenarioError(exc.strerror or str(exc), source=source) from None
+    if len(data) > limit:
+        raise ScenarioError(f"grew beyond the limit of {limit:,} bytes while read",
+                            source=source)
+    return data
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping (the last would win)."""
+
+
+def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode):
+    seen: dict = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            first = seen.get(key)
+        except TypeError:  # an unhashable key: the base constructor reports it
+            first = None
+        if first is not None:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r} (first given at line {first + 1})",
+                key_node.start_mark)
+        try:
+            seen[key] = key_node.start_mark.line
+        except TypeError:
+            pass
+    loader.flatten_mapping(node)
+    return dict(loader.construct_pairs(node, deep=True))
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def parse_yaml(text: str, source: str):
+    """``text`` parsed as YAML with duplicate keys, control bytes and deep nesting refused.
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``source``, the line and column, and the reason.
+    """
+    try:
+        value = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+    except RecursionError:
+        raise ScenarioError(f"nested deeper than the limit of {MAX_DEPTH} levels",
+                            source=source) from None
+    except yaml.reader.ReaderError as exc:
+        line = text.count("\n", 0, exc.position) + 1
+        column = exc.position - (text.rfind("\n", 0, exc.position) + 1) + 1
+        char = exc.character if isinstance(exc.character, int) else ord(exc.character)
+        raise ScenarioError(f"line {line}, column {column}: control character U+{char:04X} "
+                            "is not allowed in YAML", source=source) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        problem = getattr(exc, "problem", None) or "malformed YAML"
+        raise ScenarioError(f"{where}malformed YAML: {problem}", source=source) from None
+    check_depth(value, source)
+    return value
+
+
+def check_depth(value, source: str, limit: int = MAX_DEPTH) -> None:
+    """Refuse lists and mappings nested deeper than ``limit`` (checked without recursion).
+
+    Also refuses more than :data:`MAX_NODES` values in all: YAML aliases can make a
+    small file expand to an exponentially large tree.
+    """
+    stack = [(value, 1)]
+    seen = 0
+    while stack:
+        node, depth = stack.pop()
+        seen += 1
+        if seen > MAX_NODES:
+            raise ScenarioError(f"holds more than {MAX_NODES:,} values (YAML aliases expanded)",
+                                source=source)
+        if isinstance(node, dict | list):
+            if depth > limit:
+                raise ScenarioError(f"nested deeper than the limit of {limit} levels",
+                                    source=source)
+            stack.extend((v, depth + 1) for v in (node.values() if isinstance(node, dict)
+                                                    else node))
+
+
 def read_scenario_file(path: str | Path) -> tuple[dict, str]:
     """Read a scenario file's YAML mapping (not yet validated) and its text.
 
     Raises
     ------
     ScenarioError
-        Missing or unreadable file, not UTF-8, malformed YAML, not a mapping.
+        Missing, unreadable or not a regular file, larger than
+        :data:`MAX_SCENARIO_BYTES`, not UTF-8, malformed YAML (with line and column),
+        a duplicate key, a control character, nested deeper than :data:`MAX_DEPTH`,
+        not a mapping.
     """
-    path = Path(path)
     source = str(path)
+    data = read_limited(path, MAX_SCENARIO_BYTES)
     try:
-        text = path.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise ScenarioError("no such file", source=source) from None
-    except IsADirectoryError:
-        raise ScenarioError("is a directory, not a scenario file", source=source) from None
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ScenarioError(f"not UTF-8 text (byte {exc.start})", source=source) from None
-    except OSError as exc:
-        raise ScenarioError(exc.strerror or str(exc), source=source) from None
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        problem = getattr(exc, "problem", None) or "malformed YAML"
-        raise ScenarioError(f"{where}malformed YAML: {problem}", source=source) from None
+    raw = parse_yaml(text, source)
     if not isinstance(raw, dict):
         raise ScenarioError("top level must be a mapping of keys", source=source)
     return raw, text
@@ -348,9 +495,10 @@ def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
     if not sep or not key:
         raise ScenarioError(f"override {item!r} must look like KEY.PATH=VALUE", source="--set")
     try:
-        value = yaml.safe_load(text)
-    except yaml.YAMLError:
-        raise ScenarioError(f"value {text!r} is not valid YAML", source="--set", key=key) from None
+        value = parse_yaml(text, "--set")
+    except ScenarioError as exc:
+        raise ScenarioError(f"value {text[:60]!r}{'...' if len(text) > 60 else ''} is not "
+                            f"valid YAML: {exc.reason}", source="--set", key=key) from None
     parts = key.split(".")
     node: Any = raw
     for depth, part in enumerate(parts):
