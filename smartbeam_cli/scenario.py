@@ -34,6 +34,9 @@ def _not_bool(value):
     # YAML's true/false would otherwise pass as 1.0 / 0.0.
     if isinstance(value, bool):
         raise ValueError("a boolean is not a number")
+    # Reported before the range check, whose message would hide the reason.
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"must be a finite number, got {value}")
     return value
 
 
