@@ -32,6 +32,7 @@ import contextlib
 import ctypes
 import errno
 import fnmatch
+import json
 import os
 import shutil
 import sys
@@ -347,3 +348,115 @@ def write_files_atomically(folder: Path, files: dict[str, str | bytes]) -> None:
             if tmp is not None:
                 with contextlib.suppress(OSError):
                     tmp.unlink()
+
+
+# --------------------------------------------------------------------------- owned files
+
+
+def _digest(data: bytes) -> str:
+    import hashlib
+
+    return hashlib.sha256(data).hexdigest()
+
+
+def _manifest(folder: Path, name: str) -> dict[str, list[str]]:
+    try:
+        doc = json.loads((folder / name).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return {}
+    except (OSError, UnicodeDecodeError, ValueError):
+        raise OutputError("is not a manifest smartbeam wrote; refusing to trust it (remove it "
+                          "yourself or choose another --out)", source=str(folder / name)) from None
+    if not (isinstance(doc, dict) and all(isinstance(v, list) for v in doc.values())):
+        raise OutputError("is not a manifest smartbeam wrote", source=str(folder / name))
+    return doc
+
+
+def check_owned(folder: Path, names: Iterable[str], manifest: str) -> None:
+    """Refuse unless every existing file of ``names`` in ``folder`` is one smartbeam wrote.
+
+    smartbeam records what it wrote there in the JSON ``manifest`` (name -> SHA-256s);
+    a file of the same name that is not listed, or was changed since, is a user's.
+
+    Raises
+    ------
+    OutputError
+        Naming the first such file.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        return
+    known = _manifest(folder, manifest)
+    for name in names:
+        path = folder / name
+        if not (path.exists() or path.is_symlink()):
+            continue
+        if path.is_symlink() or not path.is_file():
+            raise OutputError("exists and is not a file smartbeam wrote; refusing to replace "
+                              "it", source=str(path))
+        try:
+            digest = _digest(path.read_bytes())
+        except OSError as exc:
+            raise _output_error(exc, path) from None
+        if digest not in known.get(name, []):
+            raise OutputError("was not written by smartbeam here, or was changed since; "
+                              "refusing to replace it (move it, or choose another --out)",
+                              source=str(path))
+
+
+def write_owned_files(folder: Path, files: dict[str, str | bytes], manifest: str) -> None:
+    """Replace a set of files in ``folder`` that smartbeam owns (see :func:`check_owned`).
+
+    Every file is staged first; then, under the folder's lock, the manifest is widened
+    to accept the old and the new content, the files are renamed into place, and the
+    manifest is narrowed to the new content. A crash at any point leaves each file
+    whole (old or new) and every one of them still recognised as smartbeam's.
+    """
+    folder = Path(folder)
+    _check_ancestors(folder)
+    check_owned(folder, files, manifest)
+    data = {n: c.encode("utf-8") if isinstance(c, str) else c for n, c in files.items()}
+    staged: dict[str, Path] = {}
+    held: list[int | None] = []
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with _locked(folder):
+            for name in data:
+                fd, tmp = tempfile.mkstemp(prefix=f"{STAGING_PREFIX}{name[:40]}.", dir=folder)
+                os.close(fd)
+                staged[name] = Path(tmp)
+                held.append(_hold(Path(tmp)))
+        for name, content in data.items():
+            _write(staged[name], content)
+        with _locked(folder):
+            _clean_stale(folder)
+            check_owned(folder, files, manifest)  # again, under the lock
+            known = _manifest(folder, manifest)
+            wide = {n: sorted(set(known.get(n, [])) | ({_digest(data[n])} if n in data
+                                                       else set())) for n in {*known, *data}}
+            _replace_text(folder, manifest, json.dumps(wide, indent=1, sort_keys=True) + "\n")
+            for name in data:
+                os.replace(staged.pop(name), folder / name)
+            narrow = {**known, **{n: [_digest(c)] for n, c in data.items()}}
+            _replace_text(folder, manifest, json.dumps(narrow, indent=1, sort_keys=True) + "\n")
+            _fsync_dir(folder)
+    except OSError as exc:
+        raise _output_error(exc, folder) from None
+    finally:
+        for fd in held:
+            _release(fd)
+        for tmp in staged.values():
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+
+def _replace_text(folder: Path, name: str, text: str) -> None:
+    """Write one small file by temp file + rename (the caller holds the folder's lock)."""
+    fd, tmp = tempfile.mkstemp(prefix=f"{STAGING_PREFIX}{name[:40]}.", dir=folder)
+    os.close(fd)
+    try:
+        _write(tmp, text)
+        os.replace(tmp, folder / name)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)

@@ -233,11 +233,37 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
     console.print(f"wrote {out / doc['scenario']}/", highlight=False, markup=False)
 
 
+#: The files compare writes into its folder, and the manifest of what it wrote there: a file
+#: of one of these names that compare did not write (or that was changed) is never replaced.
+COMPARE_FILES = ("metrics_long.csv", "table3.csv", "table3.json", "table4.csv", "table4.json",
+                 "table5.csv", "table5.json", "attenuation.csv", "attenuation.json")
+COMPARE_MANIFEST = ".smartbeam-compare.json"
+
+
+def _check_compare_output(scenarios: list[Path], out: Path) -> None:
+    """Before any work: two scenarios of one name, or a name that is one of the tables."""
+    from smartbeam_cli.scenario import load_scenario
+
+    seen: dict[str, Path] = {}
+    for path in scenarios:
+        try:
+            name = load_scenario(path).name
+        except SmartbeamError:
+            continue  # reported when the scenario is run
+        if name in seen:
+            raise SmartbeamError(f"{seen[name]} and {path} are both named {name!r}: the second "
+                                 f"would replace the first's folder in {out}/", source="compare")
+        if name in COMPARE_FILES or name == COMPARE_MANIFEST:
+            raise SmartbeamError(f"is named {name!r}, one of the table files compare writes "
+                                 f"in {out}/; rename it", source=str(path))
+        seen[name] = path
+
+
 @app.command()
 def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML files.")],
             out: OutOpt = Path("results"), seed: SeedOpt = None) -> None:
     """Run several scenarios and lay out the paper's Tables 3-5 side by side."""
-    from smartbeam_cli.atomic import write_files_atomically
+    from smartbeam_cli.atomic import check_owned, write_owned_files
     from smartbeam_cli.output import (
         OPEN_LOOP_ROW,
         long_frame,
@@ -247,6 +273,11 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         to_json,
     )
 
+    try:
+        _check_compare_output(scenarios, out)
+        check_owned(out, COMPARE_FILES, COMPARE_MANIFEST)
+    except SmartbeamError as exc:
+        raise _fail(exc) from None
     docs, failed = [], []
     for path in scenarios:
         try:
@@ -278,7 +309,7 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         # Tables of a partial set of scenarios would replace complete ones: written only
         # when every scenario ran.
         try:
-            write_files_atomically(out, files)
+            write_owned_files(out, files, COMPARE_MANIFEST)
         except SmartbeamError as exc:
             raise _fail(exc) from None
     titles = {"table3": "Table 3: observer output-estimation indices",

@@ -109,9 +109,23 @@ def test_compare_writes_paper_tables(tmp_path):
 
 
 def test_compare_refuses_two_scenarios_for_one_cell(tmp_path):
-    res = invoke("compare", PAPER[0], PAPER[0], "--out", tmp_path)
+    # Same name: refused before anything runs (the second would replace the first's folder).
+    res = invoke("compare", PAPER[0], PAPER[0], "--out", tmp_path / "a")
+    assert res.exit_code == 2 and "are both named" in res.stderr
+    assert not (tmp_path / "a").exists()
+    other = scenario_file(tmp_path, lambda r: r.update(name="other_name"),
+                          text=PAPER[0].read_text().replace("name: ", "name: other_", 1))
+    res = invoke("compare", PAPER[0], other, "--out", tmp_path / "b")
     assert res.exit_code == 2
     assert "both fill" in res.stderr
+
+
+def test_compare_refuses_a_name_that_is_one_of_its_tables(tmp_path):
+    bad = scenario_file(tmp_path, text=MAIN.read_text().replace("name: fused_hosm",
+                                                                "name: table3.csv"))
+    res = invoke("compare", bad, "--out", tmp_path / "o")
+    assert res.exit_code == 2 and "one of the table files" in res.stderr
+    assert not (tmp_path / "o").exists()
 
 
 def test_design_json_reports_every_block():

@@ -129,6 +129,23 @@ def test_compare_whose_scenarios_all_fail_keeps_the_tables(results, tmp_path):
     assert json.loads((results / "table4.json").read_text()) != {}
 
 
+@pytest.mark.parametrize("how", ["users-own", "edited-since"])
+def test_compare_never_replaces_a_table_file_it_did_not_write(tmp_path, how):
+    out = tmp_path / "results"
+    if how == "users-own":
+        out.mkdir()
+        (out / "table3.csv").write_text("my own table")
+    else:
+        assert invoke("compare", *PAPER, "--out", out).exit_code == 0
+        with open(out / "table4.csv", "a") as fh:
+            fh.write("my note\n")
+    before = snapshot(out)
+    res = invoke("compare", *PAPER, "--out", out)
+    assert res.exit_code == 2 and "refusing to replace it" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert snapshot(out) == before  # refused before anything ran: no folder written either
+
+
 # --------------------------------------------------------------------------- sweep journal
 
 
