@@ -552,11 +552,27 @@ def frf(
                           f"{m['closed_loop_db']:.2f}", f"{m['attenuation_db']:+.2f}")
     console.print(out_table)
     worst = study.largest_amplification
-    word = "amplifies" if worst["db"] > 0 else "attenuates everywhere; least"
-    console.print(f"the closed loop {word} {abs(worst['db']):.1f} dB at "
-                  f"{worst['frequency_hz']:.2f} Hz (largest closed/open-loop ratio in "
-                  f"{study.open_loop.frequency[0]:g}-{study.open_loop.frequency[-1]:g} Hz)",
-                  highlight=False, markup=False)
+    band = f"{study.open_loop.frequency[0]:.4g}-{study.open_loop.frequency[-1]:.4g} Hz"
+    if experiment.loop.controller.kind == "none":
+        console.print("the scenario has no controller: its closed loop is the open loop (0 dB)",
+                      highlight=False, markup=False)
+    elif not math.isfinite(worst["db"]):
+        console.print(f"no frequency in {band} where d and y are coherent (>= 0.9): no "
+                      "amplification can be measured", highlight=False, markup=False)
+    else:
+        word = "amplifies" if worst["db"] > 0 else "attenuates everywhere; least"
+        console.print(f"the closed loop {word} {abs(worst['db']):.1f} dB at "
+                      f"{worst['frequency_hz']:.4g} Hz (largest closed/open-loop ratio over the "
+                      f"measured frequencies in {band})", highlight=False, markup=False)
+    if worst["coherent_fraction"] < 0.5:
+        err_console.print(f"warning: {escape(str(scenario))}: only "
+                          f"{100 * worst['coherent_fraction']:.0f} % of the frequencies have a "
+                          "coherence of at least 0.9: the noise dominates the estimate (try "
+                          "--no-noise or --method stepped-sine)", highlight=False, soft_wrap=True)
+    if len(study.modes) < 2 and study.method == "stepped-sine" and points < 40:
+        err_console.print(f"warning: {escape(str(scenario))}: {len(study.modes)} resonance(s) "
+                          f"found with --points {points}: too few frequencies may miss one",
+                          highlight=False, soft_wrap=True)
     console.print(f"wrote {', '.join(sorted(files))} to {target}/", highlight=False,
                   markup=False)
 
@@ -566,13 +582,16 @@ FRF_FILES = ("frf.csv", "frf.json", "bode.png", "bode.svg")
 
 
 def _frf_files(study, name, table, to_json) -> dict:
+    from smartbeam_cli._json import finite_or_none
     from smartbeam_cli.figures import bode
 
     doc = {"scenario": name, "method": study.method, "amplitude_v": study.amplitude,
            "settling_samples": study.settling_samples,
            "analytic": {"open_loop": study.analytic_open_loop is not None,
                         "closed_loop": study.analytic_closed_loop is not None},
-           "modes": study.modes, "largest_amplification": study.largest_amplification}
+           "modes": study.modes,
+           "largest_amplification": {k: finite_or_none(v)
+                                     for k, v in study.largest_amplification.items()}}
     files = {"frf.csv": table(study).to_csv(index=False, float_format="%.10g"),
              "frf.json": to_json(doc)}
     files.update(bode(study, f"{name}: d -> y"))

@@ -234,30 +234,45 @@ def all_figures(study: Study, summary, chosen: float, amp=None) -> dict[str, byt
 
 
 def bode(study, title: str) -> dict[str, bytes]:
-    """Bode plot of a :class:`smartbeam_cli.frf.Study`: open loop grey, closed loop coloured."""
+    """Bode plot of a :class:`smartbeam_cli.frf.Study`: open loop grey, closed loop coloured.
+
+    With the coherence of an H1 estimate in a third panel.
+    """
     plt = _pyplot()
-    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=(7, 5.5))
-    curves = [("open loop", study.open_loop, {"color": "0.55", "lw": 1.6}),
-              ("closed loop", study.closed_loop, {"color": "tab:blue", "lw": 1.4})]
+    panels = 3 if study.open_loop.coherence is not None else 2
+    fig, axes = plt.subplots(panels, 1, sharex=True, figsize=(7, 2.6 + 2.2 * panels))
+    ax_m, ax_p = axes[0], axes[1]
+    curves = [("open loop", study.open_loop, {"color": "0.55", "lw": 1.8}),
+              ("closed loop", study.closed_loop, {"color": "tab:blue", "lw": 1.3})]
     for label, frf, style in curves:
         ax_m.semilogx(frf.frequency, frf.magnitude_db, label=f"{label} ({study.method})",
                       **style)
         ax_p.semilogx(frf.frequency, frf.phase_deg, **style)
-    for label, frf in (("open loop, analytic", study.analytic_open_loop),
-                       ("closed loop, analytic", study.analytic_closed_loop)):
+        if panels == 3:
+            axes[2].semilogx(frf.frequency, frf.coherence, **style)
+    for label, frf, style in (("open loop, analytic", study.analytic_open_loop, "k--"),
+                              ("closed loop, analytic", study.analytic_closed_loop, "m:")):
         if frf is not None:
-            ax_m.semilogx(frf.frequency, frf.magnitude_db, "k--", lw=0.8, label=label)
-            ax_p.semilogx(frf.frequency, frf.phase_deg, "k--", lw=0.8)
+            ax_m.semilogx(frf.frequency, frf.magnitude_db, style, lw=1.0, label=label)
+            ax_p.semilogx(frf.frequency, frf.phase_deg, style, lw=1.0)
     for mode in study.modes:
-        ax_m.annotate(f"{mode['open_loop_peak_hz']:.2f} Hz\n{mode['attenuation_db']:+.1f} dB",
-                      (mode["open_loop_peak_hz"], mode["open_loop_peak_db"]),
-                      textcoords="offset points", xytext=(-8, 6), fontsize=8, ha="right")
+        f = mode["open_loop_peak_hz"]
+        ax_m.plot([f, f], [mode["closed_loop_db"], mode["open_loop_peak_db"]], color="tab:red",
+                  lw=0.8)
+        ax_m.annotate(f"{f:.2f} Hz\n{mode['attenuation_db']:+.1f} dB",
+                      (f, mode["open_loop_peak_db"]), textcoords="offset points",
+                      xytext=(-8, 6), fontsize=8, ha="right")
     ax_m.margins(y=0.18)
     ax_m.set_ylabel("|y / d|, dB")
     ax_p.set_ylabel("phase, deg")
-    ax_p.set_xlabel("frequency, Hz")
+    if panels == 3:
+        axes[2].set_ylabel("coherence")
+        axes[2].set_ylim(0, 1.05)
+    axes[-1].set_xlabel("frequency, Hz")
     fig.suptitle(title)
-    ax_m.legend(fontsize=8, loc="lower left")
-    for ax in (ax_m, ax_p):
+    for ax in axes:
         ax.grid(True, which="both", lw=0.3)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    handles, labels = ax_m.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncols=4, fontsize=8, frameon=False)
     return _save(fig, "bode")

@@ -37,6 +37,10 @@ from smartbeam_cli.observers import LuenbergerObserver
 SETTLE_TOLERANCE = 1e-5
 #: Longest transient waited for, samples.
 MAX_SETTLE = 200_000
+#: Longest stepped-sine run, samples (settling and window of the lowest frequency).
+MAX_RUN_SAMPLES = 1_000_000
+#: Coherence below which an H1 value is not used for the largest amplification.
+COHERENT = 0.9
 #: Shortest measurement window: this many periods of the drive, and at least MIN_WINDOW_S.
 MIN_PERIODS = 10
 MIN_WINDOW_S = 2.0
@@ -65,6 +69,17 @@ class FRF:
         """``20 log10 |H|``, dB."""
         with np.errstate(divide="ignore"):
             return 20.0 * np.log10(np.abs(self.response))
+
+    def merged(self, other: FRF) -> FRF:
+        """Both responses' frequencies, sorted (``other``'s value where both have one)."""
+        f = np.concatenate([self.frequency, other.frequency])
+        h = np.concatenate([self.response, other.response])
+        coh = None
+        if self.coherence is not None and other.coherence is not None:
+            coh = np.concatenate([self.coherence, other.coherence])
+        f, keep = np.unique(f[::-1], return_index=True)  # last wins: other's
+        order = len(h) - 1 - keep
+        return FRF(f, h[order], None if coh is None else coh[order])
 
     @property
     def phase_deg(self) -> np.ndarray:
@@ -280,14 +295,25 @@ def peaks(frf: FRF, prominence_db: float = 3.0) -> list[int]:
     return [int(i) for i in found]
 
 
-def refine_peak(response, f_lo: float, f_hi: float, points: int = 41) -> tuple[float, float]:
-    """Peak frequency (Hz) and magnitude (dB) of ``response`` (frequencies -> FRF) in a band.
+def refine_peak(response, f_lo: float, f_hi: float, points: int = 21,
+                xatol: float = 1e-4) -> float:
+    """Frequency (Hz) of the largest ``|response(f)|`` in [f_lo, f_hi].
 
-    ``points`` frequencies across [f_lo, f_hi], then a parabola through the largest
-    magnitude (dB) and its two neighbours.
+    ``response`` maps a list of frequencies to an FRF. ``points`` frequencies across
+    the band locate the peak; a bounded Brent search
+    (:func:`scipy.optimize.minimize_scalar`) between its two neighbours then finds it
+    to ``xatol`` Hz. A resonance of 0.12 Hz half-power bandwidth needs both: a parabola
+    through a 0.06 Hz grid missed the 30.4 Hz peak by 0.3 dB, and Brent alone over a
+    2.4 Hz band, seeing only the flat skirts first, settled 0.3 Hz off the peak.
     """
-    fine = response(np.linspace(f_lo, f_hi, points))
-    return _parabola(fine, int(np.clip(np.argmax(fine.magnitude_db), 1, points - 2)))
+    from scipy.optimize import minimize_scalar
+
+    grid = np.linspace(f_lo, f_hi, points)
+    k = int(np.argmax(np.abs(response(grid).response)))
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, points - 1)]
+    found = minimize_scalar(lambda f: -float(np.abs(response([f]).response[0])),
+                            bounds=(lo, hi), method="bounded", options={"xatol": xatol})
+    return float(found.x)
 
 
 METHODS = ("stepped-sine", "chirp", "random")
@@ -314,9 +340,10 @@ class Study:
     settling_samples : dict
         Samples waited before measuring, per loop.
     largest_amplification : dict
-        Where the closed loop exceeds the open loop most over the measured band:
+        Where the closed loop exceeds the open loop most over the measured frequencies:
         ``frequency_hz`` and ``db`` (closed minus open loop; negative if the control
-        attenuates everywhere).
+        attenuates everywhere), and ``coherent_fraction``, the share of frequencies
+        used (H1: both coherences at least :data:`COHERENT`; stepped sine: all).
     """
 
     method: str
@@ -374,36 +401,45 @@ def measure(case: LoopCase, method: str = "stepped-sine", fmin: float = 1.0,
             return stepped_sine(c, freqs, amplitude, seed)
         return h1(c, fmin, fmax, method, amplitude, seed=seed)
 
+    if method == "stepped-sine":
+        longest = max(settle.values()) + _window(fmin, tau)
+        if longest > MAX_RUN_SAMPLES:
+            raise DesignError(f"{fmin:g} Hz needs runs of {longest:,} samples (settling and "
+                              f"{MIN_PERIODS} periods), more than {MAX_RUN_SAMPLES:,}: raise "
+                              "--fmin", key="--fmin")
     freqs = np.geomspace(fmin, fmax, points) if method == "stepped-sine" else None
     ol, cl = estimate(opened, freqs), estimate(closed, freqs)
     modes = []
-    for i in peaks(ol):
+    last = len(ol.frequency) - 1
+    # Brackets first: merging a refined peak into the curves shifts the indices after it.
+    brackets = [(i, ol.frequency[max(i - 1, 0)], ol.frequency[min(i + 1, last)])
+                for i in peaks(ol)]
+    for i, lo, hi in brackets:
         if method == "stepped-sine":
-            lo = ol.frequency[max(i - 1, 0)]
-            hi = ol.frequency[min(i + 1, len(ol.frequency) - 1)]
-            f_pk, db_pk = refine_peak(lambda f: stepped_sine(opened, f, amplitude, seed), lo, hi)
-            cl_db = float(stepped_sine(closed, [f_pk], amplitude, seed).magnitude_db[0])
+            f_pk = refine_peak(lambda f: stepped_sine(opened, f, amplitude, seed), lo, hi)
+            # The peak joins both curves: the files and the plot show the value reported.
+            ol = ol.merged(stepped_sine(opened, [f_pk], amplitude, seed))
+            cl = cl.merged(stepped_sine(closed, [f_pk], amplitude, seed))
+            j = int(np.flatnonzero(ol.frequency == f_pk)[0])
+            db_pk, cl_db = float(ol.magnitude_db[j]), float(cl.magnitude_db[j])
         else:
-            f_pk, db_pk = _parabola(ol, i)
-            cl_db = float(np.interp(f_pk, cl.frequency, cl.magnitude_db))
+            f_pk, db_pk = float(ol.frequency[i]), float(ol.magnitude_db[i])
+            cl_db = float(cl.magnitude_db[i])
         modes.append({"open_loop_peak_hz": f_pk, "open_loop_peak_db": db_pk,
                       "closed_loop_db": cl_db, "attenuation_db": db_pk - cl_db})
     gain = cl.magnitude_db - ol.magnitude_db
-    worst = int(np.argmax(gain))
-    amplification = {"frequency_hz": float(cl.frequency[worst]), "db": float(gain[worst])}
+    usable = np.ones(len(gain), dtype=bool)
+    if ol.coherence is not None:
+        # Where d and y are not coherent the ratio is the noise's, not the loop's.
+        usable = (ol.coherence >= COHERENT) & (cl.coherence >= COHERENT)
+    if np.any(usable):
+        worst = int(np.flatnonzero(usable)[np.argmax(gain[usable])])
+        amplification = {"frequency_hz": float(cl.frequency[worst]), "db": float(gain[worst])}
+    else:
+        amplification = {"frequency_hz": float("nan"), "db": float("nan")}
+    amplification["coherent_fraction"] = float(np.mean(usable))
     return Study(method, float(amplitude), ol, cl, analytic(opened, ol.frequency),
                  analytic(closed, cl.frequency), modes, settle, amplification)
-
-
-def _parabola(frf: FRF, i: int) -> tuple[float, float]:
-    """Peak of a parabola through the magnitude (dB) at i - 1, i, i + 1 (uniform grid)."""
-    if i == 0 or i == len(frf.frequency) - 1:
-        return float(frf.frequency[i]), float(frf.magnitude_db[i])
-    y0, y1, y2 = frf.magnitude_db[i - 1: i + 2]
-    denom = y0 - 2 * y1 + y2
-    shift = 0.5 * (y0 - y2) / denom if denom < 0 else 0.0
-    step = frf.frequency[i + 1] - frf.frequency[i]
-    return float(frf.frequency[i] + shift * step), float(y1 - 0.25 * (y0 - y2) * shift)
 
 
 def table(study: Study):
