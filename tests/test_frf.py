@@ -88,6 +88,22 @@ def test_open_loop_peaks_at_the_models_modes():
     assert study.analytic_open_loop is not None and study.analytic_closed_loop is None
 
 
+def test_refined_peaks_match_the_analytic_maximum_and_an_open_loop_reports_zero_db():
+    from scipy.optimize import minimize_scalar
+
+    ol = frf.open_loop_case(quiet_case())
+    study = frf.measure(ol, points=50)
+    for m in study.modes:
+        f = m["open_loop_peak_hz"]
+        best = minimize_scalar(lambda x: -abs(frf.analytic(ol, [x]).response[0]),
+                               bounds=(f - 0.3, f + 0.3), method="bounded",
+                               options={"xatol": 1e-6})
+        assert f == pytest.approx(best.x, abs=2e-3)
+        assert m["open_loop_peak_db"] == pytest.approx(
+            frf.analytic(ol, [best.x]).magnitude_db[0], abs=0.01)
+        assert m["attenuation_db"] == 0.0  # the same loop on both sides
+
+
 def test_settling_follows_the_slowest_pole():
     ol = frf.open_loop_case(quiet_case())
     rho = np.max(np.abs(np.linalg.eigvals(ol.loop.plant.Phi)))
@@ -106,7 +122,15 @@ def test_frf_command_writes_its_files(tmp_path):
     import pandas as pd
 
     t = pd.read_csv(tmp_path / "f" / "frf.csv")
-    assert len(t) == 40 and "analytic_open_loop_magnitude_db" in t
+    # The 40 frequencies and the two refined resonances, whose values frf.json reports.
+    assert len(t) == 42 and "analytic_open_loop_magnitude_db" in t
+    for m in doc["modes"]:
+        row = t.iloc[int(np.argmin(np.abs(t.frequency_hz - m["open_loop_peak_hz"])))]
+        assert row.frequency_hz == pytest.approx(m["open_loop_peak_hz"], abs=1e-6)
+        assert row.open_loop_magnitude_db == pytest.approx(m["open_loop_peak_db"], abs=1e-6)
+        assert row.closed_loop_magnitude_db == pytest.approx(m["closed_loop_db"], abs=1e-6)
+        # The refined peak is the analytic response's maximum to 0.01 dB.
+        assert row.open_loop_magnitude_db >= row.analytic_open_loop_magnitude_db - 1e-3
     assert "closed loop amplifies" in res.stdout or "attenuates everywhere" in res.stdout
 
 
