@@ -169,6 +169,9 @@ def verdict(attenuation_db: float) -> str:
     if not np.isfinite(attenuation_db):
         if attenuation_db > 0:
             return "control removes the output entirely against the open loop"
+        if attenuation_db < 0:
+            return ("the open loop does not move (no drive, zero initial state): all of the "
+                    "closed loop's output is the control's own")
         return "no attenuation: the run failed"
     if abs(attenuation_db) < 0.05:
         return (f"control changes the output ISE by {attenuation_db:+.2f} dB against the open "

@@ -46,6 +46,10 @@ class _OneLineErrors(TyperGroup):
             code = 2
         except typer.Abort:
             code = 130
+        except MemoryError:
+            err_console.print("error: not enough memory for this run (README, Limits: fewer "
+                              "samples, seeds or grid points)", markup=False, highlight=False)
+            code = 2
         if not standalone_mode:
             return code
         sys.exit(code if isinstance(code, int) else 0)
@@ -108,7 +112,7 @@ def _load_rerun(path: Path, overrides: list[str] | None, force: bool = False):
     unless ``force``); the seed must be an integer in [0, 2**64).
     """
     from smartbeam_cli.errors import ScenarioError
-    from smartbeam_cli.experiment import ENGINES, build, scenario_sha256
+    from smartbeam_cli.experiment import ENGINES, build, drive_file_digests, scenario_sha256
     from smartbeam_cli.scenario import check_depth, read_limited, scenario_from_dict
 
     source = str(path)
@@ -136,6 +140,13 @@ def _load_rerun(path: Path, overrides: list[str] | None, force: bool = False):
     if scenario_sha256(as_recorded) != recorded.get("scenario_sha256") and not force:
         raise ScenarioError("provenance.scenario does not match its scenario_sha256 (the file "
                             "was edited); pass --force to rerun it anyway", source=source)
+    files = recorded.get("drive_files") or {}
+    now = drive_file_digests(as_recorded)
+    for path, digest in now.items():
+        if files.get(path) != digest and not force:
+            raise ScenarioError(f"the drive file {path} differs from the one the run read (its "
+                                "SHA-256 changed); pass --force to rerun with the file as it "
+                                "is now", source=source)
     scenario = scenario_from_dict(raw, source=source, overrides=overrides)
     return build(scenario, source=source), seed, engine
 
@@ -685,5 +696,16 @@ def _main(version: Annotated[bool, typer.Option("--version", callback=_version,
 
 
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point.
+
+    Floating-point warnings are silenced here, for the user: every value they warn of
+    is checked where it matters (a design's overflow is a DesignError, a run's a
+    SimulationError), and a numpy warning of several lines is no message.
+    """
+    import warnings
+
+    import numpy as np
+
+    np.seterr(all="ignore")
+    warnings.simplefilter("ignore", RuntimeWarning)
     app()

@@ -24,6 +24,7 @@ This module may touch only the CSV files that ``file`` segments name (read only)
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,6 +100,7 @@ class Segment:
     def samples(self, tau: float) -> int:
         """Number of samples of this segment at sampling interval ``tau``."""
         return 1 if self.kind == "impulse" else _whole_samples(self.duration, tau)
+
 
     def signal(self, tau: float) -> np.ndarray:
         """The segment's samples ``d(k)``, V, with time restarting at 0."""
@@ -236,9 +238,9 @@ class RandomNoise:
         if lo >= 0.5 / tau:
             raise DesignError(f"band starts at {lo:g} Hz, at or above the Nyquist rate "
                               f"{0.5 / tau:g} Hz", key=f"excitation.{i}.band")
-        if hi > 0.5 / tau:
-            raise DesignError(f"band ends at {hi:g} Hz, above the Nyquist rate {0.5 / tau:g} Hz",
-                              key=f"excitation.{i}.band")
+        if hi >= 0.5 / tau:
+            raise DesignError(f"band ends at {hi:g} Hz, at or above the Nyquist rate "
+                              f"{0.5 / tau:g} Hz", key=f"excitation.{i}.band")
         f = np.fft.rfftfreq(n, tau)
         if not np.any((f >= lo) & (f <= hi) & (f > 0)):
             raise DesignError(f"band [{lo:g}, {hi:g}] Hz holds no frequency of a "
@@ -284,47 +286,15 @@ class FileSignal:
     kind: str = field(default="file", init=False)
 
     def _read(self) -> tuple[np.ndarray, np.ndarray]:
-        import pandas as pd
-
-        i = self.index
-        key = f"excitation.{i}.path"
-        path = _shown(Path(self.path))
+        path = Path(self.path).expanduser()
         try:
-            if not path.is_file():
-                raise DesignError("no such file" if not path.exists() else
-                                  "is not a regular file", key=key)
-            if path.stat().st_size > MAX_FILE_BYTES:
-                raise DesignError(f"is larger than {MAX_FILE_BYTES // 2**20} MiB", key=key)
-            table = pd.read_csv(path, dtype=str, keep_default_na=False)
-        except DesignError as exc:
-            raise DesignError(f"{path}: {exc.reason}", key=key) from None
-        except (OSError, UnicodeDecodeError, pd.errors.ParserError,
-                pd.errors.EmptyDataError) as exc:
-            raise DesignError(f"{path}: not a readable CSV file "
-                              f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})",
-                              key=key) from None
-        out = []
-        for name, what in ((self.time_column, "time_column"), (self.column, "column")):
-            if name not in table.columns:
-                raise DesignError(f"{path} has no column {name!r} (columns: "
-                                  f"{', '.join(map(repr, table.columns[:8]))})",
-                                  key=f"excitation.{i}.{what}")
-            values = pd.to_numeric(table[name], errors="coerce").to_numpy(dtype=float)
-            bad = np.flatnonzero(~np.isfinite(values))
-            if bad.size:
-                raise DesignError(f"{path} line {bad[0] + 2}: {name} = "
-                                  f"{table[name].iloc[bad[0]]!r} is not a finite number",
-                                  key=f"excitation.{i}.{what}")
-            out.append(values)
-        t, d = out
-        if len(t) < 2:
-            raise DesignError(f"{path} needs at least two rows", key=key)
-        steps = np.diff(t)
-        if np.any(steps <= 0):
-            row = int(np.flatnonzero(steps <= 0)[0]) + 1
-            raise DesignError(f"{path} line {row + 2}: time {t[row]:g} s does not increase "
-                              f"(previous {t[row - 1]:g} s)", key=f"excitation.{i}.time_column")
-        return t, d
+            st = path.stat()
+        except OSError:
+            st = None
+        # One parse per file version: samples, validate, signal and rate_bound all read it.
+        stamp = (st.st_mtime_ns, st.st_size) if st else None
+        return _read_drive(str(path), stamp, self.column, self.time_column, self.index)
+
 
     def _span(self, t: np.ndarray, tau: float) -> int:
         span = t[-1] - t[0]
@@ -366,6 +336,58 @@ class FileSignal:
         return [] if self.duration is None else [_duration_check(i, self.duration, tau)]
 
 
+@functools.lru_cache(maxsize=16)
+def _read_drive(path_text: str, stamp, column: str, time_column: str,
+                i: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, d)`` of a drive file, checked; cached per file version (``stamp``)."""
+    return _parse_drive(Path(path_text), column, time_column, i)
+
+
+def _parse_drive(path: Path, column: str, time_column: str, i: int):
+    """Read and check a drive CSV: ``(t, d)``; DesignError naming the key and CSV line."""
+    import pandas as pd
+
+    key = f"excitation.{i}.path"
+    path = _shown(path)
+    try:
+        if not path.is_file():
+            raise DesignError("no such file" if not path.exists() else
+                              "is not a regular file", key=key)
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise DesignError(f"is larger than {MAX_FILE_BYTES // 2**20} MiB", key=key)
+        # compression=None: a .csv.gz is not silently inflated past the size limit.
+        table = pd.read_csv(path, dtype=str, keep_default_na=False, compression=None)
+    except DesignError as exc:
+        raise DesignError(f"{path}: {exc.reason}", key=key) from None
+    except (OSError, UnicodeDecodeError, pd.errors.ParserError,
+            pd.errors.EmptyDataError) as exc:
+        raise DesignError(f"{path}: not a readable CSV file "
+                          f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})",
+                          key=key) from None
+    out = []
+    for name, what in ((time_column, "time_column"), (column, "column")):
+        if name not in table.columns:
+            raise DesignError(f"{path} has no column {name!r} (columns: "
+                              f"{', '.join(map(repr, table.columns[:8]))})",
+                              key=f"excitation.{i}.{what}")
+        values = pd.to_numeric(table[name], errors="coerce").to_numpy(dtype=float)
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            raise DesignError(f"{path} line {bad[0] + 2}: {name} = "
+                              f"{table[name].iloc[bad[0]]!r} is not a finite number",
+                              key=f"excitation.{i}.{what}")
+        out.append(values)
+    t, d = out
+    if len(t) < 2:
+        raise DesignError(f"{path} needs at least two rows", key=key)
+    steps = np.diff(t)
+    if np.any(steps <= 0):
+        row = int(np.flatnonzero(steps <= 0)[0]) + 1
+        raise DesignError(f"{path} line {row + 2}: time {t[row]:g} s does not increase "
+                          f"(previous {t[row - 1]:g} s)", key=f"excitation.{i}.time_column")
+    return t, d
+
+
 def _shown(path: Path) -> Path:
     """``path`` relative to the working folder when it lies inside it (shorter messages)."""
     try:
@@ -398,8 +420,8 @@ class Schedule:
                 raise exc.located(key=f"excitation.{i}") from None
         total = sum(lengths)
         if total > MAX_SAMPLES:
-            raise DesignError(f"the schedule has {total} samples at tau = {tau:g} s, more than "
-                              f"the limit of {MAX_SAMPLES}", key="excitation")
+            raise DesignError(f"the schedule has {total:.3g} samples at tau = {tau:g} s, more "
+                              f"than the limit of {MAX_SAMPLES:,}", key="excitation")
         for i, seg in enumerate(self.segments):
             seg.validate(tau, i)
         return np.concatenate([seg.signal(tau) for seg in self.segments])

@@ -19,7 +19,7 @@ from smartbeam_cli import __version__
 from smartbeam_cli._json import complex_list, finite_or_none
 from smartbeam_cli.controllers import OpenLoop, ReachingLawDSMC
 from smartbeam_cli.engine import Loop, LoopCase, SimulationResult, simulate
-from smartbeam_cli.errors import DesignError, SmartbeamError
+from smartbeam_cli.errors import DesignError, SimulationError, SmartbeamError
 from smartbeam_cli.excitation import Chirp, FileSignal, RandomNoise, Schedule, Segment
 from smartbeam_cli.fusion import MinimumVarianceFusion, SingleSensor
 from smartbeam_cli.metrics import compute_metrics, definition
@@ -192,6 +192,22 @@ def scenario_sha256(scenario: Scenario) -> str:
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
+def drive_file_digests(scenario: Scenario) -> dict[str, str]:
+    """SHA-256 of each CSV drive file the scenario reads (path -> hex digest).
+
+    Recorded in the provenance: the scenario names the file, but only its content
+    makes the run what it was.
+    """
+    out = {}
+    for seg in scenario.excitation:
+        if seg.kind == "file":
+            try:
+                out[seg.path] = hashlib.sha256(Path(seg.path).read_bytes()).hexdigest()
+            except OSError:
+                out[seg.path] = None
+    return out
+
+
 def run(experiment: Experiment, seed: int | None = None, source: str | None = None,
         engine: str = "auto") -> tuple[SimulationResult, dict]:
     """Simulate with ``seed`` (default: the scenario's) and return the result and its metrics.
@@ -219,7 +235,14 @@ def run(experiment: Experiment, seed: int | None = None, source: str | None = No
             raise DesignError(f"engine must be one of {ENGINES}, got {engine!r}", key="engine")
     except SmartbeamError as exc:
         raise exc.located(source=source) from None
-    return result, compute_metrics(result)
+    metrics = compute_metrics(result)
+    for name in ("output_ise", "observer_ise", "innovation_ise"):
+        if not np.isfinite(metrics[name]):
+            # Every signal stayed finite, but a sum of squares overflowed a double.
+            raise SimulationError(f"{name} overflowed (the signals reach "
+                                  f"{np.max(np.abs(result.y)):.3g} V): scale the drive or the "
+                                  "initial state down", source=source)
+    return result, metrics
 
 
 def describe(experiment: Experiment) -> dict:
@@ -287,6 +310,7 @@ def metrics_document(experiment: Experiment, metrics: dict, seed: int,
             "seed": seed,
             "engine": engine,
             "scenario_sha256": scenario_sha256(sc),
+            "drive_files": drive_file_digests(sc),
             "scenario": resolved,
         },
     }

@@ -540,13 +540,22 @@ def _summarise(exc: ValidationError, root=None, overridden=None) -> str:
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
-            close = difflib.get_close_matches(str(loc[-1]), _FIELD_NAMES, n=1, cutoff=0.6)
-            if close:
-                msg += f" (did you mean {close[0]!r}?)"
+            tag = next((p for p in err["loc"] if p in _TAGS), None)
+            if str(loc[-1]) in _FIELD_NAMES:
+                # A real key, but of another block or kind (an impulse has no duration).
+                msg += (f" for kind {tag!r}" if tag else " here") + (
+                    f" ({loc[-1]!r} belongs to other kinds)" if tag else "")
+            else:
+                close = difflib.get_close_matches(str(loc[-1]), _FIELD_NAMES, n=1, cutoff=0.6)
+                if close:
+                    msg += f" (did you mean {close[0]!r}?)"
         elif err["type"] == "missing":
             msg = "required key is missing"
         elif msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
+        elif err["type"] == "string_pattern_mismatch" and loc and loc[-1] == "name":
+            msg = ("must be one safe file name: letters, digits, _ . -, not starting with . "
+                   "or -")
         origin = next((v for o, v in (overridden or {}).items()
                        if key == o or key.startswith(o + ".")), None)
         if origin:

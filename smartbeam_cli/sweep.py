@@ -34,6 +34,8 @@ from smartbeam_cli.scenario import read_scenario_file, scenario_from_dict
 RUNS_PER_TASK = 4096
 #: Largest grid accepted, in runs (points x seeds).
 MAX_RUNS = 10**8
+#: Seconds to wait for a Dask scheduler to answer before giving up.
+SCHEDULER_TIMEOUT = 5
 #: Largest number of grid points (each is validated up front, ~0.3 ms a point).
 MAX_POINTS = 10**5
 
@@ -215,6 +217,7 @@ def plan_sweep(path: str | Path, grid: Sequence[str], overrides: Sequence[str] |
         raise ScenarioError(f"{n_points} points x {n_seeds} seeds exceeds {MAX_RUNS:.0e} runs",
                             source="sweep")
     base = scenario_from_dict(raw, source=source, overrides=list(overrides or []), text=text)
+    _check_unswept(base, source, axes)
     seeds = realisation_seeds(base.seed if seed is None else seed, n_seeds)
     plan = SweepPlan(source, raw, text, list(overrides or []), axes, seeds)
     for values in np.ndindex(*(len(a.values) for a in axes)):
@@ -227,6 +230,22 @@ def plan_sweep(path: str | Path, grid: Sequence[str], overrides: Sequence[str] |
             raise ScenarioError(f"at grid point {where}: {exc.reason}", source=source) from None
         plan.points.append(point)
     return plan
+
+
+def _check_unswept(base, source: str, axes) -> None:
+    """Refuse a scenario whose design fails in a block that no grid axis changes.
+
+    Such a failure (a missing drive file, a 60 Hz sine at 100 Hz sampling) would fail
+    every point alike: it is bad input, not a result to tabulate.
+    """
+    from smartbeam_cli.experiment import build
+
+    try:
+        build(base, source=source)
+    except SmartbeamError as exc:
+        block = (exc.key or "").split(".")[0]
+        if not block or not any(a.key.split(".")[0] == block for a in axes):
+            raise exc.located(source=source) from None
 
 
 def simulate_points(source: str, raw: dict, text: str | None, point_overrides: list[list[str]],
@@ -458,6 +477,8 @@ def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
     tasks = _tasks(plan)
     journal = _Journal(out, plan.fingerprint(), tasks, len(plan.seeds))
     previous = journal.existing()
+    # Before the journal is started: an unreachable scheduler writes nothing.
+    client = _connect(scheduler) if scheduler is not None else None
     finished: dict[int, pd.DataFrame] = {}
     if previous is not None and not resume:
         raise ScenarioError(f"holds an unfinished sweep ({len(journal.done())} of "
@@ -486,8 +507,8 @@ def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
         if progress:
             progress(len(frame))
 
-    if scheduler is not None:
-        _run_on_dask(scheduler, todo, args, finish)
+    if client is not None:
+        _run_on_dask(client, todo, args, finish)
     elif jobs <= 1 or len(todo) <= 1:
         for t in todo:
             finish(t, simulate_points(*args(t)))
@@ -521,13 +542,25 @@ def _worker_init() -> None:
     numba.set_num_threads(1)
 
 
-def _run_on_dask(address, todo, args, finish) -> None:
+def _connect(address: str):
+    """A Dask client of the scheduler at ``address``; a one-line error if unreachable."""
     try:
-        from dask.distributed import Client, as_completed
+        from dask.distributed import Client
     except ImportError:
         raise ScenarioError("needs Dask: pip install 'smartbeam[dask]'",
                             source="--scheduler") from None
-    with Client(address) as client:
+    try:
+        return Client(address, timeout=SCHEDULER_TIMEOUT)
+    except (OSError, TimeoutError, ValueError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ScenarioError(f"cannot reach the Dask scheduler {address!r} within "
+                            f"{SCHEDULER_TIMEOUT} s ({reason})", source="--scheduler") from None
+
+
+def _run_on_dask(client, todo, args, finish) -> None:
+    from dask.distributed import as_completed
+
+    with client:
         futures = {client.submit(simulate_points, *args(t), pure=False): t for t in todo}
         for f in as_completed(futures):
             finish(futures[f], f.result())

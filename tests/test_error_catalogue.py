@@ -6,6 +6,7 @@ shows exactly these messages. After changing a message, regenerate the page with
 ``SMARTBEAM_REGENERATE_DOCS=1 python -m pytest tests/test_error_catalogue.py``.
 """
 
+import json
 import os
 from pathlib import Path
 
@@ -42,6 +43,40 @@ def base(tmp):
 def out_is_a_file(tmp):
     base(tmp)
     (tmp / "out").write_text("not a folder")
+
+
+def text_base(change):
+    def make(tmp):
+        (tmp / "case.yaml").write_text(change((ROOT / "scenarios" / "fused_hosm.yaml")
+                                              .read_text()))
+    return make
+
+
+def fifo(tmp):
+    os.mkfifo(tmp / "case.yaml")
+
+
+def dev_zero(tmp):
+    (tmp / "case.yaml").symlink_to("/dev/zero")
+
+
+def markup_path(tmp):
+    raw = yaml.safe_load(yaml.safe_dump(BASE))
+    raw["observer"]["lamda"] = 3
+    (tmp / "y[red].yaml").write_text(yaml.safe_dump(raw))
+
+
+def provenance(change):
+    def make(tmp):
+        base(tmp)
+        CliRunner().invoke(app, ["run", "case.yaml", "--out", "first"])
+        doc = json.loads((tmp / "first" / "fused_hosm" / "metrics.json").read_text())
+        change(doc["provenance"])
+        (tmp / "metrics.json").write_text(json.dumps(doc))
+        import shutil
+
+        shutil.rmtree(tmp / "first")
+    return make
 
 
 def metrics_json(tmp):
@@ -165,6 +200,61 @@ CASES = [
     ("random band reversed", "`band: [20, 10]`",
      edited(seg(1, kind="random", rms=0.1, band=[20, 10], duration=5.0)),
      ["validate", "case.yaml"]),
+    # Hostile input (issue 12): files, numbers, options, text, state on disk.
+    ("duplicate key", "`seed:` given twice", text_base(lambda t: t + "\nseed: 5\n"),
+     ["validate", "case.yaml"]),
+    ("control byte", "a NUL byte inside the name", text_base(
+        lambda t: t.replace("name: fused_hosm", "name: fused\x00hosm")),
+     ["validate", "case.yaml"]),
+    ("deep nesting", "a description nested 5000 levels deep", text_base(
+        lambda t: t + "\ndescription: " + "[" * 5000 + "]" * 5000 + "\n"),
+     ["validate", "case.yaml"]),
+    ("alias bomb", "YAML aliases expanding to 10^7 values", text(
+        "a: &a [x,x,x,x,x,x,x,x,x,x]\n" + "".join(
+            f"{k}: &{k} [" + ",".join([f"*{p}"] * 10) + "]\n"
+            for p, k in zip("abcdef", "bcdefg", strict=True))), ["validate", "case.yaml"]),
+    ("file too large", "a 2 MiB scenario file", text_base(lambda t: t + "#" + "x" * 2**21),
+     ["validate", "case.yaml"]),
+    ("not a regular file", "`case.yaml` is a FIFO", fifo, ["validate", "case.yaml"]),
+    ("a device", "`case.yaml` links to /dev/zero", dev_zero, ["validate", "case.yaml"]),
+    ("binary value", "`description: !!binary ...`", text_base(
+        lambda t: t.replace("description: ", "description: !!binary aGVsbG8= #")),
+     ["validate", "case.yaml"]),
+    ("boolean as number", "`--set plant.tau=true`", base,
+     ["validate", "case.yaml", "--set", "plant.tau=true"]),
+    ("number out of range", "`--set observer.lam=1e308`", base,
+     ["validate", "case.yaml", "--set", "observer.lam=1e308"]),
+    ("sampling interval out of range", "`--set plant.tau=1e300`", base,
+     ["validate", "case.yaml", "--set", "plant.tau=1e300"]),
+    ("huge duration", "`--set excitation.0.duration=1e11`", base,
+     ["validate", "case.yaml", "--set", "excitation.0.duration=1e11"]),
+    ("ragged matrix", "a 2 x 2 `plant.A` with a short row",
+     edited(lambda r: r["plant"].update(A=[[1.0, 2.0], [3.0]], B=[1.0, 0.0], E=[0.0, 1.0],
+                                         C=[1.0, 0.0])), ["validate", "case.yaml"]),
+    ("unsafe name", "`--set name=..` (would replace the results folder itself)", base,
+     ["run", "case.yaml", "--out", "out", "--set", "name=.."]),
+    ("overlong name", "a 101-character name", base,
+     ["run", "case.yaml", "--out", "out", "--set", "name=" + "n" * 101]),
+    ("negative seed", "`--seed -1`", base, ["run", "case.yaml", "--out", "out", "--seed", "-1"]),
+    ("seed not an integer", "`seed: 1.7` in a metrics.json's provenance", provenance(
+        lambda p: p.update(seed=1.7)), ["run", "--from", "metrics.json", "--out", "out"]),
+    ("edited provenance", "the recorded scenario changed after the run", provenance(
+        lambda p: p["scenario"]["observer"].update(lam=99.0)),
+     ["run", "--from", "metrics.json", "--out", "out"]),
+    ("count out of range", "`--seeds 0`", base,
+     ["sweep", "case.yaml", "--grid", "observer.lam=10,14", "--seeds", "0", "--out", "out"]),
+    ("missing option", "`sweep` without `--grid`", base, ["sweep", "case.yaml", "--out", "out"]),
+    ("grid axis without values", "`--grid observer.lam=,`", base,
+     ["sweep", "case.yaml", "--grid", "observer.lam=,", "--out", "out"]),
+    ("grid too large", "`--grid observer.lam=1:2:10000000`", base,
+     ["sweep", "case.yaml", "--grid", "observer.lam=1:2:10000000", "--out", "out"]),
+    ("unreachable scheduler", "`--scheduler tcp://127.0.0.1:1` (5 s timeout)", base,
+     ["sweep", "case.yaml", "--grid", "observer.lam=10,14", "--scheduler", "tcp://127.0.0.1:1",
+      "--out", "out"]),
+    ("Rich markup in a path", "a bad key in `y[red].yaml`", markup_path,
+     ["validate", "y[red].yaml"]),
+    ("user's folder as --out", "`reproduce --out .` in a folder of one's own", base,
+     ["reproduce", "--out", ".", "--seeds", "2", "--noise-seeds", "2", "--no-figures"]),
     ("warning: Eq. 11 not met", "excitation amplitude 2 V (Eq. 11 is sufficient only)",
      edited(sub("excitation", 1, "amplitude", 2.0)), ["validate", "case.yaml"]),
     ("warning: near Nyquist", "a 45 Hz, 0.1 V sine at tau = 0.01 s",
@@ -202,7 +292,8 @@ def test_each_bad_input_gets_one_clear_line(tmp_path, monkeypatch, cls, what, se
         assert result.exit_code == 2, result.output
         assert len(lines) == 1 and lines[0].startswith("error:")
         assert any(name in lines[0] for name in ("case.yaml", "nope.yaml", "metrics.json",
-                                                 "--set", "--grid", "out"))
+                                                 "--set", "--grid", "--seed", "--scheduler",
+                                                 "y[red].yaml", "out", "."))
         assert {p.name for p in tmp_path.iterdir()} == before  # nothing written
         if (tmp_path / "out").is_file():
             assert (tmp_path / "out").read_text() == "not a folder"
