@@ -155,7 +155,8 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
              engine: str | None = None, force: bool = False):
     """Run one scenario and write its folder; return its metrics document."""
     from smartbeam_cli.atomic import write_folder_atomically
-    from smartbeam_cli.experiment import metrics_document, resolve_engine, run
+    from smartbeam_cli.errors import check_memory
+    from smartbeam_cli.experiment import metrics_document, resolve_engine, run, run_memory
     from smartbeam_cli.output import RUN_FILES, metrics_frame, to_json
 
     if rerun is not None:
@@ -165,6 +166,8 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
     else:
         experiment = _load(path, overrides)
     seed = experiment.scenario.seed if seed is None else seed
+    check_memory(run_memory(experiment), f"a run of {len(experiment.disturbance):,} samples",
+                 source=str(rerun or path))
     engine = resolve_engine(experiment, engine or "auto")
     result, metrics = run(experiment, seed, source=str(rerun or path), engine=engine)
     doc = metrics_document(experiment, metrics, seed, engine)
@@ -471,12 +474,8 @@ def reproduce(
 ) -> None:
     """Reproduce the paper: Tables 3-5 with CIs over seeds, claims, noise study, REPORT.md."""
     from smartbeam_cli.atomic import check_replaceable
-    from smartbeam_cli.reproduce import (
-        REPRODUCTION_FILES,
-        evaluate_claims,
-        run_study,
-        write_reproduction,
-    )
+    from smartbeam_cli.report import REPRODUCTION_FILES, write_reproduction
+    from smartbeam_cli.reproduce import evaluate_claims, run_study
 
     if jobs is not None:
         import numba

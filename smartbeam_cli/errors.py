@@ -39,3 +39,27 @@ class SimulationError(SmartbeamError):
 
 class OutputError(SmartbeamError):
     """A result could not be written (the folder is a file, not writable, disk full)."""
+
+
+def memory_limit() -> int:
+    """Bytes a command may plan to allocate: ``SMARTBEAM_MAX_MEMORY_GB`` GiB (default 4)."""
+    import os
+
+    text = os.environ.get("SMARTBEAM_MAX_MEMORY_GB", "4")
+    try:
+        gib = float(text)
+    except ValueError:
+        raise SmartbeamError(f"must be a number of GiB, got {text!r}",
+                             source="SMARTBEAM_MAX_MEMORY_GB") from None
+    if not gib > 0:
+        raise SmartbeamError(f"must be > 0, got {text!r}", source="SMARTBEAM_MAX_MEMORY_GB")
+    return int(gib * 2**30)
+
+
+def check_memory(needed: float, what: str, source: str | None = None) -> None:
+    """Refuse, before allocating, work estimated to need more than :func:`memory_limit`."""
+    limit = memory_limit()
+    if needed > limit:
+        raise SmartbeamError(f"{what} would need about {needed / 2**30:.1f} GiB, more than the "
+                             f"limit of {limit / 2**30:.1f} GiB (set SMARTBEAM_MAX_MEMORY_GB to "
+                             "raise it)", source=source)

@@ -192,6 +192,20 @@ def scenario_sha256(scenario: Scenario) -> str:
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
+#: Measured peak memory of ``smartbeam run``: ~310 MB of Python, numpy, numba and pandas,
+#: then ~48 bytes per time-series column and sample (the arrays, the DataFrame and its
+#: CSV text: 499 MB at 2e5 samples, 690 MB at 4e5, 20 columns).
+RUN_BASE_BYTES = 400 * 2**20
+RUN_BYTES_PER_CELL = 50
+
+
+def run_memory(experiment: Experiment) -> float:
+    """Estimated peak bytes of running ``experiment`` and writing its time series."""
+    n, m = experiment.loop.plant.n, len(experiment.loop.sensors)
+    columns = 10 + 2 * n + m
+    return RUN_BASE_BYTES + RUN_BYTES_PER_CELL * columns * len(experiment.disturbance)
+
+
 def drive_file_digests(scenario: Scenario) -> dict[str, str]:
     """SHA-256 of each CSV drive file the scenario reads (path -> hex digest).
 

@@ -1,6 +1,11 @@
-"""REPORT.md of a reproduction: every verdict and number computed, none written by hand."""
+"""REPORT.md of a reproduction, and the whole folder: every verdict and number computed.
+
+It may touch only the folder :func:`write_reproduction` is given.
+"""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -14,11 +19,14 @@ from smartbeam_cli.reproduce import (
     OBSERVERS,
     PAPER_CLAIMS,
     Study,
+    amplitude_summary,
     attenuation_rows,
     best_scale,
     evaluate_claims,
     holding_ranges,
+    noise_summary,
     shipped_scale,
+    tables,
 )
 from smartbeam_cli.stats import mean_ci
 
@@ -372,3 +380,65 @@ def _frf_section(study: Study) -> list[str]:
         out.append(f"| {_case(o, i)} | {' | '.join(cells)} | {_db(worst['db'])} at "
                    f"{worst['frequency_hz']:.2f} Hz |")
     return out + ["", "![frequency responses](fig_frf_cases.png)", ""]
+
+
+#: What a reproduction folder holds (``fnmatch`` patterns): an existing ``--out`` is replaced
+#: only if it holds nothing else, so a user's own folder is never taken for one.
+REPRODUCTION_FILES = ("REPORT.md", "claims.json", "*.csv", "*.json", "fig*.png", "fig*.svg")
+
+
+def frf_table(study: Study) -> pd.DataFrame:
+    """The six cases' closed-loop FRF magnitudes beside the open loop's (noise-free)."""
+    first = next(iter(study.frf.values()))
+    cols = {"frequency_hz": first.open_loop.frequency,
+            "open_loop_magnitude_db": first.open_loop.magnitude_db}
+    for (o, i), st in study.frf.items():
+        cols[f"{o}_{i}_magnitude_db"] = st.closed_loop.magnitude_db
+    return pd.DataFrame(cols)
+
+
+def frf_modes(study: Study) -> pd.DataFrame:
+    """Per case and open-loop resonance: the attenuation there, and the worst amplification."""
+    rows = []
+    for (o, i), st in study.frf.items():
+        for m in st.modes:
+            rows.append({"observer": OBSERVER_NAMES[o], "observer_input": i, **m,
+                         "largest_amplification_db": st.largest_amplification["db"],
+                         "largest_amplification_hz": st.largest_amplification["frequency_hz"]})
+    return pd.DataFrame(rows)
+
+
+def write_reproduction(study: Study, out: Path, command: str,
+                       with_figures: bool = True) -> list[str]:
+    """Write every table, the claims, the noise study, the figures and REPORT.md to ``out``.
+
+    ``out`` is replaced as a whole (staged, then renamed). Returns the file names.
+    """
+    from smartbeam_cli._json import finite_or_none
+    from smartbeam_cli.atomic import write_folder_atomically
+    from smartbeam_cli.output import to_json
+
+    tabs = tables(study)
+    summary = noise_summary(study)
+    files: dict[str, str | bytes] = {}
+    for name, df in tabs.items():
+        files[f"{name}.csv"] = df.to_csv(index=False, float_format="%.10g")
+        files[f"{name}.json"] = to_json([{k: finite_or_none(v) if isinstance(v, float) else v
+                                          for k, v in row.items()}
+                                         for row in df.to_dict(orient="records")])
+    claims = evaluate_claims(study.metrics)
+    files["claims.json"] = to_json({"realisations": len(study.seeds), "claims": claims})
+    files["noise_study.csv"] = summary.to_csv(index=False, float_format="%.10g")
+    amp = amplitude_summary(study) if study.amplitude_metrics else None
+    if amp is not None:
+        files["amplitude_study.csv"] = amp.to_csv(index=False, float_format="%.10g")
+    if study.frf:
+        files["frf_cases.csv"] = frf_table(study).to_csv(index=False, float_format="%.10g")
+        files["frf_modes.csv"] = frf_modes(study).to_csv(index=False, float_format="%.10g")
+    if with_figures:
+        from smartbeam_cli.figures import all_figures
+
+        files.update(all_figures(study, summary, best_scale(summary), amp))
+    files["REPORT.md"] = report(study, tabs, summary, command, amp)
+    write_folder_atomically(out, files, replaces=REPRODUCTION_FILES)
+    return sorted(files)

@@ -4,7 +4,8 @@
 Tables 3-5 and the open loop over ``n_seeds`` realisations, one recorded run of
 each at the scenarios' own seed for the figures, and the noise-level study.
 :func:`tables`, :func:`evaluate_claims` and :func:`noise_summary` turn it into
-results; ``figures.py`` draws them and :func:`report` writes REPORT.md.
+results; ``figures.py`` draws them and :mod:`smartbeam_cli.report` writes REPORT.md and
+the whole folder (it imports this module, never the other way round).
 """
 
 from __future__ import annotations
@@ -498,70 +499,6 @@ def shipped_scale(study: Study) -> float:
     return scales.pop()
 
 
-#: What a reproduction folder holds (``fnmatch`` patterns): an existing ``--out`` is replaced
-#: only if it holds nothing else, so a user's own folder is never taken for one.
-REPRODUCTION_FILES = ("REPORT.md", "claims.json", "*.csv", "*.json", "fig*.png", "fig*.svg")
-
-
-def frf_table(study: Study) -> pd.DataFrame:
-    """The six cases' closed-loop FRF magnitudes beside the open loop's (noise-free)."""
-    first = next(iter(study.frf.values()))
-    cols = {"frequency_hz": first.open_loop.frequency,
-            "open_loop_magnitude_db": first.open_loop.magnitude_db}
-    for (o, i), st in study.frf.items():
-        cols[f"{o}_{i}_magnitude_db"] = st.closed_loop.magnitude_db
-    return pd.DataFrame(cols)
-
-
-def frf_modes(study: Study) -> pd.DataFrame:
-    """Per case and open-loop resonance: the attenuation there, and the worst amplification."""
-    rows = []
-    for (o, i), st in study.frf.items():
-        for m in st.modes:
-            rows.append({"observer": OBSERVER_NAMES[o], "observer_input": i, **m,
-                         "largest_amplification_db": st.largest_amplification["db"],
-                         "largest_amplification_hz": st.largest_amplification["frequency_hz"]})
-    return pd.DataFrame(rows)
-
-
-def write_reproduction(study: Study, out: Path, command: str,
-                       with_figures: bool = True) -> list[str]:
-    """Write every table, the claims, the noise study, the figures and REPORT.md to ``out``.
-
-    ``out`` is replaced as a whole (staged, then renamed). Returns the file names.
-    """
-    from smartbeam_cli._json import finite_or_none
-    from smartbeam_cli.atomic import write_folder_atomically
-    from smartbeam_cli.output import to_json
-    from smartbeam_cli.report import report
-
-    tabs = tables(study)
-    summary = noise_summary(study)
-    files: dict[str, str | bytes] = {}
-    for name, df in tabs.items():
-        files[f"{name}.csv"] = df.to_csv(index=False, float_format="%.10g")
-        files[f"{name}.json"] = to_json([{k: finite_or_none(v) if isinstance(v, float) else v
-                                          for k, v in row.items()}
-                                         for row in df.to_dict(orient="records")])
-    claims = evaluate_claims(study.metrics)
-    files["claims.json"] = to_json({"realisations": len(study.seeds), "claims": claims})
-    files["noise_study.csv"] = summary.to_csv(index=False, float_format="%.10g")
-    amp = amplitude_summary(study) if study.amplitude_metrics else None
-    if amp is not None:
-        files["amplitude_study.csv"] = amp.to_csv(index=False, float_format="%.10g")
-    if study.frf:
-        files["frf_cases.csv"] = frf_table(study).to_csv(index=False, float_format="%.10g")
-        files["frf_modes.csv"] = frf_modes(study).to_csv(index=False, float_format="%.10g")
-    if with_figures:
-        from smartbeam_cli.figures import all_figures
-
-        files.update(all_figures(study, summary, best_scale(summary), amp))
-    files["REPORT.md"] = report(study, tabs, summary, command, amp)
-    write_folder_atomically(out, files, replaces=REPRODUCTION_FILES)
-    return sorted(files)
-
-
 __all__ = ["AMPLITUDES", "CLAIMS", "PAPER_CLAIMS", "Study", "amplitude_summary",
            "attenuation_rows", "best_scale", "evaluate_claims", "geometric_mean_ratio",
-           "holding_ranges", "noise_summary", "run_study", "shipped_scale", "tables", "verdict",
-           "write_reproduction", "REPRODUCTION_FILES"]
+           "holding_ranges", "noise_summary", "run_study", "shipped_scale", "tables", "verdict"]

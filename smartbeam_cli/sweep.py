@@ -213,6 +213,12 @@ def plan_sweep(path: str | Path, grid: Sequence[str], overrides: Sequence[str] |
     if n_points > MAX_POINTS:
         raise ScenarioError(f"{n_points:,} grid points exceed the limit of {MAX_POINTS:,} (every "
                             "point is validated before anything runs)", source="--grid")
+    from smartbeam_cli.errors import check_memory
+
+    # The table is held three times at the end (frame, CSV text, Parquet): ~300 bytes a
+    # run each, for ~20 metric and 6 other columns.
+    check_memory(n_points * n_seeds * 3 * 300 + 400 * 2**20,
+                 f"a sweep of {n_points:,} points x {n_seeds:,} seeds", source="sweep")
     if n_points * n_seeds > MAX_RUNS:
         raise ScenarioError(f"{n_points} points x {n_seeds} seeds exceeds {MAX_RUNS:.0e} runs",
                             source="sweep")

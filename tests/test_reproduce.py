@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from smartbeam_cli.cli import app
 from smartbeam_cli.paper import printed_cell
+from smartbeam_cli.report import write_reproduction
 from smartbeam_cli.reproduce import (
     CLAIMS,
     _cells,
@@ -22,7 +23,6 @@ from smartbeam_cli.reproduce import (
     run_study,
     tables,
     verdict,
-    write_reproduction,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
