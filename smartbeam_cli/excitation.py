@@ -34,8 +34,10 @@ import numpy as np
 from smartbeam_cli.errors import DesignError
 
 SEGMENT_KINDS = ("sine", "constant", "step", "zero", "impulse", "chirp", "random", "file")
-#: Longest run accepted, samples: the engine keeps every signal in memory, about 200 bytes
-#: a sample for the paper's loop, so 10^7 samples is ~2 GB.
+#: Longest schedule accepted, samples. A recorded run keeps every signal in memory and
+#: writes it as CSV, about 1 kB a sample for the paper's loop (measured): 10^7 samples
+#: need ~10 GB, which the memory check (SMARTBEAM_MAX_MEMORY_GB, default 4) refuses
+#: first; batches keep only metrics and may use the whole length.
 MAX_SAMPLES = 10_000_000
 #: Fraction of the Nyquist rate above which a frequency gets a warning.
 NEAR_NYQUIST = 0.8
