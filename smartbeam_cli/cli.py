@@ -357,6 +357,10 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
                           "never replaces complete tables)", highlight=False, markup=False,
                           soft_wrap=True)
         raise typer.Exit(code=2)
+    if not any(d["controller"] != "none" for d in docs):
+        console.print("no closed-loop scenario among them: Tables 3-5 and the attenuation "
+                      "table are empty (the open-loop runs are in metrics_long.csv)",
+                      highlight=False, markup=False)
     console.print(f"wrote {', '.join(sorted(files))} to {out}/", highlight=False, markup=False)
 
 
@@ -558,7 +562,7 @@ def frf(
     for col in ("open-loop peak, Hz", "open loop, dB", "closed loop, dB", "attenuation, dB"):
         out_table.add_column(col, justify="right")
     for m in study.modes:
-        out_table.add_row(f"{m['open_loop_peak_hz']:.3f}", f"{m['open_loop_peak_db']:.2f}",
+        out_table.add_row(f"{m['open_loop_peak_hz']:.5g}", f"{m['open_loop_peak_db']:.2f}",
                           f"{m['closed_loop_db']:.2f}", f"{m['attenuation_db']:+.2f}")
     console.print(out_table)
     worst = study.largest_amplification

@@ -334,8 +334,27 @@ class FileSignal:
         return float(np.max(np.abs(np.diff(d) / np.diff(t))))
 
     def checks(self, tau: float, i: int) -> list[dict]:
-        """Duration soft check (when a duration is given)."""
-        return [] if self.duration is None else [_duration_check(i, self.duration, tau)]
+        """Duration soft check (when given), and aliasing of a finer-sampled file.
+
+        A file sampled faster than the loop is only interpolated, not filtered: its
+        content above the loop's Nyquist rate folds down. The check measures the share
+        of the file's power (numpy.fft.rfft of its samples, taken as uniform) above it.
+        """
+        out = [] if self.duration is None else [_duration_check(i, self.duration, tau)]
+        t, d = self._read()
+        step = float(np.median(np.diff(t)))
+        if step < tau and len(d) >= 8:
+            power = np.abs(np.fft.rfft(d - np.mean(d))) ** 2
+            f = np.fft.rfftfreq(len(d), step)
+            share = float(power[f > 0.5 / tau].sum() / power.sum()) if power.sum() else 0.0
+            out.append({
+                "name": f"excitation {i} file has no content above the Nyquist rate",
+                "passed": share <= 0.01, "value": share, "soft": True,
+                "key": f"excitation.{i}.path",
+                "message": f"{100 * share:.0f} % of the file's power lies above the Nyquist rate "
+                           f"{0.5 / tau:g} Hz of the loop (file sampled every {step:g} s): it "
+                           "folds down to lower frequencies; low-pass filter the file first"})
+        return out
 
 
 @functools.lru_cache(maxsize=16)

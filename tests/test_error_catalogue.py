@@ -10,6 +10,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from typer.testing import CliRunner
@@ -264,6 +265,10 @@ CASES = [
      edited(sub("excitation", 0, "duration", 5.005)), ["validate", "case.yaml"]),
     ("warning: chirp near Nyquist", "a chirp up to 45 Hz at tau = 0.01 s",
      edited(seg(1, kind="chirp", f0=1, f1=45, amplitude=0.05, duration=5.0)),
+     ["validate", "case.yaml"]),
+    ("warning: drive file aliases", "a 1 kHz CSV of a 90 Hz sine at tau = 0.01 s",
+     with_csv("t,v\n" + "".join(f"{k / 1000},{np.sin(2 * np.pi * 90 * k / 1000):.6f}\n"
+                                 for k in range(2000)), seg_file("drive.csv")),
      ["validate", "case.yaml"]),
     ("warning: random band near Nyquist", "`band: [1, 45]` at tau = 0.01 s",
      edited(seg(1, kind="random", rms=0.02, band=[1, 45], duration=5.0)),
