@@ -56,6 +56,11 @@ def build(scenario: Scenario, source: str | None = None) -> Experiment:
         raise exc.located(source=source) from None
 
 
+#: Largest model the compiled loop takes: states, and sensors x states.
+MAX_STATES = 16
+MAX_SENSOR_STATES = 256
+
+
 @contextlib.contextmanager
 def _designing(key: str):
     """Numerical failures while designing the block at ``key`` as a DesignError naming it.
@@ -87,6 +92,15 @@ def _build(sc: Scenario) -> Experiment:
             raise DesignError("the discrete model is not finite (tau too large for A?)",
                               key="plant.tau")
 
+    # The compiled loop unrolls its products into tuples of n * n and m * n numbers, which
+    # numba refuses beyond ~1000 (n = 32 failed to compile, n = 16 took 10 s).
+    if n > MAX_STATES:
+        raise DesignError(f"the model has {n} states; the compiled engine handles at most "
+                          f"{MAX_STATES}", key="plant.A")
+    if n * len(sc.sensors) > MAX_SENSOR_STATES:
+        raise DesignError(f"{len(sc.sensors)} sensors x {n} states = "
+                          f"{n * len(sc.sensors)}, more than the compiled engine's "
+                          f"{MAX_SENSOR_STATES}", key="sensors")
     sensors = []
     for i, s in enumerate(sc.sensors):
         row = continuous.C[0] if s.row is None else np.asarray(s.row, dtype=float)
