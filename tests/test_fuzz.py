@@ -119,3 +119,110 @@ def test_control_characters_in_keys_stay_on_one_line(tmp_path):
     check_cli(tmp_path, data, "validate")
     res = runner.invoke(app, ["validate", str(tmp_path / "fuzz.yaml")])
     assert "\\x1e" in res.stderr and "a\\nb" in res.stderr
+
+
+# --------------------------------------------------------------------------- hostile text
+# Issue 12's classes, generated: control bytes, duplicated lines (keys given twice), deep
+# nesting, binary tags, extreme numbers and booleans, every excitation kind with random
+# parameters, random --set overrides and option values.
+
+BASE_TEXT = (SCENARIOS / "fused_hosm.yaml").read_text()
+LINES = BASE_TEXT.splitlines(keepends=True)
+extreme = st.sampled_from(["1e308", "-1e308", "5e-324", "1e12", "1.0000001e12", ".nan", ".inf",
+                           "-.inf", "true", "false", "null", "~", "0x10", "1_000", "'1e-3'",
+                           "18446744073709551616", "-1", "[]", "{}", "!!binary aGk="])
+
+
+@st.composite
+def hostile_text(draw):
+    lines = list(LINES)
+    for _ in range(draw(st.integers(1, 3))):
+        i = draw(st.integers(0, len(lines) - 1))
+        action = draw(st.sampled_from(["control", "duplicate", "deep", "number", "tag"]))
+        if action == "control":
+            ch = chr(draw(st.sampled_from([0, 1, 7, 8, 11, 12, 27, 127, 0x85, 0xFEFF])))
+            pos = draw(st.integers(0, len(lines[i])))
+            lines[i] = lines[i][:pos] + ch + lines[i][pos:]
+        elif action == "duplicate":
+            lines.insert(i, lines[i])
+        elif action == "deep":
+            depth = draw(st.sampled_from([31, 33, 200, 3000]))
+            lines.append("description: " + "[" * depth + "]" * depth + "\n")
+        elif action == "number" and ":" in lines[i]:
+            key, _, _ = lines[i].partition(":")
+            lines[i] = f"{key}: {draw(extreme)}\n"
+        elif action == "tag" and ":" in lines[i]:
+            key, _, rest = lines[i].partition(":")
+            lines[i] = f"{key}: !!binary {rest.strip() or 'aGk='}\n"
+    return "".join(lines).encode("utf-8", "surrogatepass")
+
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+segments = st.one_of(
+    st.fixed_dictionaries({"kind": st.just("chirp"), "f0": finite, "f1": finite,
+                           "amplitude": finite, "duration": st.floats(-1, 5),
+                           "method": st.sampled_from(["linear", "logarithmic", "cubic"])}),
+    st.fixed_dictionaries({"kind": st.just("random"), "rms": finite,
+                           "band": st.lists(finite, min_size=0, max_size=3),
+                           "duration": st.floats(-1, 5)},
+                          optional={"seed": st.one_of(st.integers(-5, 2**65), finite)}),
+    st.fixed_dictionaries({"kind": st.just("impulse"), "amplitude": finite},
+                          optional={"duration": finite}),
+    st.fixed_dictionaries({"kind": st.just("step"), "amplitude": finite,
+                           "duration": st.floats(-1, 5)}),
+    st.fixed_dictionaries({"kind": st.just("file"), "path": st.sampled_from(
+        ["nope.csv", "", "/dev/zero", ".", "~/x.csv", "fuzz.yaml"]),
+        "column": st.text(max_size=3), "time_column": st.text(max_size=3)}),
+    values,
+)
+
+
+@st.composite
+def with_segments(draw):
+    raw = copy.deepcopy(BASE)
+    raw["excitation"] = draw(st.lists(segments, min_size=0, max_size=3))
+    return yaml.safe_dump(raw).encode()
+
+
+@settings(max_examples=int(100 * SCALE), deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(data=st.one_of(hostile_text(), with_segments()))
+def test_hostile_files_never_crash(tmp_path, data):
+    check_cli(tmp_path, data, "validate")
+
+
+@settings(max_examples=int(30 * SCALE), deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(data=with_segments())
+def test_runs_of_random_segments_never_crash(tmp_path, data):
+    out = Path(tempfile.mkdtemp(dir=tmp_path)) / "out"
+    res = check_cli(tmp_path, data, "run", "--out", str(out))
+    if res.exit_code == 2:
+        assert not out.exists() or not any(out.iterdir())
+
+
+override = st.tuples(st.sampled_from([".".join(map(str, p)) for p in PATHS] + ["name", "x.y"]),
+                     st.one_of(extreme, st.text(max_size=8))).map(lambda kv: f"{kv[0]}={kv[1]}")
+
+
+@settings(max_examples=int(60 * SCALE), deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(items=st.lists(override, min_size=1, max_size=3),
+       seed=st.one_of(st.none(), st.sampled_from(["-1", "1.5", "1e400", "x", "", "2**64",
+                                                  "18446744073709551616", "0"])))
+def test_overrides_and_option_values_never_crash(tmp_path, items, seed):
+    path = tmp_path / "fuzz.yaml"
+    path.write_text(BASE_TEXT)
+    args = ["validate", str(path)]
+    for item in items:
+        args += ["--set", item]
+    res = runner.invoke(app, args, env={"COLUMNS": "120"})
+    assert res.exit_code in (0, 2) and "Traceback" not in res.output, res.output
+    if res.exit_code == 2:
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    if seed is not None:
+        out = tmp_path / "o"
+        res = runner.invoke(app, ["run", str(path), "--out", str(out), "--seed", seed, "--json"])
+        assert res.exit_code in (0, 2) and "Traceback" not in res.output, res.output
+        if res.exit_code == 2:
+            assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()
