@@ -87,8 +87,8 @@ def closed_loop_output(study: Study) -> dict[str, bytes]:
 
 def control_effort(study: Study) -> dict[str, bytes]:
     """Paper Fig. 4: controller output for each observer input, both observers."""
-    return _per_input(study, "u", "u (V)", "Controller effort (paper Fig. 4; the open "
-                      "loop's is 0)", "fig4_control_effort")
+    return _per_input(study, "u", "u (V)", "Controller effort (paper Fig. 4), open loop "
+                      "(u = 0) in grey", "fig4_control_effort", open_loop=True)
 
 
 def disturbance_estimate(study: Study) -> dict[str, bytes]:

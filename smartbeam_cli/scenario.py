@@ -172,31 +172,13 @@ class OpenLoopSpec(_Spec):
     kind: Literal["none"]
 
 
-class SineSpec(_Spec):
-    """A sine segment: ``amplitude sin(2 pi frequency t)``."""
+class SegmentSpec(_Spec):
+    """A sine, constant, step or zero segment (the kinds with duration, amplitude, frequency)."""
 
-    kind: Literal["sine"]
+    kind: Literal["sine", "constant", "step", "zero"]
     duration: Positive = Field(description="s, rounded to whole samples")
-    amplitude: FiniteFloat = Field(0.0, description="V")
-    frequency: NonNegative = Field(0.0, description="Hz")
-
-
-class ConstantSpec(_Spec):
-    """A constant (``constant`` or ``step``) segment: ``amplitude`` held for ``duration``."""
-
-    kind: Literal["constant", "step"]
-    duration: Positive = Field(description="s, rounded to whole samples")
-    amplitude: FiniteFloat = Field(0.0, description="V")
-    frequency: NonNegative = Field(0.0, description="unused (kept for older files)")
-
-
-class ZeroSpec(_Spec):
-    """No drive for ``duration``."""
-
-    kind: Literal["zero"]
-    duration: Positive = Field(description="s, rounded to whole samples")
-    amplitude: FiniteFloat = Field(0.0, description="unused (kept for older files)")
-    frequency: NonNegative = Field(0.0, description="unused (kept for older files)")
+    amplitude: FiniteFloat = Field(0.0, description="V (ignored for zero)")
+    frequency: NonNegative = Field(0.0, description="Hz (sine only)")
 
 
 class ImpulseSpec(_Spec):
@@ -249,8 +231,8 @@ class FileSpec(_Spec):
     duration: Positive | None = Field(None, description="s (default: the file's time span)")
 
 
-SegmentSpec = Annotated[SineSpec | ConstantSpec | ZeroSpec | ImpulseSpec | ChirpSpec | RandomSpec
-                        | FileSpec, Field(discriminator="kind")]
+AnySegmentSpec = Annotated[SegmentSpec | ImpulseSpec | ChirpSpec | RandomSpec | FileSpec,
+                           Field(discriminator="kind")]
 #: Discriminator tags pydantic puts into error locations (dropped when naming a key).
 _TAGS = {"hosm", "luenberger", "dsmc", "none", "sine", "constant", "step", "zero", "impulse",
          "chirp", "random", "file"}
@@ -267,7 +249,7 @@ class Scenario(_Spec):
     fusion: FusionSpec
     observer: Annotated[HOSMSpec | LuenbergerSpec, Field(discriminator="kind")]
     controller: Annotated[DSMCSpec | OpenLoopSpec, Field(discriminator="kind")]
-    excitation: Annotated[list[SegmentSpec], Field(min_length=1, max_length=10_000)]
+    excitation: Annotated[list[AnySegmentSpec], Field(min_length=1, max_length=10_000)]
 
     @field_validator("controller", mode="before")
     @classmethod
