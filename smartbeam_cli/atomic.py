@@ -208,6 +208,14 @@ def _resolved(target: Path) -> Path:
 
 
 def check_replaceable(target: Path, replaces: Iterable[str]) -> None:
+    """See :func:`_check_replaceable`; an unusable path (too long, say) is an OutputError."""
+    try:
+        _check_replaceable(target, replaces)
+    except OSError as exc:
+        raise _output_error(exc, Path(target)) from None
+
+
+def _check_replaceable(target: Path, replaces: Iterable[str]) -> None:
     """Refuse unless ``target`` is absent or a folder holding only names in ``replaces``.
 
     Parameters
@@ -311,11 +319,14 @@ def write_folder_atomically(target: Path, files: dict[str, str | bytes],
 
 def _check_ancestors(folder: Path) -> None:
     """Refuse a folder path one of whose existing ancestors is a file."""
-    for p in (folder, *folder.parents):
-        if p.exists() or p.is_symlink():
-            if not p.is_dir():
-                raise OutputError("exists and is not a folder", source=str(p))
-            return
+    try:
+        for p in (folder, *folder.parents):
+            if p.exists() or p.is_symlink():
+                if not p.is_dir():
+                    raise OutputError("exists and is not a folder", source=str(p))
+                return
+    except OSError as exc:
+        raise _output_error(exc, folder) from None
 
 
 def write_files_atomically(folder: Path, files: dict[str, str | bytes]) -> None:
@@ -384,8 +395,11 @@ def check_owned(folder: Path, names: Iterable[str], manifest: str) -> None:
         Naming the first such file.
     """
     folder = Path(folder)
-    if not folder.exists():
-        return
+    try:
+        if not folder.exists():
+            return
+    except OSError as exc:
+        raise _output_error(exc, folder) from None
     known = _manifest(folder, manifest)
     for name in names:
         path = folder / name

@@ -488,8 +488,14 @@ def reproduce(
     command = (f"smartbeam reproduce --seeds {seeds} --noise-seeds {noise_seeds} "
                f"--amplitude-seeds {amplitude_seeds}" + ("" if frf else " --no-frf"))
     try:
-        # Before minutes of work: is --out a folder reproduce may replace?
+        # Before minutes of work: is --out a folder reproduce may replace, is there memory?
         check_replaceable(out, REPRODUCTION_FILES)
+        from smartbeam_cli.errors import check_memory
+
+        # ~25 metrics of 8 bytes a run, held about four times (batch, per case, tables).
+        runs = 7 * seeds + 6 * 25 * noise_seeds + 6 * 25 * 9 * amplitude_seeds
+        check_memory(400 * 2**20 + runs * 25 * 8 * 4,
+                     f"a reproduction of {runs:,} runs", source="reproduce")
         with console.status("simulating the six cases, the open loop, the noise and amplitude "
                             "studies and the frequency responses"):
             study = run_study(scenarios, open_loop, seeds, noise_seeds,

@@ -3,6 +3,13 @@
 from __future__ import annotations
 
 
+def _short(text: str, limit: int = 240) -> str:
+    """A path or key of a user's, shortened in the middle past ``limit`` characters."""
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit - 60]}...({len(text) - limit + 20:,} characters)...{text[-40:]}"
+
+
 class SmartbeamError(Exception):
     """Base of every error smartbeam reports to a user (bad input, bad design)."""
 
@@ -14,7 +21,7 @@ class SmartbeamError(Exception):
 
     def one_line(self) -> str:
         """Return ``file: key: reason`` with the parts that are known."""
-        parts = [p for p in (self.source, self.key) if p]
+        parts = [_short(p) for p in (self.source, self.key) if p]
         text = ": ".join([*parts, self.reason])
         # Keys and paths come from user files: escape control characters (a newline or a
         # record separator in a YAML key must not break the message into two lines).
