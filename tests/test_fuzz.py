@@ -221,7 +221,7 @@ def test_overrides_and_option_values_never_crash(tmp_path, items, seed):
     if res.exit_code == 2:
         assert len(res.stderr.strip().splitlines()) == 1, res.stderr
     if seed is not None:
-        out = tmp_path / "o"
+        out = Path(tempfile.mkdtemp(dir=tmp_path)) / "out"  # tmp_path is shared by examples
         res = runner.invoke(app, ["run", str(path), "--out", str(out), "--seed", seed, "--json"])
         assert res.exit_code in (0, 2) and "Traceback" not in res.output, res.output
         if res.exit_code == 2:
