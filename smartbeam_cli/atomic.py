@@ -207,15 +207,26 @@ def _resolved(target: Path) -> Path:
     return target.parent.resolve() / target.name
 
 
-def check_replaceable(target: Path, replaces: Iterable[str]) -> None:
+def check_replaceable(target: Path, replaces: Iterable[str], anchors=()) -> None:
     """See :func:`_check_replaceable`; an unusable path (too long, say) is an OutputError."""
     try:
-        _check_replaceable(target, replaces)
+        _check_replaceable(target, replaces, anchors)
     except OSError as exc:
         raise _output_error(exc, Path(target)) from None
 
 
-def _check_replaceable(target: Path, replaces: Iterable[str]) -> None:
+def _is_anchor(path: Path, keys: tuple[str, ...]) -> bool:
+    """``path`` is a small JSON object holding ``keys``: a document smartbeam wrote."""
+    try:
+        if not path.is_file() or path.stat().st_size > 64 * 2**20:
+            return False
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(doc, dict) and all(k in doc for k in keys)
+
+
+def _check_replaceable(target: Path, replaces: Iterable[str], anchors=()) -> None:
     """Refuse unless ``target`` is absent or a folder holding only names in ``replaces``.
 
     Parameters
@@ -224,6 +235,11 @@ def _check_replaceable(target: Path, replaces: Iterable[str]) -> None:
         The folder a command would replace as a whole.
     replaces : iterable of str
         ``fnmatch`` patterns of the entries smartbeam writes into such a folder.
+    anchors : sequence of (str, tuple of str)
+        Documents that identify such a folder: a relative path and the keys of the JSON
+        object smartbeam writes there (a run's ``metrics.json`` with its provenance). A
+        folder that holds anything must hold one of them, so that a user's own
+        ``metrics.json`` in a folder of that name is never taken for smartbeam's.
 
     Raises
     ------
@@ -250,10 +266,16 @@ def _check_replaceable(target: Path, replaces: Iterable[str]) -> None:
         raise OutputError(f"holds {len(foreign)} {noun} smartbeam does not write there "
                           f"({shown}); refusing to replace it (choose another --out)",
                           source=str(target))
+    if anchors and any(not n.startswith(STAGING_PREFIX) for n in names) and not any(
+            _is_anchor(target / rel, keys) for rel, keys in anchors):
+        wanted = " or ".join(rel for rel, _ in anchors)
+        raise OutputError(f"holds files named like smartbeam's but no {wanted} written by "
+                          "smartbeam: they may be a user's; refusing to replace it (choose "
+                          "another --out)", source=str(target))
 
 
 def write_folder_atomically(target: Path, files: dict[str, str | bytes],
-                            replaces: Iterable[str] | None = None) -> None:
+                            replaces: Iterable[str] | None = None, anchors=()) -> None:
     """Write ``files`` (name -> text or bytes) as the folder ``target``, replacing it as a whole.
 
     See the module docstring for how. Safe against concurrent writers (serialised) and
@@ -280,7 +302,7 @@ def write_folder_atomically(target: Path, files: dict[str, str | bytes],
     shown = Path(target)  # errors name the path as the user gave it
     target = _resolved(target)
     patterns = tuple(files) if replaces is None else tuple(replaces)
-    check_replaceable(shown, patterns)
+    check_replaceable(shown, patterns, anchors)
     parent = target.parent
     _check_ancestors(shown.parent)
     stage, held = None, None
@@ -295,7 +317,7 @@ def write_folder_atomically(target: Path, files: dict[str, str | bytes],
             _write(stage / name, content)
         with _locked(parent):
             _clean_stale(parent)
-            check_replaceable(shown, patterns)  # again: another process may have written
+            check_replaceable(shown, patterns, anchors)  # again: another may have written
             if target.exists():
                 if not _exchange(stage, target):  # pragma: no cover - no RENAME_EXCHANGE
                     old = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{target.name[:40]}.",

@@ -112,13 +112,26 @@ def _load_rerun(path: Path, overrides: list[str] | None, force: bool = False):
     unless ``force``); the seed must be an integer in [0, 2**64).
     """
     from smartbeam_cli.errors import ScenarioError
-    from smartbeam_cli.experiment import ENGINES, build, drive_file_digests, scenario_sha256
+    from smartbeam_cli.experiment import (
+        ENGINES,
+        build,
+        drive_file_digests,
+        run_sha256,
+        scenario_sha256,
+    )
     from smartbeam_cli.scenario import check_depth, read_limited, scenario_from_dict
 
     source = str(path)
     data = read_limited(path, MAX_PROVENANCE_BYTES)
+    def no_duplicates(pairs):
+        keys = [k for k, _ in pairs]
+        dup = next((k for k in keys if keys.count(k) > 1), None)
+        if dup is not None:
+            raise ScenarioError(f"key {dup!r} is given twice in one object", source=source)
+        return dict(pairs)
+
     try:
-        doc = json.loads(data.decode("utf-8"))
+        doc = json.loads(data.decode("utf-8"), object_pairs_hook=no_duplicates)
         check_depth(doc, source)
         recorded = doc["provenance"]
         raw, seed = recorded["scenario"], recorded["seed"]
@@ -141,6 +154,11 @@ def _load_rerun(path: Path, overrides: list[str] | None, force: bool = False):
         raise ScenarioError("provenance.scenario does not match its scenario_sha256 (the file "
                             "was edited); pass --force to rerun it anyway", source=source)
     files = recorded.get("drive_files") or {}
+    expected = run_sha256(recorded.get("scenario_sha256", ""), seed, engine, files)
+    if "run_sha256" in recorded and recorded["run_sha256"] != expected and not force:
+        raise ScenarioError("provenance.seed, engine or drive_files do not match its run_sha256 "
+                            "(the file was edited); pass --force to rerun it anyway",
+                            source=source)
     now = drive_file_digests(as_recorded)
     for path, digest in now.items():
         if files.get(path) != digest and not force:
@@ -157,7 +175,7 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
     from smartbeam_cli.atomic import write_folder_atomically
     from smartbeam_cli.errors import check_memory
     from smartbeam_cli.experiment import metrics_document, resolve_engine, run, run_memory
-    from smartbeam_cli.output import RUN_FILES, metrics_frame, to_json
+    from smartbeam_cli.output import RUN_ANCHORS, RUN_FILES, metrics_frame, to_json
 
     if rerun is not None:
         experiment, recorded_seed, recorded_engine = _load_rerun(rerun, overrides, force)
@@ -175,7 +193,7 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
         "metrics.json": to_json(doc),
         "metrics.csv": metrics_frame(metrics).to_csv(index=False),
         "timeseries.csv": result.to_pandas().to_csv(index=False, float_format="%.10g"),
-    }, replaces=RUN_FILES)
+    }, replaces=RUN_FILES, anchors=RUN_ANCHORS)
     return experiment, doc
 
 
@@ -416,7 +434,11 @@ def sweep(
     columns = (TextColumn("sweep"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
                TextColumn("{task.fields[rate]} runs/s"), TimeElapsedColumn(),
                TextColumn("eta"), TimeRemainingColumn())
-    with Progress(*columns, console=err_console, transient=True) as bar:
+    failure: SmartbeamError | None = None
+    interrupted = False
+    # No bar where stderr is not a terminal: a log or a pipe gets the messages alone.
+    with Progress(*columns, console=err_console, transient=True,
+                  disable=not err_console.is_terminal) as bar:
         task = bar.add_task("runs", total=plan.n_runs, rate="-")
         started = bar.get_time()
         first = [None]
@@ -435,13 +457,16 @@ def sweep(
             outcome = run_sweep(plan, out, jobs=jobs, resume=resume, scheduler=scheduler,
                                 progress=advance)
         except SmartbeamError as exc:
-            bar.stop()
-            raise _fail(exc) from None
+            failure = exc
         except KeyboardInterrupt:
-            bar.stop()
-            err_console.print(f"interrupted: finished points are kept in {out}/.journal; "
-                              "rerun the same command with --resume", highlight=False, markup=False)
-            raise typer.Exit(code=130) from None
+            interrupted = True
+    # Reported once the bar is gone, so the message is the only line.
+    if failure is not None:
+        raise _fail(failure)
+    if interrupted:
+        err_console.print(f"interrupted: finished points are kept in {out}/.journal; "
+                          "rerun the same command with --resume", highlight=False, markup=False)
+        raise typer.Exit(code=130)
     console.print(f"{outcome.n_points} points x {len(plan.seeds)} seeds = {outcome.n_runs} runs"
                   + (f" ({outcome.resumed_points} points resumed)" if outcome.resumed_points
                      else "") + f"; wrote sweep.csv, sweep.parquet, summary.csv to {out}/",
@@ -478,7 +503,11 @@ def reproduce(
 ) -> None:
     """Reproduce the paper: Tables 3-5 with CIs over seeds, claims, noise study, REPORT.md."""
     from smartbeam_cli.atomic import check_replaceable
-    from smartbeam_cli.report import REPRODUCTION_FILES, write_reproduction
+    from smartbeam_cli.report import (
+        REPRODUCTION_ANCHORS,
+        REPRODUCTION_FILES,
+        write_reproduction,
+    )
     from smartbeam_cli.reproduce import evaluate_claims, run_study
 
     if jobs is not None:
@@ -489,7 +518,7 @@ def reproduce(
                f"--amplitude-seeds {amplitude_seeds}" + ("" if frf else " --no-frf"))
     try:
         # Before minutes of work: is --out a folder reproduce may replace, is there memory?
-        check_replaceable(out, REPRODUCTION_FILES)
+        check_replaceable(out, REPRODUCTION_FILES, REPRODUCTION_ANCHORS)
         from smartbeam_cli.errors import check_memory
 
         # ~25 metrics of 8 bytes a run, held about four times (batch, per case, tables).
@@ -555,12 +584,12 @@ def frf(
         target = out if out is not None else Path("results") / f"frf-{name}"
         from smartbeam_cli.atomic import check_replaceable
 
-        check_replaceable(target, FRF_FILES)
+        check_replaceable(target, FRF_FILES, FRF_ANCHORS)
         with err_console.status(f"measuring the frequency response ({method})"):
             study = measure(case(experiment), method, fmin, fmax, points, amplitude, noise,
                             experiment.scenario.seed)
             files = _frf_files(study, name, table, to_json)
-        write_folder_atomically(target, files, replaces=FRF_FILES)
+        write_folder_atomically(target, files, replaces=FRF_FILES, anchors=FRF_ANCHORS)
     except SmartbeamError as exc:
         raise _fail(exc.located(source=str(scenario))) from None
     out_table = Table(title=f"{name}: resonances of the open loop and the closed loop there "
@@ -597,8 +626,9 @@ def frf(
                   markup=False)
 
 
-#: What a frequency-response folder holds.
+#: What a frequency-response folder holds, and what identifies it as smartbeam's.
 FRF_FILES = ("frf.csv", "frf.json", "bode.png", "bode.svg")
+FRF_ANCHORS = (("frf.json", ("method", "modes", "scenario")),)
 
 
 def _frf_files(study, name, table, to_json) -> dict:
@@ -717,4 +747,18 @@ def main() -> None:
 
     np.seterr(all="ignore")
     warnings.simplefilter("ignore", RuntimeWarning)
-    app()
+    try:
+        app()
+    except OSError as exc:
+        # Standard output that cannot be written (a full disk, a closed pipe): the
+        # results were written; say so in one line instead of a traceback.
+        import errno
+
+        if exc.errno == errno.EPIPE:
+            sys.exit(1)
+        try:
+            sys.stderr.write(f"error: cannot write to standard output: "
+                             f"{exc.strerror or exc}\n")
+        except OSError:
+            pass
+        sys.exit(2)

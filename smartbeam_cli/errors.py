@@ -22,7 +22,7 @@ class SmartbeamError(Exception):
     def one_line(self) -> str:
         """Return ``file: key: reason`` with the parts that are known."""
         parts = [_short(p) for p in (self.source, self.key) if p]
-        text = ": ".join([*parts, self.reason])
+        text = ": ".join([*parts, _short(self.reason, 2000)])
         # Keys and paths come from user files: escape control characters (a newline or a
         # record separator in a YAML key must not break the message into two lines).
         return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
@@ -58,8 +58,9 @@ def memory_limit() -> int:
     except ValueError:
         raise SmartbeamError(f"must be a number of GiB, got {text!r}",
                              source="SMARTBEAM_MAX_MEMORY_GB") from None
-    if not gib > 0:
-        raise SmartbeamError(f"must be > 0, got {text!r}", source="SMARTBEAM_MAX_MEMORY_GB")
+    if not (gib > 0 and gib < 2**40):
+        raise SmartbeamError(f"must be a finite number of GiB > 0, got {text!r}",
+                             source="SMARTBEAM_MAX_MEMORY_GB")
     return int(gib * 2**30)
 
 
@@ -67,6 +68,6 @@ def check_memory(needed: float, what: str, source: str | None = None) -> None:
     """Refuse, before allocating, work estimated to need more than :func:`memory_limit`."""
     limit = memory_limit()
     if needed > limit:
-        raise SmartbeamError(f"{what} would need about {needed / 2**30:.1f} GiB, more than the "
-                             f"limit of {limit / 2**30:.1f} GiB (set SMARTBEAM_MAX_MEMORY_GB to "
+        raise SmartbeamError(f"{what} would need about {needed / 2**30:.3g} GiB, more than the "
+                             f"limit of {limit / 2**30:.3g} GiB (set SMARTBEAM_MAX_MEMORY_GB to "
                              "raise it)", source=source)

@@ -25,7 +25,10 @@ This module may touch only the CSV files that ``file`` segments name (read only)
 from __future__ import annotations
 
 import functools
+import io
 import math
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -371,13 +374,15 @@ def _parse_drive(path: Path, column: str, time_column: str, i: int):
     key = f"excitation.{i}.path"
     path = _shown(path)
     try:
-        if not path.is_file():
-            raise DesignError("no such file" if not path.exists() else
-                              "is not a regular file", key=key)
-        if path.stat().st_size > MAX_FILE_BYTES:
+        data = read_drive_bytes(path)
+        if data is None:
+            raise DesignError("no such file" if not os.path.lexists(path) else
+                              "is not a regular file (or a symbolic-link loop)", key=key)
+        if len(data) > MAX_FILE_BYTES:
             raise DesignError(f"is larger than {MAX_FILE_BYTES // 2**20} MiB", key=key)
-        # compression=None: a .csv.gz is not silently inflated past the size limit.
-        table = pd.read_csv(path, dtype=str, keep_default_na=False, compression=None)
+        # Parsed from the bytes read: a .csv.gz is not inflated, /proc files not read on.
+        table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
+                            compression=None)
     except DesignError as exc:
         raise DesignError(f"{path}: {exc.reason}", key=key) from None
     except (OSError, UnicodeDecodeError, pd.errors.ParserError,
@@ -407,6 +412,22 @@ def _parse_drive(path: Path, column: str, time_column: str, i: int):
         raise DesignError(f"{path} line {row + 2}: time {t[row]:g} s does not increase "
                           f"(previous {t[row - 1]:g} s)", key=f"excitation.{i}.time_column")
     return t, d
+
+
+def read_drive_bytes(path: Path) -> bytes | None:
+    """A drive file's bytes, at most MAX_FILE_BYTES + 1 of them; None unless a regular file.
+
+    Never opens a FIFO or a device, and never reads on past the limit (a /proc file has
+    size 0 and no end).
+    """
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            return None
+        with open(path, "rb") as fh:
+            return fh.read(MAX_FILE_BYTES + 1)
+    except OSError:
+        return None
 
 
 def _shown(path: Path) -> Path:
@@ -441,7 +462,8 @@ class Schedule:
                 raise exc.located(key=f"excitation.{i}") from None
         total = sum(lengths)
         if total > MAX_SAMPLES:
-            raise DesignError(f"the schedule has {total:.3g} samples at tau = {tau:g} s, more "
+            shown = f"{total:,}" if total < 10**15 else f"{total:.3g}"
+            raise DesignError(f"the schedule has {shown} samples at tau = {tau:g} s, more "
                               f"than the limit of {MAX_SAMPLES:,}", key="excitation")
         for i, seg in enumerate(self.segments):
             seg.validate(tau, i)

@@ -220,19 +220,30 @@ def run_memory(experiment: Experiment) -> float:
     return RUN_BASE_BYTES + RUN_BYTES_PER_CELL * columns * len(experiment.disturbance)
 
 
+def run_sha256(scenario_digest: str, seed: int, engine: str, drive_files: dict) -> str:
+    """SHA-256 of what makes a run: the scenario's digest, the seed, the engine, the drives.
+
+    ``run --from`` checks it, so that an edited seed or engine in a provenance block is
+    noticed like an edited scenario.
+    """
+    text = json.dumps([scenario_digest, int(seed), engine, drive_files], sort_keys=True,
+                      separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def drive_file_digests(scenario: Scenario) -> dict[str, str]:
     """SHA-256 of each CSV drive file the scenario reads (path -> hex digest).
 
     Recorded in the provenance: the scenario names the file, but only its content
     makes the run what it was.
     """
+    from smartbeam_cli.excitation import read_drive_bytes
+
     out = {}
     for seg in scenario.excitation:
         if seg.kind == "file":
-            try:
-                out[seg.path] = hashlib.sha256(Path(seg.path).read_bytes()).hexdigest()
-            except OSError:
-                out[seg.path] = None
+            data = read_drive_bytes(Path(seg.path))  # None: missing, a FIFO, a device...
+            out[seg.path] = None if data is None else hashlib.sha256(data).hexdigest()
     return out
 
 
@@ -339,6 +350,8 @@ def metrics_document(experiment: Experiment, metrics: dict, seed: int,
             "engine": engine,
             "scenario_sha256": scenario_sha256(sc),
             "drive_files": drive_file_digests(sc),
+            "run_sha256": run_sha256(scenario_sha256(sc), seed, engine,
+                                     drive_file_digests(sc)),
             "scenario": resolved,
         },
     }

@@ -20,6 +20,8 @@ OPEN_LOOP_ROW = "open_loop"
 ATTENUATION_METRICS = ("attenuation_db", "peak_attenuation_db")
 #: What a ``run`` result folder holds: the only names it may hold to be replaced.
 RUN_FILES = ("metrics.json", "metrics.csv", "timeseries.csv")
+#: What identifies a run folder as smartbeam's (see atomic.check_replaceable).
+RUN_ANCHORS = (("metrics.json", ("metrics", "provenance", "smartbeam_version")),)
 
 
 def to_json(obj) -> str:

@@ -385,6 +385,7 @@ def _frf_section(study: Study) -> list[str]:
 #: What a reproduction folder holds (``fnmatch`` patterns): an existing ``--out`` is replaced
 #: only if it holds nothing else, so a user's own folder is never taken for one.
 REPRODUCTION_FILES = ("REPORT.md", "claims.json", "*.csv", "*.json", "fig*.png", "fig*.svg")
+REPRODUCTION_ANCHORS = (("claims.json", ("realisations", "claims")),)
 
 
 def frf_table(study: Study) -> pd.DataFrame:
@@ -440,5 +441,6 @@ def write_reproduction(study: Study, out: Path, command: str,
 
         files.update(all_figures(study, summary, best_scale(summary), amp))
     files["REPORT.md"] = report(study, tabs, summary, command, amp)
-    write_folder_atomically(out, files, replaces=REPRODUCTION_FILES)
+    write_folder_atomically(out, files, replaces=REPRODUCTION_FILES,
+                            anchors=REPRODUCTION_ANCHORS)
     return sorted(files)

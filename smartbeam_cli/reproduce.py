@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from smartbeam_cli.batch import simulate_one, simulate_product
-from smartbeam_cli.errors import ScenarioError
+from smartbeam_cli.errors import ScenarioError, SmartbeamError
 from smartbeam_cli.experiment import build, case
 from smartbeam_cli.paper import paper_values, printed_cell
 from smartbeam_cli.scenario import Scenario, load_scenario
@@ -161,7 +161,13 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
         bad = [m for m in result.messages[j * n_seeds:(j + 1) * n_seeds] if m]
         if bad:
             failed[k] = bad
-    recorded = {k: simulate_one(c, scenarios[k].seed) for k, c in zip(keys, cases, strict=True)}
+    recorded = {}
+    for k, c in zip(keys, cases, strict=True):
+        try:
+            recorded[k] = simulate_one(c, scenarios[k].seed)
+        except SmartbeamError as exc:
+            where = open_loop if k == "open_loop" else folder / f"{scenarios[k].name}.yaml"
+            raise exc.located(source=str(where)) from None
 
     nseeds = realisation_seeds(base + 1, noise_seeds)
     study_keys = keys[:-1]

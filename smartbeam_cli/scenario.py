@@ -17,6 +17,7 @@ from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import (
+    AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -49,7 +50,13 @@ Positive = Annotated[float, _NUMBER, Field(gt=0, allow_inf_nan=False, le=BIG)]
 NonNegative = Annotated[float, _NUMBER, Field(ge=0, allow_inf_nan=False, le=BIG)]
 Vector = Annotated[list[FiniteFloat], Field(max_length=64)]
 #: Seeds: integers in [0, 2**64) (numpy SeedSequence words), never booleans.
-Seed = Annotated[int, _NUMBER, Field(ge=0, lt=2**64, strict=True)]
+def _seed_range(value: int) -> int:
+    if not 0 <= value < 2**64:
+        raise ValueError(f"must be an integer from 0 to 2**64 - 1 = {2**64 - 1}, got {value}")
+    return value
+
+
+Seed = Annotated[int, _NUMBER, Field(strict=True), AfterValidator(_seed_range)]
 Text = Annotated[StrictStr, Field(max_length=10_000)]
 #: A result folder's name: one safe path component. It cannot be ``.`` or ``..``, hold a
 #: separator or a control character, or start with ``.`` (smartbeam's hidden staging
@@ -468,7 +475,10 @@ def _with_absolute_paths(scenario: Scenario, source: str) -> Scenario:
         return scenario
     src = Path(source)
     base = src.parent if src.is_file() else Path.cwd()
-    segments = [seg.model_copy(update={"path": str((base / seg.path).resolve())})
+    # abspath, not resolve: a symlink stays the name the user gave (and a loop is reported
+    # when the file is read, not raised here).
+    segments = [seg.model_copy(update={"path": os.path.abspath(
+                    base / os.path.expanduser(seg.path))})
                 if isinstance(seg, FileSpec) else seg for seg in scenario.excitation]
     return scenario.model_copy(update={"excitation": segments})
 

@@ -34,6 +34,8 @@ from smartbeam_cli.scenario import read_scenario_file, scenario_from_dict
 RUNS_PER_TASK = 4096
 #: Largest grid accepted, in runs (points x seeds).
 MAX_RUNS = 10**8
+#: Columns every sweep table has: a grid axis of the same name would collide with them.
+RESERVED_COLUMNS = frozenset(("point", "realisation", "seed", "status", "message", *METRICS))
 #: Seconds to wait for a Dask scheduler to answer before giving up.
 SCHEDULER_TIMEOUT = 5
 #: Largest number of grid points (each is validated up front, ~0.3 ms a point).
@@ -209,6 +211,10 @@ def plan_sweep(path: str | Path, grid: Sequence[str], overrides: Sequence[str] |
     for k in keys:
         if keys.count(k) > 1:
             raise ScenarioError("swept twice", source="--grid", key=k)
+        if k in RESERVED_COLUMNS or k.startswith("segment_"):
+            raise ScenarioError(f"is a column of the sweep's table already ({k!r}); the noise "
+                                "seeds are --seeds and --seed, not a grid axis", source="--grid",
+                                key=k)
     n_points = math.prod(len(a.values) for a in axes)
     if n_points > MAX_POINTS:
         raise ScenarioError(f"{n_points:,} grid points exceed the limit of {MAX_POINTS:,} (every "
@@ -347,6 +353,9 @@ def _tasks(plan: SweepPlan) -> list[list[int]]:
 #: What a sweep's folder holds: an existing ``--out`` is replaced only if it holds nothing else.
 JOURNAL = ".journal"
 SWEEP_FILES = ("sweep.csv", "sweep.parquet", "summary.csv", "sweep.json", JOURNAL)
+#: A finished sweep's description, or an unfinished one's journal manifest.
+SWEEP_ANCHORS = (("sweep.json", ("fingerprint", "grid", "seeds")),
+                 (f"{JOURNAL}/manifest.json", ("fingerprint", "tasks")))
 _TASK_FILE = re.compile(r"^task-(\d{6})\.parquet$")
 
 
@@ -389,6 +398,9 @@ class _Journal:
         if not (isinstance(manifest, dict) and isinstance(manifest.get("fingerprint"), str)
                 and isinstance(manifest.get("tasks"), int)):
             raise self._damaged("not a smartbeam sweep manifest")
+        if manifest["fingerprint"] == self.fingerprint and manifest["tasks"] != len(self.tasks):
+            raise self._damaged(f"the manifest says {manifest['tasks']} tasks, this sweep has "
+                                f"{len(self.tasks)}")
         return manifest
 
     def start(self) -> None:
@@ -479,10 +491,11 @@ def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
     from smartbeam_cli.atomic import check_replaceable
 
     out = Path(out)
-    check_replaceable(out, SWEEP_FILES)
     tasks = _tasks(plan)
     journal = _Journal(out, plan.fingerprint(), tasks, len(plan.seeds))
+    # The journal's own checks first: they say what is wrong with a damaged one.
     previous = journal.existing()
+    check_replaceable(out, SWEEP_FILES, SWEEP_ANCHORS)
     # Before the journal is started: an unreachable scheduler writes nothing.
     client = _connect(scheduler) if scheduler is not None else None
     finished: dict[int, pd.DataFrame] = {}
@@ -642,4 +655,4 @@ def _write_results(plan: SweepPlan, out: Path, table: pd.DataFrame) -> None:
         "sweep.parquet": parquet.getvalue(),
         "summary.csv": summarise(plan, table).to_csv(index=False, float_format="%.10g"),
         "sweep.json": to_json(description),
-    }, replaces=SWEEP_FILES)
+    }, replaces=SWEEP_FILES, anchors=SWEEP_ANCHORS)

@@ -80,6 +80,18 @@ def provenance(change):
     return make
 
 
+def provenance_text(change):
+    def make(tmp):
+        provenance(lambda p: None)(tmp)
+        (tmp / "metrics.json").write_text(change((tmp / "metrics.json").read_text()))
+    return make
+
+
+def fifo_drive(tmp):
+    os.mkfifo(tmp / "drive.csv")
+    edited(seg_file("drive.csv"))(tmp)
+
+
 def metrics_json(tmp):
     (tmp / "metrics.json").write_text('{"metrics": {}}')
 
@@ -246,6 +258,14 @@ CASES = [
     ("edited provenance", "the recorded scenario changed after the run", provenance(
         lambda p: p["scenario"]["observer"].update(lam=99.0)),
      ["run", "--from", "metrics.json", "--out", "out"]),
+    ("edited seed in a provenance", "`seed` changed from 1 to 7 in metrics.json",
+     provenance(lambda p: p.update(seed=7)), ["run", "--from", "metrics.json", "--out", "out"]),
+    ("key given twice in a provenance", "`\"seed\"` twice in metrics.json", provenance_text(
+        lambda t: t.replace('"seed": 1,', '"seed": 1, "seed": 2,', 1)),
+     ["run", "--from", "metrics.json", "--out", "out"]),
+    ("drive file is a FIFO", "`kind: file` naming a FIFO", fifo_drive, ["validate", "case.yaml"]),
+    ("grid axis is a table column", "`--grid seed=1,2`", base,
+     ["sweep", "case.yaml", "--grid", "seed=1,2", "--out", "out"]),
     ("count out of range", "`--seeds 0`", base,
      ["sweep", "case.yaml", "--grid", "observer.lam=10,14", "--seeds", "0", "--out", "out"]),
     ("missing option", "`sweep` without `--grid`", base, ["sweep", "case.yaml", "--out", "out"]),

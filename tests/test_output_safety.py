@@ -108,6 +108,21 @@ def test_sweep_refuses_a_folder_holding_a_users_files(results):
     assert snapshot(results) == before
 
 
+@pytest.mark.parametrize("command,folder,name", [
+    (["run", MAIN], "fused_hosm", "metrics.json"),
+    (["frf", MAIN, "--points", "10"], "f", "frf.json"),
+    (["sweep", MAIN, "--grid", "observer.lam=10,14"], "s", "sweep.json"),
+])
+def test_a_users_file_with_smartbeams_name_is_never_replaced(tmp_path, command, folder, name):
+    mine = tmp_path / folder
+    mine.mkdir()
+    (mine / name).write_text("precious")
+    out = ["--out", tmp_path] if command[0] == "run" else ["--out", mine]
+    res = invoke(*command, *out)
+    assert res.exit_code == 2 and "may be a user's" in res.stderr, res.output
+    assert (mine / name).read_text() == "precious" and leftovers(tmp_path) == []
+
+
 def test_a_symbolic_link_is_never_replaced(tmp_path):
     real = tmp_path / "real"
     real.mkdir()
