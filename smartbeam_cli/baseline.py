@@ -87,11 +87,29 @@ def open_loop_output(Phi, E_d, C, d, x0) -> np.ndarray:
     return cached("dlsim", key, compute)["y"]
 
 
+#: Baselines of the loops seen last, by the identity of their (frozen) plant and a digest
+#: of their drive and initial state; the plant is kept alive here, so its id is never
+#: reused while its entry lives. A recorded run or a batch asks for the same loop's
+#: baseline again and again, and the scipy cache's key (JSON of the inputs) cost a third
+#: of a 1000-sample compiled run.
+_RECENT: dict = {}
+
+
 def baseline(case) -> Baseline:
     """The open-loop baseline of a :class:`~smartbeam_cli.engine.LoopCase`."""
     p = case.loop.plant
-    y = open_loop_output(p.Phi, p.E_d, p.C, case.disturbance, case.x0)
-    return from_output(y, case.segments)
+    d = np.ascontiguousarray(case.disturbance, dtype=float)
+    x0 = np.ascontiguousarray(case.x0, dtype=float)
+    key = (id(p), hashlib.blake2b(d.tobytes() + x0.tobytes(), digest_size=16).digest(),
+           tuple(case.segments))
+    hit = _RECENT.get(key)
+    if hit is not None and hit[0] is p:
+        return hit[1]
+    base = from_output(open_loop_output(p.Phi, p.E_d, p.C, d, x0), case.segments)
+    if len(_RECENT) >= 64:
+        _RECENT.pop(next(iter(_RECENT)))
+    _RECENT[key] = (p, base)
+    return base
 
 
 def from_output(y, segment_ends) -> Baseline:
