@@ -48,7 +48,8 @@ class _OneLineErrors(TyperGroup):
             code = 130
         except MemoryError:
             err_console.print("error: not enough memory for this run (README, Limits: fewer "
-                              "samples, seeds or grid points)", markup=False, highlight=False)
+                              "samples, seeds or grid points)", markup=False, highlight=False,
+                              soft_wrap=True)
             code = 2
         if not standalone_mode:
             return code
