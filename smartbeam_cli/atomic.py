@@ -351,6 +351,17 @@ def _check_ancestors(folder: Path) -> None:
         raise _output_error(exc, folder) from None
 
 
+def _stage_file(folder: Path, name: str) -> tuple[Path, int | None]:
+    """A new staging file for ``name`` in ``folder``, and the fd holding its lock.
+
+    Made under the folder's lock, so that no cleaner sees it before it is held.
+    """
+    with _locked(folder):
+        fd, tmp = tempfile.mkstemp(prefix=f"{STAGING_PREFIX}{name[:40]}.", dir=folder)
+        os.close(fd)
+        return Path(tmp), _hold(Path(tmp))
+
+
 def write_files_atomically(folder: Path, files: dict[str, str | bytes]) -> None:
     """Write each file of ``files`` into ``folder`` by locked temp file + rename (per file).
 
@@ -363,12 +374,7 @@ def write_files_atomically(folder: Path, files: dict[str, str | bytes]) -> None:
         tmp, held = None, None
         try:
             folder.mkdir(parents=True, exist_ok=True)
-            with _locked(folder):
-                fd, tmp_name = tempfile.mkstemp(prefix=f"{STAGING_PREFIX}{name[:40]}.",
-                                                dir=folder)
-                os.close(fd)
-                tmp = Path(tmp_name)
-                held = _hold(tmp)
+            tmp, held = _stage_file(folder, name)
             _write(tmp, content)
             with _locked(folder):
                 _clean_stale(folder)
@@ -456,12 +462,9 @@ def write_owned_files(folder: Path, files: dict[str, str | bytes], manifest: str
     held: list[int | None] = []
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        with _locked(folder):
-            for name in data:
-                fd, tmp = tempfile.mkstemp(prefix=f"{STAGING_PREFIX}{name[:40]}.", dir=folder)
-                os.close(fd)
-                staged[name] = Path(tmp)
-                held.append(_hold(Path(tmp)))
+        for name in data:
+            staged[name], fd = _stage_file(folder, name)
+            held.append(fd)
         for name, content in data.items():
             _write(staged[name], content)
         with _locked(folder):

@@ -267,11 +267,9 @@ def run(experiment: Experiment, seed: int | None = None, source: str | None = No
             from smartbeam_cli.batch import simulate_one
 
             result = simulate_one(c, seed)
-        elif engine == "reference":
+        else:  # resolve_engine leaves only "compiled" and "reference"
             result = simulate(c.loop, c.disturbance, np.random.default_rng(seed), c.x0,
                               c.x_hat0, c.state_bound, c.segments)
-        else:
-            raise DesignError(f"engine must be one of {ENGINES}, got {engine!r}", key="engine")
     except SmartbeamError as exc:
         raise exc.located(source=source) from None
     metrics = compute_metrics(result)
@@ -331,6 +329,7 @@ def metrics_document(experiment: Experiment, metrics: dict, seed: int,
     """
     sc = experiment.scenario
     resolved = sc.model_dump(mode="json")
+    digest, drives = scenario_sha256(sc), drive_file_digests(sc)  # each file read once
     return {
         "scenario": sc.name,
         "observer": sc.observer.kind,
@@ -348,10 +347,9 @@ def metrics_document(experiment: Experiment, metrics: dict, seed: int,
             "python_version": platform.python_version(),
             "seed": seed,
             "engine": engine,
-            "scenario_sha256": scenario_sha256(sc),
-            "drive_files": drive_file_digests(sc),
-            "run_sha256": run_sha256(scenario_sha256(sc), seed, engine,
-                                     drive_file_digests(sc)),
+            "scenario_sha256": digest,
+            "drive_files": drives,
+            "run_sha256": run_sha256(digest, seed, engine, drives),
             "scenario": resolved,
         },
     }

@@ -31,7 +31,7 @@ from pydantic import (
 from smartbeam_cli.errors import ScenarioError
 
 
-def _not_bool(value):
+def _plain_number(value):
     # YAML's true/false would otherwise pass as 1.0 / 0.0.
     if isinstance(value, bool):
         raise ValueError("a boolean is not a number")
@@ -44,7 +44,7 @@ def _not_bool(value):
 #: Every number of a scenario lies in [-BIG, BIG] unless its own range is narrower: far
 #: beyond any physical beam, and small enough that no design overflows a double.
 BIG = 1e12
-_NUMBER = BeforeValidator(_not_bool)
+_NUMBER = BeforeValidator(_plain_number)
 FiniteFloat = Annotated[float, _NUMBER, Field(allow_inf_nan=False, ge=-BIG, le=BIG)]
 Positive = Annotated[float, _NUMBER, Field(gt=0, allow_inf_nan=False, le=BIG)]
 NonNegative = Annotated[float, _NUMBER, Field(ge=0, allow_inf_nan=False, le=BIG)]

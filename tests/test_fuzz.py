@@ -61,6 +61,13 @@ def mutated(draw):
     return yaml.safe_dump(raw).encode()
 
 
+def fuzzed(examples: int):
+    """Hypothesis settings of every fuzz test here: ``examples`` x SCALE, no deadline."""
+    return settings(max_examples=int(examples * SCALE), deadline=None,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                           HealthCheck.too_slow])
+
+
 documents = st.one_of(mutated(), st.binary(max_size=200),
                       st.text(max_size=200).map(lambda t: t.encode("utf-8")))
 
@@ -88,22 +95,19 @@ def short_enough(data: bytes) -> bool:
     return not (total > 100 or (tau > 0 and total / tau > 20_000))
 
 
-@settings(max_examples=int(150 * SCALE), deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@fuzzed(150)
 @given(data=documents)
 def test_validate_never_crashes(tmp_path, data):
     check_cli(tmp_path, data, "validate")
 
 
-@settings(max_examples=int(60 * SCALE), deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@fuzzed(60)
 @given(data=mutated())
 def test_design_never_crashes(tmp_path, data):
     check_cli(tmp_path, data, "design")
 
 
-@settings(max_examples=int(40 * SCALE), deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@fuzzed(40)
 @given(data=mutated())
 def test_run_never_crashes(tmp_path, data):
     assume(short_enough(data))
@@ -184,15 +188,13 @@ def with_segments(draw):
     return yaml.safe_dump(raw).encode()
 
 
-@settings(max_examples=int(100 * SCALE), deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@fuzzed(100)
 @given(data=st.one_of(hostile_text(), with_segments()))
 def test_hostile_files_never_crash(tmp_path, data):
     check_cli(tmp_path, data, "validate")
 
 
-@settings(max_examples=int(30 * SCALE), deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@fuzzed(30)
 @given(data=with_segments())
 def test_runs_of_random_segments_never_crash(tmp_path, data):
     out = Path(tempfile.mkdtemp(dir=tmp_path)) / "out"
@@ -205,8 +207,7 @@ override = st.tuples(st.sampled_from([".".join(map(str, p)) for p in PATHS] + ["
                      st.one_of(extreme, st.text(max_size=8))).map(lambda kv: f"{kv[0]}={kv[1]}")
 
 
-@settings(max_examples=int(60 * SCALE), deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@fuzzed(60)
 @given(items=st.lists(override, min_size=1, max_size=3),
        seed=st.one_of(st.none(), st.sampled_from(["-1", "1.5", "1e400", "x", "", "2**64",
                                                   "18446744073709551616", "0"])))
