@@ -1,4 +1,4 @@
-"""Compiled inner loop of the batch engine (numba).
+"""Compiled inner loop of the batch engine (numba): the blocks' lane steps, composed.
 
 The same per-sample sequence as the reference loop
 :func:`smartbeam_cli.engine.simulate` (measure, fuse, correct, control,
@@ -9,16 +9,25 @@ are summed left to right, where numpy's (BLAS) may group or fuse terms: the two
 agree to ~5e-13 relative on the metrics. No fused multiply-add: with it (15 %
 faster) a run's numbers depended on its place in the batch, the vector code and
 the scalar remainder loops fusing differently. Keep it in step with the reference:
-``tests/test_batch.py`` checks that they agree on every block combination.
+``tests/test_batch.py`` checks that they agree on every registered block kind.
 
-Integer codes (the engine's packing in :mod:`smartbeam_cli.batch` is the only
-caller):
+Each block owns its lane step, beside its plain step, as numba source that this
+module compiles and inlines (so that the block modules need not import numba):
+:func:`smartbeam_cli.observers.super_twisting.st_lanes`,
+:func:`smartbeam_cli.observers.linear.injection_lanes` and ``innovation_lanes``.
+Every observer is one of the steps of :mod:`smartbeam_cli.observers.base`
+(``STEP_*``: prediction, super-twisting or linear current form) and every
+controller one of those of :mod:`smartbeam_cli.controllers.base`, given by the
+block's ``packing()``; :mod:`smartbeam_cli.batch` packs them. numba's cache
+checks only this file's time stamp: after editing a block's lane step, delete
+``smartbeam_cli/__pycache__/_kernel*.nb*``.
 
-- observer: ``LUENBERGER`` (prediction form), ``HOSM`` (current form);
-- controller: ``OPEN`` (u = 0), ``DSMC``;
-- feed-forward: ``FF_NONE``, ``FF_ESTIMATED``, ``FF_MEASURED``;
-- failure block: ``FAIL_OBSERVER``, ``FAIL_CONTROLLER``, ``FAIL_PLANT`` with
-  reason ``NONFINITE`` or ``BOUND``.
+Integer codes: feed-forward ``FF_NONE``, ``FF_ESTIMATED``, ``FF_MEASURED``;
+failure block ``FAIL_OBSERVER``, ``FAIL_CONTROLLER``, ``FAIL_PLANT`` with reason
+``NONFINITE`` or ``BOUND``.
+
+This module may import numba, numpy, :mod:`smartbeam_cli._noise` and the block
+modules' lane steps and step codes.
 """
 
 from __future__ import annotations
@@ -34,9 +43,15 @@ from numba.extending import overload
 from numba.np.unsafe.ndarray import to_fixed_tuple
 
 from smartbeam_cli._noise import normal_lanes
+from smartbeam_cli.controllers.base import STEP_FEEDBACK
+from smartbeam_cli.observers import linear as _linear
+from smartbeam_cli.observers import super_twisting as _st
+from smartbeam_cli.observers.base import (
+    STEP_LINEAR_CURRENT,
+    STEP_PREDICTION,
+    STEP_SUPER_TWISTING,
+)
 
-LUENBERGER, HOSM = 0, 1
-OPEN, DSMC = 0, 1
 FF_NONE, FF_ESTIMATED, FF_MEASURED = 0, 1, 2
 FAIL_NONE, FAIL_OBSERVER, FAIL_CONTROLLER, FAIL_PLANT = -1, 0, 1, 2
 NONFINITE, BOUND = 0, 1
@@ -52,54 +67,14 @@ _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 # instead of 0.46, a batch 20.3 ns per run-sample instead of 22.2 (same process).
 _inline = nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
-
-@_inline
-def _st_lanes(S, L, E_FREE, Z_INT, TAU_V, R, tau, lam, W, rho):
-    """Implicit super-twisting step of every lane (observers/super_twisting.py).
-
-    Rows of the state buffer ``S``: ``E_FREE`` each lane's error without
-    injection; ``Z_INT`` is updated in place and ``TAU_V`` receives tau times
-    the injection; ``R`` is scratch.
-    """
-    dead = tau * tau * W
-    tl = tau * lam
-    tl2 = tl * tl
-    # r = |e_new| solves r + tau lam r^rho = excess; closed form for rho = 1/2,
-    # in its own loop so that it vectorises across lanes.
-    for ln in range(L):
-        w = S[E_FREE, ln] + tau * S[Z_INT, ln]
-        excess = max(abs(w) - dead, 0.0)
-        if rho == 0.5:
-            root = 0.5 * (-tl + math.sqrt(tl2 + 4.0 * excess))
-            S[R, ln] = root * root
-        else:
-            S[R, ln] = excess
-    if rho != 0.5:
-        for ln in range(L):
-            target = S[R, ln]
-            lo, hi = 0.0, target
-            for _ in range(200):
-                mid = 0.5 * (lo + hi)
-                if mid + tl * mid**rho > target:
-                    hi = mid
-                else:
-                    lo = mid
-            S[R, ln] = 0.5 * (lo + hi)
-    for ln in range(L):
-        e_free = S[E_FREE, ln]
-        w = e_free + tau * S[Z_INT, ln]
-        sg = 1.0 if w > 0 else -1.0
-        inside = abs(w) <= dead
-        sigma = w / dead if inside else sg
-        e_new = 0.0 if inside else sg * S[R, ln]
-        v = (e_new - e_free) / tau
-        S[Z_INT, ln] = S[Z_INT, ln] - tau * W * sigma
-        S[TAU_V, ln] = tau * v
+_st_lanes = _inline(_st.st_lanes)
+_injection_lanes = _inline(_linear.injection_lanes)
+_innovation_lanes = _inline(_linear.innovation_lanes)
 
 
 @_inline
 def _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d_prev):
-    """Disturbance estimate tau z / (C E_tau) of every lane into row ``D_EST``.
+    """Super-twisting disturbance estimate tau z / (C E_tau) of every lane into ``D_EST``.
 
     Its squared error against ``d_prev``, the disturbance it estimates (that of
     the previous sample), is added to row ``DH2``.
@@ -108,6 +83,16 @@ def _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d_prev):
         d_hat = tau * S[Z_INT, ln] / CE
         S[DH2, ln] += (d_hat - d_prev) ** 2
         S[D_EST, ln] = d_hat
+
+
+@_inline
+def _row_lanes(S, L, XH, OUT, D_t, NO):
+    """``OUT = D . w_hat`` of every lane (a linear observer's disturbance estimates)."""
+    for ln in range(L):
+        a = D_t[0] * S[XH, ln]
+        for i in range(1, NO):
+            a += D_t[i] * S[XH + i, ln]
+        S[OUT, ln] = a
 
 
 @_jit
@@ -157,12 +142,6 @@ LANES = 64
 _BIG = np.finfo(np.float64).max
 
 
-@_inline
-def _x_hat(S, PRIOR, i, ln, tau_v, Gn):
-    """State estimate i of run ln: the prior plus tau times the HOSM injection (0 otherwise)."""
-    return S[PRIOR + i, ln] + tau_v * Gn[i]
-
-
 class Kernel(NamedTuple):
     """The compiled loop for one shape of loop (see :func:`kernel`)."""
 
@@ -186,9 +165,9 @@ def _fixed_impl(arr, like):
 
 
 @_inline
-def _measure(S, L, X, PRIOR, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t):
+def _measure(S, L, X, OW, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t):
     """Sensor readings, observer input and innovation of every run (rows of ``S``)."""
-    NS, NM = len(obs_t), len(std_t)
+    NS, NM, NO = len(rows_t) // len(std_t), len(std_t), len(obs_t)
     for ln in range(L):
         y = 0.0
         for i in range(NM):
@@ -199,66 +178,83 @@ def _measure(S, L, X, PRIOR, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t):
             S[Z + i, ln] = zi
             y = y + zi * w_t[i]
         S[Y_MEAS, ln] = y
-        p = obs_t[0] * S[PRIOR, ln]
-        for j in range(1, NS):
-            p += obs_t[j] * S[PRIOR + j, ln]
+        p = obs_t[0] * S[OW, ln]
+        for j in range(1, NO):
+            p += obs_t[j] * S[OW + j, ln]
         S[INN, ln] = p - y
 
 
 @_jit
-def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, Gn, st,
-              ctrl_kind, ff, c, F, gamma, d_gain, x0, xh0, bound, d, seg_end, noise, rng, zig_w,
-              zig_k, zig_f, metrics, seg_ise, status, record, rec_x, rec_xh, rec_z, rec_ym, rec_u,
-              rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like):
+def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, has_dh, H, Aw,
+              Bw, M, G, Dprev, Dff, st, ctrl_step, sliding, ff, c, F, gamma, d_gain, x0, wh0,
+              bound, d, seg_end, noise, rng, zig_w, zig_k, zig_f, metrics, seg_ise, status,
+              record, rec_x, rec_xh, rec_z, rec_ym, rec_u, rec_s, rec_dh, rec_inn, n_like,
+              m_like, nn_like, mn_like, o_like, oo_like, v_like, ov_like):
     """Simulate L <= LANES runs of one loop together, as the reference loop does one.
 
-    ``st`` = (tau, lam, W, rho, C E_tau) of the HOSM observer. The standard-normal
-    noise, scaled here by ``std``, comes from ``noise`` of shape (>= L, N + 1, m),
-    each run's draw contiguous as numpy fills it, or, if ``rng`` has columns, is
-    drawn here from each run's generator (``rng`` (STATE_ROWS, >= L) and the ziggurat
-    tables ``zig_*``, see :mod:`smartbeam_cli._noise`) in the same order.
-    ``metrics`` (L, len(METRICS)) and ``status`` (L, 3) = (failed sample or -1,
-    block, reason). ``seg_ise`` (L, S) receives each run's sum of y(k)^2 over each
-    excitation segment, whose exclusive end samples are ``seg_end`` (S,) (padded
-    with -1 beyond the loop's segments; those columns are left as they are). With
-    ``record`` the ``rec_*`` arrays (one row per sample) receive lane 0's signals.
-    ``n_like``, ``m_like``, ``nn_like`` and ``mn_like`` are tuples of n, m, n * n
-    and m * n zeros: their lengths, part of their types,
-    make the shape a compile-time constant (see :func:`kernel`).
+    The observer is the step ``obs_step`` (``STEP_*`` of
+    :mod:`smartbeam_cli.observers.base`) with state ``w`` of NO entries, ``H``
+    (NV, NO), ``Aw`` (NO, NO), ``Bw`` (NO,), ``M`` and ``G`` (NO, NV), the
+    disturbance-estimate rows ``Dprev`` and ``Dff`` (NO,) (used if ``has_dh`` and
+    not super-twisting), ``vector`` (the NV channels are the sensors) and ``st`` =
+    (tau, lam, W, rho, C E_tau) of a super-twisting step; ``obs_row`` (NO,) gives
+    the recorded innovation. The controller is ``ctrl_step`` (``STEP_*`` of
+    :mod:`smartbeam_cli.controllers.base`), ``sliding`` whether ``s`` is recorded.
+    The standard-normal noise, scaled here by ``std``, comes from ``noise`` of shape
+    (>= L, N + 1, m), each run's draw contiguous as numpy fills it, or, if ``rng``
+    has columns, is drawn here from each run's generator (``rng`` (STATE_ROWS, >= L)
+    and the ziggurat tables ``zig_*``, see :mod:`smartbeam_cli._noise`) in the same
+    order. ``metrics`` (L, len(METRICS)) and ``status`` (L, 3) = (failed sample or
+    -1, block, reason). ``seg_ise`` (L, S) receives each run's sum of y(k)^2 over
+    each excitation segment, whose exclusive end samples are ``seg_end`` (S,)
+    (padded with -1 beyond the loop's segments; those columns are left as they
+    are). With ``record`` the ``rec_*`` arrays (one row per sample) receive lane 0's
+    signals. The ``*_like`` tuples of zeros have the lengths n, m, n * n, m * n, NO,
+    NO * NO, NV and NO * NV: part of their types, they make the shape a
+    compile-time constant (see :func:`kernel`).
     """
-    NS, NM = len(n_like), len(m_like)
+    NS, NM, NO, NV = len(n_like), len(m_like), len(o_like), len(v_like)
     N = d.shape[0]
     L = metrics.shape[0]
     if L > LANES:
         raise ValueError("run_lanes simulates at most LANES runs")
-    tau, lam, W, rho, CE = st[0], st[1], st[2], st[3], st[4]
-    hosm, dsmc = obs_kind == HOSM, ctrl_kind == DSMC
+    tau, lam, Wst, rho, CE = st[0], st[1], st[2], st[3], st[4]
+    twist = obs_step == STEP_SUPER_TWISTING
+    current = obs_step == STEP_LINEAR_CURRENT
+    linear_dh = has_dh and not twist
+    feedback = ctrl_step == STEP_FEEDBACK
     lim = min(bound, _BIG)
     Phi_t, rows_t = _fixed(Phi.ravel(), nn_like), _fixed(rows.ravel(), mn_like)
     Gam_t, Ed_t, Cy_t = _fixed(Gam, n_like), _fixed(Ed, n_like), _fixed(Cy, n_like)
-    obs_t, c_t, F_t = (_fixed(obs_row, n_like), _fixed(c, n_like),
-                       _fixed(F, n_like))
-    Gn_t = _fixed(Gn, n_like)
-    gain_t = _fixed(Gl if hosm else Ke, n_like)
+    c_t, F_t = _fixed(c, n_like), _fixed(F, n_like)
+    obs_t, Bw_t = _fixed(obs_row, o_like), _fixed(Bw, o_like)
+    Dp_t, Df_t = _fixed(Dprev, o_like), _fixed(Dff, o_like)
+    Aw_t = _fixed(Aw.ravel(), oo_like)
+    H_t, M_t, G_t = (_fixed(H.ravel(), ov_like), _fixed(M.ravel(), ov_like),
+                     _fixed(G.ravel(), ov_like))
     std_t, w_t = _fixed(std, m_like), _fixed(weights, m_like)
     # Every per-run value is a row of one array S (row, lane), at a row that is a
     # compile-time constant: LLVM then proves that no pass over the lanes writes a
     # row it also reads at another lane, and vectorises without run-time alias
     # checks. With an array per signal the fused pass needed 512-1024 checks, over
     # LLVM's limit of 128: it stayed scalar unless that limit was raised.
-    X, PRIOR, X_NEXT, PRIOR_NEXT = 0, NS, 2 * NS, 3 * NS  # n rows each
-    EPS, Z = 4 * NS, 4 * NS + NM  # m rows each
-    Y_MEAS = 4 * NS + 2 * NM
-    INN, TAU_V, U, S_VAL = Y_MEAS + 1, Y_MEAS + 2, Y_MEAS + 3, Y_MEAS + 4
-    R_TMP, Z_INT, D_EST, BAD = Y_MEAS + 5, Y_MEAS + 6, Y_MEAS + 7, Y_MEAS + 8
+    X, OW = 0, NS  # plant state (n rows), observer state w (NO rows)
+    X_NEXT, W_NEXT, XH = NS + NO, 2 * NS + NO, 2 * NS + 2 * NO  # XH: corrected w
+    EPS = 2 * NS + 3 * NO  # m rows
+    Z = EPS + NM  # m rows
+    V, RES = Z + NM, Z + NM + NV  # NV rows each: injection, post-correction residual
+    Y_MEAS = RES + NV
+    INN, U, S_VAL, R_TMP = Y_MEAS + 1, Y_MEAS + 2, Y_MEAS + 3, Y_MEAS + 4
+    Z_INT, D_EST, D_FF, BAD = Y_MEAS + 5, Y_MEAS + 6, Y_MEAS + 7, Y_MEAS + 8
     ISE, IAE, INN_ISE, INN_IAE = Y_MEAS + 9, Y_MEAS + 10, Y_MEAS + 11, Y_MEAS + 12
     EX2, OUT_ISE, OUT_IAE = Y_MEAS + 13, Y_MEAS + 14, Y_MEAS + 15
     MAX_Y, MAX_U, DH2, SEG = Y_MEAS + 16, Y_MEAS + 17, Y_MEAS + 18, Y_MEAS + 19
-    S = np.zeros((Y_MEAS + 20, LANES))  # TAU_V stays 0 for Luenberger
-    for i in range(NS):
-        for ln in range(L):
+    S = np.zeros((Y_MEAS + 20, LANES))  # V stays 0 in prediction form
+    for ln in range(L):
+        for i in range(NS):
             S[X + i, ln] = x0[i]
-            S[PRIOR + i, ln] = xh0[i]
+        for i in range(NO):
+            S[OW + i, ln] = wh0[i]
     x_hat = np.empty(NS)
     ok = np.ones(L, dtype=np.bool_)
     scratch = np.empty(L, np.uint64)
@@ -273,41 +269,62 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
         for i in range(NM):
             _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw,
                          S[EPS + i, :L], scratch, fast)
-        _measure(S, L, X, PRIOR, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t)
-        if hosm:
-            _st_lanes(S, L, INN, Z_INT, TAU_V, R_TMP, tau, lam, W, rho)
+        _measure(S, L, X, OW, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t)
+        # The observer's correction: XH = w + M V.
+        if twist:
+            _st_lanes(S, L, INN, Z_INT, V, R_TMP, tau, lam, Wst, rho)
             if k > 0:
                 _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[k - 1])
                 if record:
                     rec_dh[k - 1] = S[D_EST, 0]
+            for ln in range(L):
+                S[D_FF, ln] = S[D_EST, ln]  # 0 before the first estimate
+        elif current:
+            _innovation_lanes(S, L, OW, V, Z, Y_MEAS, H_t, NO, NV, vector)
+        if obs_step == STEP_PREDICTION:
+            for i in range(NO):
+                for ln in range(L):
+                    S[XH + i, ln] = S[OW + i, ln]
+        else:
+            _injection_lanes(S, L, OW, XH, V, M_t, NO, NV)
+        if linear_dh:
+            _row_lanes(S, L, XH, D_FF, Df_t, NO)
+            if k > 0:
+                _row_lanes(S, L, XH, D_EST, Dp_t, NO)
+                for ln in range(L):
+                    S[DH2, ln] += (S[D_EST, ln] - d[k - 1]) ** 2
+                if record:
+                    rec_dh[k - 1] = S[D_EST, 0]
+        # The residual after correction, which the prediction feeds back.
+        for j in range(NV):
+            for ln in range(L):
+                p = H_t[j * NO] * S[XH, ln]
+                for i in range(1, NO):
+                    p += H_t[j * NO + i] * S[XH + i, ln]
+                S[RES + j, ln] = p - (S[Z + j, ln] if vector else S[Y_MEAS, ln])
         if record:
             for i in range(NS):
                 rec_x[k, i] = S[X + i, 0]
-        # Correct, control, predict, advance the plant and accumulate the metrics:
-        # one pass over the runs. It reads X and PRIOR and writes only other rows
-        # (x_hat is not stored: each use recomputes it from PRIOR), so that the runs
-        # are independent and LLVM vectorises the pass.
+        # Control, predict, advance the plant and accumulate the metrics: one pass
+        # over the runs. It reads rows that it does not write, so that the runs are
+        # independent and LLVM vectorises the pass.
         for ln in range(L):
-            tv = S[TAU_V, ln]
-            s = c_t[0] * _x_hat(S, PRIOR, 0, ln, tv, Gn_t)
-            ux = F_t[0] * _x_hat(S, PRIOR, 0, ln, tv, Gn_t)
-            ey = obs_t[0] * _x_hat(S, PRIOR, 0, ln, tv, Gn_t)
+            s = c_t[0] * S[XH, ln]
+            ux = F_t[0] * S[XH, ln]
             for j in range(1, NS):
-                s += c_t[j] * _x_hat(S, PRIOR, j, ln, tv, Gn_t)
-                ux += F_t[j] * _x_hat(S, PRIOR, j, ln, tv, Gn_t)
-                ey += obs_t[j] * _x_hat(S, PRIOR, j, ln, tv, Gn_t)
+                s += c_t[j] * S[XH + j, ln]
+                ux += F_t[j] * S[XH + j, ln]
             sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
             feed = (d_gain * dk if ff == FF_MEASURED
-                    else (d_gain * S[D_EST, ln] if ff == FF_ESTIMATED else 0.0))
-            uk = ux + gamma * sgn + feed if dsmc else 0.0
+                    else (d_gain * S[D_FF, ln] if ff == FF_ESTIMATED else 0.0))
+            uk = ux + gamma * sgn + feed if feedback else 0.0
             S[U, ln] = uk
             S[S_VAL, ln] = s
-            ey = ey - S[Y_MEAS, ln]
             y = Cy_t[0] * S[X, ln]
-            yh = Cy_t[0] * _x_hat(S, PRIOR, 0, ln, tv, Gn_t)
+            yh = Cy_t[0] * S[XH, ln]
             for j in range(1, NS):
                 y += Cy_t[j] * S[X + j, ln]
-                yh += Cy_t[j] * _x_hat(S, PRIOR, j, ln, tv, Gn_t)
+                yh += Cy_t[j] * S[XH + j, ln]
             err = yh - y
             S[ISE, ln] += err * err
             S[IAE, ln] += abs(err)
@@ -323,28 +340,33 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
             flag = not abs(uk) <= _BIG
             e2 = S[EX2, ln]
             for i in range(NS):
-                xh_i = _x_hat(S, PRIOR, i, ln, tv, Gn_t)
+                xh_i = S[XH + i, ln]
                 e2 += (xh_i - S[X + i, ln]) ** 2
-                a = Phi_t[i * NS] * _x_hat(S, PRIOR, 0, ln, tv, Gn_t)
                 b = Phi_t[i * NS] * S[X, ln]
                 for j in range(1, NS):
-                    a += Phi_t[i * NS + j] * _x_hat(S, PRIOR, j, ln, tv, Gn_t)
                     b += Phi_t[i * NS + j] * S[X + j, ln]
-                S[PRIOR_NEXT + i, ln] = a + uk * Gam_t[i] - ey * gain_t[i]
                 xn = b + uk * Gam_t[i] + dk * Ed_t[i]
                 S[X_NEXT + i, ln] = xn
                 flag = flag | (not abs(xh_i) <= lim) | (not abs(xn) <= lim)
+            for i in range(NO):
+                a = Aw_t[i * NO] * S[XH, ln]
+                for j in range(1, NO):
+                    a += Aw_t[i * NO + j] * S[XH + j, ln]
+                a = a + uk * Bw_t[i]
+                for j in range(NV):
+                    a = a - S[RES + j, ln] * G_t[i * NV + j]
+                S[W_NEXT + i, ln] = a
             S[EX2, ln] = e2
             S[BAD, ln] = 1.0 if flag else 0.0
         if record:
             for i in range(NS):
-                rec_xh[k, i] = _x_hat(S, PRIOR, i, 0, S[TAU_V, 0], Gn_t)
+                rec_xh[k, i] = S[XH + i, 0]
             for i in range(NM):
                 rec_z[k, i] = S[Z + i, 0]
             rec_ym[k] = S[Y_MEAS, 0]
             rec_u[k] = S[U, 0]
             rec_inn[k] = S[INN, 0]
-            if dsmc:
+            if sliding:
                 rec_s[k] = S[S_VAL, 0]
         if seg < seg_end.shape[0] and k + 1 == seg_end[seg]:
             # The segment's last sample: its sum is complete (rare, outside the fused pass).
@@ -358,27 +380,35 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
         if any_bad:
             for ln in range(L):
                 if S[BAD, ln] != 0.0 and ok[ln]:
-                    tv = S[TAU_V, ln]
                     for i in range(NS):
-                        x_hat[i] = _x_hat(S, PRIOR, i, ln, tv, Gn_t)
+                        x_hat[i] = S[XH + i, ln]
                     block, reason = _fail(x_hat, S[U, ln], S[X_NEXT:X_NEXT + NS, ln], bound)
                     ok[ln] = False
                     status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
                     alive -= 1
         if alive == 0:
             break
-        for i in range(NS):
-            for ln in range(L):
+        for ln in range(L):
+            for i in range(NS):
                 S[X + i, ln] = S[X_NEXT + i, ln]
-                S[PRIOR + i, ln] = S[PRIOR_NEXT + i, ln]
-    if hosm and alive > 0:
+            for i in range(NO):
+                S[OW + i, ln] = S[W_NEXT + i, ln]
+    if has_dh and alive > 0:
         # One more measurement and correction give the estimate of the last d.
         for i in range(NM):
             _noise_lanes(noise, N, i, rng, zig_w, zig_k, zig_f, draw,
                          S[EPS + i, :L], scratch, fast)
-        _measure(S, L, X, PRIOR, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t)
-        _st_lanes(S, L, INN, Z_INT, TAU_V, R_TMP, tau, lam, W, rho)
-        _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[N - 1])
+        _measure(S, L, X, OW, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t)
+        if twist:
+            _st_lanes(S, L, INN, Z_INT, V, R_TMP, tau, lam, Wst, rho)
+            _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[N - 1])
+        else:
+            if current:
+                _innovation_lanes(S, L, OW, V, Z, Y_MEAS, H_t, NO, NV, vector)
+            _injection_lanes(S, L, OW, XH, V, M_t, NO, NV)  # V = 0 in prediction form
+            _row_lanes(S, L, XH, D_EST, Dp_t, NO)
+            for ln in range(L):
+                S[DH2, ln] += (S[D_EST, ln] - d[N - 1]) ** 2
         if record:
             rec_dh[N - 1] = S[D_EST, 0]
     for ln in range(L):
@@ -397,23 +427,32 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_kind, Ke, Gl, G
         metrics[ln, 6] = S[OUT_IAE, ln]
         metrics[ln, 7] = S[MAX_Y, ln]
         metrics[ln, 8] = S[MAX_U, ln]
-        metrics[ln, 9] = math.sqrt(S[DH2, ln] / N) if hosm else np.nan
+        metrics[ln, 9] = math.sqrt(S[DH2, ln] / N) if has_dh else np.nan
         metrics[ln, 10] = N
+
+
+#: The loop-level arguments of run_lanes, in order (those that batch packs per loop).
+LOOP_ARGS = ("Phi", "Gam", "Ed", "Cy", "rows", "std", "weights", "obs_row", "obs_step",
+             "vector", "has_dh", "H", "Aw", "Bw", "M", "G", "Dprev", "Dff", "st", "ctrl_step",
+             "sliding", "ff", "c", "F", "gamma", "d_gain", "x0", "wh0", "bound", "d",
+             "seg_end")
 
 
 @nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
 def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std, weights,
-               obs_row, obs_kind, Ke, Gl, Gn, st, ctrl_kind, ff, c, F, gamma, d_gain, x0,
-               xh0, bound, d, seg_end, noise, rng, zig_w, zig_k, zig_f, metrics, seg_ise,
-               status, n_like, m_like, nn_like, mn_like):
+               obs_row, obs_step, vector, has_dh, H, Aw, Bw, M, G, Dprev, Dff, st, ctrl_step,
+               sliding, ff, c, F, gamma, d_gain, x0, wh0, bound, d, seg_end, noise, rng, zig_w,
+               zig_k, zig_f, metrics, seg_ise, status, n_like, m_like, nn_like, mn_like,
+               o_like, oo_like, v_like, ov_like):
     """Run blocks of runs in parallel.
 
     Block ``i`` is runs ``block_start[i] : block_start[i] + block_size[i]`` of
-    ``metrics`` and ``status``, all of loop ``block_loop[i]``, with noise
-    ``noise[i]`` of shape (LANES, N + 1, m) or, if ``rng`` (blocks, STATE_ROWS,
-    LANES) has columns, drawn from the generators ``rng[i]`` (see run_lanes, also
-    for the ``*_like`` shape tuples). Each block's generators are contiguous: a
-    strided slice of one array for all runs made the loop 1.45x slower.
+    ``metrics`` and ``status``, all of loop ``block_loop[i]`` (the loop arguments
+    have a leading loop axis), with noise ``noise[i]`` of shape (LANES, N + 1, m)
+    or, if ``rng`` (blocks, STATE_ROWS, LANES) has columns, drawn from the
+    generators ``rng[i]`` (see run_lanes, also for the ``*_like`` shape tuples).
+    Each block's generators are contiguous: a strided slice of one array for all
+    runs made the loop 1.45x slower.
     """
     empty1 = np.empty(0)
     empty2 = np.empty((0, 0))
@@ -422,26 +461,29 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
         s = block_start[i]
         e = s + block_size[i]
         run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], rows[j], std[j], weights[j], obs_row[j],
-                  obs_kind[j], Ke[j], Gl[j], Gn[j], st[j], ctrl_kind[j], ff[j], c[j], F[j],
-                  gamma[j], d_gain[j], x0[j], xh0[j], bound[j], d[j], seg_end[j], noise[i],
-                  rng[i], zig_w, zig_k, zig_f, metrics[s:e], seg_ise[s:e], status[s:e], False,
-                  empty2, empty2, empty2, empty1, empty1, empty1, empty1, empty1, n_like, m_like,
-                  nn_like, mn_like)
-
+                  obs_step[j], vector[j], has_dh[j], H[j], Aw[j], Bw[j], M[j], G[j], Dprev[j],
+                  Dff[j], st[j], ctrl_step[j], sliding[j], ff[j], c[j], F[j], gamma[j],
+                  d_gain[j], x0[j], wh0[j], bound[j], d[j], seg_end[j], noise[i], rng[i],
+                  zig_w, zig_k, zig_f, metrics[s:e], seg_ise[s:e], status[s:e], False, empty2,
+                  empty2, empty2, empty1, empty1, empty1, empty1, empty1, n_like, m_like,
+                  nn_like, mn_like, o_like, oo_like, v_like, ov_like)
 
 
 @cache
-def kernel(n: int, m: int) -> Kernel:
-    """The compiled loop for loops of ``n`` states and ``m`` sensors.
+def kernel(n: int, m: int, no: int | None = None, nv: int = 1) -> Kernel:
+    """The compiled loop for loops of ``n`` states, ``m`` sensors and observer shape.
 
-    ``n`` and ``m`` are compile-time constants of the compiled code (the lengths of
-    tuples it is passed; numba compiles and caches each shape once). That lets
-    numba unroll the loops over states and sensors and keep the loop's matrices in
-    registers (tuples), so that each stage of a sample is one loop over the runs
-    that LLVM vectorises: 1.4-1.5x faster per run-sample than a loop per
-    matrix-vector product, which LLVM could not fuse.
+    ``no`` is the observer's number of states (default ``n``) and ``nv`` its number
+    of measurement channels (1, or ``m`` for a vector measurement). They are
+    compile-time constants of the compiled code (the lengths of tuples it is
+    passed; numba compiles and caches each shape once). That lets numba unroll the
+    loops over states and sensors and keep the loop's matrices in registers
+    (tuples), so that each stage of a sample is one loop over the runs that LLVM
+    vectorises: 1.4-1.5x faster per run-sample than a loop per matrix-vector
+    product, which LLVM could not fuse.
     """
-    like = tuple((0.0,) * k for k in (n, m, n * n, m * n))
+    no = n if no is None else no
+    like = tuple((0.0,) * k for k in (n, m, n * n, m * n, no, no * no, nv, no * nv))
 
     def with_shape(dispatcher):
         @wraps(dispatcher.py_func)

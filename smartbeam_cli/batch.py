@@ -29,12 +29,10 @@ import numpy as np
 from smartbeam_cli import _kernel as K
 from smartbeam_cli import _noise
 from smartbeam_cli.baseline import attenuation, baseline
-from smartbeam_cli.controllers import ReachingLawDSMC
 from smartbeam_cli.engine import LoopCase, SimulationResult
 from smartbeam_cli.errors import DesignError, SimulationError
 from smartbeam_cli.fusion import MinimumVarianceFusion
 from smartbeam_cli.metrics import BASE_METRICS, metric_names
-from smartbeam_cli.observers import HOSMObserver, LuenbergerObserver
 
 #: Runs simulated per call of the kernel: bounds the memory of the noise draws where
 #: numpy draws them (chunk x (N + 1) x m doubles: 16 MB for 1000 samples and 2
@@ -84,27 +82,56 @@ class BatchResult:
         return [dict(zip(self.names, map(float, row), strict=True)) for row in self.metrics]
 
 
+def _shape(case: LoopCase) -> tuple[int, int, int, int, int]:
+    """``(n, m, N, NO, NV)``: the compiled loop a case needs (see :func:`_kernel.kernel`)."""
+    loop = case.loop
+    pack = loop.observer.packing()
+    n = loop.plant.n
+    no = pack["Aw"].shape[0]
+    # Observers with a disturbance model share one shape (n + 2): padding w with zeros
+    # changes no number, and each shape costs ~20 s of compiling on first use.
+    no = n if no == n else n + 2 * ((no - n + 1) // 2)
+    return n, len(loop.sensors), len(case.disturbance), no, pack["H"].shape[0]
+
+
+def _padded(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``a`` in the top-left corner of zeros of ``shape``."""
+    out = np.zeros(shape)
+    out[tuple(slice(0, k) for k in a.shape)] = a
+    return out
+
+
 class _Packed:
-    """Loop-level arrays of a list of LoopCases, first axis the loop."""
+    """Loop-level arrays of a list of LoopCases of one shape, first axis the loop.
+
+    Each block describes its compiled step (``packing()`` of the observer and the
+    controller); this class only lays the steps out as the kernel's arguments
+    (:data:`smartbeam_cli._kernel.LOOP_ARGS`).
+    """
 
     def __init__(self, cases: Sequence[LoopCase]):
         if not cases:
             raise DesignError("a batch needs at least one loop")
-        shapes = {(c.loop.plant.n, len(c.loop.sensors), len(c.disturbance)) for c in cases}
+        shapes = {_shape(c) for c in cases}
         if len(shapes) != 1:
-            raise DesignError("loops of one batch must share the number of states, sensors "
-                              f"and samples; got (n, m, N) = {sorted(shapes)}")
-        (n, m, N), = shapes
+            raise DesignError("loops packed together must share the number of states, "
+                              f"sensors, samples and the observer's shape; got {sorted(shapes)}")
+        (n, m, N, no, nv), = shapes
         L = len(cases)
-        self.n, self.m, self.N = n, m, N
+        self.n, self.m, self.N, self.no, self.nv = n, m, N, no, nv
         z = np.zeros
         self.Phi, self.Gam, self.Ed, self.Cy = z((L, n, n)), z((L, n)), z((L, n)), z((L, n))
         self.rows, self.std, self.weights = z((L, m, n)), z((L, m)), z((L, m))
-        self.obs_row, self.obs_kind = z((L, n)), z(L, dtype=np.int64)
-        self.Ke, self.Gl, self.Gn, self.st = z((L, n)), z((L, n)), z((L, n)), z((L, 5))
-        self.ctrl_kind, self.ff = z(L, dtype=np.int64), z(L, dtype=np.int64)
+        self.obs_row, self.obs_step = z((L, no)), z(L, dtype=np.int64)
+        self.vector, self.has_dh = z(L, dtype=np.bool_), z(L, dtype=np.bool_)
+        self.H, self.Aw, self.Bw = z((L, nv, no)), z((L, no, no)), z((L, no))
+        self.M, self.G, self.Dprev, self.Dff = z((L, no, nv)), z((L, no, nv)), z((L, no)), z(
+            (L, no))
+        self.st = z((L, 5))
+        self.ctrl_step, self.sliding, self.ff = (z(L, dtype=np.int64), z(L, dtype=np.bool_),
+                                                 z(L, dtype=np.int64))
         self.c, self.F, self.gamma, self.d_gain = z((L, n)), z((L, n)), z(L), z(L)
-        self.x0, self.xh0, self.bound, self.d = z((L, n)), z((L, n)), z(L), z((L, N))
+        self.x0, self.wh0, self.bound, self.d = z((L, n)), z((L, no)), z(L), z((L, N))
         self.n_segments = max(len(c.segments) for c in cases)
         self.seg_end = np.full((L, self.n_segments), -1, dtype=np.int64)
         for j, case in enumerate(cases):
@@ -113,30 +140,26 @@ class _Packed:
     def _fill(self, j: int, case: LoopCase) -> None:
         loop = case.loop
         p = loop.plant
+        no, nv = self.no, self.nv
         self.Phi[j], self.Gam[j], self.Ed[j], self.Cy[j] = p.Phi, p.Gamma[:, 0], p.E_d[:, 0], p.C[0]
         self.rows[j] = loop.sensors.rows
         self.std[j] = np.sqrt(loop.sensors.variances)
         self.weights[j] = loop.observer_input.weights
-        self.obs_row[j] = loop.observer_input.row
-        obs = loop.observer
-        if isinstance(obs, HOSMObserver):
-            self.obs_kind[j] = K.HOSM
-            self.Gl[j], self.Gn[j] = obs.Gl, obs.Gn
-            self.st[j] = (obs.tau, obs.lam, obs.W, obs.rho, obs.CE)
-        elif isinstance(obs, LuenbergerObserver):
-            self.obs_kind[j] = K.LUENBERGER
-            self.Ke[j] = obs.Ke
-        else:
-            raise DesignError(f"the batch engine has no kernel for {type(obs).__name__}")
-        ctrl = loop.controller
-        if isinstance(ctrl, ReachingLawDSMC):
-            self.ctrl_kind[j] = K.DSMC
-            self.c[j], self.F[j], self.gamma[j], self.d_gain[j] = (
-                ctrl.c, ctrl.F, ctrl.gamma, ctrl.d_gain)
-        else:
-            self.ctrl_kind[j] = K.OPEN
-        self.ff[j] = _FF[ctrl.feedforward]
-        self.x0[j], self.xh0[j] = case.x0, case.x_hat0
+        self.obs_row[j] = _padded(np.asarray(loop.observer_input.row), (no,))
+        obs = loop.observer.packing()
+        self.obs_step[j], self.vector[j] = obs["step"], obs["vector"]
+        self.has_dh[j] = obs["has_estimate"]
+        self.H[j], self.Aw[j] = _padded(obs["H"], (nv, no)), _padded(obs["Aw"], (no, no))
+        self.Bw[j] = _padded(obs["Bw"], (no,))
+        self.M[j], self.G[j] = _padded(obs["M"], (no, nv)), _padded(obs["G"], (no, nv))
+        self.Dprev[j], self.Dff[j] = _padded(obs["Dprev"], (no,)), _padded(obs["Dff"], (no,))
+        self.st[j] = obs["st"]
+        ctrl = loop.controller.packing(self.n)
+        self.ctrl_step[j], self.sliding[j] = ctrl["step"], ctrl["sliding"]
+        self.c[j], self.F[j] = ctrl["c"], ctrl["F"]
+        self.gamma[j], self.d_gain[j] = ctrl["gamma"], ctrl["d_gain"]
+        self.ff[j] = _FF[loop.controller.feedforward]
+        self.x0[j], self.wh0[j] = case.x0, _padded(np.asarray(case.x_hat0), (no,))
         self.bound[j] = case.state_bound
         self.d[j] = case.disturbance
         ends = np.asarray(case.segments, dtype=np.int64)
@@ -145,13 +168,13 @@ class _Packed:
         self.seg_end[j, :len(ends)] = ends
 
     def loop_args(self):
-        return (self.Phi, self.Gam, self.Ed, self.Cy, self.rows, self.std, self.weights,
-                self.obs_row, self.obs_kind, self.Ke, self.Gl, self.Gn, self.st,
-                self.ctrl_kind, self.ff, self.c, self.F, self.gamma, self.d_gain, self.x0,
-                self.xh0, self.bound, self.d, self.seg_end)
+        return tuple(getattr(self, name) for name in K.LOOP_ARGS)
 
     def one(self, j: int):
         return tuple(a[j] for a in self.loop_args())
+
+    def kernel(self) -> K.Kernel:
+        return K.kernel(self.n, self.m, self.no, self.nv)
 
 
 def _draw(seeds, N: int, m: int, out: np.ndarray) -> None:
@@ -211,7 +234,8 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
     Parameters
     ----------
     cases : sequence of LoopCase
-        The distinct loops; they must share ``n``, the number of sensors and ``N``.
+        The distinct loops. Loops of one shape (states, sensors, samples, observer
+        states and channels) run together; each shape has its own compiled loop.
     seeds : sequence of int
         One noise seed per run.
     loop_index : sequence of int, optional
@@ -228,7 +252,8 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
         A failed run (non-finite or out-of-bound signal) has NaN metrics and a
         message; the others are unaffected.
     """
-    packed = _Packed(cases)
+    if not cases:
+        raise DesignError("a batch needs at least one loop")
     jobs = (os.cpu_count() or 1) if jobs is None else jobs
     seeds = _seed_array(seeds)
     B = len(seeds)
@@ -236,6 +261,32 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
         loop_index, dtype=np.int64)
     if index.shape != (B,) or (B and (index.min() < 0 or index.max() >= len(cases))):
         raise DesignError("loop_index must give one valid case per seed")
+    shapes = [_shape(c) for c in cases]
+    if len(set(shapes)) == 1:
+        return _simulate_shape(cases, seeds, index, jobs)
+    # Loops of different shapes run through their own compiled loops, one after another.
+    names = metric_names(max(len(c.segments) for c in cases))
+    metrics = np.full((B, len(names)), np.nan)
+    failed = np.full(B, -1, dtype=np.int64)
+    messages = [None] * B
+    for shape in dict.fromkeys(shapes):
+        members = [j for j, sh in enumerate(shapes) if sh == shape]
+        runs = np.flatnonzero(np.isin(index, members))
+        if not len(runs):
+            continue
+        local = np.searchsorted(members, index[runs])
+        part = _simulate_shape([cases[j] for j in members], seeds[runs], local, jobs)
+        metrics[np.ix_(runs, [names.index(x) for x in part.names])] = part.metrics
+        failed[runs] = part.failed_sample
+        for r, message in zip(runs, part.messages, strict=True):
+            messages[r] = message
+    return BatchResult(metrics, failed, messages, names)
+
+
+def _simulate_shape(cases, seeds, index, jobs) -> BatchResult:
+    """:func:`simulate_batch` of loops that share one compiled loop (:func:`_shape`)."""
+    packed = _Packed(cases)
+    B = len(seeds)
     # Runs of one loop are simulated side by side in blocks of LANES; a block
     # never mixes loops, so runs are grouped by loop first (order restores them).
     order = np.argsort(index, kind="stable")
@@ -252,7 +303,7 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
     per_chunk = max(1, CHUNK // K.LANES)
     chunks = [blocks[i: i + per_chunk] for i in range(0, len(blocks), per_chunk)]
     tables = _noise.tables()
-    run_blocks = K.kernel(packed.n, m).run_blocks
+    run_blocks = packed.kernel().run_blocks
     if tables is not None:
         state = _generator_states(sorted_seeds)
         for chunk in chunks:
@@ -369,7 +420,7 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
     x, x_hat, z = np.zeros((N, n)), np.zeros((N, n)), np.zeros((N, m))
     y_meas, u, s = np.zeros(N), np.zeros(N), np.full(N, np.nan)
     d_hat, innovation = np.full(N, np.nan), np.zeros(N)
-    K.kernel(n, m).run_lanes(*packed.one(0), noise, _NO_STATE, *_NO_TABLES, metrics, seg_ise,
+    packed.kernel().run_lanes(*packed.one(0), noise, _NO_STATE, *_NO_TABLES, metrics, seg_ise,
                              status, True, x, x_hat, z, y_meas, u, s, d_hat, innovation)
     status = status[0]
     if status[0] >= 0:

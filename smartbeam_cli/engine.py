@@ -191,23 +191,26 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
     row = loop.observer_input.row
     d_estimate = 0.0  # feed-forward estimate of d(k) before any is known
 
+    source = loop.observer_input
     for k in range(N):
         z[k] = loop.sensors.measure(x[k], noise[k])
-        y_meas[k] = loop.observer_input.combine(z[k])
+        y_meas[k] = source.combine(z[k])
+        mu = source.measurement(z[k])  # y_meas, or every sensor for a vector observer
         innovation[k] = obs.prior(state) @ row - y_meas[k]
-        state, x_hat[k] = obs.correct(state, y_meas[k])
-        if k > 0 and obs.has_disturbance_estimate:
-            d_hat[k - 1] = obs.disturbance_estimate(state)
-            d_estimate = d_hat[k - 1]  # best available estimate of d(k) is that of d(k-1)
+        state, x_hat[k] = obs.correct(state, mu)
+        if obs.has_disturbance_estimate:
+            if k > 0:
+                d_hat[k - 1] = obs.disturbance_estimate(state)
+            d_estimate = obs.disturbance_feedforward(state, k)
         d_ff = d[k] if ctrl.feedforward == "measured" else d_estimate
         u[k], s[k] = ctrl.control(x_hat[k], d_ff)
-        state = obs.predict(state, x_hat[k], y_meas[k], u[k])
+        state = obs.predict(state, x_hat[k], mu, u[k])
         x[k + 1] = plant.step(x[k], u[k], d[k])
         _check(k, plant.tau, state_bound, x_hat=x_hat[k], u=u[k], x=x[k + 1])
 
     if obs.has_disturbance_estimate:
         z_last = loop.sensors.measure(x[N], noise[N])
-        state, _ = obs.correct(state, loop.observer_input.combine(z_last))
+        state, _ = obs.correct(state, source.measurement(z_last))
         d_hat[N - 1] = obs.disturbance_estimate(state)
 
     return SimulationResult(

@@ -17,13 +17,13 @@ import scipy
 
 from smartbeam_cli import __version__
 from smartbeam_cli._json import complex_list, finite_or_none
-from smartbeam_cli.controllers import OpenLoop, ReachingLawDSMC
+from smartbeam_cli.controllers import LQR, OpenLoop, ReachingLawDSMC, StateFeedback
 from smartbeam_cli.engine import Loop, LoopCase, SimulationResult, simulate
 from smartbeam_cli.errors import DesignError, SimulationError, SmartbeamError
 from smartbeam_cli.excitation import Chirp, FileSignal, RandomNoise, Schedule, Segment
-from smartbeam_cli.fusion import MinimumVarianceFusion, SingleSensor
+from smartbeam_cli.fusion import MinimumVarianceFusion, SingleSensor, VectorMeasurement
 from smartbeam_cli.metrics import compute_metrics, definition
-from smartbeam_cli.observers import HOSMObserver, LuenbergerObserver
+from smartbeam_cli.observers import HOSMObserver, KalmanObserver, LuenbergerObserver
 from smartbeam_cli.plant import ContinuousPlant, paper_beam
 from smartbeam_cli.scenario import Scenario
 from smartbeam_cli.sensors import Sensor, SensorArray
@@ -110,29 +110,45 @@ def _build(sc: Scenario) -> Experiment:
         # Rows are given in the model's coordinates; the loop runs in the plant's.
         sensors.append(Sensor(s.name, row @ T_inv, s.variance))
     array = SensorArray(sensors)
-    observer_input = (MinimumVarianceFusion(array) if sc.fusion.enabled
-                      else SingleSensor(array, sc.fusion.sensor))
-
     o = sc.observer
+    vector = o.kind == "kalman" and o.measurement == "vector"
+    if vector and not sc.fusion.enabled:
+        raise DesignError("measurement: vector reads every sensor; fusion.enabled: false with "
+                          f"sensor {sc.fusion.sensor!r} contradicts it (set fusion.enabled: "
+                          "true, or measurement: fused)", key="observer.measurement")
+    if vector:
+        observer_input = VectorMeasurement(array)
+    elif sc.fusion.enabled:
+        observer_input = MinimumVarianceFusion(array)
+    else:
+        observer_input = SingleSensor(array, sc.fusion.sensor)
+
+    schedule = Schedule([_segment(s, i, sc.seed) for i, s in enumerate(sc.excitation)])
+    disturbance = schedule.signal(p.tau)
+
     with _designing("observer"):
         if o.kind == "hosm":
             observer = HOSMObserver(plant, observer_input.row, o.A22s, o.lam, o.W, o.rho)
+        elif o.kind == "kalman":
+            observer = _kalman(o, plant, observer_input, disturbance)
         else:
             poles = [complex(x.replace(" ", "")) if isinstance(x, str) else x for x in o.poles]
             observer = LuenbergerObserver(plant, observer_input.row, poles)
 
     c = sc.controller
-    if c.kind == "dsmc":
-        with _designing("controller"):
+    with _designing("controller"):
+        if c.kind == "dsmc":
             controller = ReachingLawDSMC(plant, c.c, c.q_tau, c.eps_tau, c.feedforward)
-        if c.feedforward == "estimated" and not observer.has_disturbance_estimate:
-            raise DesignError(f"the {o.kind} observer gives no disturbance estimate; use "
-                              "feedforward: none or measured", key="controller.feedforward")
-    else:
-        controller = OpenLoop()
-
-    schedule = Schedule([_segment(s, i, sc.seed) for i, s in enumerate(sc.excitation)])
-    disturbance = schedule.signal(p.tau)
+        elif c.kind == "lqr":
+            controller = LQR(plant, c.q_output, c.q_state, c.r, c.feedforward)
+        elif c.kind == "state_feedback":
+            controller = StateFeedback(plant, c.gain)
+        else:
+            controller = OpenLoop()
+    if controller.feedforward == "estimated" and not observer.has_disturbance_estimate:
+        hint = (" or a disturbance model (observer.disturbance)" if o.kind == "kalman" else "")
+        raise DesignError(f"the {o.kind} observer gives no disturbance estimate; use "
+                          f"feedforward: none or measured{hint}", key="controller.feedforward")
     x0 = _vector(p.initial_state, n, "plant.initial_state")
     x_hat0 = _vector(o.initial_estimate, n, "observer.initial_estimate")
     loop = Loop(plant, array, observer_input, observer, controller)
@@ -142,6 +158,34 @@ def _build(sc: Scenario) -> Experiment:
 #: Second word of a random segment's default seed: the segment's stream differs from the
 #: sensor noise's (seeded by the run's seed alone) and from every other segment's.
 DRIVE_STREAM = 0x64726976  # "driv"
+
+
+def process_variance(spec, disturbance: np.ndarray) -> float:
+    """A Kalman spec's process variance, V^2: as given, or ``auto``: the drive's mean power.
+
+    The rule for ``auto`` treats the disturbance drive as white noise of the same
+    power through E_tau: no tuning towards a result, and the same for every scenario.
+    """
+    if spec.process_variance != "auto":
+        return float(spec.process_variance)
+    return float(np.mean(np.square(disturbance))) if len(disturbance) else 0.0
+
+
+def _kalman(spec, plant, observer_input, disturbance) -> KalmanObserver:
+    n = plant.n
+    if spec.Q is not None:
+        Q = np.asarray(spec.Q, dtype=float)
+        if Q.shape != (n, n):
+            raise DesignError(f"Q must be {n} x {n}, got {len(spec.Q)} rows", key="observer.Q")
+    else:
+        E = plant.E_d[:, 0]
+        Q = process_variance(spec, disturbance) * np.outer(E, E) + spec.state_variance * np.eye(n)
+    if observer_input.vector:
+        rows, R = observer_input.rows, observer_input.variances
+    else:
+        rows, R = observer_input.row[None, :], [observer_input.variance]
+    return KalmanObserver(plant, rows, R, observer_input.vector, spec.form, Q, spec.disturbance,
+                          spec.disturbance_variance or 0.0, spec.frequency)
 
 
 def _segment(spec, i: int, scenario_seed: int):

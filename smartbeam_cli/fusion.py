@@ -34,9 +34,16 @@ class ObserverInput(ABC):
     #: Label used in tables ("fused" or a sensor's name).
     label: str
 
+    #: The observer reads every sensor (:meth:`measurement` is ``z`` itself).
+    vector: bool = False
+
     @abstractmethod
     def combine(self, z: np.ndarray) -> np.ndarray:
-        """Return the observer's measurement, shape ``(...)``."""
+        """Return the one measurement recorded as ``y_meas``, shape ``(...)``."""
+
+    def measurement(self, z: np.ndarray) -> np.ndarray:
+        """What the observer reads: :meth:`combine`, or every sensor's ``z`` (vector)."""
+        return self.combine(z)
 
 
 class SingleSensor(ObserverInput):
@@ -65,8 +72,9 @@ class MinimumVarianceFusion(ObserverInput):
 
     def __init__(self, sensors: SensorArray):
         if not np.allclose(sensors.rows, sensors.rows[0], rtol=1e-12, atol=1e-12):
-            raise DesignError("fusion needs every sensor to measure the same output row",
-                              key="fusion.enabled")
+            raise DesignError("fusion needs every sensor to measure the same output row (a "
+                              "Kalman filter with measurement: vector reads sensors of "
+                              "different rows)", key="fusion.enabled")
         information = 1.0 / sensors.variances
         self.variance = float(1.0 / information.sum())  # Eq. 14
         self.weights = information * self.variance
@@ -75,3 +83,31 @@ class MinimumVarianceFusion(ObserverInput):
 
     def combine(self, z: np.ndarray) -> np.ndarray:
         return z @ self.weights
+
+
+class VectorMeasurement(ObserverInput):
+    r"""Every sensor as one vector measurement (``observer.measurement: vector``).
+
+    The observer reads ``z`` itself, with ``R = diag(variances)``; the sensors may
+    measure different rows. What is recorded as ``y_meas`` (and enters the
+    innovation metrics) is the information-weighted combination
+    :math:`\sum_i w_i z_i`, :math:`w_i = R_i^{-1} / \sum_j R_j^{-1}`, of row
+    :math:`\sum_i w_i c_i`: the fused measurement when every row is the same.
+    """
+
+    vector = True
+
+    def __init__(self, sensors: SensorArray):
+        information = 1.0 / sensors.variances
+        self.variance = float(1.0 / information.sum())
+        self.weights = information * self.variance
+        self.row = self.weights @ sensors.rows
+        self.rows = sensors.rows
+        self.variances = sensors.variances
+        self.label = "vector"
+
+    def combine(self, z: np.ndarray) -> np.ndarray:
+        return z @ self.weights
+
+    def measurement(self, z: np.ndarray) -> np.ndarray:
+        return z

@@ -162,6 +162,41 @@ class LuenbergerSpec(_Spec):
         return v
 
 
+class KalmanSpec(_Spec):
+    """Steady-state discrete Kalman filter (DARE), optionally with a disturbance model."""
+
+    kind: Literal["kalman"]
+    form: Literal["current", "prediction"] = Field(
+        "current", description="current: y(k) corrects the estimate before u(k) (as the HOSM "
+                               "observer); prediction: u(k) uses the estimate from y(k-1)")
+    measurement: Literal["fused", "vector"] = Field(
+        "fused", description="fused: the one measurement fusion selects; vector: every sensor, "
+                             "R = diag(variances)")
+    process_variance: NonNegative | Literal["auto"] = Field(
+        "auto", description="variance of a white drive through E_tau, V^2 (auto: the "
+                            "excitation's mean power, mean d^2)")
+    state_variance: NonNegative = Field(0.0, description="added to Q's diagonal")
+    Q: Matrix | None = Field(None, description="full process-noise covariance, n x n, in the "
+                                               "loop's coordinates (replaces the two above)")
+    disturbance: Literal["none", "random_walk", "sinusoid"] = Field(
+        "none", description="disturbance model the state is augmented with (estimates d)")
+    disturbance_variance: NonNegative | None = Field(
+        None, description="variance of the disturbance model's noise, V^2 per sample "
+                          "(required with a model)")
+    frequency: Positive | None = Field(None, description="the sinusoid model's frequency, Hz")
+    initial_estimate: Vector | None = None
+
+    @model_validator(mode="after")
+    def _model_needs(self):
+        if self.disturbance != "none" and self.disturbance_variance is None:
+            raise ValueError(f"disturbance: {self.disturbance} needs disturbance_variance (V^2)")
+        if self.disturbance == "sinusoid" and self.frequency is None:
+            raise ValueError("disturbance: sinusoid needs frequency (Hz)")
+        if self.disturbance != "sinusoid" and self.frequency is not None:
+            raise ValueError("frequency is the sinusoid model's; set disturbance: sinusoid")
+        return self
+
+
 class DSMCSpec(_Spec):
     """Discrete sliding-mode controller with Gao's reaching law (Eqs. 15-20)."""
 
@@ -171,6 +206,24 @@ class DSMCSpec(_Spec):
     eps_tau: NonNegative = Field(description="epsilon * tau (0: no switching, a linear "
                                              "state feedback)")
     feedforward: Literal["none", "estimated", "measured"] = "none"
+
+
+class LQRSpec(_Spec):
+    """Discrete LQR by the DARE: Q = q_output C^T C + q_state I, R = r."""
+
+    kind: Literal["lqr"]
+    q_output: NonNegative = Field(1.0, description="weight of (C x)^2, 1/V^2")
+    q_state: NonNegative = Field(0.0, description="weight of |x|^2 (loop coordinates)")
+    r: Positive = Field(description="weight of u^2, 1/V^2")
+    feedforward: Literal["none", "estimated", "measured"] = "none"
+
+
+class StateFeedbackSpec(_Spec):
+    """A user's own gain: u = -K x_hat."""
+
+    kind: Literal["state_feedback"]
+    gain: Vector = Field(description="K, n entries, in the loop's coordinates (canonical "
+                                     "when plant.canonical)")
 
 
 class OpenLoopSpec(_Spec):
@@ -241,7 +294,8 @@ class FileSpec(_Spec):
 AnySegmentSpec = Annotated[SegmentSpec | ImpulseSpec | ChirpSpec | RandomSpec | FileSpec,
                            Field(discriminator="kind")]
 #: Discriminator tags pydantic puts into error locations (dropped when naming a key).
-_TAGS = {"hosm", "luenberger", "dsmc", "none", "sine", "constant", "step", "zero", "impulse",
+_TAGS = {"hosm", "luenberger", "kalman", "dsmc", "lqr", "state_feedback", "none", "sine",
+         "constant", "step", "zero", "impulse",
          "chirp", "random", "file"}
 
 
@@ -254,8 +308,9 @@ class Scenario(_Spec):
     plant: PlantSpec
     sensors: Annotated[list[SensorSpec], Field(min_length=1, max_length=MAX_DIMENSION)]
     fusion: FusionSpec
-    observer: Annotated[HOSMSpec | LuenbergerSpec, Field(discriminator="kind")]
-    controller: Annotated[DSMCSpec | OpenLoopSpec, Field(discriminator="kind")]
+    observer: Annotated[HOSMSpec | LuenbergerSpec | KalmanSpec, Field(discriminator="kind")]
+    controller: Annotated[DSMCSpec | LQRSpec | StateFeedbackSpec | OpenLoopSpec,
+                          Field(discriminator="kind")]
     excitation: Annotated[list[AnySegmentSpec], Field(min_length=1, max_length=10_000)]
 
     @field_validator("controller", mode="before")

@@ -131,10 +131,20 @@ def test_failed_run_is_reported_and_others_are_unaffected():
         simulate_one(bad, 3)
 
 
-def test_loops_of_different_shape_are_refused():
-    from smartbeam_cli.errors import DesignError
-    with pytest.raises(DesignError, match="share the number of states, sensors and samples"):
-        simulate_batch([case_for(), case_for("excitation.0.duration=1.0")], [0, 0], [0, 1])
+def test_loops_of_different_shape_run_in_one_batch_as_alone():
+    # Different lengths and observer shapes (a vector filter, a disturbance model) each
+    # run through their own compiled loop; the merged batch keeps the caller's order.
+    cases = [case_for(), case_for("excitation.0.duration=1.0"),
+             case_for("observer={kind: kalman, measurement: vector}"),
+             case_for("observer={kind: kalman, disturbance: random_walk, "
+                      "disturbance_variance: 1e-4}")]
+    index = [3, 0, 2, 1, 0]
+    seeds = [5, 6, 7, 8, 9]
+    mixed = simulate_batch(cases, seeds, index)
+    for b, (j, seed) in enumerate(zip(index, seeds, strict=True)):
+        alone = simulate_batch([cases[j]], [seed])
+        row = [mixed.names.index(name) for name in alone.names]
+        np.testing.assert_array_equal(mixed.metrics[b, row], alone.metrics[0])
 
 
 def test_run_command_engines_agree(tmp_path):

@@ -174,7 +174,7 @@ BAD = [
      "greater than 0"),
     ("empty-schedule", _set(["excitation"], []), None, "excitation", "at least 1"),
     ("missing-key", lambda r: r.pop("seed"), None, "seed", "missing"),
-    ("unknown-observer", _set(["observer", "kind"], "kalman"), None, "observer", "kalman"),
+    ("unknown-observer", _set(["observer", "kind"], "particle"), None, "observer", "particle"),
     ("fusion-off-unknown-sensor", _set(["fusion"], {"enabled": False, "sensor": "III"}), None,
      "fusion", "no sensor named"),
     ("malformed-yaml", None, "name: [unclosed\n", "line", "malformed YAML"),

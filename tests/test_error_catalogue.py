@@ -152,7 +152,7 @@ CASES = [
      ["validate", "case.yaml"]),
     ("non-finite number", "`A22s: .nan`", edited(set_("observer.A22s", float("nan"))),
      ["validate", "case.yaml"]),
-    ("unknown choice", "`kind: kalman`", edited(set_("observer.kind", "kalman")),
+    ("unknown choice", "`kind: particle`", edited(set_("observer.kind", "particle")),
      ["validate", "case.yaml"]),
     ("inconsistent shape", "three poles for four states",
      edited(lambda r: r.update(observer={"kind": "luenberger", "poles": [0.1, 0.2, 0.3]})),

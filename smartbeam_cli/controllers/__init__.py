@@ -2,7 +2,9 @@
 
 from smartbeam_cli.controllers.base import Controller, OpenLoop
 from smartbeam_cli.controllers.dsmc import ReachingLawDSMC
+from smartbeam_cli.controllers.linear import LQR, StateFeedback
 
-CONTROLLERS = {"dsmc": ReachingLawDSMC, "none": OpenLoop}
+CONTROLLERS = {"dsmc": ReachingLawDSMC, "lqr": LQR, "state_feedback": StateFeedback,
+               "none": OpenLoop}
 
-__all__ = ["CONTROLLERS", "Controller", "OpenLoop", "ReachingLawDSMC"]
+__all__ = ["CONTROLLERS", "LQR", "Controller", "OpenLoop", "ReachingLawDSMC", "StateFeedback"]

@@ -1,10 +1,19 @@
-"""The controller interface shared by every controller kind."""
+"""The controller interface shared by every controller kind.
+
+The compiled loop (:mod:`smartbeam_cli._kernel`) runs every controller as one
+step, :data:`STEP_FEEDBACK`: ``u = F x_hat + gamma sgn(c x_hat) + d_gain d_ff``
+(a linear state feedback has ``gamma = 0``), or :data:`STEP_OPEN` (u = 0); see
+:meth:`Controller.packing`. This module may import numpy only.
+"""
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
 import numpy as np
+
+#: The compiled loop's controller steps (see the module docstring).
+STEP_OPEN, STEP_FEEDBACK = 0, 1
 
 
 class Controller(ABC):
@@ -29,6 +38,18 @@ class Controller(ABC):
         """Gains, eigenvalues and checks of the design."""
         return {}
 
+    def packing(self, n: int) -> dict:
+        """The controller as the compiled loop's step (module docstring).
+
+        Returns
+        -------
+        dict
+            ``step`` (a ``STEP_*`` code), ``c``, ``F`` (n,), ``gamma``, ``d_gain``
+            and ``sliding`` (whether ``s = c x_hat`` is the controller's sliding
+            variable, recorded as ``s``).
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no compiled step")
+
 
 class OpenLoop(Controller):
     """No control: ``u = 0`` (the paper's Fig. 2)."""
@@ -40,3 +61,7 @@ class OpenLoop(Controller):
 
     def design_report(self):
         return {"kind": "none", "checks": []}
+
+    def packing(self, n):
+        return {"step": STEP_OPEN, "c": np.zeros(n), "F": np.zeros(n), "gamma": 0.0,
+                "d_gain": 0.0, "sliding": False}

@@ -1,4 +1,7 @@
-"""Discrete sliding-mode controller with Gao's reaching law (paper Eqs. 15-20)."""
+"""Discrete sliding-mode controller with Gao's reaching law (paper Eqs. 15-20).
+
+This module may import numpy and the controller base only.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +10,7 @@ import math
 import numpy as np
 
 from smartbeam_cli._json import complex_list
-from smartbeam_cli.controllers.base import Controller
+from smartbeam_cli.controllers.base import STEP_FEEDBACK, Controller
 from smartbeam_cli.errors import DesignError
 from smartbeam_cli.plant import DiscretePlant
 
@@ -98,6 +101,10 @@ class ReachingLawDSMC(Controller):
         if self.feedforward != "none":
             u = u + self.d_gain * d_ff
         return u, s
+
+    def packing(self, n):
+        return {"step": STEP_FEEDBACK, "c": self.c, "F": self.F, "gamma": self.gamma,
+                "d_gain": self.d_gain, "sliding": True}
 
     def design_report(self):
         mags = np.abs(self.closed_loop_eigenvalues)

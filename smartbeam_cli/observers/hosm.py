@@ -1,4 +1,9 @@
-"""Higher-order sliding-mode (HOSM) observer with implicit super-twisting injection."""
+"""Higher-order sliding-mode (HOSM) observer with implicit super-twisting injection.
+
+Its compiled step is the linear observer's (:mod:`smartbeam_cli.observers.linear`)
+with the super-twisting injection of :mod:`smartbeam_cli.observers.super_twisting`.
+This module may import numpy, scipy (lazily), the cache and the observer modules.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,7 @@ import numpy as np
 from smartbeam_cli._json import complex_list
 from smartbeam_cli.cache import cached
 from smartbeam_cli.errors import DesignError
-from smartbeam_cli.observers.base import Observer
+from smartbeam_cli.observers.base import STEP_SUPER_TWISTING, Observer
 from smartbeam_cli.observers.super_twisting import implicit_super_twisting_step
 from smartbeam_cli.plant import DiscretePlant
 
@@ -177,6 +182,14 @@ class HOSMObserver(Observer):
 
     def disturbance_estimate(self, state):
         return float(self.tau * state[self.n] / self.CE)
+
+    def packing(self):
+        n = self.n
+        return {"step": STEP_SUPER_TWISTING, "H": self.row[None, :], "Aw": self.Phi,
+                "Bw": self.Gamma, "M": self.Gn[:, None], "G": self.Gl[:, None],
+                "Dprev": np.zeros(n), "Dff": np.zeros(n), "vector": False,
+                "has_estimate": True,
+                "st": np.array([self.tau, self.lam, self.W, self.rho, self.CE])}
 
     def design_report(self, disturbance_rate_bound: float | None = None,
                       bound_source: str = "excitation"):

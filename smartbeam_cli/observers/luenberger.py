@@ -1,4 +1,9 @@
-"""Conventional (Luenberger) observer by discrete pole placement."""
+"""Conventional (Luenberger) observer by discrete pole placement.
+
+A :class:`~smartbeam_cli.observers.linear.LinearObserver` in prediction form; this
+module only designs its gain. It may import numpy, scipy (lazily), the cache and
+the observer modules.
+"""
 
 from __future__ import annotations
 
@@ -7,11 +12,11 @@ import numpy as np
 from smartbeam_cli._json import complex_list
 from smartbeam_cli.cache import cached
 from smartbeam_cli.errors import DesignError
-from smartbeam_cli.observers.base import Observer
+from smartbeam_cli.observers.linear import LinearObserver
 from smartbeam_cli.plant import DiscretePlant
 
 
-class LuenbergerObserver(Observer):
+class LuenbergerObserver(LinearObserver):
     r"""Prediction-form Luenberger observer.
 
     .. math::
@@ -35,17 +40,14 @@ class LuenbergerObserver(Observer):
         Desired eigenvalues of :math:`\Phi - K_e c`, inside the unit circle.
     """
 
-    form = "prediction"
-
     def __init__(self, plant: DiscretePlant, row: np.ndarray, poles):
-        self.n = plant.n
-        self.n_state = plant.n
         self.Phi = plant.Phi
         self.Gamma = plant.Gamma[:, 0]
         self.row = np.asarray(row, dtype=float)
+        n = plant.n
         poles = np.asarray(poles, dtype=complex)
-        if poles.shape != (self.n,):
-            raise DesignError(f"needs {self.n} poles, got {poles.size}", key="observer.poles")
+        if poles.shape != (n,):
+            raise DesignError(f"needs {n} poles, got {poles.size}", key="observer.poles")
         if np.any(np.abs(poles) >= 1):
             raise DesignError(f"poles must lie inside the unit circle, got {poles.tolist()}",
                               key="observer.poles")
@@ -66,16 +68,7 @@ class LuenbergerObserver(Observer):
         self.poles = poles
         self.Ke = gain[0]  # (n,)
         self.eigenvalues = np.linalg.eigvals(self.Phi - np.outer(self.Ke, self.row))
-
-    def initial_state(self, x_hat0):
-        return np.array(x_hat0, dtype=float)
-
-    def correct(self, state, y_meas):
-        return state, state
-
-    def predict(self, state, x_hat, y_meas, u):
-        innovation = y_meas - x_hat @ self.row
-        return x_hat @ self.Phi.T + u * self.Gamma + innovation * self.Ke
+        super().__init__(n, self.Phi, self.Gamma, self.row, np.zeros(n), self.Ke)
 
     def design_report(self):
         return {

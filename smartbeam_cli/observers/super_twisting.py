@@ -29,9 +29,15 @@ injection. With :math:`w = \tilde e_{k+1} + \tau z_k` it has a unique solution:
 - otherwise :math:`\sigma = \mathrm{sgn}(w)` and :math:`r = |e_{k+1}|` solves
   :math:`r + \tau\lambda r^{\rho} = |w| - \tau^2 W`; for
   :math:`\rho = 1/2` this is a quadratic in :math:`\sqrt r`.
+
+:func:`implicit_super_twisting_step` is the plain step (numpy);
+:func:`st_lanes` the same step over the compiled loop's lanes (numba source,
+compiled by :mod:`smartbeam_cli._kernel`). This module may import numpy and math only.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -85,3 +91,46 @@ def _solve_power(b, a, rho, iterations=200):
         hi = np.where(too_big, mid, hi)
         lo = np.where(too_big, lo, mid)
     return 0.5 * (lo + hi)
+
+
+def st_lanes(S, L, E_FREE, Z_INT, TAU_V, R, tau, lam, W, rho):
+    """Implicit super-twisting step of every lane (compiled by :mod:`smartbeam_cli._kernel`).
+
+    Rows of the state buffer ``S``: ``E_FREE`` each lane's error without
+    injection; ``Z_INT`` is updated in place and ``TAU_V`` receives tau times
+    the injection; ``R`` is scratch.
+    """
+    dead = tau * tau * W
+    tl = tau * lam
+    tl2 = tl * tl
+    # r = |e_new| solves r + tau lam r^rho = excess; closed form for rho = 1/2,
+    # in its own loop so that it vectorises across lanes.
+    for ln in range(L):
+        w = S[E_FREE, ln] + tau * S[Z_INT, ln]
+        excess = max(abs(w) - dead, 0.0)
+        if rho == 0.5:
+            root = 0.5 * (-tl + math.sqrt(tl2 + 4.0 * excess))
+            S[R, ln] = root * root
+        else:
+            S[R, ln] = excess
+    if rho != 0.5:
+        for ln in range(L):
+            target = S[R, ln]
+            lo, hi = 0.0, target
+            for _ in range(200):
+                mid = 0.5 * (lo + hi)
+                if mid + tl * mid**rho > target:
+                    hi = mid
+                else:
+                    lo = mid
+            S[R, ln] = 0.5 * (lo + hi)
+    for ln in range(L):
+        e_free = S[E_FREE, ln]
+        w = e_free + tau * S[Z_INT, ln]
+        sg = 1.0 if w > 0 else -1.0
+        inside = abs(w) <= dead
+        sigma = w / dead if inside else sg
+        e_new = 0.0 if inside else sg * S[R, ln]
+        v = (e_new - e_free) / tau
+        S[Z_INT, ln] = S[Z_INT, ln] - tau * W * sigma
+        S[TAU_V, ln] = tau * v

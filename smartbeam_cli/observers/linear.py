@@ -1,0 +1,111 @@
+r"""Linear observers: the step shared by the Luenberger observer and the Kalman filter.
+
+A linear observer holds a state :math:`w` whose first ``n`` entries estimate
+:math:`x` (further entries: a disturbance model's states). Each sample, with the
+measurement :math:`\mu(k)` (one number, or every sensor's reading):
+
+.. math::
+
+    \hat w(k) &= w(k) + M\,\big(\mu(k) - H w(k)\big)
+        \quad\text{(current form; } M = 0 \text{ in prediction form)} \\
+    w(k+1) &= A_w \hat w(k) + B_w u(k) - G\,\big(H \hat w(k) - \mu(k)\big)
+
+and the controller reads :math:`\hat x(k) = \hat w_{1..n}(k)`. The compiled lane
+step of the same equations is :func:`injection_lanes` (compiled by
+:mod:`smartbeam_cli._kernel`, which composes it with the other blocks).
+
+This module may import numpy and :mod:`smartbeam_cli.observers.base` only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from smartbeam_cli.observers.base import STEP_LINEAR_CURRENT, STEP_PREDICTION, Observer
+
+
+class LinearObserver(Observer):
+    """A linear observer given by its matrices (see the module docstring).
+
+    Parameters
+    ----------
+    n : int
+        Number of plant states (the first entries of ``w``).
+    Aw : ndarray (n_w, n_w)
+    Bw : ndarray (n_w,)
+    H : ndarray (NV, n_w)
+        Measurement rows of ``w``.
+    M, G : ndarray (n_w, NV)
+        Current-form correction gain (zeros in prediction form) and prediction gain.
+    vector : bool
+        The measurement is every sensor's reading, not one number.
+    Dprev, Dff : ndarray (n_w,), optional
+        Rows of ``w_hat`` estimating ``d(k-1)`` and ``d(k)`` (none by default).
+    """
+
+    def __init__(self, n, Aw, Bw, H, M, G, vector=False, Dprev=None, Dff=None):
+        self.n = int(n)
+        self.Aw = np.asarray(Aw, dtype=float)
+        self.n_state = self.Aw.shape[0]
+        self.Bw = np.asarray(Bw, dtype=float).reshape(self.n_state)
+        self.H = np.atleast_2d(np.asarray(H, dtype=float))
+        self.M = np.asarray(M, dtype=float).reshape(self.n_state, -1)
+        self.G = np.asarray(G, dtype=float).reshape(self.n_state, -1)
+        self.vector = bool(vector)
+        self.form = "current" if np.any(self.M) else "prediction"
+        self.has_disturbance_estimate = Dprev is not None
+        self.Dprev = np.zeros(self.n_state) if Dprev is None else np.asarray(Dprev, float)
+        self.Dff = self.Dprev if Dff is None else np.asarray(Dff, float)
+
+    def initial_state(self, x_hat0):
+        w = np.zeros(self.n_state)
+        w[: self.n] = x_hat0
+        return w
+
+    def correct(self, state, y_meas):
+        if self.form == "prediction":
+            return state, state[: self.n]
+        w_hat = state + self.M @ (np.atleast_1d(y_meas) - self.H @ state)
+        return w_hat, w_hat[: self.n]
+
+    def predict(self, state, x_hat, y_meas, u):
+        residual = self.H @ state - np.atleast_1d(y_meas)
+        return self.Aw @ state + u * self.Bw - self.G @ residual
+
+    def disturbance_estimate(self, state):
+        return float(self.Dprev @ state)
+
+    def disturbance_feedforward(self, state, k):
+        return float(self.Dff @ state)
+
+    def packing(self):
+        return {"step": STEP_LINEAR_CURRENT if self.form == "current" else STEP_PREDICTION,
+                "H": self.H, "Aw": self.Aw, "Bw": self.Bw, "M": self.M, "G": self.G,
+                "Dprev": self.Dprev, "Dff": self.Dff, "vector": self.vector,
+                "has_estimate": self.has_disturbance_estimate, "st": np.zeros(5)}
+
+
+def injection_lanes(S, L, W, XH, V, M_t, NO, NV):
+    """Every lane's corrected state ``XH = W + M V`` (rows of ``S``; ``M_t`` row-major).
+
+    The compiled counterpart of the correction above and of the HOSM's
+    ``x_prior + tau v G_n`` (with ``V`` holding tau v and ``M = G_n``); numba
+    source, compiled by :mod:`smartbeam_cli._kernel` (plain Python runs it too).
+    """
+    for i in range(NO):
+        for ln in range(L):
+            a = S[W + i, ln] + S[V, ln] * M_t[i * NV]
+            for j in range(1, NV):
+                a += S[V + j, ln] * M_t[i * NV + j]
+            S[XH + i, ln] = a
+
+
+def innovation_lanes(S, L, W, V, Z, Y_MEAS, H_t, NO, NV, vector):
+    """Every lane's innovation ``V = mu - H W``: ``mu`` the sensors ``Z`` or ``Y_MEAS``."""
+    for j in range(NV):
+        for ln in range(L):
+            p = H_t[j * NO] * S[W, ln]
+            for i in range(1, NO):
+                p += H_t[j * NO + i] * S[W + i, ln]
+            mu = S[Z + j, ln] if vector else S[Y_MEAS, ln]
+            S[V + j, ln] = mu - p
