@@ -269,7 +269,8 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
 #: The files compare writes into its folder, and the manifest of what it wrote there: a file
 #: of one of these names that compare did not write (or that was changed) is never replaced.
 COMPARE_FILES = ("metrics_long.csv", "table3.csv", "table3.json", "table4.csv", "table4.json",
-                 "table5.csv", "table5.json", "attenuation.csv", "attenuation.json")
+                 "table5.csv", "table5.json", "table_kalman.csv", "table_kalman.json",
+                 "attenuation.csv", "attenuation.json")
 COMPARE_MANIFEST = ".smartbeam-compare.json"
 
 
@@ -348,6 +349,7 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
     titles = {"table3": "Table 3: observer output-estimation indices",
               "table4": "Table 4: closed loop with the HOSM observer",
               "table5": "Table 5: closed loop with the conventional observer",
+              "table_kalman": "Closed loop with the Kalman filter (not in the paper)",
               "attenuation": "Attenuation against the open loop, dB (positive: control helps)"}
     for name, df in tables.items():
         if df.empty:
@@ -355,11 +357,13 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         if name == "attenuation":
             table = Table(title=titles[name])
             heads = {"attenuation_db": "output ISE", "peak_attenuation_db": "peak"}
-            for col in ("observer", "observer input", *(heads.get(c) or c.replace(
-                    "_attenuation_db", "").replace("_", " ") for c in df.columns[3:])):
-                table.add_column(col, justify="left" if col.startswith("observer") else "right")
+            for col in ("observer", "observer input", "controller", *(heads.get(c) or c.replace(
+                    "_attenuation_db", "").replace("_", " ") for c in df.columns[4:])):
+                table.add_column(col, justify="left" if col in ("observer", "observer input",
+                                                                "controller") else "right")
             for row in df.itertuples(index=False):
-                table.add_row(escape(row[0]), escape(row[1]), *[_fmt(v, 3) for v in row[3:]])
+                table.add_row(escape(row[0]), escape(row[1]), escape(row[2]),
+                              *[_fmt(v, 3) for v in row[4:]])
             console.print(table)
             continue
         table = Table(title=titles[name])
@@ -667,7 +671,7 @@ def design(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False) -
         table.add_column("name")
         table.add_column("value")
         for key, value in report[block].items():
-            table.add_row(key, _matrix_text(value))
+            table.add_row(key, _matrix_text(value, complex_=key.endswith(_COMPLEX_KEYS)))
         console.print(table)
     checks = Table(title="checks")
     for col in ("block", "check", "passed", "value"):
@@ -705,9 +709,12 @@ def schema() -> None:
     print(json.dumps(scenario_schema(), indent=2))
 
 
-def _matrix_text(value) -> str:
-    if isinstance(value, list) and value and isinstance(value[0], list) and \
-            len(value[0]) > 2:
+#: Design-report keys whose lists hold complex numbers as [re, im] pairs.
+_COMPLEX_KEYS = ("eigenvalues", "zeros", "poles")
+
+
+def _matrix_text(value, complex_: bool = False) -> str:
+    if isinstance(value, list) and value and isinstance(value[0], list) and not complex_:
         return "\n".join(" ".join(f"{v:>12.6g}" for v in row) for row in value)
     if isinstance(value, list):
         return "[" + ", ".join(_scalar_text(v) for v in value) + "]"
@@ -715,7 +722,7 @@ def _matrix_text(value) -> str:
 
 
 def _scalar_text(v) -> str:
-    if isinstance(v, list):
+    if isinstance(v, list) and len(v) == 2:
         return f"{v[0]:.6g}{v[1]:+.6g}j"
     if isinstance(v, float):
         return f"{v:.6g}"

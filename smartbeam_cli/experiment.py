@@ -338,6 +338,11 @@ def describe(experiment: Experiment) -> dict:
                                           if given is not None else "excitation")
     else:
         obs = loop.observer.design_report()
+    spec = experiment.scenario.observer
+    if spec.kind == "kalman" and spec.Q is None:
+        obs["process_variance"] = process_variance(spec, experiment.disturbance)
+        obs["process_variance_source"] = ("auto: the excitation's mean power, mean d^2"
+                                          if spec.process_variance == "auto" else "given")
     ctrl = loop.controller.design_report()
     checks = [dict(block="observer", **c) for c in obs.get("checks", [])]
     checks += [dict(block="controller", **c) for c in ctrl.get("checks", [])]

@@ -13,7 +13,7 @@ from smartbeam_cli.metrics import definition
 TABLE3_METRICS = ("observer_ise", "observer_iae")
 CLOSED_LOOP_METRICS = ("output_ise", "output_iae", "max_abs_output", "max_abs_control")
 #: Which observer kind fills which closed-loop table (paper: Table 4 HOSM, Table 5 conventional).
-CLOSED_LOOP_TABLES = {"table4": "hosm", "table5": "luenberger"}
+CLOSED_LOOP_TABLES = {"table4": "hosm", "table5": "luenberger", "table_kalman": "kalman"}
 #: Row label of the open-loop baseline in Tables 4 and 5 (not a row of the paper's).
 OPEN_LOOP_ROW = "open_loop"
 #: Columns of the attenuation table, per observer kind.
@@ -66,14 +66,21 @@ def paper_tables(runs: list[dict]) -> dict[str, pd.DataFrame]:
     """
     seen: dict[tuple, str] = {}
     for doc in runs:
-        key = (doc["observer"], doc["observer_input"], doc["controller"] != "none")
+        key = (doc["observer"], doc["observer_input"], doc["controller"])
         if key in seen:
             raise SmartbeamError(f"scenarios {seen[key]!r} and {doc['scenario']!r} both fill "
-                                 f"the table cells of observer {key[0]!r}, input {key[1]!r}",
-                                 source="compare")
+                                 f"the table cells of observer {key[0]!r}, input {key[1]!r}, "
+                                 f"controller {key[2]!r}", source="compare")
         seen[key] = doc["scenario"]
     closed = [d for d in runs if d["controller"] != "none"]
-    order = _input_order([d["observer_input"] for d in closed])
+    # With more than one controller kind (the baselines beside the paper's cases), a row is
+    # an observer input and a controller.
+    mixed = len({d["controller"] for d in closed}) > 1
+
+    def label(doc):
+        return doc["observer_input"] + (f" + {doc['controller']}" if mixed else "")
+
+    order = _input_order([label(d) for d in closed])
 
     t3 = {}
     # The paper's column order: HOSM first, then the conventional observer.
@@ -81,15 +88,14 @@ def paper_tables(runs: list[dict]) -> dict[str, pd.DataFrame]:
     closed.sort(key=lambda d: kinds.index(d["observer"]) if d["observer"] in kinds else 2)
     for doc in closed:
         for metric in TABLE3_METRICS:
-            t3.setdefault(f"{doc['observer']}_{metric}", {})[doc["observer_input"]] = \
-                doc["metrics"][metric]
+            t3.setdefault(f"{doc['observer']}_{metric}", {})[label(doc)] = doc["metrics"][metric]
     tables = {"table3": _frame(t3, order)}
     for name, kind in CLOSED_LOOP_TABLES.items():
         cols: dict = {}
         members = [d for d in closed if d["observer"] == kind]
         for doc in members:
             for metric in CLOSED_LOOP_METRICS:
-                cols.setdefault(metric, {})[doc["observer_input"]] = doc["metrics"][metric]
+                cols.setdefault(metric, {})[label(doc)] = doc["metrics"][metric]
         base = _shared_baseline(members)
         if base is not None:
             for metric, value in base.items():
@@ -104,10 +110,11 @@ def attenuation_frame(docs: list[dict]) -> pd.DataFrame:
     segments = sorted({k for d in docs for k in d["metrics"] if k.startswith("segment_")},
                       key=lambda k: int(k.split("_")[1]))
     rows = [{"observer": d["observer"], "observer_input": d["observer_input"],
-             "scenario": d["scenario"],
+             "controller": d["controller"], "scenario": d["scenario"],
              **{k: d["metrics"].get(k) for k in (*ATTENUATION_METRICS, *segments)}}
             for d in docs]
-    columns = ["observer", "observer_input", "scenario", *ATTENUATION_METRICS, *segments]
+    columns = ["observer", "observer_input", "controller", "scenario", *ATTENUATION_METRICS,
+               *segments]
     return pd.DataFrame(rows, columns=columns)
 
 
@@ -125,7 +132,8 @@ def _shared_baseline(docs: list[dict]) -> dict | None:
 def _input_order(labels: list[str]) -> list[str]:
     """Sensors in the order first met, then the fused input last (as in the paper)."""
     unique = list(dict.fromkeys(labels))
-    return [x for x in unique if x != "fused"] + (["fused"] if "fused" in unique else [])
+    last = [x for x in unique if x.split(" + ")[0] in ("fused", "vector")]
+    return [x for x in unique if x not in last] + last
 
 
 def _frame(columns: dict, order: list[str]) -> pd.DataFrame:

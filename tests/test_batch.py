@@ -1,6 +1,5 @@
 """The compiled batch engine against the plain reference loop (engine.simulate)."""
 
-import itertools
 import subprocess
 import sys
 
@@ -50,26 +49,72 @@ def assert_metrics_agree(expected: dict, got: dict, rtol=1e-9):
             assert g == pytest.approx(e, rel=rtol, abs=1e-300), name
 
 
-# Every block combination the kernel branches on: observer x observer input x
-# controller / feed-forward mode (estimated needs the HOSM's dhat).
-OBSERVERS = {
-    "hosm": ["observer.kind=hosm"],
-    "hosm_rho": ["observer.kind=hosm", "observer.rho=0.3"],
-    "conventional": ["observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}"],
+# Variants of every registered kind: each variant is a branch of its compiled step
+# (form, measurement, disturbance model, feed-forward). A kind registered without
+# variants fails test_every_registered_kind_has_variants, so a new kind is covered
+# the moment it is registered. Each observer variant runs with one controller and
+# each controller variant with one observer (plus the input and feed-forward pairs
+# that need each other), so that the cases grow as the sum, not the product, of the
+# variants.
+OBSERVER_VARIANTS = {
+    "hosm": {"hosm": ["observer.kind=hosm"],
+             "hosm_rho": ["observer.kind=hosm", "observer.rho=0.3"]},
+    "luenberger": {"conventional": ["observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}"]},
+    "kalman": {
+        "kalman_current": ["observer={kind: kalman}"],
+        "kalman_prediction": ["observer={kind: kalman, form: prediction, state_variance: 1e-6}"],
+        "kalman_vector": ["observer={kind: kalman, measurement: vector}"],
+        "kalman_walk": ["observer={kind: kalman, disturbance: random_walk, "
+                        "disturbance_variance: 1e-4}"],
+        "kalman_sine_vector_prediction": [
+            "observer={kind: kalman, disturbance: sinusoid, frequency: 30.4, form: prediction, "
+            "disturbance_variance: 1e-6, measurement: vector}"],
+    },
+}
+CONTROLLER_VARIANTS = {
+    "none": {"open": ["controller={kind: none}"]},
+    "dsmc": {"ff_none": ["controller.feedforward=none"],
+             "ff_measured": ["controller.feedforward=measured"],
+             "ff_estimated": ["controller.feedforward=estimated"]},
+    "lqr": {"lqr": ["controller={kind: lqr, r: 1e-3}"],
+            "lqr_measured": ["controller={kind: lqr, q_state: 1e-3, r: 1e-3, "
+                             "feedforward: measured}"],
+            "lqr_estimated": ["controller={kind: lqr, r: 1e-3, feedforward: estimated}"]},
+    "state_feedback": {"gain": ["controller={kind: state_feedback, gain: [0.5, 0.1, 0.0, 0.2]}"]},
 }
 INPUTS = {"fused": ["fusion.enabled=true"],
           "single": ["fusion={enabled: false, sensor: sensor_II}"]}
-CONTROLLERS = {"open": ["controller={kind: none}"],
-               "ff_none": ["controller.feedforward=none"],
-               "ff_measured": ["controller.feedforward=measured"],
-               "ff_estimated": ["controller.feedforward=estimated"]}
-COMBOS = [(o, i, c) for o, i, c in itertools.product(OBSERVERS, INPUTS, CONTROLLERS)
-          if not (c == "ff_estimated" and o == "conventional")]
+OBSERVER_SETS = {v: o for kind in OBSERVER_VARIANTS.values() for v, o in kind.items()}
+CONTROLLER_SETS = {v: c for kind in CONTROLLER_VARIANTS.values() for v, c in kind.items()}
+ESTIMATING = ("hosm", "hosm_rho", "kalman_walk", "kalman_sine_vector_prediction")
+
+
+def _combos():
+    combos = [(o, "fused", "ff_none") for o in OBSERVER_SETS]
+    combos += [("hosm", "fused", c) for c in CONTROLLER_SETS if c != "ff_none"]
+    combos += [(o, "single", c) for o in ("hosm", "conventional", "kalman_current")
+               for c in ("ff_none", "open")]
+    combos += [(o, "fused", c) for o in ESTIMATING[2:] for c in ("ff_estimated",
+                                                                  "lqr_estimated")]
+    return combos
+
+
+COMBOS = _combos()
+
+
+def test_every_registered_kind_has_variants():
+    from smartbeam_cli.controllers import CONTROLLERS
+    from smartbeam_cli.observers import OBSERVERS
+
+    assert set(OBSERVER_VARIANTS) == set(OBSERVERS)
+    assert set(CONTROLLER_VARIANTS) == set(CONTROLLERS)
+    for variants in (OBSERVER_SETS, CONTROLLER_SETS):
+        assert all(any(v == c[k] for c in COMBOS for k in range(3)) for v in variants)
 
 
 @pytest.mark.parametrize(("obs", "inp", "ctrl"), COMBOS)
 def test_compiled_loop_matches_reference_on_every_block(obs, inp, ctrl):
-    case = case_for(*OBSERVERS[obs], *INPUTS[inp], *CONTROLLERS[ctrl])
+    case = case_for(*OBSERVER_SETS[obs], *INPUTS[inp], *CONTROLLER_SETS[ctrl])
     ref = reference(case, seed=7)
     fast = simulate_one(case, seed=7)
     assert_signals_agree(ref, fast)

@@ -64,6 +64,23 @@ def disturbance_model(kind: str, tau: float, frequency: float | None = None):
     return np.array([[c, s], [-s, c]]), np.array([1.0, 0.0])
 
 
+def _sufficient(H: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Measurements of one row merged into one of variance ``1 / sum(1 / R_i)``.
+
+    The Riccati equation sees the measurement only through ``H^T R^-1 H``, which
+    sensors of exactly the same row enter as their minimum-variance fusion does:
+    solving it on the merged rows gives the vector filter the very covariance of the
+    fused one, instead of the same one up to the solver's rounding.
+    """
+    rows, variances = [], []
+    for i in range(H.shape[0]):
+        same = [j for j in range(H.shape[0]) if np.array_equal(H[j], H[i])]
+        if same[0] == i:
+            rows.append(H[i])
+            variances.append(float(1.0 / (1.0 / R[same]).sum()) if len(same) > 1 else R[i])
+    return np.array(rows), np.array(variances)
+
+
 class KalmanObserver(LinearObserver):
     """Steady-state Kalman filter (module docstring).
 
@@ -140,7 +157,8 @@ class KalmanObserver(LinearObserver):
             raise DesignError(f"modes {np.round(hidden, 6).tolist()} on the unit circle get no "
                               "process noise: raise process_variance or state_variance",
                               key="observer.process_variance")
-        P = dare(Aw.T, H.T, Qw, Rm)
+        Hs, Rs = _sufficient(H, R)
+        P = dare(Aw.T, Hs.T, Qw, np.diag(Rs))
         S = H @ P @ H.T + Rm
         Mc = np.linalg.solve(S, H @ P).T  # P H^T S^-1 (S and P symmetric)
         Lp = Aw @ Mc

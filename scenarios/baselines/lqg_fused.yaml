@@ -1,0 +1,53 @@
+# A baseline from the field, beside the paper's cases (not in the paper): LQG, the Kalman filter with the LQR.
+# Plant, sensors, noise and excitation are those of scenarios/paper/hosm_fused.yaml;
+# `smartbeam reproduce` runs every observer x controller combination over the paper's
+# realisations ("Beyond the paper" in results/paper/REPORT.md).
+name: lqg_fused
+description: LQG (Kalman filter in current form on fused sensors I and II, with the LQR)
+seed: 1                      # seed of the measurement-noise generator
+
+plant:
+  tau: 0.01                  # sampling interval, s (paper Section 2)
+  # A, B, E, C omitted: the paper's fourth-order beam model (Eq. 1).
+  canonical: true            # simulate in the observable canonical form of Eq. 2
+
+sensors:                     # both measure the beam's output row C
+  - name: sensor_I
+    # Measurement-noise variance, V^2: 10^-3.5 x the paper's stated 0.01 and 0.05
+    # (Section 4), the scale at which smartbeam's Tables 3-5 come closest to the
+    # printed ones (noise study of `smartbeam reproduce`, results/paper/REPORT.md).
+    variance: 3.16227766e-06
+  - name: sensor_II
+    variance: 1.58113883e-05
+
+fusion:
+  enabled: true              # minimum-variance fusion (Eqs. 13-14) of all sensors
+
+observer:
+  kind: kalman               # steady-state discrete Kalman filter (DARE)
+  form: current              # y(k) corrects the estimate before u(k), as the HOSM observer
+  measurement: fused              # the minimum-variance fused measurement (Eqs. 13-14)
+  # Weight rule (not tuned towards a result): the drive is treated as white noise of
+  # its own power through E_tau, process_variance = mean d^2 = 0.08 V^2 for these two
+  # 0.4 V sines ("auto"); R is the sensors' own variance.
+  process_variance: auto
+
+controller:
+  kind: lqr                  # discrete LQR by the DARE, u = -K xhat
+  # Weight rule (Bryson's rule, not tuned towards a result): q_output = 1 / y_max^2 and
+  # r = 1 / u_max^2, written relative to q_output = 1: r = (y_max / u_max)^2 with
+  # y_max = 0.011467 V, the open loop's peak output, and u_max = 1.8026 V, the peak
+  # control of the paper's HOSM + DSMC on fused data (scenarios/paper/hosm_fused.yaml,
+  # seed 1). r = 4.05e-5; tests/test_baselines.py checks it against both runs.
+  q_output: 1.0
+  q_state: 0.0
+  r: 4.05e-5
+  feedforward: none
+
+# Disturbance actuator drive, V. The paper gives frequencies and durations but
+# no amplitude. 0.4 V is the largest round value for which the paper's gains
+# satisfy the super-twisting sufficient conditions (Eq. 11) at 30.4 Hz:
+# `smartbeam design` reports the bound (0.465 V). See docs/paper-notes.md.
+excitation:
+  - {kind: sine, frequency: 5.5, amplitude: 0.4, duration: 5.0}    # first mode, Hz, V, s
+  - {kind: sine, frequency: 30.4, amplitude: 0.4, duration: 5.0}   # second mode
