@@ -505,6 +505,12 @@ def reproduce(
         "study (drive amplitude x noise scale); 0 leaves it out.")] = 20,
     frf: Annotated[bool, typer.Option("--frf/--no-frf", help="Measure the six cases' "
                                       "frequency responses.")] = True,
+    baselines: Annotated[Path | None, typer.Option(
+        "--baselines", help="Folder of the baseline scenarios (Kalman filter, LQR) for "
+        "'Beyond the paper' (default: baselines/ beside --scenarios).",
+        show_default=False)] = None,
+    beyond: Annotated[bool, typer.Option("--beyond/--no-beyond", help="Run every observer x "
+                                         "controller of 'Beyond the paper'.")] = True,
 ) -> None:
     """Reproduce the paper: Tables 3-5 with CIs over seeds, claims, noise study, REPORT.md."""
     from smartbeam_cli.atomic import check_replaceable
@@ -520,20 +526,23 @@ def reproduce(
 
         numba.set_num_threads(min(jobs, numba.config.NUMBA_NUM_THREADS))
     command = (f"smartbeam reproduce --seeds {seeds} --noise-seeds {noise_seeds} "
-               f"--amplitude-seeds {amplitude_seeds}" + ("" if frf else " --no-frf"))
+               f"--amplitude-seeds {amplitude_seeds}" + ("" if frf else " --no-frf")
+               + ("" if beyond else " --no-beyond"))
     try:
         # Before minutes of work: is --out a folder reproduce may replace, is there memory?
         check_replaceable(out, REPRODUCTION_FILES, REPRODUCTION_ANCHORS)
         from smartbeam_cli.errors import check_memory
 
         # ~25 metrics of 8 bytes a run, held about four times (batch, per case, tables).
-        runs = 7 * seeds + 6 * 25 * noise_seeds + 6 * 25 * 9 * amplitude_seeds
+        runs = (7 + 16 * beyond) * seeds + 6 * 25 * noise_seeds + 6 * 25 * 9 * amplitude_seeds
         check_memory(400 * 2**20 + runs * 25 * 8 * 4,
                      f"a reproduction of {runs:,} runs", source="reproduce")
-        with console.status("simulating the six cases, the open loop, the noise and amplitude "
-                            "studies and the frequency responses"):
+        with console.status("simulating the six cases, the open loop, the baselines, the noise "
+                            "and amplitude studies and the frequency responses"):
             study = run_study(scenarios, open_loop, seeds, noise_seeds,
-                              amplitude_seeds=amplitude_seeds, with_frf=frf)
+                              amplitude_seeds=amplitude_seeds, with_frf=frf,
+                              baselines=(baselines or scenarios.parent / "baselines")
+                              if beyond else None)
         with console.status("writing tables, figures and REPORT.md"):
             names = write_reproduction(study, out, command, with_figures=figures)
     except SmartbeamError as exc:

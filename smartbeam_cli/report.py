@@ -13,15 +13,21 @@ import pandas as pd
 from smartbeam_cli import __version__
 from smartbeam_cli.paper import paper_values
 from smartbeam_cli.reproduce import (
+    BEYOND_ATTENUATION,
+    BEYOND_INDICES,
     CLAIMS,
     INPUTS,
     OBSERVER_NAMES,
     OBSERVERS,
     PAPER_CLAIMS,
+    PAPERS_COMBINATION,
     Study,
     amplitude_summary,
     attenuation_rows,
     best_scale,
+    beyond_table,
+    beyond_winners,
+    beyond_wins,
     evaluate_claims,
     holding_ranges,
     noise_summary,
@@ -116,7 +122,7 @@ def _db(v: float) -> str:
 
 
 def _summary(study: Study, claims: list[dict], summary: pd.DataFrame, amp) -> list[str]:
-    """At most five lines: what reproduces, what does not, whether the control helps."""
+    """A few lines: what reproduces, what does not, whether the control helps, the baselines."""
     paper = [c for c in claims if c["in_paper"]]
     held = [c["name"] for c in paper if c["verdict"] == "holds"]
     not_held = [f"{c['name']} ({c['verdict']}, {_pct(c['fraction'])})" for c in paper
@@ -139,6 +145,18 @@ def _summary(study: Study, claims: list[dict], summary: pd.DataFrame, amp) -> li
         + (f": {', '.join(stated)}." if stated else ": every closed loop vibrates more than "
            "the open loop."),
     ]
+    if study.beyond:
+        best = beyond_winners(study).set_index(["noise", "metric"])
+        wins = beyond_wins(study).set_index(["noise", "observer", "controller", "metric"])
+        out_w, obs_w = best.loc[("shipped", "output_ise")], best.loc[("shipped", "observer_ise")]
+        vs_kalman = wins.loc[("shipped", "Kalman", "DSMC", "output_ise"),
+                             "fraction_papers_better"]
+        lines.append(
+            f"- **Beyond the paper** (shipped noise): the lowest output ISE is "
+            f"{out_w.observer} + {out_w.controller}'s ({out_w.factor:.3g}x below HOSM + DSMC), "
+            f"the best estimate the {obs_w.observer} filter's ({obs_w.factor:.3g}x lower "
+            f"observer ISE than the HOSM observer's); with the DSMC, the HOSM observer beats "
+            f"the Kalman filter on output ISE in {_pct(vs_kalman)} of the realisations.")
     if amp is not None:
         together = _together(amp)
         lines.append(f"- Over drive amplitude x noise ({len(amp)} points): the paper's claims "
@@ -223,6 +241,7 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
         + "; ".join(f"{c.name} {_pct(paper_row[f'claim_{c.key}'])}" for c in CLAIMS) + ".",
         "",
         *_attenuation_section(study),
+        *(_beyond_section(study) if study.beyond else []),
         *(_amplitude_section(study, amp) if amp is not None else []),
         *(_frf_section(study) if study.frf else []),
         "## Noise level",
@@ -321,6 +340,85 @@ def _attenuation_section(study: Study) -> list[str]:
             f"{_db(r['attenuation_db_at_stated_noise_mean'])} | "
             f"{_pct(r['fraction_positive_at_stated_noise'])} |")
     return out + [""]
+
+
+_INDEX_NAMES = {"observer_ise": "observer ISE", "observer_iae": "observer IAE",
+                "output_ise": "output ISE", "output_iae": "output IAE",
+                "max_abs_output": "peak output", "max_abs_control": "peak control",
+                "attenuation_db": "attenuation", "peak_attenuation_db": "peak attenuation"}
+
+
+def _winners_text(winners: pd.DataFrame, table: pd.DataFrame, noise: str) -> str:
+    """One sentence per index: which combinations are best, by how much over the paper's."""
+    part = table[table.noise == noise]
+    parts = []
+    for w in winners[winners.noise == noise].itertuples():
+        col = f"{w.metric}_mean"
+        # Equal means (the vector and the fused filter on sensors of one row) share the win.
+        tied = part[np.isclose(part[col], w.mean, rtol=1e-9, atol=0)]
+        names = " = ".join(f"{r.observer} + {r.controller}" for r in tied.itertuples())
+        if w.metric in BEYOND_ATTENUATION:
+            how = (f"{_db(w.mean)}, {w.difference_db:+.1f} dB over the paper's"
+                   if (w.observer, w.controller) != PAPERS_COMBINATION else "the paper's own")
+        else:
+            how = (f"{_fmt(w.mean)}, {w.factor:.3g}x better than the paper's {_fmt(w.papers_mean)}"
+                   if (w.observer, w.controller) != PAPERS_COMBINATION else "the paper's own")
+        parts.append(f"{_INDEX_NAMES[w.metric]}: **{names}** ({how})")
+    return "; ".join(parts)
+
+
+def _beyond_section(study: Study) -> list[str]:
+    table, wins, winners = beyond_table(study), beyond_wins(study), beyond_winners(study)
+    n = len(study.seeds)
+    ours = " + ".join(PAPERS_COMBINATION)
+    out = ["## Beyond the paper: the field's baselines (not in the paper)", "",
+           "Every observer (the paper's HOSM and conventional observers, a steady-state Kalman "
+           "filter on the fused measurement, and one on both sensors as one vector "
+           "measurement) with every controller (the paper's DSMC, an LQR), on the paper's "
+           f"fused case: the same beam, drive and sensors, and the same {n} realisations as "
+           "the tables (paired). The baselines' weights are set by rule, not tuned "
+           "(scenarios/baselines/): the Kalman filter's process variance is the drive's own "
+           "power and R the sensors' variances; the LQR has Bryson's r = (y_max / u_max)^2 "
+           "with the open loop's peak output and the paper's HOSM + DSMC peak control. At the "
+           "stated noise every design uses the stated variances. Smaller is better, but for "
+           "the attenuation.", ""]
+    for noise, title in (("shipped", "shipped noise"), ("stated", "paper's stated noise "
+                                                                  "(0.01 / 0.05 V^2)")):
+        if noise not in study.beyond:
+            continue
+        out += [f"**Best at the {title}**: {_winners_text(winners, table, noise)}.", ""]
+    cols = ("observer_ise", "output_ise", "max_abs_output", "max_abs_control",
+            "attenuation_db")
+    for noise in study.beyond:
+        out += [f"### Means [95 % CI] at the {noise} noise", "",
+                "| observer | controller | " + " | ".join(_INDEX_NAMES[c] for c in cols) + " |",
+                "|---|---|" + "---:|" * len(cols)]
+        for r in table[table.noise == noise].itertuples():
+            cells = []
+            for c in cols:
+                mean, lo, hi = (getattr(r, f"{c}_{x}") for x in ("mean", "ci_low", "ci_high"))
+                cells.append(f"{_db(mean)}" if c in BEYOND_ATTENUATION
+                             else f"{_fmt(mean)} [{_fmt(lo)}, {_fmt(hi)}]")
+            out.append(f"| {r.observer} | {r.controller} | " + " | ".join(cells) + " |")
+        out.append("")
+    out += [f"### How often {ours} beats each other combination", "",
+            f"Fraction of the {n} paired realisations in which {ours} has the smaller index "
+            "(Wilson's 95 % interval in beyond_the_paper_wins.csv); *equal* where the two are "
+            "the same to 1e-9 in every realisation (an observer's estimation indices do not "
+            "depend on the controller; the vector filter is the fused one when both sensors "
+            "measure the same row).", ""]
+    for noise in study.beyond:
+        part = wins[wins.noise == noise]
+        out += [f"At the {noise} noise:", "",
+                "| observer | controller | " + " | ".join(_INDEX_NAMES[m] for m in BEYOND_INDICES)
+                + " |", "|---|---|" + "---:|" * len(BEYOND_INDICES)]
+        for (o, c), g in part.groupby(["observer", "controller"], sort=False):
+            by = {r.metric: ("equal" if r.fraction_equal == 1 else _pct(r.fraction_papers_better)
+                             + (f" ({_pct(r.fraction_equal)} equal)" if r.fraction_equal else ""))
+                  for r in g.itertuples()}
+            out.append(f"| {o} | {c} | " + " | ".join(by[m] for m in BEYOND_INDICES) + " |")
+        out.append("")
+    return out
 
 
 def _amplitude_section(study: Study, amp: pd.DataFrame) -> list[str]:
@@ -433,6 +531,11 @@ def write_reproduction(study: Study, out: Path, command: str,
     amp = amplitude_summary(study) if study.amplitude_metrics else None
     if amp is not None:
         files["amplitude_study.csv"] = amp.to_csv(index=False, float_format="%.10g")
+    if study.beyond:
+        files["beyond_the_paper.csv"] = beyond_table(study).to_csv(index=False,
+                                                                    float_format="%.10g")
+        files["beyond_the_paper_wins.csv"] = beyond_wins(study).to_csv(index=False,
+                                                                        float_format="%.10g")
     if study.frf:
         files["frf_cases.csv"] = frf_table(study).to_csv(index=False, float_format="%.10g")
         files["frf_modes.csv"] = frf_modes(study).to_csv(index=False, float_format="%.10g")

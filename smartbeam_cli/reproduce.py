@@ -35,6 +35,20 @@ TABLE_OF = {"hosm": "table4", "luenberger": "table5"}
 NOISE_SCALES = tuple(float(s) for s in np.geomspace(1e-6, 1.0, 25))
 #: Drive amplitudes of the amplitude study, V: 0.1 to 10, four points per decade.
 AMPLITUDES = tuple(float(a) for a in np.geomspace(0.1, 10.0, 9))
+#: "Beyond the paper": the observers and controllers combined on the paper's fused case,
+#: each named by where its spec is found: a paper case (observer kind, input) or a baseline
+#: scenario (observer kind, measurement, controller kind) of scenarios/baselines/.
+BEYOND_OBSERVERS = {"HOSM": ("paper", ("hosm", "fused")),
+                    "conventional": ("paper", ("luenberger", "fused")),
+                    "Kalman": ("baseline", ("kalman", "fused", "dsmc")),
+                    "Kalman vector": ("baseline", ("kalman", "vector", "dsmc"))}
+BEYOND_CONTROLLERS = {"DSMC": ("paper", ("hosm", "fused")),
+                      "LQR": ("baseline", ("kalman", "fused", "lqr"))}
+#: The paper's combination, which every other one is compared with.
+PAPERS_COMBINATION = ("HOSM", "DSMC")
+#: Indices of the comparison (smaller is better), and the attenuations (larger is better).
+BEYOND_INDICES = TABLE3 + CLOSED_LOOP
+BEYOND_ATTENUATION = ("attenuation_db", "peak_attenuation_db")
 
 
 @dataclass
@@ -64,6 +78,11 @@ class Study:
         {metric: ndarray (amplitudes, noise scales, seeds)}.
     frf : dict
         ``(observer, input)`` -> :class:`smartbeam_cli.frf.Study` (empty if not run).
+    beyond : dict
+        ``"shipped"`` and ``"stated"`` (noise) -> ``(observer, controller)`` (names of
+        :data:`BEYOND_OBSERVERS`, :data:`BEYOND_CONTROLLERS`) -> {metric: ndarray over
+        the seeds of the tables}, the same realisations as the paper's cases (empty if
+        not run).
     """
 
     scenarios: dict
@@ -79,6 +98,49 @@ class Study:
     amplitude_seeds: list = field(default_factory=list)
     amplitude_metrics: dict = field(default_factory=dict)
     frf: dict = field(default_factory=dict)
+    beyond: dict = field(default_factory=dict)
+    beyond_scenarios: dict = field(default_factory=dict)
+
+
+def _baseline_key(sc: Scenario) -> tuple:
+    return (sc.observer.kind, getattr(sc.observer, "measurement", "fused"), sc.controller.kind)
+
+
+def _load_baselines(folder: Path) -> dict:
+    """The baseline scenarios of ``folder`` keyed by (observer, measurement, controller)."""
+    if not folder.is_dir():
+        raise ScenarioError("no such folder (run from a smartbeam checkout, or pass "
+                            "--baselines)", source=str(folder))
+    found: dict = {}
+    for path in sorted(folder.glob("*.yaml")):
+        sc = load_scenario(path)
+        key = _baseline_key(sc)
+        if key in found:
+            raise ScenarioError(f"a second baseline for {key}", source=str(path))
+        found[key] = sc
+    needed = {k for src, k in (*BEYOND_OBSERVERS.values(), *BEYOND_CONTROLLERS.values())
+              if src == "baseline"}
+    missing = sorted(needed - set(found))
+    if missing:
+        raise ScenarioError(f"missing the baselines (observer, measurement, controller) "
+                            f"{missing}", source=str(folder))
+    return found
+
+
+def beyond_scenarios(paper: dict, baselines: dict) -> dict:
+    """Every observer x controller of "Beyond the paper" on the paper's fused case."""
+    def spec(source, key, block):
+        return getattr((paper if source == "paper" else baselines)[key], block)
+
+    base = paper[("hosm", "fused")]
+    out = {}
+    for o, (o_src, o_key) in BEYOND_OBSERVERS.items():
+        for c, (c_src, c_key) in BEYOND_CONTROLLERS.items():
+            name = f"beyond_{o}_{c}".replace(" ", "_").lower()
+            out[(o, c)] = base.model_copy(update={
+                "name": name, "observer": spec(o_src, o_key, "observer"),
+                "controller": spec(c_src, c_key, "controller")})
+    return out
 
 
 def _load_cases(folder: Path, open_loop: Path) -> dict:
@@ -123,7 +185,8 @@ def _with_noise_scale(sc: Scenario, scale: float) -> Scenario:
 
 def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: int = 200,
               noise_scales=NOISE_SCALES, seed: int | None = None, amplitude_seeds: int = 0,
-              amplitudes=AMPLITUDES, with_frf: bool = False, frf_points: int = 80) -> Study:
+              amplitudes=AMPLITUDES, with_frf: bool = False, frf_points: int = 80,
+              baselines: Path | None = None) -> Study:
     """Simulate everything a reproduction reports.
 
     Parameters
@@ -146,6 +209,10 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     with_frf : bool
         Also measure each case's stepped-sine FRF with its sensor noise (``frf_points``
         frequencies).
+    baselines : Path, optional
+        The baseline scenarios (``scenarios/baselines``): every observer x controller
+        of :data:`BEYOND_OBSERVERS` and :data:`BEYOND_CONTROLLERS`, on the tables'
+        realisations at the shipped and at the stated noise ("Beyond the paper").
     """
     scenarios = _load_cases(folder, open_loop)
     keys = [(o, i) for o in OBSERVERS for i in INPUTS] + ["open_loop"]
@@ -193,6 +260,21 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
         study.amplitude_metrics = {k: {name: cube[:, :, j, :, c]
                                        for c, name in enumerate(ares.names)}
                                    for j, k in enumerate(study_keys)}
+    if baselines is not None:
+        grid = beyond_scenarios(scenarios, _load_baselines(baselines))
+        study.beyond_scenarios = grid
+        for noise, scale in (("shipped", None), ("stated", 1.0)):
+            combos = list(grid)
+            built = [case(build(grid[k] if scale is None else _with_noise_scale(grid[k], scale),
+                                source=grid[k].name)) for k in combos]
+            res = simulate_product(built, seeds)
+            study.beyond[noise] = {
+                k: {name: res.metrics[j * n_seeds:(j + 1) * n_seeds, c]
+                    for c, name in enumerate(res.names)} for j, k in enumerate(combos)}
+            for j, k in enumerate(combos):
+                bad = [m for m in res.messages[j * n_seeds:(j + 1) * n_seeds] if m]
+                if bad:
+                    failed[f"{k[0]} + {k[1]} ({noise} noise)"] = bad
     if with_frf:
         from smartbeam_cli.frf import measure
 
@@ -293,6 +375,73 @@ def geometric_mean_ratio(means: dict, tables_=("table3", "table4", "table5")) ->
     """
     logs = [abs(np.log(means[c] / printed_cell(*c))) for c in _cells() if c[0] in tables_]
     return float(np.exp(np.mean(logs)))
+
+
+def beyond_table(study: Study) -> pd.DataFrame:
+    """Per noise level and observer x controller: each index's mean and 95 % interval."""
+    rows = []
+    for noise, by_key in study.beyond.items():
+        for (o, c), m in by_key.items():
+            row = {"noise": noise, "observer": o, "controller": c}
+            for mt in BEYOND_INDICES + BEYOND_ATTENUATION:
+                ci = mean_ci(m[mt])
+                row |= {f"{mt}_mean": ci.mean, f"{mt}_ci_low": ci.low, f"{mt}_ci_high": ci.high}
+            row["realisations"] = len(m["output_ise"])
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def beyond_wins(study: Study) -> pd.DataFrame:
+    """Per noise level, other combination and index: how often the paper's one is better.
+
+    Paired: realisation r of every combination has the same sensor noise. Better means
+    a smaller index by more than 1e-9 relative; ``fraction_equal`` counts the ties within
+    it (an observer's indices do not depend on the controller where its error dynamics
+    do not, and the vector filter equals the fused one on sensors of one row). The
+    fraction has Wilson's 95 % interval.
+    """
+    rows = []
+    for noise, by_key in study.beyond.items():
+        ours = by_key[PAPERS_COMBINATION]
+        for (o, c), m in by_key.items():
+            if (o, c) == PAPERS_COMBINATION:
+                continue
+            for mt in BEYOND_INDICES:
+                a, b = np.asarray(ours[mt]), np.asarray(m[mt])
+                tol = 1e-9 * np.maximum(np.abs(a), np.abs(b))
+                f = fraction(a < b - tol)
+                rows.append({"noise": noise, "observer": o, "controller": c, "metric": mt,
+                             "fraction_papers_better": f.value, "ci_low": f.low,
+                             "ci_high": f.high,
+                             "fraction_equal": float(np.mean(np.abs(a - b) <= tol)),
+                             "realisations": f.n, "verdict": verdict(f.value)})
+    return pd.DataFrame(rows)
+
+
+def beyond_winners(study: Study) -> pd.DataFrame:
+    """Per noise level and index: the combination with the best mean, and by how much.
+
+    ``factor`` is the paper's combination's mean over the winner's (> 1: the winner
+    is that many times better); for the attenuation, ``difference_db`` is the winner's
+    minus the paper's.
+    """
+    table = beyond_table(study)
+    rows = []
+    for noise, part in table.groupby("noise", sort=False):
+        ours = part[(part.observer == PAPERS_COMBINATION[0])
+                    & (part.controller == PAPERS_COMBINATION[1])].iloc[0]
+        for mt in BEYOND_INDICES + BEYOND_ATTENUATION:
+            col = f"{mt}_mean"
+            best = part.loc[part[col].idxmax() if mt in BEYOND_ATTENUATION
+                            else part[col].idxmin()]
+            row = {"noise": noise, "metric": mt, "observer": best.observer,
+                   "controller": best.controller, "mean": best[col], "papers_mean": ours[col]}
+            if mt in BEYOND_ATTENUATION:
+                row["difference_db"] = best[col] - ours[col]
+            else:
+                row["factor"] = ours[col] / best[col]
+            rows.append(row)
+    return pd.DataFrame(rows)
 
 
 # ----------------------------------------------------------------------------- claims
@@ -505,6 +654,8 @@ def shipped_scale(study: Study) -> float:
     return scales.pop()
 
 
-__all__ = ["AMPLITUDES", "CLAIMS", "PAPER_CLAIMS", "Study", "amplitude_summary",
-           "attenuation_rows", "best_scale", "evaluate_claims", "geometric_mean_ratio",
-           "holding_ranges", "noise_summary", "run_study", "shipped_scale", "tables", "verdict"]
+__all__ = ["AMPLITUDES", "BEYOND_CONTROLLERS", "BEYOND_OBSERVERS", "CLAIMS", "PAPER_CLAIMS",
+           "Study", "amplitude_summary", "attenuation_rows", "best_scale", "beyond_scenarios",
+           "beyond_table", "beyond_winners", "beyond_wins", "evaluate_claims",
+           "geometric_mean_ratio", "holding_ranges", "noise_summary", "run_study",
+           "shipped_scale", "tables", "verdict"]

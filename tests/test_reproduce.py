@@ -204,3 +204,66 @@ def test_amplitude_study_and_frequency_responses(tmp_path):
     assert sum(ln.startswith("- ") for ln in head) <= 5  # the summary
     assert "## Amplitude study" in text and "## Frequency response of the six cases" in text
     assert "hosm_suppression" not in text and "control_helps" not in text  # readable names
+
+
+# ----------------------------------------------------------------- beyond the paper
+
+
+@pytest.fixture(scope="module")
+def beyond_study():
+    return run_study(PAPER_DIR, OPEN_LOOP, n_seeds=6, noise_seeds=3, noise_scales=(1e-4, 1.0),
+                     baselines=ROOT / "scenarios" / "baselines")
+
+
+def test_beyond_runs_every_combination_on_the_tables_realisations(beyond_study):
+    from smartbeam_cli.reproduce import BEYOND_CONTROLLERS, BEYOND_OBSERVERS
+
+    for noise in ("shipped", "stated"):
+        assert set(beyond_study.beyond[noise]) == {(o, c) for o in BEYOND_OBSERVERS
+                                                   for c in BEYOND_CONTROLLERS}
+    # The paper's own combination is the paper's fused HOSM case: same loop, same seeds.
+    ours, paper = beyond_study.beyond["shipped"][("HOSM", "DSMC")], beyond_study.metrics[
+        ("hosm", "fused")]
+    for name in ("output_ise", "observer_ise", "max_abs_control", "attenuation_db"):
+        np.testing.assert_array_equal(ours[name], paper[name])
+    # At the stated noise the designs use the stated variances: the Kalman filter's
+    # observer ISE is larger there.
+    kal = {n: beyond_study.beyond[n][("Kalman", "LQR")]["observer_ise"].mean()
+           for n in ("shipped", "stated")}
+    assert kal["stated"] > 10 * kal["shipped"]
+
+
+def test_beyond_wins_and_winners_count_what_they_say():
+    from smartbeam_cli.reproduce import BEYOND_INDICES, Study, beyond_winners, beyond_wins
+
+    def case(scale, attenuation):
+        m = {mt: np.array([1.0, 2.0, 3.0, 4.0]) * scale for mt in BEYOND_INDICES}
+        m["output_ise"] = np.array([1.0, 2.0, 3.0, 4.0]) * scale
+        m["attenuation_db"] = np.full(4, attenuation)
+        m["peak_attenuation_db"] = np.full(4, attenuation)
+        return m
+
+    ours = case(1.0, 3.0)
+    other = case(1.0, 5.0)
+    other["output_ise"] = np.array([2.0, 1.0, 3.0, 5.0])  # ours better in 0 and 3, tie in 2
+    study = Study({}, [], {}, {}, (), [], {})
+    study.beyond = {"shipped": {("HOSM", "DSMC"): ours, ("Kalman", "LQR"): other}}
+    wins = beyond_wins(study).set_index("metric")
+    assert wins.loc["output_ise", "fraction_papers_better"] == 0.5
+    assert wins.loc["output_ise", "fraction_equal"] == 0.25
+    assert wins.loc["observer_ise", "fraction_papers_better"] == 0.0
+    assert wins.loc["observer_ise", "fraction_equal"] == 1.0
+    best = beyond_winners(study).set_index("metric")
+    assert best.loc["attenuation_db", "observer"] == "Kalman"  # larger is better
+    assert best.loc["attenuation_db", "difference_db"] == pytest.approx(2.0)
+    assert best.loc["output_ise", "observer"] == "HOSM"  # mean 2.5 < 2.75
+    assert best.loc["output_ise", "factor"] == 1.0
+
+
+def test_report_has_the_beyond_section_and_its_files(beyond_study, tmp_path):
+    names = write_reproduction(beyond_study, tmp_path / "r", "cmd", with_figures=False)
+    assert {"beyond_the_paper.csv", "beyond_the_paper_wins.csv"} <= set(names)
+    text = (tmp_path / "r" / "REPORT.md").read_text()
+    assert "## Beyond the paper" in text and "Kalman vector | LQR" in text
+    table = pd.read_csv(tmp_path / "r" / "beyond_the_paper.csv")
+    assert len(table) == 16 and set(table.noise) == {"shipped", "stated"}
