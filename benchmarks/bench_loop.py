@@ -160,6 +160,18 @@ def main() -> None:
         seeds = list(range(B))
         t_b, _ = best_of(lambda seeds=seeds: simulate_batch([c], seeds), 3 if B < 10**5 else 2)
         rows.append((f"smartbeam batch of {B:,} runs (noise drawn in the loop)", B, t_b))
+    # The baselines' LQG (Kalman filter + LQR) and the paper's loop, alternating, same seeds.
+    lqg = case(build(load_scenario(ROOT / "scenarios" / "baselines" / "lqg_fused.yaml")))
+    seeds = list(range(10_000))
+    simulate_batch([lqg], seeds[:2])  # compile or load its loop before timing
+    t_hosm, t_lqg = np.inf, np.inf
+    for _ in range(3):
+        t_hosm = min(t_hosm, best_of(lambda: simulate_batch([c], seeds), 1)[0])
+        t_lqg = min(t_lqg, best_of(lambda: simulate_batch([lqg], seeds), 1)[0])
+    rows.append(("HOSM + DSMC batch of 10,000 runs, alternating with the next row", 10_000,
+                 t_hosm))
+    rows.append(("Kalman filter + LQR (LQG, scenarios/baselines) batch of 10,000 runs",
+                 10_000, t_lqg))
     # The same batch with numpy drawing the noise (the engine's fallback; same numbers).
     B = 10_000
     seeds = list(range(B))

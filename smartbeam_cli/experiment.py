@@ -146,7 +146,8 @@ def _build(sc: Scenario) -> Experiment:
         else:
             controller = OpenLoop()
     if controller.feedforward == "estimated" and not observer.has_disturbance_estimate:
-        hint = (" or a disturbance model (observer.disturbance)" if o.kind == "kalman" else "")
+        hint = (", or give the filter a disturbance model (observer.disturbance)"
+                if o.kind == "kalman" else "")
         raise DesignError(f"the {o.kind} observer gives no disturbance estimate; use "
                           f"feedforward: none or measured{hint}", key="controller.feedforward")
     x0 = _vector(p.initial_state, n, "plant.initial_state")

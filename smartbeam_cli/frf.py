@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from smartbeam_cli.controllers import OpenLoop, ReachingLawDSMC
+from smartbeam_cli.controllers import OpenLoop, ReachingLawDSMC, StateFeedback
 from smartbeam_cli.engine import Loop, LoopCase
 from smartbeam_cli.errors import DesignError
-from smartbeam_cli.observers import LuenbergerObserver
+from smartbeam_cli.observers import LinearObserver
 
 #: Relative size the slowest transient must decay to before a stepped sine is measured.
 SETTLE_TOLERANCE = 1e-5
@@ -101,31 +101,48 @@ def without_noise(case: LoopCase) -> LoopCase:
 def linear_loop(loop: Loop) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     r"""``(A, B, C)`` of the loop from d(k) to y(k) if the loop is linear, else None.
 
-    Open loop: ``(Phi, E_d, C)``. Conventional (prediction-form) observer with a
-    DSMC of zero switching gain and no feed-forward, on the state ``[x; xhat]``:
+    Open loop: ``(Phi, E_d, C)``. A linear observer (conventional or Kalman, either
+    form, any disturbance model or measurement; :mod:`smartbeam_cli.observers.linear`)
+    with a linear controller (LQR, state feedback, or a DSMC of zero switching gain),
+    on the state ``[x; w]``, noise-free (the measurement is :math:`\mu = H_m x`):
 
     .. math::
 
-        x(k+1) = \Phi x + \Gamma F \hat x + E d, \quad
-        \hat x(k+1) = (\Phi + \Gamma F - K_e r)\hat x + K_e r x
+        \hat w = (I - M H) w + M H_m x, \qquad u = K_w \hat w + g_d d, \\
+        x(k+1) = \Phi x + \Gamma u + E d, \qquad
+        w(k+1) = (A_w - G H) \hat w + G H_m x + B_w u
 
-    with ``r`` the observer input's row (the noise-free measurement is ``r x``).
+    with :math:`K_w = F S (+ g D_{ff}` for ``feedforward: estimated``), ``S`` picking
+    the estimate of x out of w, and :math:`g_d = g` for ``feedforward: measured``.
     """
     p, ctrl, obs = loop.plant, loop.controller, loop.observer
     if isinstance(ctrl, OpenLoop):
         return p.Phi, p.E_d, p.C
-    if not (isinstance(ctrl, ReachingLawDSMC) and ctrl.gamma == 0
-            and ctrl.feedforward == "none" and isinstance(obs, LuenbergerObserver)):
+    linear_ctrl = isinstance(ctrl, StateFeedback) or (
+        isinstance(ctrl, ReachingLawDSMC) and ctrl.gamma == 0)
+    if not (linear_ctrl and isinstance(obs, LinearObserver)):
         return None
-    n = p.n
-    G, F, Ke, r = p.Gamma[:, 0], ctrl.F, obs.Ke, loop.observer_input.row
-    A = np.zeros((2 * n, 2 * n))
-    A[:n, :n] = p.Phi
-    A[:n, n:] = np.outer(G, F)
-    A[n:, :n] = np.outer(Ke, r)
-    A[n:, n:] = p.Phi + np.outer(G, F) - np.outer(Ke, r)
-    B = np.vstack([p.E_d, np.zeros((n, 1))])
-    C = np.hstack([p.C, np.zeros((1, n))])
+    n, no = p.n, obs.n_state
+    G_u, E = p.Gamma[:, 0], p.E_d[:, 0]
+    source = loop.observer_input
+    Hm = source.rows if source.vector else source.row[None, :]
+    Pw = np.eye(no) - obs.M @ obs.H
+    Px = obs.M @ Hm
+    Kw = np.zeros(no)
+    Kw[:n] = ctrl.F
+    g_d = 0.0
+    if ctrl.feedforward == "estimated":
+        Kw = Kw + ctrl.d_gain * obs.Dff
+    elif ctrl.feedforward == "measured":
+        g_d = ctrl.d_gain
+    Aw_cl = obs.Aw - obs.G @ obs.H + np.outer(obs.Bw, Kw)
+    A = np.zeros((n + no, n + no))
+    A[:n, :n] = p.Phi + np.outer(G_u, Kw @ Px)
+    A[:n, n:] = np.outer(G_u, Kw @ Pw)
+    A[n:, :n] = Aw_cl @ Px + obs.G @ Hm
+    A[n:, n:] = Aw_cl @ Pw
+    B = np.concatenate([E + G_u * g_d, obs.Bw * g_d])[:, None]
+    C = np.hstack([p.C, np.zeros((1, no))])
     return A, B, C
 
 

@@ -57,6 +57,25 @@ def test_linear_closed_loop_stepped_sine_matches_the_analytic_frf():
     assert np.max(np.abs(want.magnitude_db - ol.magnitude_db)) > 3
 
 
+@pytest.mark.parametrize("overrides", [
+    ["observer={kind: kalman}", "controller={kind: lqr, r: 4.05e-5}"],
+    ["observer={kind: kalman, form: prediction, measurement: vector, disturbance: sinusoid, "
+     "frequency: 30.4, disturbance_variance: 1e-6}",
+     "controller={kind: lqr, r: 1e-3, feedforward: estimated}"],
+    ["observer={kind: kalman, disturbance: random_walk, disturbance_variance: 1e-4}",
+     "controller.eps_tau=0", "controller.feedforward=measured"],
+], ids=["lqg", "sinusoid_model_estimated_ff", "walk_dsmc_measured_ff"])
+def test_kalman_loops_stepped_sine_matches_the_analytic_frf(overrides):
+    # The analytic FRF of every linear observer x linear controller, feed-forward included,
+    # against the compiled loop's first harmonic.
+    cl = quiet_case(*overrides)
+    assert frf.linear_loop(cl.loop) is not None
+    f = F30[::3]
+    got, want = frf.stepped_sine(cl, f, 0.4), frf.analytic(cl, f)
+    assert np.max(np.abs(got.magnitude_db - want.magnitude_db)) < 0.1
+    assert np.max(wrapped_deg(got.response, want.response)) < 1.0
+
+
 @pytest.mark.parametrize("method", ["chirp", "random"])
 def test_h1_matches_the_analytic_frf_where_coherent(method):
     ol = frf.open_loop_case(quiet_case())
