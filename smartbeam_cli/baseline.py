@@ -16,7 +16,10 @@ run of that loop is compared with it:
 - ``segment_<i>_attenuation_db``: the ISE ratio over the samples of excitation
   segment i (0-based), in dB.
 
-A run of an open loop *is* its baseline: it reports 0 dB exactly. This module may
+A run of an open loop *is* its baseline: it reports 0 dB exactly. An unstable open loop
+(an eigenvalue of Phi on or outside the unit circle) has no baseline to attenuate
+against: its output grows with the run's length, so every attenuation metric and the
+baseline's indices are NaN, and the verdict says why. This module may
 touch only numbers; it imports the plant model's type and the cache.
 """
 
@@ -46,6 +49,8 @@ class Baseline:
         ``max_k |y_ol(k)|``, V.
     segment_ise : ndarray (S,)
         ``sum y_ol(k)^2`` over the samples of each excitation segment, V^2.
+    stable : bool
+        The open loop is stable; if not, the indices above are NaN.
     """
 
     y: np.ndarray
@@ -53,6 +58,7 @@ class Baseline:
     output_iae: float
     max_abs_output: float
     segment_ise: np.ndarray
+    stable: bool = True
 
 
 def segment_bounds(ends) -> list[tuple[int, int]]:
@@ -105,16 +111,31 @@ def baseline(case) -> Baseline:
     hit = _RECENT.get(key)
     if hit is not None and hit[0] is p:
         return hit[1]
-    base = from_output(open_loop_output(p.Phi, p.E_d, p.C, d, x0), case.segments)
+    base = from_output(open_loop_output(p.Phi, p.E_d, p.C, d, x0), case.segments,
+                       open_loop_stable(p.Phi))
     if len(_RECENT) >= 64:
         _RECENT.pop(next(iter(_RECENT)))
     _RECENT[key] = (p, base)
     return base
 
 
-def from_output(y, segment_ends) -> Baseline:
-    """The baseline numbers of the open-loop output ``y`` (N,); segments end at ``segment_ends``."""
+def open_loop_stable(Phi) -> bool:
+    """Whether every eigenvalue of ``Phi`` lies inside the unit circle."""
+    return bool(np.max(np.abs(np.linalg.eigvals(np.asarray(Phi, dtype=float)))) < 1)
+
+
+def from_output(y, segment_ends, stable: bool = True) -> Baseline:
+    """The baseline numbers of the open-loop output ``y`` (N,); segments end at ``segment_ends``.
+
+    Not ``stable``: the indices are NaN (no baseline), ``y`` is kept where finite.
+    """
     y = np.asarray(y, dtype=float)
+    if not stable:
+        with np.errstate(invalid="ignore"):
+            y = np.where(np.isfinite(y), y, np.nan)
+        nan = float("nan")
+        return Baseline(y, nan, nan, nan, np.full(len(segment_bounds(segment_ends)), nan),
+                        False)
     seg = np.array([np.sum(y[a:b] ** 2) for a, b in segment_bounds(segment_ends)])
     return Baseline(y, float(np.sum(y**2)), float(np.sum(np.abs(y))), float(np.max(np.abs(y))),
                     seg)
@@ -161,7 +182,7 @@ def attenuation(output_ise, output_iae, max_abs_output, segment_ise, base: Basel
     output_iae = np.asarray(output_iae, dtype=float)
     max_abs_output = np.asarray(max_abs_output, dtype=float)
     segment_ise = np.asarray(segment_ise, dtype=float)
-    if open_loop:
+    if open_loop and base.stable:
         ol_ise, ol_iae, ol_max, ol_seg = output_ise, output_iae, max_abs_output, segment_ise
     else:
         ol_ise = np.full(output_ise.shape, base.output_ise)
@@ -182,8 +203,16 @@ def attenuation(output_ise, output_iae, max_abs_output, segment_ise, base: Basel
     return out
 
 
-def verdict(attenuation_db: float) -> str:
-    """One line saying whether, and by how much, the control helps (output ISE)."""
+def verdict(attenuation_db: float, open_loop_max_abs_eig: float | None = None) -> str:
+    """One line saying whether, and by how much, the control helps (output ISE).
+
+    ``open_loop_max_abs_eig``: the largest |eigenvalue| of Phi, where known; at 1 or
+    more the open loop is unstable and there is nothing to attenuate against.
+    """
+    if open_loop_max_abs_eig is not None and not open_loop_max_abs_eig < 1:
+        return (f"the open loop is unstable (largest |eigenvalue| of Phi_tau "
+                f"{open_loop_max_abs_eig:.6g}): its output grows without bound, so no "
+                "attenuation against it is defined (the attenuation metrics are null)")
     if not np.isfinite(attenuation_db):
         if attenuation_db > 0:
             return "control removes the output entirely against the open loop"

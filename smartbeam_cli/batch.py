@@ -28,7 +28,7 @@ import numpy as np
 
 from smartbeam_cli import _kernel as K
 from smartbeam_cli import _noise
-from smartbeam_cli.baseline import attenuation, baseline
+from smartbeam_cli.baseline import attenuation, baseline, open_loop_stable
 from smartbeam_cli.engine import LoopCase, SimulationResult
 from smartbeam_cli.errors import DesignError, SimulationError
 from smartbeam_cli.fusion import MinimumVarianceFusion
@@ -434,5 +434,6 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
         innovation=innovation,
         y_open_loop=baseline(case).y if with_baseline else np.full(N, np.nan),
         segment_ends=case.segments,
-        open_loop=case.open_loop, sensor_names=list(loop.sensors.names),
+        open_loop=case.open_loop, open_loop_stable=open_loop_stable(loop.plant.Phi),
+        sensor_names=list(loop.sensors.names),
         fused=isinstance(loop.observer_input, MinimumVarianceFusion))

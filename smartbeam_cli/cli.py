@@ -258,10 +258,13 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
         table.add_row(name, _fmt(value), doc["definitions"][name]["unit"])
     console.print(table)
     if doc["controller"] != "none":
+        import numpy as np
+
         from smartbeam_cli.baseline import verdict
 
         att = doc["metrics"]["attenuation_db"]
-        console.print(verdict(float("nan") if att is None else att), highlight=False,
+        largest = float(np.max(np.abs(np.linalg.eigvals(experiment.loop.plant.Phi))))
+        console.print(verdict(float("nan") if att is None else att, largest), highlight=False,
                       markup=False)
     console.print(f"wrote {out / doc['scenario']}/", highlight=False, markup=False)
 
@@ -279,11 +282,13 @@ def _check_compare_output(scenarios: list[Path], out: Path) -> None:
     from smartbeam_cli.scenario import load_scenario
 
     seen: dict[str, Path] = {}
+    cells: dict[tuple, Path] = {}
     for path in scenarios:
         try:
-            name = load_scenario(path).name
+            sc = load_scenario(path)
         except SmartbeamError:
             continue  # reported when the scenario is run
+        name = sc.name
         if name in seen:
             raise SmartbeamError(f"{seen[name]} and {path} are both named {name!r}: the second "
                                  f"would replace the first's folder in {out}/", source="compare")
@@ -291,6 +296,14 @@ def _check_compare_output(scenarios: list[Path], out: Path) -> None:
             raise SmartbeamError(f"is named {name!r}, one of the table files compare writes "
                                  f"in {out}/; rename it", source=str(path))
         seen[name] = path
+        vector = getattr(sc.observer, "measurement", "fused") == "vector"
+        cell = (sc.observer.kind, "vector" if vector else
+                ("fused" if sc.fusion.enabled else sc.fusion.sensor), sc.controller.kind)
+        if cell in cells:
+            raise SmartbeamError(f"{cells[cell]} and {path} both fill the table cells of "
+                                 f"observer {cell[0]!r}, input {cell[1]!r}, controller "
+                                 f"{cell[2]!r}; compare them in two runs", source="compare")
+        cells[cell] = path
 
 
 @app.command()

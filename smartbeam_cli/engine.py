@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from smartbeam_cli.baseline import open_loop_output
+from smartbeam_cli.baseline import open_loop_output, open_loop_stable
 from smartbeam_cli.controllers.base import Controller
 from smartbeam_cli.errors import SimulationError
 from smartbeam_cli.fusion import MinimumVarianceFusion, ObserverInput
@@ -119,6 +119,8 @@ class SimulationResult:
     y_open_loop: np.ndarray
     segment_ends: tuple[int, ...] = ()
     open_loop: bool = False
+    #: The plant's open loop is stable (else there is no baseline to attenuate against).
+    open_loop_stable: bool = True
     sensor_names: list[str] = field(default_factory=list)
     fused: bool = False
 
@@ -220,6 +222,7 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
         y_open_loop=open_loop_output(plant.Phi, plant.E_d, plant.C, d,
                                      np.zeros(n) if x0 is None else x0),
         segment_ends=tuple(segment_ends) or (N,), open_loop=ctrl.kind == "none",
+        open_loop_stable=open_loop_stable(plant.Phi),
         sensor_names=list(loop.sensors.names),
         fused=isinstance(loop.observer_input, MinimumVarianceFusion),
     )

@@ -73,7 +73,7 @@ def compute_metrics(result: SimulationResult) -> dict[str, float]:
         d_rms = float(np.sqrt(np.mean((result.d_hat - result.d) ** 2)))
     y2 = result.y ** 2
     segment_ise = [float(np.sum(y2[a:b])) for a, b in segment_bounds(result.segment_ends)]
-    base = from_output(result.y_open_loop, result.segment_ends)
+    base = from_output(result.y_open_loop, result.segment_ends, result.open_loop_stable)
     output_ise, max_abs_output = float(np.sum(y2)), float(np.max(np.abs(result.y)))
     output_iae = float(np.sum(np.abs(result.y)))
     versus = attenuation(output_ise, output_iae, max_abs_output, segment_ise, base,

@@ -387,6 +387,17 @@ def _beyond_section(study: Study) -> list[str]:
         if noise not in study.beyond:
             continue
         out += [f"**Best at the {title}**: {_winners_text(winners, table, noise)}.", ""]
+        best = winners[(winners.noise == noise) & (winners.metric == "output_ise")].iloc[0]
+        row = table[(table.noise == noise) & (table.observer == best.observer)
+                    & (table.controller == best.controller)].iloc[0]
+        if abs(row.attenuation_db_mean) < 0.5:
+            out += [f"At the {title} the best output ISE, {best.observer} + "
+                    f"{best.controller}'s, comes with an attenuation of "
+                    f"{_db(row.attenuation_db_mean)} and a peak control of "
+                    f"{_fmt(row.max_abs_control_mean)} V: its design, made for that noise, "
+                    "barely acts. It does best by leaving the beam to the open loop's "
+                    "motion, not by suppressing it; every loop that acts does worse than "
+                    "the open loop there.", ""]
     cols = ("observer_ise", "output_ise", "max_abs_output", "max_abs_control",
             "attenuation_db")
     for noise in study.beyond:

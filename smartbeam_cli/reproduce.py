@@ -410,11 +410,12 @@ def beyond_wins(study: Study) -> pd.DataFrame:
                 a, b = np.asarray(ours[mt]), np.asarray(m[mt])
                 tol = 1e-9 * np.maximum(np.abs(a), np.abs(b))
                 f = fraction(a < b - tol)
+                equal = float(np.mean(np.abs(a - b) <= tol))
                 rows.append({"noise": noise, "observer": o, "controller": c, "metric": mt,
                              "fraction_papers_better": f.value, "ci_low": f.low,
-                             "ci_high": f.high,
-                             "fraction_equal": float(np.mean(np.abs(a - b) <= tol)),
-                             "realisations": f.n, "verdict": verdict(f.value)})
+                             "ci_high": f.high, "fraction_equal": equal,
+                             "realisations": f.n,
+                             "verdict": "equal" if equal == 1 else verdict(f.value)})
     return pd.DataFrame(rows)
 
 

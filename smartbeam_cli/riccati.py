@@ -43,18 +43,22 @@ def dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarr
 
 
 def uncontrollable_modes(A: np.ndarray, B: np.ndarray, outside: float = 1.0,
-                         tol: float = 1e-9) -> np.ndarray:
+                         tol: float = 1e-11) -> np.ndarray:
     """Eigenvalues ``z`` of ``A`` with ``|z| >= outside`` that ``B`` cannot control (PBH).
 
     ``outside = 1`` gives the unstabilisable modes; a mode counts as uncontrollable
     when the smallest singular value of ``[A - zI, B]`` is below ``tol`` times the
-    largest entry of ``[A, B]``.
+    larger of 1 and ``A``'s largest entry, ``B`` being scaled to that size first.
     """
     A, B = np.asarray(A, float), np.atleast_2d(np.asarray(B, float))
     if B.shape[0] != A.shape[0]:
         B = B.T
     n = A.shape[0]
-    scale = max(np.max(np.abs(A)), np.max(np.abs(B)), 1e-300)
+    # B scaled to A's size: the test must not depend on the units of B (a process-noise
+    # covariance of 1e9 V^2 made every mode look uncontrollable against 1e-9 max|B|).
+    scale = max(np.max(np.abs(A)), 1.0)
+    b_max = np.max(np.abs(B)) if B.size else 0.0
+    B = B * (scale / b_max) if b_max > 0 else B
     bad = []
     for z in np.linalg.eigvals(A):
         if abs(z) < outside * (1 - 1e-12):
@@ -65,7 +69,12 @@ def uncontrollable_modes(A: np.ndarray, B: np.ndarray, outside: float = 1.0,
     return np.array(bad, dtype=complex)
 
 
-def unit_circle_modes(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> np.ndarray:
-    """Eigenvalues of ``A`` on the unit circle that ``B`` cannot control (PBH)."""
+def unit_circle_modes(A: np.ndarray, B: np.ndarray, tol: float = 1e-13) -> np.ndarray:
+    """Eigenvalues of ``A`` on the unit circle that ``B`` cannot control (PBH).
+
+    Used with a covariance for ``B``, whose entries may span many decades (1e12 V^2 on
+    the plant's states, 1e-4 on a disturbance model): the tolerance is close to the
+    singular values' rounding.
+    """
     bad = uncontrollable_modes(A, B, outside=1.0, tol=tol)
     return bad[np.abs(np.abs(bad) - 1) < 1e-9]

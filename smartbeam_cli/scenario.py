@@ -188,6 +188,13 @@ class KalmanSpec(_Spec):
 
     @model_validator(mode="after")
     def _model_needs(self):
+        given = self.model_fields_set
+        if self.Q is not None and given & {"process_variance", "state_variance"}:
+            raise ValueError("Q replaces process_variance and state_variance: give one or the "
+                             "other")
+        if self.disturbance == "none" and self.disturbance_variance is not None:
+            raise ValueError("disturbance_variance is the disturbance model's; set "
+                             "disturbance: random_walk or sinusoid")
         if self.disturbance != "none" and self.disturbance_variance is None:
             raise ValueError(f"disturbance: {self.disturbance} needs disturbance_variance (V^2)")
         if self.disturbance == "sinusoid" and self.frequency is None:
@@ -579,20 +586,19 @@ def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
 
 def _summarise(exc: ValidationError, root=None, overridden=None) -> str:
     """All validation errors of ``exc`` as ``key (line L, column C): reason`` on one line."""
-    items = []
+    items: dict[str, list[str]] = {}
     for err in exc.errors():
-        # Drop the discriminator tag pydantic inserts into union locations.
-        loc = [p for p in err["loc"] if p not in _TAGS and not str(p).startswith("function-")]
+        loc = _clean_loc(err["loc"])
         key = ".".join(str(p) for p in loc) or "<top level>"
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
-            tag = next((p for p in err["loc"] if p in _TAGS), None)
-            if str(loc[-1]) in _FIELD_NAMES:
+            tag = next((p for p in err["loc"] if p in _TAGS and p not in loc), None)
+            if loc and str(loc[-1]) in _FIELD_NAMES:
                 # A real key, but of another block or kind (an impulse has no duration).
                 msg += (f" for kind {tag!r}" if tag else " here") + (
                     f" ({loc[-1]!r} belongs to other kinds)" if tag else "")
-            else:
+            elif loc:
                 close = difflib.get_close_matches(str(loc[-1]), _FIELD_NAMES, n=1, cutoff=0.6)
                 if close:
                     msg += f" (did you mean {close[0]!r}?)"
@@ -610,8 +616,36 @@ def _summarise(exc: ValidationError, root=None, overridden=None) -> str:
         else:
             mark = _mark(root, loc)
             where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
-        items.append(f"{key}{where}: {msg}")
-    return "; ".join(items)
+        # The members of a union (a number or 'auto') fail one by one: one entry, "or".
+        items.setdefault(f"{key}{where}", [])
+        if msg not in items[f"{key}{where}"]:
+            items[f"{key}{where}"].append(msg)
+    return "; ".join(f"{where}: {' or '.join(msgs)}" for where, msgs in items.items())
+
+
+#: Blocks whose ``kind`` selects one of several specs: pydantic puts the kind into the
+#: error location after them (``observer.kalman.Q``).
+_UNIONS = {"observer", "controller", "excitation", "faults"}
+
+
+def _clean_loc(loc) -> list:
+    """An error location as the user's keys: without pydantic's union and validator parts.
+
+    A discriminator tag is dropped only where pydantic inserts one (after ``observer``,
+    ``controller`` or a list item of a union), so that a top-level key named like a kind
+    (``kalman:``) is still reported as itself; so are the member names of a union of
+    types (``float``, ``literal['auto']``).
+    """
+    out = []
+    for i, p in enumerate(loc):
+        text = str(p)
+        if text.startswith("function-") or "[" in text or text in ("float", "int", "str",
+                                                                     "bool", "list", "dict"):
+            continue
+        if p in _TAGS and i > 0 and (loc[i - 1] in _UNIONS or isinstance(loc[i - 1], int)):
+            continue
+        out.append(p)
+    return out
 
 
 def _compose(text: str | None):

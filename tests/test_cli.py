@@ -463,3 +463,15 @@ def test_a_file_where_a_result_folder_should_go_is_refused_not_replaced(tmp_path
     with pytest.raises(OutputError, match="exists and is not a folder"):
         write_files_atomically(f, {"a.csv": "x"})
     assert f.read_text() == "mine" and [p.name for p in tmp_path.iterdir()] == ["results"]
+
+
+def test_compare_refuses_two_runs_of_one_cell_before_running(tmp_path):
+    # Same observer, input and controller in two files of other names: refused before any
+    # scenario runs, so nothing is written.
+    base = SCENARIOS / "baselines" / "lqg_fused.yaml"
+    other = tmp_path / "lqg_prediction.yaml"
+    other.write_text(base.read_text().replace("name: lqg_fused", "name: lqg_prediction")
+                     .replace("form: current", "form: prediction"))
+    res = invoke("compare", base, other, "--out", tmp_path / "out")
+    assert res.exit_code == 2 and "both fill the table cells" in res.stderr
+    assert not (tmp_path / "out").exists()

@@ -113,6 +113,7 @@ def test_metrics_definitions_by_hand():
         y_open_loop = np.array([0.3, 0.4])  # sum of squares 0.25, peak 0.4
         segment_ends = (1, 2)
         open_loop = False
+        open_loop_stable = True
     m = compute_metrics(R)
     assert set(m) == set(DEFINITIONS) | {"segment_0_attenuation_db", "segment_1_attenuation_db"}
     assert m["open_loop_output_ise"] == pytest.approx(0.25)

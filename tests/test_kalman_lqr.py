@@ -6,6 +6,7 @@ is checked against the closed loop built from the equations here and simulated b
 """
 
 import dataclasses
+from pathlib import Path
 
 import control
 import numpy as np
@@ -231,3 +232,59 @@ def test_lqg_run_equals_the_closed_loop_simulated_by_dlsim():
     assert metrics["output_ise"] == pytest.approx(np.sum(y**2), rel=1e-9)
     assert metrics["max_abs_control"] == pytest.approx(np.max(np.abs(u)), rel=1e-9)
     assert metrics["observer_ise"] == pytest.approx(np.sum((x_hat @ C[0] - y) ** 2), rel=1e-8)
+
+
+# ------------------------------------------------------------------ audit findings
+
+
+def test_a_top_level_key_named_like_a_kind_is_reported_as_itself(tmp_path):
+    from smartbeam_cli.errors import ScenarioError
+
+    path = tmp_path / "k.yaml"
+    path.write_text("kalman: null\n" + Path(SCENARIO).read_text())
+    with pytest.raises(ScenarioError, match=r"kalman \(line 1, column 1\): unknown key"):
+        load_scenario(path)
+
+
+@pytest.mark.parametrize("overrides", [
+    ["observer={kind: kalman, disturbance: random_walk, disturbance_variance: 1e9}"],
+    ["observer={kind: kalman, disturbance: sinusoid, frequency: 30.4, "
+     "disturbance_variance: 1e12}"],
+    ["observer={kind: kalman, process_variance: 1e12, disturbance: random_walk, "
+     "disturbance_variance: 1e-4}"],
+])
+def test_large_noise_variances_are_designed_not_refused(overrides):
+    # The PBH tests scale the noise covariance to the model's size: a covariance of
+    # 1e9 V^2 once made every mode look uncontrollable.
+    kf = experiment(*overrides).loop.observer
+    assert np.all(np.abs(kf.error_eigenvalues) < 1)
+
+
+@pytest.mark.parametrize(("observer", "reason"), [
+    ("{kind: kalman, Q: [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "
+     "state_variance: 1}", "Q replaces"),
+    ("{kind: kalman, disturbance_variance: 1e-4}", "disturbance model's"),
+])
+def test_contradictory_kalman_keys_are_refused(observer, reason):
+    from smartbeam_cli.errors import ScenarioError
+
+    with pytest.raises(ScenarioError, match=reason):
+        experiment(f"observer={observer}")
+
+
+def test_an_unstable_open_loop_has_no_attenuation(tmp_path):
+    # Kalman filter + LQR stabilise an unstable plant; the open loop's output grows
+    # without bound, so no attenuation against it is defined (it used to be +504 dB).
+    from smartbeam_cli.baseline import verdict
+
+    exp = experiment("plant={tau: 0.01, A: [[0, 1], [1000, 0]], B: [0, 1], E: [0, 1], "
+                     "C: [1, 0]}", "sensors=[{name: s1, variance: 1e-6}]",
+                     "fusion={enabled: true}", "observer={kind: kalman, process_variance: 1}",
+                     "controller={kind: lqr, r: 1e-3}")
+    for engine in ("reference", "compiled"):
+        result, metrics = run(exp, engine=engine)
+        assert np.max(np.abs(result.y)) < 1  # the closed loop is stable
+        for name in ("attenuation_db", "peak_attenuation_db", "open_loop_output_ise"):
+            assert np.isnan(metrics[name]), (engine, name)
+    largest = np.max(np.abs(np.linalg.eigvals(exp.loop.plant.Phi)))
+    assert largest > 1 and "the open loop is unstable" in verdict(float("nan"), largest)

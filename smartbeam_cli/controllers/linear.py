@@ -6,11 +6,13 @@ feedback step of :mod:`smartbeam_cli.controllers.base` with no switching term.
 The LQR minimises :math:`\sum_k x^T Q x + r u^2` on the discrete model with
 :math:`Q = q_{out} C^T C + q_{state} I`:
 :math:`K = (r + \Gamma^T P \Gamma)^{-1} \Gamma^T P \Phi` with ``P`` the DARE's
-stabilising solution. Its disturbance feed-forward is the LQ-optimal one for a
+stabilising solution. Its disturbance feed-forward is the one-step optimal one, for a
 disturbance known at sample k and white afterwards:
 :math:`g_d = -(r + \Gamma^T P \Gamma)^{-1} \Gamma^T P E_\tau` (minimising the same
 cost with :math:`x(k+1) = \Phi x + \Gamma u + E_\tau d(k)`), which, unlike a
 projection of :math:`E_\tau` on :math:`\Gamma`, does not depend on the coordinates.
+It ignores that a real drive persists: against a constant one it can amplify (an audit
+measured +4.0 dB without and -1.0 dB with it, on the paper's beam).
 
 This module may import numpy, the controller base, :mod:`smartbeam_cli.riccati` and
 :mod:`smartbeam_cli.errors` only.
@@ -145,7 +147,8 @@ class LQR(StateFeedback):
         report.update({"q_output": self.q_output, "q_state": self.q_state, "r": self.r,
                        "P": self.P.tolist()})
         report["checks"] = [
-            {"name": "(Phi_tau, Gamma_tau) stabilisable", "passed": True, "value": 0.0},
+            {"name": "(Phi_tau, Gamma_tau) stabilisable (value: unstabilisable modes)",
+             "passed": True, "value": 0},
             *report["checks"],
         ]
         return report

@@ -120,7 +120,7 @@ class KalmanObserver(LinearObserver):
                               key="observer.disturbance")
         if Q.shape != (n, n):
             raise DesignError(f"Q must be {n} x {n}, got {Q.shape}", key="observer.Q")
-        if not np.allclose(Q, Q.T, rtol=1e-12, atol=0):
+        if not np.allclose(Q, Q.T, rtol=0, atol=1e-12 * max(np.max(np.abs(Q)), 1e-300)):
             raise DesignError("Q must be symmetric", key="observer.Q")
         if np.min(np.linalg.eigvalsh(Q)) < -1e-12 * max(np.max(np.abs(Q)), 1e-300):
             raise DesignError("Q must be positive semi-definite", key="observer.Q")
@@ -184,9 +184,9 @@ class KalmanObserver(LinearObserver):
         return {
             "kind": "kalman",
             "form": self.form,
-            "measurement": "vector" if self.vector else "scalar",
+            "measurement": "vector (every sensor)" if self.vector else "the observer input",
             "disturbance": self.disturbance,
-            "disturbance_frequency_hz": self.frequency,
+            **({} if self.frequency is None else {"disturbance_frequency_hz": self.frequency}),
             "n_observer_states": self.n_state,
             "P": self.P.tolist(),
             "Q": self.Q_w.tolist(),
@@ -195,9 +195,10 @@ class KalmanObserver(LinearObserver):
             "gain_prediction": self.gain_prediction.tolist(),
             "error_eigenvalues": complex_list(self.error_eigenvalues),
             "checks": [
-                {"name": "(A_w, H) detectable", "passed": True, "value": 0.0},
-                {"name": "no mode on the unit circle without process noise", "passed": True,
-                 "value": 0.0},
+                {"name": "(A_w, H) detectable (value: undetectable modes)", "passed": True,
+                 "value": 0},
+                {"name": "every mode on the unit circle gets process noise (value: modes "
+                         "without)", "passed": True, "value": 0},
                 {"name": "error eigenvalues eig(A_w - L H) inside unit circle",
                  "passed": bool(np.all(mags < 1)), "value": float(mags.max())},
             ],
