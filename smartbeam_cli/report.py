@@ -391,13 +391,16 @@ def _beyond_section(study: Study) -> list[str]:
         row = table[(table.noise == noise) & (table.observer == best.observer)
                     & (table.controller == best.controller)].iloc[0]
         if abs(row.attenuation_db_mean) < 0.5:
+            others = table[(table.noise == noise) & ~((table.observer == best.observer)
+                                                      & (table.controller == best.controller))]
+            worse = int((others.attenuation_db_mean < 0).sum())
             out += [f"At the {title} the best output ISE, {best.observer} + "
                     f"{best.controller}'s, comes with an attenuation of "
                     f"{_db(row.attenuation_db_mean)} and a peak control of "
                     f"{_fmt(row.max_abs_control_mean)} V: its design, made for that noise, "
                     "barely acts. It does best by leaving the beam to the open loop's "
-                    "motion, not by suppressing it; every loop that acts does worse than "
-                    "the open loop there.", ""]
+                    f"motion, not by suppressing it; {worse} of the other {len(others)} "
+                    "combinations vibrate more than the open loop there.", ""]
     cols = ("observer_ise", "output_ise", "max_abs_output", "max_abs_control",
             "attenuation_db")
     for noise in study.beyond:
