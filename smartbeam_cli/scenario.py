@@ -107,12 +107,20 @@ class PlantSpec(_Spec):
         return self
 
 
+def _not_subnormal(value: float) -> float:
+    # The fusion weights are 1 / R, which overflows for a subnormal R (5e-324).
+    if value < 1e-300:
+        raise ValueError(f"must be at least 1e-300 V^2, got {value:g}")
+    return value
+
+
 class SensorSpec(_Spec):
     """One sensor."""
 
     name: Annotated[StrictStr, Field(min_length=1, max_length=100,
                                      pattern=r"^[A-Za-z0-9_.-]+$")]
-    variance: Positive = Field(description="measurement-noise variance R, V^2")
+    variance: Annotated[Positive, AfterValidator(_not_subnormal)] = Field(
+        description="measurement-noise variance R, V^2, at least 1e-300")
     row: Vector | None = Field(None, description="output row in the model's coordinates "
                                                  "(default: the plant's C)")
 
