@@ -194,11 +194,12 @@ def main() -> None:
     blocks = B // K.LANES
     noise = np.random.default_rng(0).standard_normal((blocks, K.LANES, N + 1, m))
     met, st = np.empty((B, len(K.METRICS))), np.empty((B, 3), dtype=np.int64)
+    rej = np.zeros((B, m))
     seg = np.empty((B, packed.n_segments))
     args = (np.zeros(blocks, dtype=np.int64), np.arange(blocks) * K.LANES,
             np.full(blocks, K.LANES), *packed.loop_args(), noise,
             np.empty((blocks, _noise.STATE_ROWS, 0), dtype=np.uint64), *_NO_TABLES,
-            met, seg, st)
+            met, seg, rej, st)
     run_blocks = packed.kernel().run_blocks
     t_k, _ = best_of(lambda: run_blocks(*args), 3)
     rows.append((f"compiled loop only, {B:,} runs, noise drawn beforehand", B, t_k))

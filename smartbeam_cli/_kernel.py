@@ -14,7 +14,10 @@ the scalar remainder loops fusing differently. Keep it in step with the referenc
 Each block owns its lane step, beside its plain step, as numba source that this
 module compiles and inlines (so that the block modules need not import numba):
 :func:`smartbeam_cli.observers.super_twisting.st_lanes`,
-:func:`smartbeam_cli.observers.linear.injection_lanes` and ``innovation_lanes``.
+:func:`smartbeam_cli.observers.linear.injection_lanes` and ``innovation_lanes``,
+:func:`smartbeam_cli.actuator.actuation_lanes` and
+:func:`smartbeam_cli.adc.adc_lanes`; the faults (tables of
+:mod:`smartbeam_cli.faults`) and the gating test are applied in ``_measure``.
 Every observer is one of the steps of :mod:`smartbeam_cli.observers.base`
 (``STEP_*``: prediction, super-twisting or linear current form) and every
 controller one of those of :mod:`smartbeam_cli.controllers.base`, given by the
@@ -42,6 +45,8 @@ import numpy as np
 from numba.extending import overload
 from numba.np.unsafe.ndarray import to_fixed_tuple
 
+from smartbeam_cli import actuator as _actuator
+from smartbeam_cli import adc as _adc
 from smartbeam_cli._noise import normal_lanes
 from smartbeam_cli.controllers.base import STEP_FEEDBACK
 from smartbeam_cli.observers import linear as _linear
@@ -59,7 +64,7 @@ NONFINITE, BOUND = 0, 1
 #: Order of the metric columns written by the kernel (that of metrics.DEFINITIONS).
 METRICS = ("observer_ise", "observer_iae", "innovation_ise", "innovation_iae", "state_error_rms",
            "output_ise", "output_iae", "max_abs_output", "max_abs_control",
-           "disturbance_estimate_rms_error", "n_samples")
+           "disturbance_estimate_rms_error", "n_samples", "saturation_fraction")
 
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 # Helpers called every sample are inlined by numba itself (a compiled call passes
@@ -69,6 +74,8 @@ _inline = nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 
 _st_lanes = _inline(_st.st_lanes)
 _injection_lanes = _inline(_linear.injection_lanes)
+_actuation_lanes = _inline(_actuator.actuation_lanes)
+_adc_lanes = _inline(_adc.adc_lanes)
 _innovation_lanes = _inline(_linear.innovation_lanes)
 
 
@@ -165,18 +172,65 @@ def _fixed_impl(arr, like):
 
 
 @_inline
-def _measure(S, L, X, OW, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t):
-    """Sensor readings, observer input and innovation of every run (rows of ``S``)."""
-    NS, NM, NO = len(rows_t) // len(std_t), len(std_t), len(obs_t)
-    for ln in range(L):
-        y = 0.0
-        for i in range(NM):
+def _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, std_t, w_t, obs_t,
+             adc_step, adc_range, faulty, f_offset, f_scale, f_stuck, f_present, gated,
+             gate_thr, gate_var, count):
+    """Sensor readings, observer input and innovation of every run (rows of ``S``).
+
+    Each reading goes through its faults and converter (:mod:`smartbeam_cli.faults`,
+    :mod:`smartbeam_cli.adc`); ``USE`` marks the readings the observer uses (present,
+    and passing the gating test), ``HAS`` whether the observer input has one. ``count``:
+    add the gating's rejections to ``REJ``.
+    """
+    NM, NO = len(std_t), len(obs_t)
+    NS = len(rows_t) // NM
+    for i in range(NM):
+        if faulty:
+            off, scale = f_offset[k, i], f_scale[k, i]
+            stuck, present = f_stuck[k, i] > 0, f_present[k, i] > 0
+        else:
+            off, scale, stuck, present = 0.0, 1.0, False, True
+        for ln in range(L):
             a = rows_t[i * NS] * S[X, ln]
             for j in range(1, NS):
                 a += rows_t[i * NS + j] * S[X + j, ln]
-            zi = a + S[EPS + i, ln] * std_t[i]
-            S[Z + i, ln] = zi
-            y = y + zi * w_t[i]
+            S[Z + i, ln] = a + S[EPS + i, ln] * std_t[i] * scale + off if faulty else (
+                a + S[EPS + i, ln] * std_t[i])
+            S[USE + i, ln] = 1.0
+        _adc_lanes(S, L, Z, i, adc_step[i], adc_range[i])
+        if faulty:
+            for ln in range(L):
+                zi = S[HELD + i, ln] if stuck else S[Z + i, ln]
+                if present:
+                    S[HELD + i, ln] = zi
+                S[Z + i, ln] = zi if present else np.nan
+                S[USE + i, ln] = 1.0 if present else 0.0
+        if gated:
+            for ln in range(L):
+                p = rows_t[i * NS] * S[OW, ln]
+                for j in range(1, NS):
+                    p += rows_t[i * NS + j] * S[OW + j, ln]
+                nu = S[Z + i, ln] - p
+                if S[USE + i, ln] > 0 and not nu * nu <= gate_thr * gate_var[i]:
+                    S[USE + i, ln] = 0.0
+                    if count:
+                        S[REJ + i, ln] += 1.0
+    for ln in range(L):
+        y = 0.0
+        if faulty or gated:
+            ws, every = 0.0, True
+            for i in range(NM):
+                if S[USE + i, ln] > 0:
+                    y = y + S[Z + i, ln] * w_t[i]
+                    ws += w_t[i]
+                elif w_t[i] != 0.0:
+                    every = False
+            if not every:
+                y = y / ws if ws > 0 else np.nan
+            S[HAS, ln] = 1.0 if (every or ws > 0) else 0.0
+        else:
+            for i in range(NM):
+                y = y + S[Z + i, ln] * w_t[i]
         S[Y_MEAS, ln] = y
         p = obs_t[0] * S[OW, ln]
         for j in range(1, NO):
@@ -187,9 +241,11 @@ def _measure(S, L, X, OW, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t):
 @_jit
 def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, has_dh, H, Aw,
               Bw, M, G, Dprev, Dff, st, ctrl_step, sliding, ff, c, F, gamma, d_gain, x0, wh0,
-              bound, d, seg_end, noise, rng, zig_w, zig_k, zig_f, metrics, seg_ise, status,
-              record, rec_x, rec_xh, rec_z, rec_ym, rec_u, rec_s, rec_dh, rec_inn, n_like,
-              m_like, nn_like, mn_like, o_like, oo_like, v_like, ov_like):
+              bound, d, seg_end, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck,
+              f_present, gated, gate_thr, gate_var, delay, du_max, u_max, noise, rng, zig_w,
+              zig_k, zig_f, metrics, seg_ise, rej, status, record, rec_x, rec_xh, rec_z, rec_ym,
+              rec_u, rec_ucmd, rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like, o_like,
+              oo_like, v_like, ov_like):
     """Simulate L <= LANES runs of one loop together, as the reference loop does one.
 
     The observer is the step ``obs_step`` (``STEP_*`` of
@@ -200,6 +256,14 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
     (tau, lam, W, rho, C E_tau) of a super-twisting step; ``obs_row`` (NO,) gives
     the recorded innovation. The controller is ``ctrl_step`` (``STEP_*`` of
     :mod:`smartbeam_cli.controllers.base`), ``sliding`` whether ``s`` is recorded.
+    The sensors have converters ``adc_step``, ``adc_range`` (m,) (step 0: none)
+    and, if ``faulty``, the fault tables ``f_*`` (N + 1, m) of
+    :class:`smartbeam_cli.faults.FaultTable`; with ``gated`` a reading whose squared
+    innovation exceeds ``gate_thr`` times ``gate_var`` (m,) is not used
+    (:class:`smartbeam_cli.fusion.Gating`), each one counted in ``rej`` (L, m).
+    The actuation (:mod:`smartbeam_cli.actuator`) delays the command by ``delay``
+    samples and limits its change per sample to ``du_max`` and its size to
+    ``u_max`` V.
     The standard-normal noise, scaled here by ``std``, comes from ``noise`` of shape
     (>= L, N + 1, m), each run's draw contiguous as numpy fills it, or, if ``rng``
     has columns, is drawn here from each run's generator (``rng`` (STATE_ROWS, >= L)
@@ -223,6 +287,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
     current = obs_step == STEP_LINEAR_CURRENT
     linear_dh = has_dh and not twist
     feedback = ctrl_step == STEP_FEEDBACK
+    masked = faulty or gated  # a sample may lack a measurement
+    actuated = delay > 0 or du_max < np.inf or u_max < np.inf
     lim = min(bound, _BIG)
     Phi_t, rows_t = _fixed(Phi.ravel(), nn_like), _fixed(rows.ravel(), mn_like)
     Gam_t, Ed_t, Cy_t = _fixed(Gam, n_like), _fixed(Ed, n_like), _fixed(Cy, n_like)
@@ -240,21 +306,24 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
     # LLVM's limit of 128: it stayed scalar unless that limit was raised.
     X, OW = 0, NS  # plant state (n rows), observer state w (NO rows)
     X_NEXT, W_NEXT, XH = NS + NO, 2 * NS + NO, 2 * NS + 2 * NO  # XH: corrected w
-    EPS = 2 * NS + 3 * NO  # m rows
-    Z = EPS + NM  # m rows
-    V, RES = Z + NM, Z + NM + NV  # NV rows each: injection, post-correction residual
+    EPS = 2 * NS + 3 * NO  # m rows each: noise draws, readings, held readings, used,
+    Z, HELD, USE, REJ = EPS + NM, EPS + 2 * NM, EPS + 3 * NM, EPS + 4 * NM  # rejections
+    V, RES = EPS + 5 * NM, EPS + 5 * NM + NV  # NV rows each: injection, residual
     Y_MEAS = RES + NV
     INN, U, S_VAL, R_TMP = Y_MEAS + 1, Y_MEAS + 2, Y_MEAS + 3, Y_MEAS + 4
     Z_INT, D_EST, D_FF, BAD = Y_MEAS + 5, Y_MEAS + 6, Y_MEAS + 7, Y_MEAS + 8
     ISE, IAE, INN_ISE, INN_IAE = Y_MEAS + 9, Y_MEAS + 10, Y_MEAS + 11, Y_MEAS + 12
     EX2, OUT_ISE, OUT_IAE = Y_MEAS + 13, Y_MEAS + 14, Y_MEAS + 15
     MAX_Y, MAX_U, DH2, SEG = Y_MEAS + 16, Y_MEAS + 17, Y_MEAS + 18, Y_MEAS + 19
-    S = np.zeros((Y_MEAS + 20, LANES))  # V stays 0 in prediction form
+    U_CMD, HAS, Z_SAVE, SAT = Y_MEAS + 20, Y_MEAS + 21, Y_MEAS + 22, Y_MEAS + 23
+    S = np.zeros((Y_MEAS + 24, LANES))  # V stays 0 in prediction form
+    ubuf = np.zeros((max(delay, 1), LANES))  # queued commands of the delay
     for ln in range(L):
         for i in range(NS):
             S[X + i, ln] = x0[i]
         for i in range(NO):
             S[OW + i, ln] = wh0[i]
+        S[HAS, ln] = 1.0
     x_hat = np.empty(NS)
     ok = np.ones(L, dtype=np.bool_)
     scratch = np.empty(L, np.uint64)
@@ -264,15 +333,26 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
         status[ln, 0] = -1
     alive = L
     seg = 0  # the excitation segment sample k is in
+    MASK = USE if vector else HAS  # which channels of the observer's measurement exist
     for k in range(N):
         dk = d[k]
         for i in range(NM):
             _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw,
                          S[EPS + i, :L], scratch, fast)
-        _measure(S, L, X, OW, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t)
+        _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, std_t, w_t,
+                 obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck, f_present,
+                 gated, gate_thr, gate_var, True)
         # The observer's correction: XH = w + M V.
         if twist:
+            if masked:
+                for ln in range(L):
+                    S[Z_SAVE, ln] = S[Z_INT, ln]
             _st_lanes(S, L, INN, Z_INT, V, R_TMP, tau, lam, Wst, rho)
+            if masked:
+                for ln in range(L):  # no measurement: no injection, the integral holds
+                    if not S[HAS, ln] > 0:
+                        S[Z_INT, ln] = S[Z_SAVE, ln]
+                        S[V, ln] = 0.0
             if k > 0:
                 _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[k - 1])
                 if record:
@@ -280,7 +360,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
             for ln in range(L):
                 S[D_FF, ln] = S[D_EST, ln]  # 0 before the first estimate
         elif current:
-            _innovation_lanes(S, L, OW, V, Z, Y_MEAS, H_t, NO, NV, vector)
+            _innovation_lanes(S, L, OW, V, Z, Y_MEAS, MASK, H_t, NO, NV, vector)
         if obs_step == STEP_PREDICTION:
             for i in range(NO):
                 for ln in range(L):
@@ -295,19 +375,23 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
                     S[DH2, ln] += (S[D_EST, ln] - d[k - 1]) ** 2
                 if record:
                     rec_dh[k - 1] = S[D_EST, 0]
-        # The residual after correction, which the prediction feeds back.
+        # The residual after correction, which the prediction feeds back (0 where the
+        # channel has no reading).
         for j in range(NV):
             for ln in range(L):
                 p = H_t[j * NO] * S[XH, ln]
                 for i in range(1, NO):
                     p += H_t[j * NO + i] * S[XH + i, ln]
-                S[RES + j, ln] = p - (S[Z + j, ln] if vector else S[Y_MEAS, ln])
+                r = p - (S[Z + j, ln] if vector else S[Y_MEAS, ln])
+                if masked:
+                    r = r if S[MASK + (j if vector else 0), ln] > 0 else 0.0
+                S[RES + j, ln] = r
         if record:
             for i in range(NS):
                 rec_x[k, i] = S[X + i, 0]
-        # Control, predict, advance the plant and accumulate the metrics: one pass
-        # over the runs. It reads rows that it does not write, so that the runs are
-        # independent and LLVM vectorises the pass.
+        # The controller's command, then the actuation path, then one pass over the runs
+        # for the plant, the observer's prediction and the metrics. Each pass reads rows
+        # that it does not write, so that the runs are independent and LLVM vectorises it.
         for ln in range(L):
             s = c_t[0] * S[XH, ln]
             ux = F_t[0] * S[XH, ln]
@@ -317,9 +401,15 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
             sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
             feed = (d_gain * dk if ff == FF_MEASURED
                     else (d_gain * S[D_FF, ln] if ff == FF_ESTIMATED else 0.0))
-            uk = ux + gamma * sgn + feed if feedback else 0.0
-            S[U, ln] = uk
+            S[U_CMD, ln] = ux + gamma * sgn + feed if feedback else 0.0
             S[S_VAL, ln] = s
+        if actuated:
+            _actuation_lanes(S, L, U_CMD, U, SAT, ubuf, k, delay, du_max, u_max)
+        else:
+            for ln in range(L):
+                S[U, ln] = S[U_CMD, ln]
+        for ln in range(L):
+            uk = S[U, ln]
             y = Cy_t[0] * S[X, ln]
             yh = Cy_t[0] * S[XH, ln]
             for j in range(1, NS):
@@ -329,6 +419,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
             S[ISE, ln] += err * err
             S[IAE, ln] += abs(err)
             e_in = S[INN, ln]
+            if masked:
+                e_in = e_in if S[HAS, ln] > 0 else 0.0
             S[INN_ISE, ln] += e_in * e_in
             S[INN_IAE, ln] += abs(e_in)
             S[OUT_ISE, ln] += y * y
@@ -337,7 +429,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
             S[MAX_Y, ln] = max(S[MAX_Y, ln], abs(y))
             S[MAX_U, ln] = max(S[MAX_U, ln], abs(uk))
             # NaN fails every comparison; the rare failing run is examined below.
-            flag = not abs(uk) <= _BIG
+            flag = not abs(S[U_CMD, ln]) <= _BIG
             e2 = S[EX2, ln]
             for i in range(NS):
                 xh_i = S[XH + i, ln]
@@ -365,6 +457,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
                 rec_z[k, i] = S[Z + i, 0]
             rec_ym[k] = S[Y_MEAS, 0]
             rec_u[k] = S[U, 0]
+            rec_ucmd[k] = S[U_CMD, 0]
             rec_inn[k] = S[INN, 0]
             if sliding:
                 rec_s[k] = S[S_VAL, 0]
@@ -382,7 +475,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
                 if S[BAD, ln] != 0.0 and ok[ln]:
                     for i in range(NS):
                         x_hat[i] = S[XH + i, ln]
-                    block, reason = _fail(x_hat, S[U, ln], S[X_NEXT:X_NEXT + NS, ln], bound)
+                    block, reason = _fail(x_hat, S[U_CMD, ln], S[X_NEXT:X_NEXT + NS, ln],
+                                          bound)
                     ok[ln] = False
                     status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
                     alive -= 1
@@ -398,13 +492,22 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
         for i in range(NM):
             _noise_lanes(noise, N, i, rng, zig_w, zig_k, zig_f, draw,
                          S[EPS + i, :L], scratch, fast)
-        _measure(S, L, X, OW, EPS, Z, Y_MEAS, INN, rows_t, std_t, w_t, obs_t)
+        _measure(S, L, N, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, std_t, w_t,
+                 obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck, f_present,
+                 gated, gate_thr, gate_var, False)
         if twist:
+            if masked:
+                for ln in range(L):
+                    S[Z_SAVE, ln] = S[Z_INT, ln]
             _st_lanes(S, L, INN, Z_INT, V, R_TMP, tau, lam, Wst, rho)
+            if masked:
+                for ln in range(L):
+                    if not S[HAS, ln] > 0:
+                        S[Z_INT, ln] = S[Z_SAVE, ln]
             _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[N - 1])
         else:
             if current:
-                _innovation_lanes(S, L, OW, V, Z, Y_MEAS, H_t, NO, NV, vector)
+                _innovation_lanes(S, L, OW, V, Z, Y_MEAS, MASK, H_t, NO, NV, vector)
             _injection_lanes(S, L, OW, XH, V, M_t, NO, NV)  # V = 0 in prediction form
             _row_lanes(S, L, XH, D_EST, Dp_t, NO)
             for ln in range(L):
@@ -412,6 +515,8 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
         if record:
             rec_dh[N - 1] = S[D_EST, 0]
     for ln in range(L):
+        for i in range(NM):
+            rej[ln, i] = S[REJ + i, ln] / N if ok[ln] else np.nan
         if not ok[ln]:
             metrics[ln, :] = np.nan
             for i in range(seg_end.shape[0]):
@@ -429,27 +534,31 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
         metrics[ln, 8] = S[MAX_U, ln]
         metrics[ln, 9] = math.sqrt(S[DH2, ln] / N) if has_dh else np.nan
         metrics[ln, 10] = N
+        metrics[ln, 11] = S[SAT, ln] / N
 
 
 #: The loop-level arguments of run_lanes, in order (those that batch packs per loop).
 LOOP_ARGS = ("Phi", "Gam", "Ed", "Cy", "rows", "std", "weights", "obs_row", "obs_step",
              "vector", "has_dh", "H", "Aw", "Bw", "M", "G", "Dprev", "Dff", "st", "ctrl_step",
              "sliding", "ff", "c", "F", "gamma", "d_gain", "x0", "wh0", "bound", "d",
-             "seg_end")
+             "seg_end", "adc_step", "adc_range", "faulty", "f_offset", "f_scale", "f_stuck",
+             "f_present", "gated", "gate_thr", "gate_var", "delay", "du_max", "u_max")
 
 
 @nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
 def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std, weights,
                obs_row, obs_step, vector, has_dh, H, Aw, Bw, M, G, Dprev, Dff, st, ctrl_step,
-               sliding, ff, c, F, gamma, d_gain, x0, wh0, bound, d, seg_end, noise, rng, zig_w,
-               zig_k, zig_f, metrics, seg_ise, status, n_like, m_like, nn_like, mn_like,
-               o_like, oo_like, v_like, ov_like):
+               sliding, ff, c, F, gamma, d_gain, x0, wh0, bound, d, seg_end, adc_step,
+               adc_range, faulty, f_offset, f_scale, f_stuck, f_present, gated, gate_thr,
+               gate_var, delay, du_max, u_max, noise, rng, zig_w, zig_k, zig_f, metrics,
+               seg_ise, rej, status, n_like, m_like, nn_like, mn_like, o_like, oo_like, v_like,
+               ov_like):
     """Run blocks of runs in parallel.
 
     Block ``i`` is runs ``block_start[i] : block_start[i] + block_size[i]`` of
-    ``metrics`` and ``status``, all of loop ``block_loop[i]`` (the loop arguments
-    have a leading loop axis), with noise ``noise[i]`` of shape (LANES, N + 1, m)
-    or, if ``rng`` (blocks, STATE_ROWS, LANES) has columns, drawn from the
+    ``metrics``, ``rej`` and ``status``, all of loop ``block_loop[i]`` (the loop
+    arguments have a leading loop axis), with noise ``noise[i]`` of shape (LANES, N + 1,
+    m) or, if ``rng`` (blocks, STATE_ROWS, LANES) has columns, drawn from the
     generators ``rng[i]`` (see run_lanes, also for the ``*_like`` shape tuples).
     Each block's generators are contiguous: a strided slice of one array for all
     runs made the loop 1.45x slower.
@@ -463,10 +572,13 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
         run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], rows[j], std[j], weights[j], obs_row[j],
                   obs_step[j], vector[j], has_dh[j], H[j], Aw[j], Bw[j], M[j], G[j], Dprev[j],
                   Dff[j], st[j], ctrl_step[j], sliding[j], ff[j], c[j], F[j], gamma[j],
-                  d_gain[j], x0[j], wh0[j], bound[j], d[j], seg_end[j], noise[i], rng[i],
-                  zig_w, zig_k, zig_f, metrics[s:e], seg_ise[s:e], status[s:e], False, empty2,
-                  empty2, empty2, empty1, empty1, empty1, empty1, empty1, n_like, m_like,
-                  nn_like, mn_like, o_like, oo_like, v_like, ov_like)
+                  d_gain[j], x0[j], wh0[j], bound[j], d[j], seg_end[j], adc_step[j],
+                  adc_range[j], faulty[j], f_offset[j], f_scale[j], f_stuck[j], f_present[j],
+                  gated[j], gate_thr[j], gate_var[j], delay[j], du_max[j], u_max[j], noise[i],
+                  rng[i], zig_w, zig_k, zig_f, metrics[s:e], seg_ise[s:e], rej[s:e],
+                  status[s:e], False, empty2, empty2, empty2, empty1, empty1, empty1, empty1,
+                  empty1, empty1, n_like, m_like, nn_like, mn_like, o_like, oo_like, v_like,
+                  ov_like)
 
 
 @cache

@@ -31,8 +31,9 @@ from smartbeam_cli import _noise
 from smartbeam_cli.baseline import attenuation, baseline, open_loop_stable
 from smartbeam_cli.engine import LoopCase, SimulationResult
 from smartbeam_cli.errors import DesignError, SimulationError
+from smartbeam_cli.faults import fault_table
 from smartbeam_cli.fusion import MinimumVarianceFusion
-from smartbeam_cli.metrics import BASE_METRICS, metric_names
+from smartbeam_cli.metrics import BASE_METRICS, metric_names, rejected_metric
 
 #: Runs simulated per call of the kernel: bounds the memory of the noise draws where
 #: numpy draws them (chunk x (N + 1) x m doubles: 16 MB for 1000 samples and 2
@@ -134,6 +135,20 @@ class _Packed:
         self.x0, self.wh0, self.bound, self.d = z((L, n)), z((L, no)), z(L), z((L, N))
         self.n_segments = max(len(c.segments) for c in cases)
         self.seg_end = np.full((L, self.n_segments), -1, dtype=np.int64)
+        self.adc_step, self.adc_range = z((L, m)), np.full((L, m), np.inf)
+        # Fault tables over the N + 1 readings where any loop has a fault, else one row.
+        tables = [fault_table(c.loop.sensors.faults, c.loop.plant.tau, N + 1) for c in cases]
+        F = N + 1 if any(t.any for t in tables) else 1
+        self.faulty = np.array([t.any for t in tables], dtype=np.bool_)
+        self.f_offset, self.f_scale = z((L, F, m)), np.ones((L, F, m))
+        self.f_stuck, self.f_present = z((L, F, m)), np.ones((L, F, m))
+        self.gated, self.gate_thr, self.gate_var = z(L, dtype=np.bool_), z(L), z((L, m))
+        self.delay = z(L, dtype=np.int64)
+        self.du_max, self.u_max = np.full(L, np.inf), np.full(L, np.inf)
+        for j, table in enumerate(tables):
+            if table.any:
+                self.f_offset[j], self.f_scale[j] = table.offset, table.noise_scale
+                self.f_stuck[j], self.f_present[j] = table.stuck, table.present
         for j, case in enumerate(cases):
             self._fill(j, case)
 
@@ -160,6 +175,12 @@ class _Packed:
         self.gamma[j], self.d_gain[j] = ctrl["gamma"], ctrl["d_gain"]
         self.ff[j] = _FF[loop.controller.feedforward]
         self.x0[j], self.wh0[j] = case.x0, _padded(np.asarray(case.x_hat0), (no,))
+        self.adc_step[j], self.adc_range[j] = loop.sensors.adc_step, loop.sensors.adc_range
+        if loop.gating is not None:
+            self.gated[j] = True
+            self.gate_thr[j], self.gate_var[j] = loop.gating.threshold, loop.gating.variances
+        act = loop.actuation
+        self.delay[j], self.du_max[j], self.u_max[j] = act.delay, act.step_bound, act.u_max
         self.bound[j] = case.state_bound
         self.d[j] = case.disturbance
         ends = np.asarray(case.segments, dtype=np.int64)
@@ -265,7 +286,7 @@ def simulate_batch(cases: Sequence[LoopCase], seeds: Sequence[int],
     if len(set(shapes)) == 1:
         return _simulate_shape(cases, seeds, index, jobs)
     # Loops of different shapes run through their own compiled loops, one after another.
-    names = metric_names(max(len(c.segments) for c in cases))
+    names = metric_names(max(len(c.segments) for c in cases), _gated_names(cases))
     metrics = np.full((B, len(names)), np.nan)
     failed = np.full(B, -1, dtype=np.int64)
     messages = [None] * B
@@ -300,6 +321,7 @@ def _simulate_shape(cases, seeds, index, jobs) -> BatchResult:
     seg_ise = np.full((B, packed.n_segments), np.nan)
     status = np.empty((B, 3), dtype=np.int64)
     N, m = packed.N, packed.m
+    rej = np.zeros((B, m))
     per_chunk = max(1, CHUNK // K.LANES)
     chunks = [blocks[i: i + per_chunk] for i in range(0, len(blocks), per_chunk)]
     tables = _noise.tables()
@@ -313,8 +335,9 @@ def _simulate_shape(cases, seeds, index, jobs) -> BatchResult:
             for bi, (_, start, size) in enumerate(chunk):
                 rng[bi, :, :size] = state[:, start: start + size]
             run_blocks(loops, starts, sizes, *packed.loop_args(),
-                       np.empty((len(chunk), 0, 0, 0)), rng, *tables, metrics, seg_ise, status)
-        return _result(metrics, seg_ise, status, order, index, cases)
+                       np.empty((len(chunk), 0, 0, 0)), rng, *tables, metrics, seg_ise, rej,
+                       status)
+        return _result(metrics, seg_ise, rej, status, order, index, cases)
     buffers = [np.zeros((min(per_chunk, len(blocks)), K.LANES, N + 1, m)) for _ in range(2)]
 
     def draw_block(i, bi):
@@ -337,13 +360,26 @@ def _simulate_shape(cases, seeds, index, jobs) -> BatchResult:
                                     for col in zip(*chunk, strict=True))
             run_blocks(loops, starts, sizes, *packed.loop_args(), noise,
                        np.empty((len(chunk), _noise.STATE_ROWS, 0), dtype=np.uint64),
-                       *_NO_TABLES, metrics, seg_ise, status)
-    return _result(metrics, seg_ise, status, order, index, cases)
+                       *_NO_TABLES, metrics, seg_ise, rej, status)
+    return _result(metrics, seg_ise, rej, status, order, index, cases)
 
 
-def _with_attenuation(metrics, seg_ise, index, cases) -> tuple[np.ndarray, tuple]:
-    """The kernel's metrics with the attenuation against each loop's open-loop baseline."""
-    names = metric_names(seg_ise.shape[1])
+def _gated_names(cases) -> tuple[str, ...]:
+    """The sensor names of the loops with gating, in order of first appearance."""
+    names: dict[str, None] = {}
+    for c in cases:
+        if c.loop.gating is not None:
+            names.update(dict.fromkeys(c.loop.sensors.names))
+    return tuple(names)
+
+
+def _with_attenuation(metrics, seg_ise, rej, index, cases) -> tuple[np.ndarray, tuple]:
+    """The kernel's metrics with the attenuation against each loop's open-loop baseline.
+
+    Loops with gating add each sensor's rejected fraction.
+    """
+    gated = _gated_names(cases)
+    names = metric_names(seg_ise.shape[1], gated)
     out = np.full((len(metrics), len(names)), np.nan)
     out[:, :metrics.shape[1]] = metrics
     col = {name: c for c, name in enumerate(names)}
@@ -356,16 +392,21 @@ def _with_attenuation(metrics, seg_ise, index, cases) -> tuple[np.ndarray, tuple
                              baseline(cases[j]), cases[j].open_loop)
         for name, values in versus.items():
             out[runs, col[name]] = values
+        loop = cases[j].loop
+        if loop.gating is not None:
+            for i, sensor in enumerate(loop.sensors.names):
+                out[runs, col[rejected_metric(sensor)]] = rej[runs, i]
     return out, names
 
 
-def _result(metrics, seg_ise, status, order, index, cases) -> BatchResult:
+def _result(metrics, seg_ise, rej, status, order, index, cases) -> BatchResult:
     """The BatchResult of runs simulated in ``order``, put back in the caller's order."""
     if np.any(order != np.arange(len(order))):  # runs were regrouped by loop
         inverse = np.empty(len(order), dtype=np.int64)
         inverse[order] = np.arange(len(order))
         metrics, seg_ise, status = metrics[inverse], seg_ise[inverse], status[inverse]
-    metrics, names = _with_attenuation(metrics, seg_ise, index, cases)
+        rej = rej[inverse]
+    metrics, names = _with_attenuation(metrics, seg_ise, rej, index, cases)
     messages = [None] * len(order)
     for b in np.flatnonzero(status[:, 0] >= 0):  # only failed runs have a message
         k, block, reason = map(int, status[b])
@@ -419,9 +460,11 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
     status = np.empty((1, 3), dtype=np.int64)
     x, x_hat, z = np.zeros((N, n)), np.zeros((N, n)), np.zeros((N, m))
     y_meas, u, s = np.zeros(N), np.zeros(N), np.full(N, np.nan)
+    u_cmd, rej = np.zeros(N), np.zeros((1, m))
     d_hat, innovation = np.full(N, np.nan), np.zeros(N)
     packed.kernel().run_lanes(*packed.one(0), noise, _NO_STATE, *_NO_TABLES, metrics, seg_ise,
-                             status, True, x, x_hat, z, y_meas, u, s, d_hat, innovation)
+                              rej, status, True, x, x_hat, z, y_meas, u, u_cmd, s, d_hat,
+                              innovation)
     status = status[0]
     if status[0] >= 0:
         raise SimulationError(_message(int(status[0]), int(status[1]), int(status[2]),
@@ -431,7 +474,10 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
     return SimulationResult(
         t=np.arange(N) * loop.plant.tau, d=np.asarray(case.disturbance, dtype=float), x=x,
         x_hat=x_hat, y=x @ C, y_hat=x_hat @ C, y_meas=y_meas, z=z, u=u, s=s, d_hat=d_hat,
-        innovation=innovation,
+        innovation=innovation, u_command=u_cmd,
+        actuated=loop.actuation.limited or loop.actuation.delay > 0,
+        saturation_fraction=float(metrics[0, K.METRICS.index("saturation_fraction")]),
+        rejected_fraction=rej[0] if loop.gating is not None else None,
         y_open_loop=baseline(case).y if with_baseline else np.full(N, np.nan),
         segment_ends=case.segments,
         open_loop=case.open_loop, open_loop_stable=open_loop_stable(loop.plant.Phi),

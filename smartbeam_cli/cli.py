@@ -248,6 +248,15 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
         print(json.dumps(doc["metrics"], indent=2))
         return
     _warn_soft_checks(experiment, scenario or from_)
+    if not experiment.loop.actuation.limited:
+        from smartbeam_cli.actuator import max_abs_warning
+
+        peak = doc["metrics"]["max_abs_control"]
+        text = max_abs_warning(float("nan") if peak is None else peak)
+        if text:
+            where = escape(str(scenario or from_))
+            err_console.print(f"[yellow]warning:[/] {where}: controller: {escape(text)}",
+                              highlight=False, soft_wrap=True)
     table = Table(title=f"{doc['scenario']}: {doc['observer']} observer on "
                         f"{doc['observer_input']}, controller {doc['controller']}, "
                         f"seed {doc['seed']}")
@@ -524,6 +533,14 @@ def reproduce(
         show_default=False)] = None,
     beyond: Annotated[bool, typer.Option("--beyond/--no-beyond", help="Run every observer x "
                                          "controller of 'Beyond the paper'.")] = True,
+    hardware: Annotated[bool, typer.Option("--hardware/--no-hardware", help="Run the six cases "
+                                           "under each hardware condition.")] = True,
+    hardware_scenarios: Annotated[Path | None, typer.Option(
+        "--hardware-scenarios", help="Folder of the hardware conditions (default: hardware/ "
+        "beside --scenarios).", show_default=False)] = None,
+    hardware_seeds: Annotated[int, typer.Option(
+        "--hardware-seeds", min=2, max=100_000, help="Realisations per case and hardware "
+        "condition.")] = 200,
 ) -> None:
     """Reproduce the paper: Tables 3-5 with CIs over seeds, claims, noise study, REPORT.md."""
     from smartbeam_cli.atomic import check_replaceable
@@ -540,14 +557,16 @@ def reproduce(
         numba.set_num_threads(min(jobs, numba.config.NUMBA_NUM_THREADS))
     command = (f"smartbeam reproduce --seeds {seeds} --noise-seeds {noise_seeds} "
                f"--amplitude-seeds {amplitude_seeds}" + ("" if frf else " --no-frf")
-               + ("" if beyond else " --no-beyond"))
+               + ("" if beyond else " --no-beyond")
+               + (f" --hardware-seeds {hardware_seeds}" if hardware else " --no-hardware"))
     try:
         # Before minutes of work: is --out a folder reproduce may replace, is there memory?
         check_replaceable(out, REPRODUCTION_FILES, REPRODUCTION_ANCHORS)
         from smartbeam_cli.errors import check_memory
 
         # ~25 metrics of 8 bytes a run, held about four times (batch, per case, tables).
-        runs = (7 + 16 * beyond) * seeds + 6 * 25 * noise_seeds + 6 * 25 * 9 * amplitude_seeds
+        runs = ((7 + 16 * beyond) * seeds + 6 * 25 * noise_seeds + 6 * 25 * 9 * amplitude_seeds
+                + 6 * 8 * hardware_seeds * hardware)
         check_memory(400 * 2**20 + runs * 25 * 8 * 4,
                      f"a reproduction of {runs:,} runs", source="reproduce")
         with console.status("simulating the six cases, the open loop, the baselines, the noise "
@@ -555,7 +574,10 @@ def reproduce(
             study = run_study(scenarios, open_loop, seeds, noise_seeds,
                               amplitude_seeds=amplitude_seeds, with_frf=frf,
                               baselines=(baselines or scenarios.parent / "baselines")
-                              if beyond else None)
+                              if beyond else None,
+                              hardware=(hardware_scenarios or scenarios.parent / "hardware")
+                              if hardware else None,
+                              hardware_seeds=min(hardware_seeds, seeds))
         with console.status("writing tables, figures and REPORT.md"):
             names = write_reproduction(study, out, command, with_figures=figures)
     except SmartbeamError as exc:

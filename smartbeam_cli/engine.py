@@ -8,10 +8,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from smartbeam_cli.actuator import Actuation
 from smartbeam_cli.baseline import open_loop_output, open_loop_stable
 from smartbeam_cli.controllers.base import Controller
 from smartbeam_cli.errors import SimulationError
-from smartbeam_cli.fusion import MinimumVarianceFusion, ObserverInput
+from smartbeam_cli.faults import fault_table
+from smartbeam_cli.fusion import Gating, MinimumVarianceFusion, ObserverInput
 from smartbeam_cli.observers.base import Observer
 from smartbeam_cli.plant import DiscretePlant
 from smartbeam_cli.sensors import SensorArray
@@ -40,6 +42,14 @@ class Loop:
     observer_input: ObserverInput
     observer: Observer
     controller: Controller
+    #: Delay and limits between the controller and the plant (default: none).
+    actuation: Actuation | None = None
+    #: Fault-tolerant fusion's test (default: every reading is used).
+    gating: Gating | None = None
+
+    def __post_init__(self):
+        if self.actuation is None:
+            object.__setattr__(self, "actuation", Actuation(self.plant.tau))
 
 
 @dataclass(frozen=True)
@@ -88,7 +98,9 @@ class SimulationResult:
     z : ndarray (N, m)
         Each sensor's measurement, V.
     u : ndarray (N,)
-        Control input, V.
+        Control input applied to the plant, V (after delay and limits).
+    u_command : ndarray (N,)
+        The controller's command of each sample, V.
     s : ndarray (N,)
         Sliding variable ``c^T x_hat`` (NaN in open loop).
     d_hat : ndarray (N,)
@@ -117,6 +129,13 @@ class SimulationResult:
     d_hat: np.ndarray
     innovation: np.ndarray
     y_open_loop: np.ndarray
+    u_command: np.ndarray | None = None
+    #: Share of the samples at which the actuator was at a limit.
+    saturation_fraction: float = 0.0
+    #: Per sensor, the share of the samples at which gating left it out (None: no gating).
+    rejected_fraction: np.ndarray | None = None
+    #: A delay or a limit acts between the controller and the plant (``u_cmd`` is written).
+    actuated: bool = False
     segment_ends: tuple[int, ...] = ()
     open_loop: bool = False
     #: The plant's open loop is stable (else there is no baseline to attenuate against).
@@ -129,6 +148,9 @@ class SimulationResult:
         cols = {"t": self.t, "d": self.d, "y": self.y, "y_open_loop": self.y_open_loop,
                 "u": self.u, "s": self.s, "yhat": self.y_hat, "dhat": self.d_hat,
                 "y_meas": self.y_meas}
+        if self.actuated:  # the command differs from the applied drive
+            cols = {**{k: cols[k] for k in ("t", "d", "y", "y_open_loop", "u")},
+                    "u_cmd": self.u_command, **cols}
         for i in range(self.x.shape[1]):
             cols[f"x{i + 1}"] = self.x[:, i]
         for i in range(self.x.shape[1]):
@@ -180,45 +202,74 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
     n, N, m = plant.n, len(disturbance), len(loop.sensors)
     d = np.asarray(disturbance, dtype=float)
     noise = loop.sensors.draw_noise(rng, N + 1)
+    faults = fault_table(loop.sensors.faults, plant.tau, N + 1)
     x = np.zeros((N + 1, n))
     x[0] = 0.0 if x0 is None else x0
     x_hat = np.zeros((N, n))
     z = np.zeros((N + 1, m))
     y_meas = np.zeros(N + 1)
-    u = np.zeros(N)
+    u, u_cmd = np.zeros(N), np.zeros(N)
     s = np.full(N, np.nan)
     innovation = np.zeros(N)
     d_hat = np.full(N, np.nan)
     state = obs.initial_state(np.zeros(n) if x_hat0 is None else x_hat0)
     row = loop.observer_input.row
     d_estimate = 0.0  # feed-forward estimate of d(k) before any is known
+    source, gate, act = loop.observer_input, loop.gating, loop.actuation
+    act.reset()
+    held = np.zeros(m)  # each sensor's last reading, for a stuck fault
+    rejected = np.zeros(m)
+    at_limit = 0
 
-    source = loop.observer_input
+    def read(k):
+        """Sample k's readings (NaN where none exists) and which the observer uses."""
+        nonlocal held, rejected
+        reading = loop.sensors.measure(x[k], noise[k], faults.noise_scale[k], faults.offset[k])
+        reading = np.where(faults.stuck[k], held, reading)
+        present = faults.present[k]
+        held = np.where(present, reading, held)
+        use = present
+        if gate is not None:
+            accepted = gate.accept(reading - loop.sensors.rows @ obs.prior(state))
+            if k < N:  # the extra measurement after the last sample is not counted
+                rejected = rejected + (present & ~accepted)
+            use = present & accepted
+        return np.where(present, reading, np.nan), use
+
     for k in range(N):
-        z[k] = loop.sensors.measure(x[k], noise[k])
-        y_meas[k] = source.combine(z[k])
-        mu = source.measurement(z[k])  # y_meas, or every sensor for a vector observer
+        z[k], use = read(k)
+        y_meas[k] = source.combine_used(z[k], use)
+        # A missing channel corrects nothing: every sensor of a vector measurement has its
+        # own, the one measurement of a fused or single input exists if any of its own do.
+        mu = source.measurement(np.where(use, z[k], 0.0)) if source.vector else y_meas[k]
+        mask = use if source.vector else math.isfinite(y_meas[k])
         innovation[k] = obs.prior(state) @ row - y_meas[k]
-        state, x_hat[k] = obs.correct(state, mu)
+        state, x_hat[k] = obs.correct(state, mu, mask)
         if obs.has_disturbance_estimate:
             if k > 0:
                 d_hat[k - 1] = obs.disturbance_estimate(state)
             d_estimate = obs.disturbance_feedforward(state, k)
         d_ff = d[k] if ctrl.feedforward == "measured" else d_estimate
-        u[k], s[k] = ctrl.control(x_hat[k], d_ff)
-        state = obs.predict(state, x_hat[k], mu, u[k])
+        u_cmd[k], s[k] = ctrl.control(x_hat[k], d_ff)
+        u[k], limited = act.apply(u_cmd[k])
+        at_limit += limited
+        state = obs.predict(state, x_hat[k], mu, u[k], mask)
         x[k + 1] = plant.step(x[k], u[k], d[k])
-        _check(k, plant.tau, state_bound, x_hat=x_hat[k], u=u[k], x=x[k + 1])
+        _check(k, plant.tau, state_bound, x_hat=x_hat[k], u=u_cmd[k], x=x[k + 1])
 
     if obs.has_disturbance_estimate:
-        z_last = loop.sensors.measure(x[N], noise[N])
-        state, _ = obs.correct(state, source.measurement(z_last))
+        z_last, use = read(N)
+        y_last = source.combine_used(z_last, use)
+        mu = source.measurement(np.where(use, z_last, 0.0)) if source.vector else y_last
+        state, _ = obs.correct(state, mu, use if source.vector else math.isfinite(y_last))
         d_hat[N - 1] = obs.disturbance_estimate(state)
 
     return SimulationResult(
         t=np.arange(N) * plant.tau, d=d, x=x[:N], x_hat=x_hat, y=x[:N] @ plant.C[0],
         y_hat=x_hat @ plant.C[0], y_meas=y_meas[:N], z=z[:N], u=u, s=s, d_hat=d_hat,
-        innovation=innovation,
+        innovation=innovation, u_command=u_cmd, saturation_fraction=at_limit / N if N else 0.0,
+        actuated=act.limited or act.delay > 0,
+        rejected_fraction=rejected / N if gate is not None and N else None,
         y_open_loop=open_loop_output(plant.Phi, plant.E_d, plant.C, d,
                                      np.zeros(n) if x0 is None else x0),
         segment_ends=tuple(segment_ends) or (N,), open_loop=ctrl.kind == "none",

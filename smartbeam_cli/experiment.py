@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import platform
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,11 +18,13 @@ import scipy
 
 from smartbeam_cli import __version__
 from smartbeam_cli._json import complex_list, finite_or_none
+from smartbeam_cli.actuator import Actuation
 from smartbeam_cli.controllers import LQR, OpenLoop, ReachingLawDSMC, StateFeedback
 from smartbeam_cli.engine import Loop, LoopCase, SimulationResult, simulate
 from smartbeam_cli.errors import DesignError, SimulationError, SmartbeamError
 from smartbeam_cli.excitation import Chirp, FileSignal, RandomNoise, Schedule, Segment
-from smartbeam_cli.fusion import MinimumVarianceFusion, SingleSensor, VectorMeasurement
+from smartbeam_cli.faults import Fault
+from smartbeam_cli.fusion import Gating, MinimumVarianceFusion, SingleSensor, VectorMeasurement
 from smartbeam_cli.metrics import compute_metrics, definition
 from smartbeam_cli.observers import HOSMObserver, KalmanObserver, LuenbergerObserver
 from smartbeam_cli.plant import ContinuousPlant, paper_beam
@@ -108,7 +111,11 @@ def _build(sc: Scenario) -> Experiment:
             raise DesignError(f"row must have {n} entries, got {row.size}",
                               key=f"sensors.{i}.row")
         # Rows are given in the model's coordinates; the loop runs in the plant's.
-        sensors.append(Sensor(s.name, row @ T_inv, s.variance))
+        adc = None if s.adc is None else (s.adc.bits, s.adc.range)
+        faults = tuple(Fault(f.kind, f.start, f.duration, getattr(f, "value", 0.0),
+                             getattr(f, "rate", 0.0), getattr(f, "factor", 1.0))
+                       for f in s.faults)
+        sensors.append(Sensor(s.name, row @ T_inv, s.variance, adc, faults))
     array = SensorArray(sensors)
     o = sc.observer
     vector = o.kind == "kalman" and o.measurement == "vector"
@@ -152,7 +159,21 @@ def _build(sc: Scenario) -> Experiment:
                           f"feedforward: none or measured{hint}", key="controller.feedforward")
     x0 = _vector(p.initial_state, n, "plant.initial_state")
     x_hat0 = _vector(o.initial_estimate, n, "observer.initial_estimate")
-    loop = Loop(plant, array, observer_input, observer, controller)
+    limits = getattr(c, "limits", None)
+    actuation = Actuation(p.tau, math.inf if limits is None or limits.u_max is None
+                          else limits.u_max,
+                          math.inf if limits is None or limits.slew_rate is None
+                          else limits.slew_rate, sc.loop.delay)
+    gating = None
+    if sc.fusion.gating is not None:
+        # S_i = R_i + c_i P c_i^T with the Kalman filter's predicted covariance, R_i alone
+        # for the observers that have none (fusion.Gating).
+        S = array.variances.copy()
+        if isinstance(observer, KalmanObserver):
+            P = observer.P[:n, :n]
+            S = S + np.einsum("ij,jk,ik->i", array.rows, P, array.rows)
+        gating = Gating(sc.fusion.gating.threshold, S)
+    loop = Loop(plant, array, observer_input, observer, controller, actuation, gating)
     return Experiment(sc, loop, disturbance, schedule, x0, x_hat0)
 
 

@@ -45,6 +45,17 @@ class ObserverInput(ABC):
         """What the observer reads: :meth:`combine`, or every sensor's ``z`` (vector)."""
         return self.combine(z)
 
+    def combine_used(self, z: np.ndarray, use: np.ndarray) -> float:
+        """:meth:`combine` of the sensors in ``use`` only, its weights renormalised over them.
+
+        NaN when no sensor this input reads is used (a dropout, or all rejected).
+        """
+        if use.all():
+            return float(self.combine(z))
+        w = np.where(use, self.weights, 0.0)
+        total = w.sum()
+        return float(np.where(use, z, 0.0) @ w / total) if total > 0 else float("nan")
+
 
 class SingleSensor(ObserverInput):
     """Fusion off: the observer reads one named sensor."""
@@ -111,3 +122,36 @@ class VectorMeasurement(ObserverInput):
 
     def measurement(self, z: np.ndarray) -> np.ndarray:
         return z
+
+
+class Gating:
+    r"""Fault-tolerant fusion: each sensor's innovation is tested before it is fused.
+
+    Sensor ``i`` is left out of sample k when
+
+    .. math::
+
+        \frac{\big(z_i(k) - c_i \hat x^-(k)\big)^2}{S_i} > \text{threshold},
+        \qquad S_i = R_i + c_i P c_i^T,
+
+    a chi-square test with one degree of freedom (threshold 9: 3 sigma; 6.63: 1 % false
+    alarms for white Gaussian innovations). ``P`` is the Kalman filter's predicted error
+    covariance of x; the HOSM and conventional observers have none, so their ``S_i`` is
+    the sensor's noise variance alone and the threshold must leave room for their own
+    prediction error. With every sensor left out, the observer predicts only.
+
+    Parameters
+    ----------
+    threshold : float
+        Largest accepted normalised squared innovation.
+    variances : ndarray (m,)
+        ``S_i`` of each sensor, V^2.
+    """
+
+    def __init__(self, threshold: float, variances: np.ndarray):
+        self.threshold = float(threshold)
+        self.variances = np.asarray(variances, dtype=float)
+
+    def accept(self, innovation: np.ndarray) -> np.ndarray:
+        """Which sensors pass the test, for their innovations ``z_i - c_i xhat-`` (V)."""
+        return innovation**2 <= self.threshold * self.variances

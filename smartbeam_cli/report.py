@@ -29,6 +29,7 @@ from smartbeam_cli.reproduce import (
     beyond_winners,
     beyond_wins,
     evaluate_claims,
+    hardware_table,
     holding_ranges,
     noise_summary,
     shipped_scale,
@@ -157,6 +158,18 @@ def _summary(study: Study, claims: list[dict], summary: pd.DataFrame, amp) -> li
             f"the best estimate the {obs_w.observer} filter's ({obs_w.factor:.3g}x lower "
             f"observer ISE than the HOSM observer's); with the DSMC, the HOSM observer beats "
             f"the Kalman filter on output ISE in {_pct(vs_kalman)} of the realisations.")
+    if study.hardware:
+        hw = hardware_table(study)
+        ours = hw[(hw.observer == "HOSM") & (hw.observer_input == "fused")
+                  & (hw.condition != "none")].set_index("condition")
+        worst = ours.attenuation_change_db.idxmin()
+        parts = [f"the worst condition for HOSM/fused is {worst} "
+                 f"({ours.attenuation_change_db[worst]:+.1f} dB of attenuation)"]
+        if {"faults", "faults_gated"} <= set(ours.index):
+            parts.append(f"gating turns the two faults' {_db(ours.attenuation_db_mean['faults'])}"
+                         f" into {_db(ours.attenuation_db_mean['faults_gated'])}")
+        lines.append(f"- **Real hardware** ({len(study.hardware_seeds)} realisations): "
+                     + "; ".join(parts) + ".")
     if amp is not None:
         together = _together(amp)
         lines.append(f"- Over drive amplitude x noise ({len(amp)} points): the paper's claims "
@@ -242,6 +255,7 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
         "",
         *_attenuation_section(study),
         *(_beyond_section(study) if study.beyond else []),
+        *(_hardware_section(study) if study.hardware else []),
         *(_amplitude_section(study, amp) if amp is not None else []),
         *(_frf_section(study) if study.frf else []),
         "## Noise level",
@@ -435,6 +449,39 @@ def _beyond_section(study: Study) -> list[str]:
     return out
 
 
+def _hardware_section(study: Study) -> list[str]:
+    table = hardware_table(study)
+    n = len(study.hardware_seeds)
+    out = ["## Real hardware: limits, converters, delay, sensor faults (not in the paper)", "",
+           f"The paper's six cases under each condition of scenarios/hardware/ (its actuator "
+           "limits, delay, converters, faults and gating, on the paper's loop), over the "
+           f"tables' first {n} realisations (paired with the loop without it, `none`). "
+           "Means; the attenuation's change is paired. Every case: hardware.csv.", ""]
+    descriptions = {name: sc.description for name, sc in study.hardware_scenarios.items()}
+    cases = [("HOSM", "fused"), ("conventional", "fused")]
+    out += ["| condition | " + " | ".join(f"{o}/{i}: output ISE | attenuation (change) | "
+                                          "peak control" for o, i in cases) + " |",
+            "|---|" + "---:|" * (3 * len(cases))]
+    for name in study.hardware:
+        cells = []
+        for o, i in cases:
+            r = table[(table.condition == name) & (table.observer == o)
+                      & (table.observer_input == i)].iloc[0]
+            change = "" if name == "none" else f" ({r.attenuation_change_db:+.1f} dB)"
+            cells += [_fmt(r.output_ise_mean), f"{_db(r.attenuation_db_mean)}{change}",
+                      f"{_fmt(r.max_abs_control_mean)} V"]
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
+    out += [""] + [f"- `{name}`: {text}" for name, text in descriptions.items()] + [""]
+    gated = table[table.filter(like="rejected_fraction_").notna().any(axis=1)]
+    for r in gated[gated.observer_input == "fused"].itertuples():
+        fractions = ", ".join(f"{c.removeprefix('rejected_fraction_').removesuffix('_mean')} "
+                              f"{_pct(getattr(r, c))}" for c in gated.columns
+                              if c.startswith("rejected_fraction_"))
+        out.append(f"- `{r.condition}`, {r.observer}/{r.observer_input}: gating left out "
+                   f"{fractions} of the readings.")
+    return out + [""]
+
+
 def _amplitude_section(study: Study, amp: pd.DataFrame) -> list[str]:
     n = len(study.amplitude_seeds)
     out = ["## Amplitude study: drive amplitude x noise level (not in the paper)", "",
@@ -550,6 +597,8 @@ def write_reproduction(study: Study, out: Path, command: str,
                                                                     float_format="%.10g")
         files["beyond_the_paper_wins.csv"] = beyond_wins(study).to_csv(index=False,
                                                                         float_format="%.10g")
+    if study.hardware:
+        files["hardware.csv"] = hardware_table(study).to_csv(index=False, float_format="%.10g")
     if study.frf:
         files["frf_cases.csv"] = frf_table(study).to_csv(index=False, float_format="%.10g")
         files["frf_modes.csv"] = frf_modes(study).to_csv(index=False, float_format="%.10g")

@@ -100,6 +100,11 @@ class Study:
     frf: dict = field(default_factory=dict)
     beyond: dict = field(default_factory=dict)
     beyond_scenarios: dict = field(default_factory=dict)
+    #: "Real hardware": condition name -> (observer, input) -> {metric: ndarray over the
+    #: first ``len(hardware_seeds)`` seeds of the tables}; ``"none"`` is the paper's loop.
+    hardware: dict = field(default_factory=dict)
+    hardware_seeds: list = field(default_factory=list)
+    hardware_scenarios: dict = field(default_factory=dict)
 
 
 def _baseline_key(sc: Scenario) -> tuple:
@@ -125,6 +130,36 @@ def _load_baselines(folder: Path) -> dict:
         raise ScenarioError(f"missing the baselines (observer, measurement, controller) "
                             f"{missing}", source=str(folder))
     return found
+
+
+def _load_hardware(folder: Path) -> dict:
+    """The hardware conditions of ``folder`` (scenarios/hardware), keyed by scenario name."""
+    if not folder.is_dir():
+        raise ScenarioError("no such folder (run from a smartbeam checkout, or pass "
+                            "--hardware-scenarios)", source=str(folder))
+    found = {load_scenario(path).name: load_scenario(path)
+             for path in sorted(folder.glob("*.yaml"))}
+    if not found:
+        raise ScenarioError("holds no scenario", source=str(folder))
+    return found
+
+
+def with_hardware(paper: Scenario, hardware: Scenario) -> Scenario:
+    """``paper`` under ``hardware``'s conditions; everything else stays the paper's.
+
+    The conditions: its actuator limits, delay, sensors' converters and faults (by
+    position) and gating.
+    """
+    if len(hardware.sensors) != len(paper.sensors):
+        raise ScenarioError(f"has {len(hardware.sensors)} sensors, the paper's cases "
+                            f"{len(paper.sensors)}", source=hardware.name)
+    sensors = [s.model_copy(update={"adc": h.adc, "faults": h.faults})
+               for s, h in zip(paper.sensors, hardware.sensors, strict=True)]
+    fusion = paper.fusion.model_copy(update={"gating": hardware.fusion.gating})
+    limits = getattr(hardware.controller, "limits", None)
+    controller = paper.controller.model_copy(update={"limits": limits})
+    return paper.model_copy(update={"sensors": sensors, "fusion": fusion,
+                                    "controller": controller, "loop": hardware.loop})
 
 
 def beyond_scenarios(paper: dict, baselines: dict) -> dict:
@@ -186,7 +221,8 @@ def _with_noise_scale(sc: Scenario, scale: float) -> Scenario:
 def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: int = 200,
               noise_scales=NOISE_SCALES, seed: int | None = None, amplitude_seeds: int = 0,
               amplitudes=AMPLITUDES, with_frf: bool = False, frf_points: int = 80,
-              baselines: Path | None = None) -> Study:
+              baselines: Path | None = None, hardware: Path | None = None,
+              hardware_seeds: int = 200) -> Study:
     """Simulate everything a reproduction reports.
 
     Parameters
@@ -213,6 +249,9 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
         The baseline scenarios (``scenarios/baselines``): every observer x controller
         of :data:`BEYOND_OBSERVERS` and :data:`BEYOND_CONTROLLERS`, on the tables'
         realisations at the shipped and at the stated noise ("Beyond the paper").
+    hardware : Path, optional
+        The hardware conditions (``scenarios/hardware``): the six cases under each one,
+        over the tables' first ``hardware_seeds`` realisations ("Real hardware").
     """
     scenarios = _load_cases(folder, open_loop)
     keys = [(o, i) for o in OBSERVERS for i in INPUTS] + ["open_loop"]
@@ -275,6 +314,23 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
                 bad = [m for m in res.messages[j * n_seeds:(j + 1) * n_seeds] if m]
                 if bad:
                     failed[f"{k[0]} + {k[1]} ({noise} noise)"] = bad
+    if hardware is not None:
+        conditions = _load_hardware(hardware)
+        hseeds = seeds[:hardware_seeds]
+        study.hardware_seeds = hseeds
+        study.hardware_scenarios = conditions
+        study.hardware["none"] = {k: {name: v[:len(hseeds)] for name, v in metrics[k].items()}
+                                  for k in study_keys}
+        hcases = [case(build(with_hardware(scenarios[k], cond), source=cond.name))
+                  for cond in conditions.values() for k in study_keys]
+        hres = simulate_product(hcases, hseeds)
+        n_h = len(hseeds)
+        for c_i, name in enumerate(conditions):
+            study.hardware[name] = {}
+            for j, k in enumerate(study_keys):
+                b = (c_i * len(study_keys) + j) * n_h
+                study.hardware[name][k] = {mt: hres.metrics[b:b + n_h, col]
+                                           for col, mt in enumerate(hres.names)}
     if with_frf:
         from smartbeam_cli.frf import measure
 
@@ -441,6 +497,41 @@ def beyond_winners(study: Study) -> pd.DataFrame:
                 row["difference_db"] = best[col] - ours[col]
             else:
                 row["factor"] = ours[col] / best[col]
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+HARDWARE_METRICS = ("output_ise", "attenuation_db", "max_abs_control", "observer_ise",
+                    "saturation_fraction")
+
+
+def _finite_mean(values) -> float:
+    """Mean over the finite values (failed runs and not-applicable metrics are NaN)."""
+    values = np.asarray(values, dtype=float)
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else float("nan")
+
+
+def hardware_table(study: Study) -> pd.DataFrame:
+    """Per condition and case: each index's mean and the paired change of the attenuation.
+
+    ``attenuation_change_db`` is the mean over the realisations of the case's attenuation
+    under the condition minus its attenuation without it (same noise: paired); the
+    rejected fractions appear where the condition gates the fusion.
+    """
+    rows = []
+    plain = study.hardware.get("none", {})
+    for name, by_case in study.hardware.items():
+        for (o, i), m in by_case.items():
+            row = {"condition": name, "observer": OBSERVER_NAMES[o], "observer_input": i}
+            for mt in HARDWARE_METRICS:
+                row[f"{mt}_mean"] = _finite_mean(m[mt])
+            row["attenuation_change_db"] = _finite_mean(m["attenuation_db"]
+                                                        - plain[(o, i)]["attenuation_db"])
+            for mt in sorted(k for k in m if k.startswith("rejected_fraction_")):
+                row[f"{mt}_mean"] = _finite_mean(m[mt])
+            row["failed"] = int(np.sum(np.isnan(m["output_ise"])))
+            row["realisations"] = len(m["output_ise"])
             rows.append(row)
     return pd.DataFrame(rows)
 

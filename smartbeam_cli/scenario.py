@@ -114,6 +114,56 @@ def _not_subnormal(value: float) -> float:
     return value
 
 
+class ADCSpec(_Spec):
+    """A sensor's analogue-to-digital converter (mid-tread quantisation, clipping)."""
+
+    bits: Annotated[int, _NUMBER, Field(strict=True, ge=1, le=32)] = Field(
+        description="resolution, bits (step 2 range / 2^bits)")
+    range: Positive = Field(description="full scale: readings are clipped to [-range, range] V")
+
+
+class _FaultSpec(_Spec):
+    start: NonNegative = Field(description="s from the start of the run")
+    duration: Positive = Field(description="s")
+
+
+class BiasFaultSpec(_FaultSpec):
+    """A constant offset added to the reading."""
+
+    kind: Literal["bias"]
+    value: FiniteFloat = Field(description="V")
+
+
+class DriftFaultSpec(_FaultSpec):
+    """An offset growing at ``rate`` from the fault's start."""
+
+    kind: Literal["drift"]
+    rate: FiniteFloat = Field(description="V/s")
+
+
+class StuckFaultSpec(_FaultSpec):
+    """The reading holds the last one before the fault."""
+
+    kind: Literal["stuck"]
+
+
+class DropoutFaultSpec(_FaultSpec):
+    """No reading: the observer uses the other sensors, or predicts only."""
+
+    kind: Literal["dropout"]
+
+
+class NoiseBurstFaultSpec(_FaultSpec):
+    """The noise variance multiplied by ``factor``."""
+
+    kind: Literal["noise_burst"]
+    factor: NonNegative = Field(description="multiplies the noise variance")
+
+
+AnyFaultSpec = Annotated[BiasFaultSpec | DriftFaultSpec | StuckFaultSpec | DropoutFaultSpec
+                         | NoiseBurstFaultSpec, Field(discriminator="kind")]
+
+
 class SensorSpec(_Spec):
     """One sensor."""
 
@@ -123,6 +173,18 @@ class SensorSpec(_Spec):
         description="measurement-noise variance R, V^2, at least 1e-300")
     row: Vector | None = Field(None, description="output row in the model's coordinates "
                                                  "(default: the plant's C)")
+    adc: ADCSpec | None = Field(None, description="analogue-to-digital converter (default: "
+                                                  "none, readings are exact)")
+    faults: Annotated[list[AnyFaultSpec], Field(max_length=1000)] = Field(
+        [], description="faults of this sensor: bias, drift, stuck, dropout, noise_burst")
+
+
+class GatingSpec(_Spec):
+    """Fault-tolerant fusion: a chi-square test of each sensor's innovation."""
+
+    threshold: Positive = Field(description="a sensor whose (z_i - c_i xhat-)^2 / S_i exceeds "
+                                            "this is left out of the sample's fusion (chi-square, "
+                                            "1 degree of freedom: 9 = 3 sigma)")
 
 
 class FusionSpec(_Spec):
@@ -130,6 +192,22 @@ class FusionSpec(_Spec):
 
     enabled: bool = Field(description="minimum-variance fusion of all sensors")
     sensor: StrictStr | None = Field(None, description="sensor read when fusion is off")
+    gating: GatingSpec | None = Field(None, description="leave out sensors whose innovation "
+                                                        "fails a chi-square test")
+
+
+class LimitsSpec(_Spec):
+    """The actuator's limits: what the amplifier can deliver."""
+
+    u_max: Positive | None = Field(None, description="saturation, V")
+    slew_rate: Positive | None = Field(None, description="largest |du/dt|, V/s")
+
+
+class LoopSpec(_Spec):
+    """Timing of the digital loop."""
+
+    delay: Annotated[int, _NUMBER, Field(strict=True, ge=0, le=1000)] = Field(
+        0, description="whole samples between measurement and actuation")
 
 
 class HOSMSpec(_Spec):
@@ -221,6 +299,7 @@ class DSMCSpec(_Spec):
     eps_tau: NonNegative = Field(description="epsilon * tau (0: no switching, a linear "
                                              "state feedback)")
     feedforward: Literal["none", "estimated", "measured"] = "none"
+    limits: LimitsSpec | None = Field(None, description="actuator saturation and rate limit")
 
 
 class LQRSpec(_Spec):
@@ -231,6 +310,7 @@ class LQRSpec(_Spec):
     q_state: NonNegative = Field(0.0, description="weight of |x|^2 (loop coordinates)")
     r: Positive = Field(description="weight of u^2, 1/V^2")
     feedforward: Literal["none", "estimated", "measured"] = "none"
+    limits: LimitsSpec | None = Field(None, description="actuator saturation and rate limit")
 
 
 class StateFeedbackSpec(_Spec):
@@ -239,6 +319,7 @@ class StateFeedbackSpec(_Spec):
     kind: Literal["state_feedback"]
     gain: Vector = Field(description="K, n entries, in the loop's coordinates (canonical "
                                      "when plant.canonical)")
+    limits: LimitsSpec | None = Field(None, description="actuator saturation and rate limit")
 
 
 class OpenLoopSpec(_Spec):
@@ -310,7 +391,8 @@ AnySegmentSpec = Annotated[SegmentSpec | ImpulseSpec | ChirpSpec | RandomSpec | 
                            Field(discriminator="kind")]
 #: Discriminator tags pydantic puts into error locations (dropped when naming a key).
 _TAGS = {"hosm", "luenberger", "kalman", "dsmc", "lqr", "state_feedback", "none", "sine",
-         "constant", "step", "zero", "impulse",
+         "constant", "step", "zero", "impulse", "bias", "drift", "stuck", "dropout",
+         "noise_burst",
          "chirp", "random", "file"}
 
 
@@ -327,6 +409,7 @@ class Scenario(_Spec):
     controller: Annotated[DSMCSpec | LQRSpec | StateFeedbackSpec | OpenLoopSpec,
                           Field(discriminator="kind")]
     excitation: Annotated[list[AnySegmentSpec], Field(min_length=1, max_length=10_000)]
+    loop: LoopSpec = Field(LoopSpec(), description="timing of the digital loop")
 
     @field_validator("controller", mode="before")
     @classmethod

@@ -2,7 +2,9 @@ r"""Sensors: noisy measurements of output rows of the plant state.
 
 Each sensor ``i`` gives :math:`z_i(k) = c_i x(k) + n_i(k)` with
 :math:`n_i(k) \sim \mathcal N(0, R_i)` white and independent of the other
-sensors (paper, Section 4: sensor I has R = 0.01 V^2, sensor II R = 0.05 V^2).
+sensors (paper, Section 4: sensor I has R = 0.01 V^2, sensor II R = 0.05 V^2),
+then, where given, its faults (:mod:`smartbeam_cli.faults`) and its converter
+(:mod:`smartbeam_cli.adc`). This module may import numpy and those two modules.
 """
 
 from __future__ import annotations
@@ -12,7 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from smartbeam_cli.adc import adc_step, quantise
 from smartbeam_cli.errors import DesignError
+from smartbeam_cli.faults import Fault
 
 
 @dataclass(frozen=True)
@@ -27,11 +31,17 @@ class Sensor:
         Output row in the plant's (canonical) coordinates, V per state unit.
     variance : float
         Measurement-noise variance :math:`R_i`, V^2.
+    adc : tuple of (int, float), optional
+        ``(bits, range)`` of its converter (None: exact readings).
+    faults : tuple of Fault
+        Its faults.
     """
 
     name: str
     row: np.ndarray
     variance: float
+    adc: tuple | None = None
+    faults: tuple[Fault, ...] = ()
 
 
 class SensorArray:
@@ -57,6 +67,12 @@ class SensorArray:
         self.names = names
         self.rows = np.vstack([np.asarray(s.row, dtype=float) for s in sensors])  # (m, n)
         self.variances = np.array([s.variance for s in sensors])  # (m,)
+        #: Each converter's step and full scale, V (0 and inf: none).
+        self.adc_step = np.array([0.0 if s.adc is None else adc_step(*s.adc) for s in sensors])
+        self.adc_range = np.array([np.inf if s.adc is None else float(s.adc[1])
+                                   for s in sensors])
+        #: Each sensor's faults.
+        self.faults = [list(s.faults) for s in sensors]
 
     def __len__(self) -> int:
         return len(self.sensors)
@@ -72,6 +88,8 @@ class SensorArray:
         quiet.names = list(self.names)
         quiet.rows = self.rows.copy()
         quiet.variances = np.zeros(len(self.sensors))
+        quiet.adc_step, quiet.adc_range = self.adc_step.copy(), self.adc_range.copy()
+        quiet.faults = [list(f) for f in self.faults]
         return quiet
 
     def index(self, name: str) -> int:
@@ -85,6 +103,12 @@ class SensorArray:
         """Draw the measurement noise of ``n_samples`` samples, shape ``(n_samples, m)``, V."""
         return rng.standard_normal((n_samples, len(self))) * np.sqrt(self.variances)
 
-    def measure(self, x: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        """Return ``z = rows @ x + noise``; ``x`` has shape ``(..., n)``, result ``(..., m)``."""
-        return x @ self.rows.T + noise
+    def measure(self, x: np.ndarray, noise: np.ndarray, scale=1.0, offset=0.0) -> np.ndarray:
+        """Return ``z = ADC(rows @ x + scale noise + offset)``, ``x`` (..., n), ``z`` (..., m).
+
+        ``scale`` and ``offset`` are the faults' noise scale and added offset.
+        """
+        z = x @ self.rows.T + noise * scale + offset
+        if np.any(self.adc_step > 0):
+            z = quantise(z, self.adc_step, self.adc_range)
+        return z

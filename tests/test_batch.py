@@ -101,6 +101,53 @@ def _combos():
 
 COMBOS = _combos()
 
+# The hardware blocks (actuation, converter, each fault kind, gating), each with the paper's
+# HOSM + DSMC and with a Kalman filter. A quantised HOSM + DSMC loop is chaotic (the
+# reference loop alone, its fusion weights changed by 1e-15, ends 50 % apart), so the
+# converter runs with the LQR, where reference and compiled agree to 1e-15.
+FAULTS = {
+    "bias": "{kind: bias, start: 3, duration: 7, value: 0.05}",
+    "drift": "{kind: drift, start: 1, duration: 2, rate: 0.01}",
+    "stuck": "{kind: stuck, start: 2, duration: 1}",
+    "dropout": "{kind: dropout, start: 4, duration: 2}",
+    "noise_burst": "{kind: noise_burst, start: 6, duration: 1, factor: 50}",
+}
+HARDWARE = {
+    "limits": ["controller.limits={u_max: 0.5, slew_rate: 50}"],
+    "delay": ["loop.delay=1"],  # 2 samples destabilise HOSM + DSMC (x reaches 1e41)
+    "limits_delay": ["controller.limits={u_max: 1.0}", "loop.delay=1"],
+    "adc": ["sensors.0.adc={bits: 12, range: 1}", "sensors.1.adc={bits: 10, range: 0.02}",
+            "controller={kind: lqr, r: 1e-3}"],
+    **{f"fault_{k}": [f"sensors.0.faults=[{v}]"] for k, v in FAULTS.items()},
+    "all_dropped": ["sensors.0.faults=[{kind: dropout, start: 4, duration: 2}]",
+                    "sensors.1.faults=[{kind: dropout, start: 5, duration: 2}]"],
+    "gating": ["sensors.0.faults=[{kind: bias, start: 3, duration: 7, value: 0.05}]",
+               "fusion.gating={threshold: 25}"],
+}
+HARDWARE_OBSERVERS = {"hosm": [], "kalman_vector_walk": [
+    "observer={kind: kalman, measurement: vector, disturbance: random_walk, "
+    "disturbance_variance: 1e-4}"]}
+
+
+def test_every_fault_kind_has_a_variant():
+    from smartbeam_cli.faults import KINDS
+
+    assert set(FAULTS) == set(KINDS)
+
+
+@pytest.mark.parametrize("obs", HARDWARE_OBSERVERS)
+@pytest.mark.parametrize("hw", HARDWARE)
+def test_compiled_loop_matches_reference_with_hardware(hw, obs):
+    case = case_for(*HARDWARE_OBSERVERS[obs], *HARDWARE[hw])
+    ref = reference(case, seed=7)
+    fast = simulate_one(case, seed=7)
+    assert_signals_agree(ref, fast)
+    np.testing.assert_allclose(fast.u_command, ref.u_command, rtol=0,
+                               atol=1e-9 * np.max(np.abs(ref.u_command)))
+    expected = compute_metrics(ref)
+    assert_metrics_agree(expected, compute_metrics(fast))
+    assert_metrics_agree(expected, simulate_batch([case], [7]).as_dicts()[0])
+
 
 def test_every_registered_kind_has_variants():
     from smartbeam_cli.controllers import CONTROLLERS

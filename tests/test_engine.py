@@ -114,6 +114,8 @@ def test_metrics_definitions_by_hand():
         segment_ends = (1, 2)
         open_loop = False
         open_loop_stable = True
+        saturation_fraction = 0.0
+        rejected_fraction = None
     m = compute_metrics(R)
     assert set(m) == set(DEFINITIONS) | {"segment_0_attenuation_db", "segment_1_attenuation_db"}
     assert m["open_loop_output_ise"] == pytest.approx(0.25)

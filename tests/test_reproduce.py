@@ -267,3 +267,29 @@ def test_report_has_the_beyond_section_and_its_files(beyond_study, tmp_path):
     assert "## Beyond the paper" in text and "Kalman vector | LQR" in text
     table = pd.read_csv(tmp_path / "r" / "beyond_the_paper.csv")
     assert len(table) == 16 and set(table.noise) == {"shipped", "stated"}
+
+
+# ----------------------------------------------------------------- real hardware
+
+
+def test_hardware_runs_the_six_cases_under_each_condition_paired():
+    from smartbeam_cli.reproduce import hardware_table
+
+    study = run_study(PAPER_DIR, OPEN_LOOP, n_seeds=6, noise_seeds=3, noise_scales=(1.0,),
+                      hardware=ROOT / "scenarios" / "hardware", hardware_seeds=4)
+    names = {p.stem for p in (ROOT / "scenarios" / "hardware").glob("*.yaml")}
+    assert set(study.hardware) == names | {"none"}
+    key = ("hosm", "fused")
+    # "none" is the tables' own loop on their first realisations.
+    np.testing.assert_array_equal(study.hardware["none"][key]["output_ise"],
+                                  study.metrics[key]["output_ise"][:4])
+    # Saturation at 5 V: no applied drive above it, and the fraction at the limit is counted.
+    sat = study.hardware["saturation_5v"][("luenberger", "sensor_II")]
+    assert np.all(sat["max_abs_control"] <= 5.0) and np.all(sat["saturation_fraction"] > 0)
+    table = hardware_table(study).set_index(["condition", "observer", "observer_input"])
+    row = table.loc[("delay_1", "HOSM", "fused")]
+    change = study.hardware["delay_1"][key]["attenuation_db"] - study.hardware["none"][key][
+        "attenuation_db"]
+    assert row.attenuation_change_db == pytest.approx(np.mean(change))
+    gated = table.loc[("faults_gated", "HOSM", "fused")]
+    assert gated.rejected_fraction_sensor_I_mean > 0.3  # the biased sensor is left out

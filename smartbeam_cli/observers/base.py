@@ -61,11 +61,16 @@ class Observer(ABC):
         """Observer state before the first sample, from the initial estimate ``x_hat0``."""
 
     @abstractmethod
-    def correct(self, state: np.ndarray, y_meas: float) -> tuple[np.ndarray, np.ndarray]:
-        """Return ``(state, x_hat(k))`` after the measurement ``y_meas(k)`` (V)."""
+    def correct(self, state: np.ndarray, y_meas, use=True) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(state, x_hat(k))`` after the measurement ``y_meas(k)`` (V).
+
+        ``use`` says which of the measurement's channels exist this sample (a bool, or
+        one per channel of a vector measurement): a missing one corrects nothing.
+        """
 
     @abstractmethod
-    def predict(self, state: np.ndarray, x_hat: np.ndarray, y_meas: float, u: float) -> np.ndarray:
+    def predict(self, state: np.ndarray, x_hat: np.ndarray, y_meas, u: float,
+                use=True) -> np.ndarray:
         """Return the state holding the prediction of ``x(k+1)`` given ``u(k)`` (V)."""
 
     def prior(self, state: np.ndarray) -> np.ndarray:

@@ -167,16 +167,18 @@ class HOSMObserver(Observer):
     def initial_state(self, x_hat0):
         return np.concatenate([np.asarray(x_hat0, dtype=float), [0.0]])
 
-    def correct(self, state, y_meas):
+    def correct(self, state, y_meas, use=True):
         x_prior, z = state[: self.n], state[self.n]
+        if not use:  # no measurement: no injection, the integral term holds
+            return state, x_prior
         e_free = x_prior @ self.row - y_meas
         _, v, z_new = implicit_super_twisting_step(e_free, z, self.tau, self.lam, self.W,
                                                    self.rho)
         x_hat = x_prior + (self.tau * v) * self.Gn
         return np.concatenate([x_prior, [z_new]]), x_hat
 
-    def predict(self, state, x_hat, y_meas, u):
-        e_y = x_hat @ self.row - y_meas
+    def predict(self, state, x_hat, y_meas, u, use=True):
+        e_y = x_hat @ self.row - y_meas if use else 0.0
         x_prior = x_hat @ self.Phi.T + u * self.Gamma - e_y * self.Gl  # Eq. 6
         return np.concatenate([x_prior, state[self.n:]])
 

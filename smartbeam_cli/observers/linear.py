@@ -62,14 +62,15 @@ class LinearObserver(Observer):
         w[: self.n] = x_hat0
         return w
 
-    def correct(self, state, y_meas):
+    def correct(self, state, y_meas, use=True):
         if self.form == "prediction":
             return state, state[: self.n]
-        w_hat = state + self.M @ (np.atleast_1d(y_meas) - self.H @ state)
+        innovation = np.where(use, np.atleast_1d(y_meas) - self.H @ state, 0.0)
+        w_hat = state + self.M @ innovation
         return w_hat, w_hat[: self.n]
 
-    def predict(self, state, x_hat, y_meas, u):
-        residual = self.H @ state - np.atleast_1d(y_meas)
+    def predict(self, state, x_hat, y_meas, u, use=True):
+        residual = np.where(use, self.H @ state - np.atleast_1d(y_meas), 0.0)
         return self.Aw @ state + u * self.Bw - self.G @ residual
 
     def disturbance_estimate(self, state):
@@ -100,12 +101,17 @@ def injection_lanes(S, L, W, XH, V, M_t, NO, NV):
             S[XH + i, ln] = a
 
 
-def innovation_lanes(S, L, W, V, Z, Y_MEAS, H_t, NO, NV, vector):
-    """Every lane's innovation ``V = mu - H W``: ``mu`` the sensors ``Z`` or ``Y_MEAS``."""
+def innovation_lanes(S, L, W, V, Z, Y_MEAS, MASK, H_t, NO, NV, vector):
+    """Every lane's innovation ``V = mu - H W``: ``mu`` the sensors ``Z`` or ``Y_MEAS``.
+
+    A channel whose mask (row ``MASK + j`` for a vector measurement, ``MASK`` for the
+    one measurement) is 0 has no reading this sample: its innovation is 0.
+    """
     for j in range(NV):
         for ln in range(L):
             p = H_t[j * NO] * S[W, ln]
             for i in range(1, NO):
                 p += H_t[j * NO + i] * S[W + i, ln]
             mu = S[Z + j, ln] if vector else S[Y_MEAS, ln]
-            S[V + j, ln] = mu - p
+            used = S[MASK + j, ln] if vector else S[MASK, ln]
+            S[V + j, ln] = mu - p if used > 0 else 0.0
