@@ -89,9 +89,17 @@ def _print_error(exc: SmartbeamError) -> None:
                       soft_wrap=True)
 
 
+#: Exit codes: a run that failed (a simulation fault; a partial compare or sweep), and bad
+#: input or usage. 0 is success, 130 an interrupt.
+EXIT_FAILED_RUN, EXIT_BAD_INPUT = 1, 2
+
+
 def _fail(exc: SmartbeamError) -> typer.Exit:
+    from smartbeam_cli.errors import SimulationError
+
     _print_error(exc)
-    return typer.Exit(code=2)
+    return typer.Exit(code=EXIT_FAILED_RUN if isinstance(exc, SimulationError)
+                      else EXIT_BAD_INPUT)
 
 
 def _load(path: Path, overrides: list[str] | None):
@@ -198,20 +206,14 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
     return experiment, doc
 
 
-def _warn_soft_checks(experiment, source=None) -> None:
-    """One warning line per failed soft check (design still runs)."""
-    from smartbeam_cli.experiment import describe
+def _warn_soft_checks(experiment, source=None, metrics=None) -> None:
+    """One warning line per failed soft check (the design still runs), to stderr."""
+    from smartbeam_cli.experiment import warnings
 
     where = escape(str(source or experiment.scenario.name))
-    for check in describe(experiment)["checks"]:
-        if check.get("soft") and not check["passed"]:
-            if "message" in check:
-                text = f"{check['key']}: {check['message']}"
-            else:
-                text = (f"{check['block']}: {check['name']} not met (value "
-                        f"{check['value']:.4g}); sufficient condition only")
-            err_console.print(f"[yellow]warning:[/] {where}: {escape(text)}", highlight=False,
-                              soft_wrap=True)
+    for text in warnings(experiment, metrics):
+        err_console.print(f"[yellow]warning:[/] {where}: {escape(text)}", highlight=False,
+                          soft_wrap=True)
 
 
 def _fmt(v, digits: int = 6) -> str:
@@ -245,18 +247,17 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
     except SmartbeamError as exc:
         raise _fail(exc) from None
     if json_:
-        print(json.dumps(doc["metrics"], indent=2))
-        return
-    _warn_soft_checks(experiment, scenario or from_)
-    if not experiment.loop.actuation.limited:
-        from smartbeam_cli.actuator import max_abs_warning
+        from smartbeam_cli.experiment import warnings
 
-        peak = doc["metrics"]["max_abs_control"]
-        text = max_abs_warning(float("nan") if peak is None else peak)
-        if text:
-            where = escape(str(scenario or from_))
-            err_console.print(f"[yellow]warning:[/] {where}: controller: {escape(text)}",
-                              highlight=False, soft_wrap=True)
+        metrics = {k: int(v) if k == "n_samples" and v is not None else v
+                   for k, v in doc["metrics"].items()}
+        print(json.dumps({"scenario": doc["scenario"], "seed": doc["seed"],
+                          "overrides": list(set_ or []),
+                          "engine": doc["provenance"]["engine"],
+                          "warnings": warnings(experiment, doc["metrics"]),
+                          "metrics": metrics}, indent=2))
+        return
+    _warn_soft_checks(experiment, scenario or from_, doc["metrics"])
     table = Table(title=f"{doc['scenario']}: {doc['observer']} observer on "
                         f"{doc['observer_input']}, controller {doc['controller']}, "
                         f"seed {doc['seed']}")
@@ -334,13 +335,16 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         check_owned(out, COMPARE_FILES, COMPARE_MANIFEST)
     except SmartbeamError as exc:
         raise _fail(exc) from None
-    docs, failed = [], []
+    from smartbeam_cli.errors import SimulationError
+
+    docs, failed, bad_input = [], [], False
     for path in scenarios:
         try:
             docs.append(_run_one(path, None, seed, out)[1])
         except SmartbeamError as exc:
             # One failed scenario does not cost the others their results.
             failed.append(path)
+            bad_input = bad_input or not isinstance(exc, SimulationError)
             _print_error(exc)
         except KeyboardInterrupt:
             # Each result folder is renamed into place whole, so the finished ones are
@@ -401,7 +405,8 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
                           f"{', '.join(map(str, failed))}; tables not written (a partial set "
                           "never replaces complete tables)", highlight=False, markup=False,
                           soft_wrap=True)
-        raise typer.Exit(code=2)
+        # Only runs that failed (the inputs were fine): 1; any bad scenario: 2.
+        raise typer.Exit(code=EXIT_BAD_INPUT if bad_input else EXIT_FAILED_RUN)
     if not any(d["controller"] != "none" for d in docs):
         console.print("no closed-loop scenario among them: Tables 3-5 and the attenuation "
                       "table are empty (the open-loop runs are in metrics_long.csv)",
@@ -501,7 +506,7 @@ def sweep(
     if outcome.n_failed:
         err_console.print(f"{outcome.n_failed} of {outcome.n_runs} runs failed (status and "
                           "message columns of sweep.csv)", highlight=False, markup=False)
-        raise typer.Exit(code=2)
+        raise typer.Exit(code=EXIT_FAILED_RUN)
 
 
 @app.command()

@@ -391,6 +391,31 @@ def describe(experiment: Experiment) -> dict:
     }
 
 
+def warnings(experiment: Experiment, metrics: dict | None = None) -> list[str]:
+    """Every soft warning of an experiment, one line each (``block or key: reason``).
+
+    The failed soft design checks and, after a run (``metrics``), a peak drive above a
+    piezo amplifier's range with nothing limiting it. The CLI prints them to stderr
+    (table mode) or puts them into its JSON.
+    """
+    out = []
+    for check in describe(experiment)["checks"]:
+        if check.get("soft") and not check["passed"]:
+            if "message" in check:
+                out.append(f"{check['key']}: {check['message']}")
+            else:
+                out.append(f"{check['block']}: {check['name']} not met (value "
+                           f"{check['value']:.4g}); sufficient condition only")
+    if metrics is not None and not experiment.loop.actuation.limited:
+        from smartbeam_cli.actuator import max_abs_warning
+
+        peak = metrics.get("max_abs_control")
+        text = max_abs_warning(float("nan") if peak is None else peak)
+        if text:
+            out.append(f"controller: {text}")
+    return out
+
+
 def metrics_document(experiment: Experiment, metrics: dict, seed: int,
                      engine: str = "reference") -> dict:
     """The content of ``metrics.json``: values, definitions and where they came from.

@@ -59,7 +59,7 @@ def test_run_is_deterministic_and_seed_matters(tmp_path):
     c = invoke("run", MAIN, "--out", tmp_path / "c", "--json", "--seed", "2")
     assert a.exit_code == b.exit_code == c.exit_code == 0
     assert json.loads(a.stdout) == json.loads(b.stdout)
-    assert json.loads(a.stdout) != json.loads(c.stdout)
+    assert json.loads(a.stdout)["metrics"] != json.loads(c.stdout)["metrics"]
     ta = (tmp_path / "a" / "fused_hosm" / "timeseries.csv").read_bytes()
     tb = (tmp_path / "b" / "fused_hosm" / "timeseries.csv").read_bytes()
     assert ta == tb
@@ -73,14 +73,17 @@ def test_set_overrides_reach_the_run(tmp_path):
                  "--set", "observer.lam=10")
     assert res.exit_code == 0, res.output
     loud = json.loads(res.stdout)
-    quiet = json.loads(invoke("run", MAIN, "--out", tmp_path / "x", "--json").stdout)
+    assert loud["overrides"] == ["sensors.0.variance=1e-2", "sensors.1.variance=5e-2",
+                                 "observer.lam=10"]
+    loud = loud["metrics"]
+    quiet = json.loads(invoke("run", MAIN, "--out", tmp_path / "x", "--json").stdout)["metrics"]
     assert quiet["observer_ise"] < loud["observer_ise"] / 100
 
 
 def test_open_loop_scenario(tmp_path):
     res = invoke("run", SCENARIOS / "open_loop.yaml", "--out", tmp_path, "--json")
     assert res.exit_code == 0, res.output
-    m = json.loads(res.stdout)
+    m = json.loads(res.stdout)["metrics"]
     assert m["max_abs_control"] == 0.0
     # Open-loop steady-state amplitude at 30.4 Hz, 0.4 V drive: |H| * 0.4 ~ 0.013 V.
     assert 0.005 < m["max_abs_output"] < 0.05
@@ -302,7 +305,7 @@ def test_custom_second_order_plant_with_complex_poles(tmp_path):
 def test_controller_none_shorthand_runs_open_loop(tmp_path):
     res = invoke("run", MAIN, "--out", tmp_path, "--json", "--set", "controller=none")
     assert res.exit_code == 0, res.output
-    assert json.loads(res.stdout)["max_abs_control"] == 0.0
+    assert json.loads(res.stdout)["metrics"]["max_abs_control"] == 0.0
 
 
 # ---------------------------------------------------------------- validate, schema, locations
@@ -355,7 +358,7 @@ def test_schema_is_strict_json_schema():
 def test_state_bound_stops_the_run_naming_sample_and_block(tmp_path):
     out = tmp_path / "o"
     res = invoke("run", MAIN, "--out", out, "--set", "plant.state_bound=1e-3")
-    assert res.exit_code == 2
+    assert res.exit_code == 1  # a run that fails on good input
     line = res.stderr.strip()
     assert len(line.splitlines()) == 1
     assert str(MAIN) in line and "sample " in line and "t = " in line
@@ -383,7 +386,7 @@ def test_compare_goes_on_after_a_failed_scenario_and_keeps_the_complete_tables(t
     tables = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     assert pd.read_csv(out / "table3.csv").shape[0] == 3
     res = invoke("compare", bad, *PAPER[:2], "--out", out)
-    assert res.exit_code == 2
+    assert res.exit_code == 1  # only a run failed
     assert "diverges.yaml" in res.stderr and "1 of 3 scenarios failed" in res.stderr
     assert "tables not written" in res.stderr
     assert not (out / "diverges").exists()
@@ -475,3 +478,21 @@ def test_compare_refuses_two_runs_of_one_cell_before_running(tmp_path):
     res = invoke("compare", base, other, "--out", tmp_path / "out")
     assert res.exit_code == 2 and "both fill the table cells" in res.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_run_json_carries_the_run_and_its_warnings(tmp_path):
+    # A drive whose 30.4 Hz sine breaks Eq. 11's sufficient condition: a soft warning, in
+    # the JSON (not on stderr) in --json mode; counts are integers.
+    res = invoke("run", MAIN, "--out", tmp_path, "--json", "--set", "excitation.1.amplitude=2",
+                 "--seed", "3", "--engine", "reference")
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert doc["scenario"] == "fused_hosm" and doc["seed"] == 3 and doc["engine"] == "reference"
+    assert doc["overrides"] == ["excitation.1.amplitude=2"]
+    assert any("Eq. 11" in w for w in doc["warnings"]) and "warning" not in res.stderr
+    assert doc["metrics"]["n_samples"] == 1000 and isinstance(doc["metrics"]["n_samples"], int)
+
+
+def test_a_failed_run_exits_1_and_bad_input_2(tmp_path):
+    assert invoke("run", MAIN, "--out", tmp_path, "--set", "plant.state_bound=1e-3").exit_code == 1
+    assert invoke("run", MAIN, "--out", tmp_path, "--set", "observer.lam=-1").exit_code == 2

@@ -366,7 +366,8 @@ def test_each_bad_input_gets_one_clear_line(tmp_path, monkeypatch, cls, what, se
     if cls.startswith("warning"):
         assert result.exit_code == 0 and lines and lines[0].startswith("warning:")
     else:
-        assert result.exit_code == 2, result.output
+        # A run that fails (the input was fine) exits 1; bad input exits 2.
+        assert result.exit_code == (1 if cls == "diverging run" else 2), result.output
         assert len(lines) == 1 and lines[0].startswith("error:")
         assert any(name in lines[0] for name in ("case.yaml", "nope.yaml", "metrics.json",
                                                  "--set", "--grid", "--seed", "--scheduler",
@@ -400,9 +401,10 @@ def catalogue(tmp_path_factory) -> str:
         "`SMARTBEAM_REGENERATE_DOCS=1 python -m pytest tests/test_error_catalogue.py`).\n\n"
         "Every error is one line on stderr naming the file (or `--set` / `--grid`), the key "
         "with its YAML line and column where it has one, and the reason; the exit code is "
-        "2 and nothing is written. Warnings (sufficient conditions, near-Nyquist sines, "
-        "rounded durations) do not stop the run. Scenario files here are `case.yaml`, the "
-        "shipped `scenarios/fused_hosm.yaml` with the one change shown.\n\n"
+        "2 (1 for a run that fails on good input) and nothing is written. Warnings "
+        "(sufficient conditions, near-Nyquist sines, rounded durations) do not stop the "
+        "run. Scenario files here are `case.yaml`, the shipped `scenarios/fused_hosm.yaml` "
+        "with the one change shown.\n\n"
     )
     return head + "\n".join(rows) + "\n"
 

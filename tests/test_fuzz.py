@@ -113,7 +113,7 @@ def test_run_never_crashes(tmp_path, data):
     assume(short_enough(data))
     out = Path(tempfile.mkdtemp(dir=tmp_path)) / "out"  # tmp_path is shared by examples
     res = check_cli(tmp_path, data, "run", "--out", str(out))
-    if res.exit_code == 2:  # a failed run writes nothing
+    if res.exit_code in (1, 2):  # a failed run or bad input writes nothing
         assert not out.exists() or not any(out.iterdir())
 
 

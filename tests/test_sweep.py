@@ -133,7 +133,7 @@ def test_failed_points_and_runs_are_reported_and_the_rest_kept(tmp_path):
     # q_tau = 1.5 breaks the design (1 - q_tau > 0); state_bound 1e-3 stops runs.
     r, table = sweep_cli(tmp_path, "--grid", "controller.q_tau=0.01,1.5",
                          "--grid", "plant.state_bound=1e9,1e-3", "--seeds", "2")
-    assert r.exit_code == 2
+    assert r.exit_code == 1  # a partial sweep: the input was fine, some runs failed
     assert "runs failed" in r.output
     ok = table[(table["controller.q_tau"] == 0.01) & (table["plant.state_bound"] == 1e9)]
     assert (ok.status == "ok").all() and ok.output_ise.notna().all()

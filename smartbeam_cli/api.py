@@ -1,0 +1,190 @@
+"""smartbeam as a library: load a scenario, run it, run many, as the CLI does.
+
+    >>> import smartbeam_cli as sb
+    >>> r = sb.run("scenarios/fused_hosm.yaml", seed=3)
+    >>> r.metrics["attenuation_db"], r.to_pandas().columns[:4].tolist()
+    >>> table = sb.run_many("scenarios/fused_hosm.yaml", seeds=100,
+    ...                     grid={"observer.lam": [10, 14, 20]})
+
+A scenario is a YAML file's path, a mapping (as YAML would give), YAML text, or an
+already built :class:`~smartbeam_cli.experiment.Experiment`. Overrides are
+``KEY.PATH=VALUE`` strings, as ``--set``. Errors are the CLI's:
+:class:`~smartbeam_cli.errors.SmartbeamError` with one line naming the source, the key
+and the reason.
+
+This module composes the scenario layer, the experiment and the engines; it may import
+every module of the package but the CLI.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from smartbeam_cli.engine import SimulationResult
+from smartbeam_cli.experiment import Experiment, build, case, describe, resolve_engine, warnings
+from smartbeam_cli.experiment import run as _run
+from smartbeam_cli.scenario import load_scenario, parse_yaml, scenario_from_dict
+
+ScenarioLike = str | Path | Mapping | Experiment
+
+
+def load(scenario: ScenarioLike, overrides: Sequence[str] = ()) -> Experiment:
+    """The scenario's blocks, designed and ready to run.
+
+    Parameters
+    ----------
+    scenario : path, mapping, YAML text or Experiment
+        A string is a path when it names a file, else YAML text.
+    overrides : sequence of str
+        ``KEY.PATH=VALUE`` items (``"observer.lam=10"``), applied before validation.
+
+    Raises
+    ------
+    SmartbeamError
+        Bad input or a failing design, in one line.
+    """
+    if isinstance(scenario, Experiment):
+        if overrides:
+            return load(scenario.scenario.model_dump(mode="json"), overrides)
+        return scenario
+    if isinstance(scenario, Mapping):
+        sc = scenario_from_dict(dict(scenario), overrides=list(overrides))
+        return build(sc, source="<mapping>")
+    if isinstance(scenario, Path) or (isinstance(scenario, str) and "\n" not in scenario
+                                      and Path(scenario).is_file()):
+        return build(load_scenario(scenario, list(overrides)), source=str(scenario))
+    raw = parse_yaml(str(scenario), "<text>")
+    sc = scenario_from_dict(raw if isinstance(raw, dict) else {}, source="<text>",
+                            overrides=list(overrides), text=str(scenario))
+    return build(sc, source="<text>")
+
+
+@dataclass
+class Run:
+    """One simulated run: its signals, metrics, design and warnings.
+
+    Attributes
+    ----------
+    experiment : Experiment
+        What was run.
+    seed : int
+        The noise seed.
+    engine : str
+        ``"reference"`` or ``"compiled"``.
+    result : SimulationResult
+        Every recorded signal.
+    metrics : dict
+        Every index (``smartbeam_cli.metrics``), by name.
+    warnings : list of str
+        Soft warnings (sufficient conditions, an unlimited peak drive above 200 V).
+    """
+
+    experiment: Experiment
+    seed: int
+    engine: str
+    result: SimulationResult
+    metrics: dict
+    warnings: list = field(default_factory=list)
+
+    def to_pandas(self):
+        """The time series, one row per sample (the columns of ``timeseries.csv``)."""
+        return self.result.to_pandas()
+
+    @property
+    def design(self) -> dict:
+        """The design report (``smartbeam design --json``)."""
+        return describe(self.experiment)
+
+    def plot(self):
+        """A matplotlib figure of the output (closed and open loop) and the control."""
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+
+        r = self.result
+        fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+        ax_y.plot(r.t, r.y_open_loop, color="0.7", lw=0.8, label="open loop")
+        ax_y.plot(r.t, r.y, lw=0.8, label="closed loop")
+        ax_y.set_ylabel("y (V)")
+        ax_y.legend(loc="upper right")
+        ax_u.plot(r.t, r.u, lw=0.8)
+        ax_u.set_ylabel("u (V)")
+        ax_u.set_xlabel("t (s)")
+        ax_y.set_title(f"{self.experiment.scenario.name}, seed {self.seed}: "
+                       f"{self.metrics['attenuation_db']:+.1f} dB")
+        fig.tight_layout()
+        return fig
+
+
+def run(scenario: ScenarioLike, seed: int | None = None, engine: str = "auto",
+        overrides: Sequence[str] = ()) -> Run:
+    """Simulate one run of ``scenario`` (default seed: the scenario's own).
+
+    ``engine`` as ``smartbeam run --engine``: ``auto``, ``compiled`` or ``reference``;
+    the numbers are those of ``smartbeam run`` with the same scenario, seed and engine.
+    """
+    experiment = load(scenario, overrides)
+    seed = experiment.scenario.seed if seed is None else int(seed)
+    engine = resolve_engine(experiment, engine)
+    result, metrics = _run(experiment, seed, engine=engine)
+    return Run(experiment, seed, engine, result, metrics, warnings(experiment, metrics))
+
+
+def run_many(scenario: ScenarioLike, seeds: int | Sequence[int] = 100,
+             grid: Mapping[str, Sequence] | None = None, overrides: Sequence[str] = ()):
+    """Every grid point with every seed, in one batch of the compiled engine.
+
+    Parameters
+    ----------
+    scenario : path, mapping, YAML text or Experiment
+    seeds : int or sequence of int
+        The noise seeds, or how many: ``smartbeam sweep``'s realisations of the
+        scenario's seed (the same at every point: paired).
+    grid : mapping, optional
+        ``KEY.PATH -> values``; the cartesian product of the axes (none: one point).
+    overrides : sequence of str
+        Applied at every point, before the grid's values.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per point and seed: ``point``, ``seed``, each axis, ``failed`` (the
+        reason, or empty) and every metric.
+    """
+    import pandas as pd
+    import yaml
+
+    from smartbeam_cli.batch import simulate_product
+    from smartbeam_cli.sweep import realisation_seeds
+
+    base = load(scenario, overrides)
+    raw = base.scenario.model_dump(mode="json")
+    if isinstance(seeds, int | np.integer):
+        seeds = realisation_seeds(base.scenario.seed, int(seeds))
+    seeds = [int(s) for s in seeds]
+    keys = list(grid or {})
+    points = list(itertools.product(*(list(grid[k]) for k in keys))) if keys else [()]
+    cases = []
+    for values in points:
+        items = [*overrides, *(f"{k}={yaml.safe_dump(v, default_flow_style=True).strip()}"
+                               .replace("\n...", "") for k, v in zip(keys, values,
+                                                                    strict=True))]
+        cases.append(case(load(raw, items) if items else base))
+    res = simulate_product(cases, seeds)
+    rows = []
+    for j, values in enumerate(points):
+        for r, seed in enumerate(seeds):
+            b = j * len(seeds) + r
+            rows.append({"point": j, "seed": seed, **dict(zip(keys, values, strict=True)),
+                         "failed": res.messages[b] or "",
+                         **dict(zip(res.names, res.metrics[b], strict=True))})
+    return pd.DataFrame(rows)
+
+
+__all__ = ["Run", "load", "run", "run_many"]
