@@ -107,18 +107,17 @@ class Fraction:
 def fraction(outcomes, confidence: float = 0.95) -> Fraction:
     """Fraction of True outcomes with its Wilson score interval.
 
-    The Wilson interval stays inside [0, 1] and is informative at 0 % and 100 %,
-    where the normal approximation collapses to a point.
+    The Wilson interval (``scipy.stats.binomtest(...).proportion_ci(method="wilson")``)
+    stays inside [0, 1] and is informative at 0 % and 100 %, where the normal
+    approximation collapses to a point.
     """
     b = np.asarray(outcomes, dtype=bool).ravel()
     n, held = int(b.size), int(b.sum())
     if n == 0:
         return Fraction(0, 0, np.nan, np.nan, confidence)
-    z = float(scipy.stats.norm.ppf(0.5 + confidence / 2))
-    p = held / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    ci = scipy.stats.binomtest(held, n).proportion_ci(confidence_level=confidence,
+                                                      method="wilson")
     # At 0 and n the bound is exactly 0 or 1; rounding would leave ~1e-18.
-    low = 0.0 if held == 0 else float(max(0.0, centre - half))
-    high = 1.0 if held == n else float(min(1.0, centre + half))
+    low = 0.0 if held == 0 else float(ci.low)
+    high = 1.0 if held == n else float(ci.high)
     return Fraction(held, n, low, high, confidence)
