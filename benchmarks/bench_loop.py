@@ -25,7 +25,7 @@ import numba
 import numpy as np
 
 from smartbeam_cli import _noise
-from smartbeam_cli.batch import _NO_TABLES, LoopCase, simulate_batch, simulate_one
+from smartbeam_cli.batch import _NO_RECORD, _NO_TABLES, LoopCase, simulate_batch, simulate_one
 from smartbeam_cli.engine import simulate
 from smartbeam_cli.experiment import build, case
 from smartbeam_cli.metrics import compute_metrics
@@ -199,7 +199,7 @@ def main() -> None:
     args = (np.zeros(blocks, dtype=np.int64), np.arange(blocks) * K.LANES,
             np.full(blocks, K.LANES), *packed.loop_args(), noise,
             np.empty((blocks, _noise.STATE_ROWS, 0), dtype=np.uint64), *_NO_TABLES,
-            met, seg, rej, st)
+            met, seg, rej, st, *_NO_RECORD)
     run_blocks = packed.kernel().run_blocks
     t_k, _ = best_of(lambda: run_blocks(*args), 3)
     rows.append((f"compiled loop only, {B:,} runs, noise drawn beforehand", B, t_k))

@@ -551,7 +551,8 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
                sliding, ff, c, F, gamma, d_gain, x0, wh0, bound, d, seg_end, adc_step,
                adc_range, faulty, f_offset, f_scale, f_stuck, f_present, gated, gate_thr,
                gate_var, delay, du_max, u_max, noise, rng, zig_w, zig_k, zig_f, metrics,
-               seg_ise, rej, status, n_like, m_like, nn_like, mn_like, o_like, oo_like, v_like,
+               seg_ise, rej, status, record, rec_x, rec_xh, rec_z, rec_ym, rec_u, rec_ucmd,
+               rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like, o_like, oo_like, v_like,
                ov_like):
     """Run blocks of runs in parallel.
 
@@ -561,10 +562,11 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
     m) or, if ``rng`` (blocks, STATE_ROWS, LANES) has columns, drawn from the
     generators ``rng[i]`` (see run_lanes, also for the ``*_like`` shape tuples).
     Each block's generators are contiguous: a strided slice of one array for all
-    runs made the loop 1.45x slower.
+    runs made the loop 1.45x slower. With ``record`` (one block of one run: a single
+    recorded run, :func:`smartbeam_cli.batch.simulate_one`) the ``rec_*`` arrays receive
+    its signals; calling run_lanes only from here compiles it once per loop shape, not
+    twice (~13 s of ~36 s per shape).
     """
-    empty1 = np.empty(0)
-    empty2 = np.empty((0, 0))
     for i in nb.prange(block_loop.shape[0]):
         j = block_loop[i]
         s = block_start[i]
@@ -576,8 +578,8 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
                   adc_range[j], faulty[j], f_offset[j], f_scale[j], f_stuck[j], f_present[j],
                   gated[j], gate_thr[j], gate_var[j], delay[j], du_max[j], u_max[j], noise[i],
                   rng[i], zig_w, zig_k, zig_f, metrics[s:e], seg_ise[s:e], rej[s:e],
-                  status[s:e], False, empty2, empty2, empty2, empty1, empty1, empty1, empty1,
-                  empty1, empty1, n_like, m_like, nn_like, mn_like, o_like, oo_like, v_like,
+                  status[s:e], record, rec_x, rec_xh, rec_z, rec_ym, rec_u, rec_ucmd, rec_s,
+                  rec_dh, rec_inn, n_like, m_like, nn_like, mn_like, o_like, oo_like, v_like,
                   ov_like)
 
 

@@ -240,6 +240,8 @@ def _generator_states(seeds) -> np.ndarray:
 
 _NO_STATE = np.empty((_noise.STATE_ROWS, 0), dtype=np.uint64)
 _NO_TABLES = (np.zeros(256), np.zeros(256, dtype=np.int64), np.zeros(256))
+#: The record flag and empty signal arrays of a batch (only a single run records).
+_NO_RECORD = (False, np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0)), *(np.empty(0),) * 6)
 
 
 def _message(k: int, block: int, reason: int, tau: float, bound: float) -> str:
@@ -336,7 +338,7 @@ def _simulate_shape(cases, seeds, index, jobs) -> BatchResult:
                 rng[bi, :, :size] = state[:, start: start + size]
             run_blocks(loops, starts, sizes, *packed.loop_args(),
                        np.empty((len(chunk), 0, 0, 0)), rng, *tables, metrics, seg_ise, rej,
-                       status)
+                       status, *_NO_RECORD)
         return _result(metrics, seg_ise, rej, status, order, index, cases)
     buffers = [np.zeros((min(per_chunk, len(blocks)), K.LANES, N + 1, m)) for _ in range(2)]
 
@@ -360,7 +362,7 @@ def _simulate_shape(cases, seeds, index, jobs) -> BatchResult:
                                     for col in zip(*chunk, strict=True))
             run_blocks(loops, starts, sizes, *packed.loop_args(), noise,
                        np.empty((len(chunk), _noise.STATE_ROWS, 0), dtype=np.uint64),
-                       *_NO_TABLES, metrics, seg_ise, rej, status)
+                       *_NO_TABLES, metrics, seg_ise, rej, status, *_NO_RECORD)
     return _result(metrics, seg_ise, rej, status, order, index, cases)
 
 
@@ -462,9 +464,11 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
     y_meas, u, s = np.zeros(N), np.zeros(N), np.full(N, np.nan)
     u_cmd, rej = np.zeros(N), np.zeros((1, m))
     d_hat, innovation = np.full(N, np.nan), np.zeros(N)
-    packed.kernel().run_lanes(*packed.one(0), noise, _NO_STATE, *_NO_TABLES, metrics, seg_ise,
-                              rej, status, True, x, x_hat, z, y_meas, u, u_cmd, s, d_hat,
-                              innovation)
+    one = np.zeros(1, dtype=np.int64)
+    packed.kernel().run_blocks(one, one, np.ones(1, dtype=np.int64), *packed.loop_args(),
+                               noise[None], _NO_STATE[None], *_NO_TABLES, metrics, seg_ise, rej,
+                               status, True, x, x_hat, z, y_meas, u, u_cmd, s, d_hat,
+                               innovation)
     status = status[0]
     if status[0] >= 0:
         raise SimulationError(_message(int(status[0]), int(status[1]), int(status[2]),
