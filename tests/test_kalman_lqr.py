@@ -277,13 +277,19 @@ def test_an_unstable_open_loop_has_no_attenuation(tmp_path):
     # without bound, so no attenuation against it is defined (it used to be +504 dB).
     from smartbeam_cli.baseline import verdict
 
-    exp = experiment("plant={tau: 0.01, A: [[0, 1], [1000, 0]], B: [0, 1], E: [0, 1], "
-                     "C: [1, 0]}", "sensors=[{name: s1, variance: 1e-6}]",
-                     "fusion={enabled: true}", "observer={kind: kalman, process_variance: 1}",
+    # The paper's beam with every eigenvalue moved 5/s to the right (the shape of the
+    # paper's loop, whose compiled code the other tests have already built).
+    from smartbeam_cli.plant import paper_beam
+
+    beam = paper_beam()
+    A = (beam.A + 5 * np.eye(beam.n)).tolist()
+    exp = experiment(f"plant={{tau: 0.01, A: {A}, B: {beam.B[:, 0].tolist()}, "
+                     f"E: {beam.E[:, 0].tolist()}, C: {beam.C[0].tolist()}}}",
+                     "observer={kind: kalman, process_variance: 1}",
                      "controller={kind: lqr, r: 1e-3}")
     for engine in ("reference", "compiled"):
         result, metrics = run(exp, engine=engine)
-        assert np.max(np.abs(result.y)) < 1  # the closed loop is stable
+        assert np.max(np.abs(result.y)) < 0.1  # the closed loop is stable
         for name in ("attenuation_db", "peak_attenuation_db", "open_loop_output_ise"):
             assert np.isnan(metrics[name]), (engine, name)
     largest = np.max(np.abs(np.linalg.eigvals(exp.loop.plant.Phi)))
