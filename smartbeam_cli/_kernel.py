@@ -93,6 +93,24 @@ def _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d_prev):
 
 
 @_inline
+def _twist_lanes(S, L, INN, Z_INT, V, R_TMP, Z_SAVE, HAS, tau, lam, Wst, rho, masked):
+    """The super-twisting step of every lane that has a measurement.
+
+    With ``masked`` some lanes may have none: they get no injection and keep their
+    integral term.
+    """
+    if masked:
+        for ln in range(L):
+            S[Z_SAVE, ln] = S[Z_INT, ln]
+    _st_lanes(S, L, INN, Z_INT, V, R_TMP, tau, lam, Wst, rho)
+    if masked:
+        for ln in range(L):
+            if not S[HAS, ln] > 0:
+                S[Z_INT, ln] = S[Z_SAVE, ln]
+                S[V, ln] = 0.0
+
+
+@_inline
 def _row_lanes(S, L, XH, OUT, D_t, NO):
     """``OUT = D . w_hat`` of every lane (a linear observer's disturbance estimates)."""
     for ln in range(L):
@@ -344,15 +362,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
                  gated, gate_thr, gate_var, True)
         # The observer's correction: XH = w + M V.
         if twist:
-            if masked:
-                for ln in range(L):
-                    S[Z_SAVE, ln] = S[Z_INT, ln]
-            _st_lanes(S, L, INN, Z_INT, V, R_TMP, tau, lam, Wst, rho)
-            if masked:
-                for ln in range(L):  # no measurement: no injection, the integral holds
-                    if not S[HAS, ln] > 0:
-                        S[Z_INT, ln] = S[Z_SAVE, ln]
-                        S[V, ln] = 0.0
+            _twist_lanes(S, L, INN, Z_INT, V, R_TMP, Z_SAVE, HAS, tau, lam, Wst, rho, masked)
             if k > 0:
                 _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[k - 1])
                 if record:
@@ -496,14 +506,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
                  obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck, f_present,
                  gated, gate_thr, gate_var, False)
         if twist:
-            if masked:
-                for ln in range(L):
-                    S[Z_SAVE, ln] = S[Z_INT, ln]
-            _st_lanes(S, L, INN, Z_INT, V, R_TMP, tau, lam, Wst, rho)
-            if masked:
-                for ln in range(L):
-                    if not S[HAS, ln] > 0:
-                        S[Z_INT, ln] = S[Z_SAVE, ln]
+            _twist_lanes(S, L, INN, Z_INT, V, R_TMP, Z_SAVE, HAS, tau, lam, Wst, rho, masked)
             _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[N - 1])
         else:
             if current:
