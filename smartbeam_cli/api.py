@@ -102,24 +102,17 @@ class Run:
 
     def plot(self):
         """A matplotlib figure of the output (closed and open loop) and the control."""
-        import matplotlib
+        from smartbeam_cli.figures import run_figure
 
-        matplotlib.use("Agg", force=False)
-        import matplotlib.pyplot as plt
+        return run_figure(self.result, run_title(self.experiment.scenario.name, self.seed,
+                                                 self.metrics))
 
-        r = self.result
-        fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
-        ax_y.plot(r.t, r.y_open_loop, color="0.7", lw=0.8, label="open loop")
-        ax_y.plot(r.t, r.y, lw=0.8, label="closed loop")
-        ax_y.set_ylabel("y (V)")
-        ax_y.legend(loc="upper right")
-        ax_u.plot(r.t, r.u, lw=0.8)
-        ax_u.set_ylabel("u (V)")
-        ax_u.set_xlabel("t (s)")
-        ax_y.set_title(f"{self.experiment.scenario.name}, seed {self.seed}: "
-                       f"{self.metrics['attenuation_db']:+.1f} dB")
-        fig.tight_layout()
-        return fig
+
+def run_title(name: str, seed: int, metrics: dict) -> str:
+    """The title of a run's figure: scenario, seed, attenuation."""
+    att = metrics.get("attenuation_db")
+    return f"{name}, seed {seed}" + ("" if att is None or not np.isfinite(att)
+                                     else f": {att:+.1f} dB")
 
 
 def run(scenario: ScenarioLike, seed: int | None = None, engine: str = "auto",

@@ -58,7 +58,7 @@ class _OneLineErrors(TyperGroup):
 
 app = typer.Typer(
     cls=_OneLineErrors,
-    add_completion=False,
+    add_completion=True,
     no_args_is_help=True,
     help="Simulate active vibration control of a piezo-actuated smart structure.",
     pretty_exceptions_enable=False,
@@ -179,7 +179,7 @@ def _load_rerun(path: Path, overrides: list[str] | None, force: bool = False):
 
 
 def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
-             engine: str | None = None, force: bool = False):
+             engine: str | None = None, force: bool = False, plot: bool = False):
     """Run one scenario and write its folder; return its metrics document."""
     from smartbeam_cli.atomic import write_folder_atomically
     from smartbeam_cli.errors import check_memory
@@ -198,11 +198,18 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
     engine = resolve_engine(experiment, engine or "auto")
     result, metrics = run(experiment, seed, source=str(rerun or path), engine=engine)
     doc = metrics_document(experiment, metrics, seed, engine)
-    write_folder_atomically(out / experiment.scenario.name, {
+    files = {
         "metrics.json": to_json(doc),
         "metrics.csv": metrics_frame(metrics).to_csv(index=False),
         "timeseries.csv": result.to_pandas().to_csv(index=False, float_format="%.10g"),
-    }, replaces=RUN_FILES, anchors=RUN_ANCHORS)
+    }
+    if plot:
+        from smartbeam_cli.api import run_title
+        from smartbeam_cli.figures import run_files
+
+        files.update(run_files(result, run_title(experiment.scenario.name, seed, metrics)))
+    write_folder_atomically(out / experiment.scenario.name, files, replaces=RUN_FILES,
+                            anchors=RUN_ANCHORS)
     return experiment, doc
 
 
@@ -236,14 +243,17 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
             "the recorded one.", show_default=False)] = None,
         force: Annotated[bool, typer.Option(
             "--force", help="With --from: rerun even if the recorded scenario does not match "
-            "its recorded SHA-256.")] = False) -> None:
+            "its recorded SHA-256.")] = False,
+        plot: Annotated[bool, typer.Option(
+            "--plot", help="Also write figure.png and figure.svg (y and u over time).")]
+        = False) -> None:
     """Run one scenario; write metrics.json, metrics.csv, timeseries.csv to OUT/<name>/."""
     if (scenario is None) == (from_ is None):
         raise _fail(SmartbeamError("give either a SCENARIO file or --from metrics.json",
                                    source="run"))
     try:
         experiment, doc = _run_one(scenario, set_, seed, out, rerun=from_, engine=engine,
-                                   force=force)
+                                   force=force, plot=plot)
     except SmartbeamError as exc:
         raise _fail(exc) from None
     if json_:

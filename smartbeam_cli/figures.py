@@ -36,6 +36,27 @@ def _save(fig, name: str) -> dict[str, bytes]:
     return files
 
 
+def run_figure(result, title: str):
+    """One run's output (closed loop, open loop in grey) and applied control, over time."""
+    plt = _pyplot()
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    ax_y.plot(result.t, result.y_open_loop, color="0.7", lw=0.8, label="open loop")
+    ax_y.plot(result.t, result.y, lw=0.8, label="closed loop")
+    ax_y.set_ylabel("y (V)")
+    ax_y.legend(loc="upper right")
+    ax_u.plot(result.t, result.u, lw=0.8)
+    ax_u.set_ylabel("u (V)")
+    ax_u.set_xlabel("t (s)")
+    ax_y.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def run_files(result, title: str) -> dict[str, bytes]:
+    """``figure.png`` and ``figure.svg`` of :func:`run_figure` (``run --plot``)."""
+    return _save(run_figure(result, title), "figure")
+
+
 def open_loop(study: Study) -> dict[str, bytes]:
     """Paper Fig. 2: the beam's output without control."""
     plt = _pyplot()

@@ -608,7 +608,7 @@ def scenario_from_dict(raw: dict, source: str = "<scenario>",
     overridden = {}
     for item in overrides or []:
         apply_override(raw, item, source)
-        key = item.partition("=")[0].strip()
+        key = item.partition("=")[0].strip().removesuffix("+").strip()
         overridden[key] = (origins or {}).get(key, "--set")
     try:
         scenario = Scenario.model_validate(raw)
@@ -637,11 +637,18 @@ def _with_absolute_paths(scenario: Scenario, source: str) -> Scenario:
 
 
 def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
-    """Set one ``KEY.PATH=VALUE`` in the raw mapping ``raw``, in place."""
+    """Set one ``KEY.PATH=VALUE`` in the raw mapping ``raw``, in place.
+
+    ``KEY.PATH+=VALUE`` appends ``VALUE`` to the list at ``KEY.PATH`` (a missing key
+    becomes a list of it): ``excitation+={kind: zero, duration: 1}``.
+    """
     key, sep, text = item.partition("=")
     key = key.strip()
+    append = key.endswith("+")
+    key = key.removesuffix("+").strip()
     if not sep or not key:
-        raise ScenarioError(f"override {item!r} must look like KEY.PATH=VALUE", source="--set")
+        raise ScenarioError(f"override {item!r} must look like KEY.PATH=VALUE or "
+                            "KEY.PATH+=VALUE", source="--set")
     try:
         value = parse_yaml(text, "--set")
     except ScenarioError as exc:
@@ -659,12 +666,18 @@ def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
             if not -len(node) <= i < len(node):
                 raise ScenarioError(f"index {i} out of range (list has {len(node)} items)",
                                     source="--set", key=where)
-            if last:
+            if last and append:
+                _append(node, i, value, where)
+            elif last:
                 node[i] = value
             else:
                 node = node[i]
         elif isinstance(node, dict):
-            if last:
+            if last and append:
+                if node.get(part) is None:
+                    node[part] = []
+                _append(node, part, value, where)
+            elif last:
                 node[part] = value
             else:
                 if part not in node or node[part] is None:
@@ -673,6 +686,15 @@ def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
         else:
             raise ScenarioError(f"{'.'.join(parts[:depth])} is a value, not a mapping or list",
                                 source="--set", key=where)
+
+
+def _append(node, at, value, where: str) -> None:
+    """``node[at].append(value)``, or one line saying why ``node[at]`` is no list."""
+    if not isinstance(node[at], list):
+        raise ScenarioError("+= appends to a list; this is a "
+                            f"{'mapping' if isinstance(node[at], dict) else 'value'}",
+                            source="--set", key=where)
+    node[at].append(value)
 
 
 def _summarise(exc: ValidationError, root=None, overridden=None) -> str:

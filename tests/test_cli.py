@@ -496,3 +496,29 @@ def test_run_json_carries_the_run_and_its_warnings(tmp_path):
 def test_a_failed_run_exits_1_and_bad_input_2(tmp_path):
     assert invoke("run", MAIN, "--out", tmp_path, "--set", "plant.state_bound=1e-3").exit_code == 1
     assert invoke("run", MAIN, "--out", tmp_path, "--set", "observer.lam=-1").exit_code == 2
+
+
+def test_run_plot_writes_the_figure_beside_the_tables(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    res = invoke("run", MAIN, "--out", tmp_path, "--plot")
+    assert res.exit_code == 0, res.output
+    folder = tmp_path / "fused_hosm"
+    assert (folder / "figure.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert ET.parse(folder / "figure.svg").getroot().tag.endswith("svg")
+    # A rerun without --plot replaces the folder whole: no stale figure stays.
+    assert invoke("run", MAIN, "--out", tmp_path).exit_code == 0
+    assert not (folder / "figure.png").exists()
+
+
+def test_set_appends_to_a_list_with_plus_equals(tmp_path):
+    res = invoke("run", MAIN, "--out", tmp_path, "--json",
+                 "--set", "excitation+={kind: zero, duration: 1.0}")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["metrics"]["n_samples"] == 1100
+    bad = invoke("validate", MAIN, "--set", "observer.lam+=3")
+    assert bad.exit_code == 2 and "+= appends to a list" in bad.stderr
+
+
+def test_shell_completion_is_offered():
+    assert "--install-completion" in invoke("--help").stdout
