@@ -120,6 +120,18 @@ def _row_lanes(S, L, XH, OUT, D_t, NO):
         S[OUT, ln] = a
 
 
+@_inline
+def _estimate_lanes(S, L, XH, D_EST, DH2, Dp_t, NO, d_prev):
+    """A linear observer's estimate of d(k-1), ``Dprev . w_hat``, into ``D_EST``.
+
+    Its squared error against ``d_prev`` is added to ``DH2`` (the linear twin of
+    :func:`_dhat_lanes`).
+    """
+    _row_lanes(S, L, XH, D_EST, Dp_t, NO)
+    for ln in range(L):
+        S[DH2, ln] += (S[D_EST, ln] - d_prev) ** 2
+
+
 @_jit
 def _vector_fault(v, bound):
     """NONFINITE or BOUND for the first fault of the vector ``v``, -1 if none."""
@@ -380,9 +392,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
         if linear_dh:
             _row_lanes(S, L, XH, D_FF, Df_t, NO)
             if k > 0:
-                _row_lanes(S, L, XH, D_EST, Dp_t, NO)
-                for ln in range(L):
-                    S[DH2, ln] += (S[D_EST, ln] - d[k - 1]) ** 2
+                _estimate_lanes(S, L, XH, D_EST, DH2, Dp_t, NO, d[k - 1])
                 if record:
                     rec_dh[k - 1] = S[D_EST, 0]
         # The residual after correction, which the prediction feeds back (0 where the
@@ -512,9 +522,7 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
             if current:
                 _innovation_lanes(S, L, OW, V, Z, Y_MEAS, MASK, H_t, NO, NV, vector)
             _injection_lanes(S, L, OW, XH, V, M_t, NO, NV)  # V = 0 in prediction form
-            _row_lanes(S, L, XH, D_EST, Dp_t, NO)
-            for ln in range(L):
-                S[DH2, ln] += (S[D_EST, ln] - d[N - 1]) ** 2
+            _estimate_lanes(S, L, XH, D_EST, DH2, Dp_t, NO, d[N - 1])
         if record:
             rec_dh[N - 1] = S[D_EST, 0]
     for ln in range(L):
