@@ -261,7 +261,11 @@ def main() -> None:
     lines += [f"- {k}: {v}" for k, v in flops.items()]
     text = "\n".join(lines) + "\n"
     print(text)
-    (Path(__file__).parent / "last_run.md").write_text(text)
+    last_run = Path(__file__).parent / "last_run.md"
+    # Keep the start-up section that bench_startup.py writes.
+    old = last_run.read_text() if last_run.exists() else ""
+    startup = old[old.index("## Start-up"):] if "## Start-up" in old else ""
+    last_run.write_text(text + ("\n" + startup if startup else ""))
 
 
 if __name__ == "__main__":

@@ -8,6 +8,10 @@ same inputs skips the import. ``SMARTBEAM_NO_CACHE=1`` turns the cache off. Each
 entry holds its key and a SHA-256 of its arrays: a missing, truncated, corrupt,
 renamed or edited entry is recomputed and rewritten; entries are written atomically,
 so concurrent runs never see a half-written one.
+
+Why not ``joblib.Memory``, which does much the same: importing joblib costs about as
+much as it would save here (measured: +0.08-0.1 s over ``import numpy``), and a
+``smartbeam run`` must start fast.
 """
 
 from __future__ import annotations
@@ -18,7 +22,6 @@ import io
 import json
 import os
 from collections.abc import Callable
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
@@ -36,11 +39,11 @@ def cache_dir() -> Path | None:
 
 @functools.cache
 def _scipy_version() -> str:
-    # importlib.metadata scans site-packages (~5 ms): once per process is enough.
-    try:
-        return version("scipy")  # without importing scipy
-    except PackageNotFoundError:  # pragma: no cover - scipy is a dependency
-        return "unknown"
+    # scipy's top-level package is cheap to import (~5 ms; scipy.signal is the expensive
+    # part); importlib.metadata.version scans site-packages, which costs more.
+    import scipy
+
+    return scipy.__version__
 
 
 def _key(kind: str, inputs: dict) -> str:

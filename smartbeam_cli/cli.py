@@ -11,7 +11,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 from rich.console import Console
@@ -184,7 +184,7 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
     from smartbeam_cli.atomic import write_folder_atomically
     from smartbeam_cli.errors import check_memory
     from smartbeam_cli.experiment import metrics_document, resolve_engine, run, run_memory
-    from smartbeam_cli.output import RUN_ANCHORS, RUN_FILES, metrics_frame, to_json
+    from smartbeam_cli.output import RUN_ANCHORS, RUN_FILES, columns_csv, metrics_csv, to_json
 
     if rerun is not None:
         experiment, recorded_seed, recorded_engine = _load_rerun(rerun, overrides, force)
@@ -200,8 +200,8 @@ def _run_one(path: Path, overrides, seed, out: Path, rerun: Path | None = None,
     doc = metrics_document(experiment, metrics, seed, engine)
     files = {
         "metrics.json": to_json(doc),
-        "metrics.csv": metrics_frame(metrics).to_csv(index=False),
-        "timeseries.csv": result.to_pandas().to_csv(index=False, float_format="%.10g"),
+        "metrics.csv": metrics_csv(metrics),
+        "timeseries.csv": columns_csv(result.columns()),
     }
     if plot:
         from smartbeam_cli.api import run_title
@@ -237,7 +237,7 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
         from_: Annotated[Path | None, typer.Option(
             "--from", help="Rerun exactly the run recorded in a metrics.json.",
             show_default=False)] = None,
-        engine: Annotated[str | None, typer.Option(
+        engine: Annotated[Literal["auto", "compiled", "reference"] | None, typer.Option(
             "--engine", help="auto (plain loop up to 5000 samples, compiled beyond), "
             "compiled (numba) or reference (plain Python loop); default auto, or with --from "
             "the recorded one.", show_default=False)] = None,
@@ -584,15 +584,31 @@ def reproduce(
                 + 6 * 8 * hardware_seeds * hardware)
         check_memory(400 * 2**20 + runs * 25 * 8 * 4,
                      f"a reproduction of {runs:,} runs", source="reproduce")
-        with console.status("simulating the six cases, the open loop, the baselines, the noise "
-                            "and amplitude studies and the frequency responses"):
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            SpinnerColumn,
+            TextColumn,
+            TimeElapsedColumn,
+        )
+
+        # On stderr, gone when done: the claims table is what stays on the screen.
+        with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                      MofNCompleteColumn(), TimeElapsedColumn(), console=err_console,
+                      transient=True) as bar:
+            task = bar.add_task("loading the scenarios", total=None)
+
+            def progress(label: str, done: int, total: int) -> None:
+                bar.update(task, description=label, completed=done, total=total)
+
             study = run_study(scenarios, open_loop, seeds, noise_seeds,
                               amplitude_seeds=amplitude_seeds, with_frf=frf,
                               baselines=(baselines or scenarios.parent / "baselines")
                               if beyond else None,
                               hardware=(hardware_scenarios or scenarios.parent / "hardware")
                               if hardware else None,
-                              hardware_seeds=min(hardware_seeds, seeds))
+                              hardware_seeds=min(hardware_seeds, seeds), progress=progress)
         with console.status("writing tables, figures and REPORT.md"):
             names = write_reproduction(study, out, command, with_figures=figures)
     except SmartbeamError as exc:
@@ -795,25 +811,27 @@ def _version(value: bool) -> None:
 
 
 @app.callback()
-def _main(version: Annotated[bool, typer.Option("--version", callback=_version,
+def _main(ctx: typer.Context,
+          version: Annotated[bool, typer.Option("--version", callback=_version,
                                                 is_eager=True, help="Show the version.")]
           = False) -> None:
     """Simulate active vibration control of a piezo-actuated smart structure."""
-
-
-def main() -> None:
-    """Console-script entry point.
-
-    Floating-point warnings are silenced here, for the user: every value they warn of
-    is checked where it matters (a design's overflow is a DesignError, a run's a
-    SimulationError), and a numpy warning of several lines is no message.
-    """
+    # Floating-point warnings are silenced for the command, for the user: every value they
+    # warn of is checked where it matters (a design's overflow is a DesignError, a run's a
+    # SimulationError), and a numpy warning of several lines is no message. Here rather
+    # than in main(), so that `smartbeam --help` does not import numpy; as resources of the
+    # command's context, so that a test calling the app in-process gets its state back.
     import warnings
 
     import numpy as np
 
-    np.seterr(all="ignore")
+    ctx.with_resource(np.errstate(all="ignore"))
+    ctx.with_resource(warnings.catch_warnings())
     warnings.simplefilter("ignore", RuntimeWarning)
+
+
+def main() -> None:
+    """Console-script entry point."""
     try:
         app()
     except OSError as exc:

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from smartbeam_cli.actuator import Actuation
 from smartbeam_cli.baseline import open_loop_output, open_loop_stable
@@ -17,6 +17,9 @@ from smartbeam_cli.fusion import Gating, MinimumVarianceFusion, ObserverInput
 from smartbeam_cli.observers.base import Observer
 from smartbeam_cli.plant import DiscretePlant
 from smartbeam_cli.sensors import SensorArray
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 @dataclass(frozen=True)
@@ -143,8 +146,8 @@ class SimulationResult:
     sensor_names: list[str] = field(default_factory=list)
     fused: bool = False
 
-    def to_pandas(self) -> pd.DataFrame:
-        """One row per sample with the columns of ``timeseries.csv``."""
+    def columns(self) -> dict[str, np.ndarray]:
+        """The columns of ``timeseries.csv``, in order: name -> one value per sample."""
         cols = {"t": self.t, "d": self.d, "y": self.y, "y_open_loop": self.y_open_loop,
                 "u": self.u, "s": self.s, "yhat": self.y_hat, "dhat": self.d_hat,
                 "y_meas": self.y_meas}
@@ -159,7 +162,13 @@ class SimulationResult:
             cols[f"z_{name}"] = self.z[:, i]
         if self.fused:
             cols["z_fused"] = self.y_meas
-        return pd.DataFrame(cols)
+        return cols
+
+    def to_pandas(self) -> pd.DataFrame:
+        """One row per sample with the columns of ``timeseries.csv`` (:meth:`columns`)."""
+        import pandas as pd
+
+        return pd.DataFrame(self.columns())
 
 
 def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,

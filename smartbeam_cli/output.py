@@ -1,13 +1,24 @@
-"""Result documents and the paper-style tables (pandas); writing them safely is :mod:`atomic`."""
+"""Result documents and the paper-style tables (pandas); writing them safely is :mod:`atomic`.
+
+A single ``run`` writes its CSVs with :func:`columns_csv` and :func:`metrics_csv`
+(numpy and the csv module): importing pandas costs about 0.3 s, more than the rest of
+a run's start-up, so pandas is imported only by the functions that build tables.
+"""
 
 from __future__ import annotations
 
+import csv
+import io
 import json
+from typing import TYPE_CHECKING
 
-import pandas as pd
+import numpy as np
 
 from smartbeam_cli.errors import SmartbeamError
 from smartbeam_cli.metrics import definition
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 #: Columns of the paper's tables, in the paper's order.
 TABLE3_METRICS = ("observer_ise", "observer_iae")
@@ -31,14 +42,52 @@ def to_json(obj) -> str:
 
 def metrics_frame(metrics: dict[str, float]) -> pd.DataFrame:
     """``metric, value, unit, definition`` rows in the order of ``metrics``."""
+    import pandas as pd
+
     return pd.DataFrame(
         [{"metric": k, "value": v, "unit": definition(k)[0], "definition": definition(k)[1]}
          for k, v in metrics.items()]
     )
 
 
+def metrics_csv(metrics: dict[str, float]) -> str:
+    """``metrics.csv``: the text ``metrics_frame(metrics).to_csv(index=False)`` gives.
+
+    Values are written as Python's shortest round-trip repr, NaN and None as an empty
+    field, as pandas writes them.
+    """
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(("metric", "value", "unit", "definition"))
+    for name, value in metrics.items():
+        missing = value is None or (isinstance(value, float) and value != value)
+        writer.writerow((name, "" if missing else value, *definition(name)))
+    return buf.getvalue()
+
+
+def columns_csv(columns: dict[str, np.ndarray], float_format: str = "%.10g") -> str:
+    """A CSV of equal-length numeric columns (NaN as an empty field).
+
+    The text is that of ``pd.DataFrame(columns).to_csv(index=False,
+    float_format=float_format)``.
+    """
+    data = np.column_stack([np.asarray(v, dtype=float) for v in columns.values()])
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerow(columns)
+    if np.isnan(data).any():
+        cells = np.char.mod(float_format, data)
+        cells[np.isnan(data)] = ""
+        buf.writelines(",".join(row) + "\n" for row in cells.tolist())
+    else:  # the common case, 2.5x faster: one %-format per row
+        row = ",".join([float_format] * data.shape[1]) + "\n"
+        buf.writelines(row % tuple(values) for values in data.tolist())
+    return buf.getvalue()
+
+
 def long_frame(runs: list[dict]) -> pd.DataFrame:
     """Tidy table of every metric of every run; ``runs`` are metrics.json documents."""
+    import pandas as pd
+
     rows = []
     for doc in runs:
         for metric, value in doc["metrics"].items():
@@ -107,6 +156,8 @@ def paper_tables(runs: list[dict]) -> dict[str, pd.DataFrame]:
 
 def attenuation_frame(docs: list[dict]) -> pd.DataFrame:
     """One row per closed-loop run: observer, observer input, scenario, each attenuation."""
+    import pandas as pd
+
     segments = sorted({k for d in docs for k in d["metrics"] if k.startswith("segment_")},
                       key=lambda k: int(k.split("_")[1]))
     rows = [{"observer": d["observer"], "observer_input": d["observer_input"],
@@ -137,6 +188,8 @@ def _input_order(labels: list[str]) -> list[str]:
 
 
 def _frame(columns: dict, order: list[str]) -> pd.DataFrame:
+    import pandas as pd
+
     df = pd.DataFrame(columns)
     df = df.reindex([o for o in order if o in df.index])
     df.index.name = "observer_input"
@@ -153,6 +206,8 @@ def records(df: pd.DataFrame) -> list[dict]:
 
 def table_json(df: pd.DataFrame) -> str:
     """A table as ``{row: {column: value}}`` JSON, nulls for empty cells."""
+    import pandas as pd
+
     data = {str(row): {str(c): (None if pd.isna(v) else float(v)) for c, v in vals.items()}
             for row, vals in df.to_dict(orient="index").items()}
     return to_json(data)

@@ -222,7 +222,7 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
               noise_scales=NOISE_SCALES, seed: int | None = None, amplitude_seeds: int = 0,
               amplitudes=AMPLITUDES, with_frf: bool = False, frf_points: int = 80,
               baselines: Path | None = None, hardware: Path | None = None,
-              hardware_seeds: int = 200) -> Study:
+              hardware_seeds: int = 200, progress=None) -> Study:
     """Simulate everything a reproduction reports.
 
     Parameters
@@ -252,7 +252,22 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     hardware : Path, optional
         The hardware conditions (``scenarios/hardware``): the six cases under each one,
         over the tables' first ``hardware_seeds`` realisations ("Real hardware").
+    progress : callable, optional
+        Called as ``progress(label, done, total)`` when each stage starts (``done``
+        stages of ``total`` finished), and once more with ``done == total`` at the end.
     """
+    labels = _stages(n_seeds, noise_seeds, len(noise_scales), amplitude_seeds, len(amplitudes),
+                     baselines is not None, hardware is not None, min(hardware_seeds, n_seeds),
+                     with_frf, frf_points)
+    stages, n_stages, done = iter(labels), len(labels), 0
+
+    def stage():
+        nonlocal done
+        if progress is not None:
+            progress(next(stages), done, n_stages)
+        done += 1
+
+    stage()
     scenarios = _load_cases(folder, open_loop)
     keys = [(o, i) for o in OBSERVERS for i in INPUTS] + ["open_loop"]
     base = scenarios[("hosm", "sensor_I")].seed if seed is None else seed
@@ -275,6 +290,7 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
             where = open_loop if k == "open_loop" else folder / f"{scenarios[k].name}.yaml"
             raise exc.located(source=str(where)) from None
 
+    stage()
     nseeds = realisation_seeds(base + 1, noise_seeds)
     study_keys = keys[:-1]
     ncases = [case(build(_with_noise_scale(scenarios[k], s), source=scenarios[k].name))
@@ -287,6 +303,7 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     study = Study(scenarios, seeds, metrics, recorded, tuple(noise_scales), nseeds,
                   noise_metrics, failed, experiments)
     if amplitude_seeds:
+        stage()
         aseeds = realisation_seeds(base + 2, amplitude_seeds)
         acases = [case(build(_with_amplitude(_with_noise_scale(scenarios[k], s), a),
                              source=scenarios[k].name))
@@ -300,6 +317,7 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
                                        for c, name in enumerate(ares.names)}
                                    for j, k in enumerate(study_keys)}
     if baselines is not None:
+        stage()
         grid = beyond_scenarios(scenarios, _load_baselines(baselines))
         study.beyond_scenarios = grid
         for noise, scale in (("shipped", None), ("stated", 1.0)):
@@ -315,6 +333,7 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
                 if bad:
                     failed[f"{k[0]} + {k[1]} ({noise} noise)"] = bad
     if hardware is not None:
+        stage()
         conditions = _load_hardware(hardware)
         hseeds = seeds[:hardware_seeds]
         study.hardware_seeds = hseeds
@@ -332,13 +351,34 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
                 study.hardware[name][k] = {mt: hres.metrics[b:b + n_h, col]
                                            for col, mt in enumerate(hres.names)}
     if with_frf:
+        stage()
         from smartbeam_cli.frf import measure
 
         # With the shipped sensor noise: noise-free, the three inputs would measure the
         # same y and give the same response.
         study.frf = {k: measure(case(experiments[k]), points=frf_points, noise=True,
                                 seed=scenarios[k].seed) for k in study_keys}
+    if progress is not None:
+        progress("done", n_stages, n_stages)
     return study
+
+
+def _stages(n_seeds, noise_seeds, n_scales, amplitude_seeds, n_amplitudes, beyond, hardware,
+            hardware_seeds, with_frf, frf_points) -> list[str]:
+    """The labels of :func:`run_study`'s stages, in order, each with its size."""
+    out = [f"Tables 3-5: 7 cases x {n_seeds:,} realisations",
+           f"noise study: 6 cases x {n_scales} noise levels x {noise_seeds:,} realisations"]
+    if amplitude_seeds:
+        out.append(f"amplitude study: 6 cases x {n_amplitudes} amplitudes x {n_scales} noise "
+                   f"levels x {amplitude_seeds:,} realisations")
+    if beyond:
+        out.append(f"beyond the paper: the baselines x 2 noise levels x {n_seeds:,} "
+                   "realisations")
+    if hardware:
+        out.append(f"real hardware: 6 cases x each condition x {hardware_seeds:,} realisations")
+    if with_frf:
+        out.append(f"frequency responses: 6 cases x {frf_points} frequencies (stepped sine)")
+    return out
 
 
 # ----------------------------------------------------------------------------- tables

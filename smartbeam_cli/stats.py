@@ -1,4 +1,11 @@
-"""Statistics over noise realisations: means, confidence intervals, claim fractions."""
+"""Statistics over noise realisations: means, confidence intervals, claim fractions.
+
+The quantiles come from scipy.stats (``t.ppf``; the Wilson interval of a fraction from
+``binomtest``). The t-interval itself, ``t std / sqrt(n)``, is written out because
+scipy's helpers for it (``t.interval``, ``ttest_1samp(...).confidence_interval``) give
+NaN for a zero spread, with a warning, and a metric that every realisation shares (the
+open loop's, a noise-free case's) has exactly that.
+"""
 
 from __future__ import annotations
 

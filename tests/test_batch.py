@@ -254,7 +254,7 @@ def test_run_command_engines_agree(tmp_path):
         docs[engine] = json.loads((out / "hosm_fused" / "metrics.json").read_text())["metrics"]
     assert_metrics_agree(docs["reference"], docs["compiled"])
     r = CliRunner().invoke(app, ["run", SCENARIO, "--out", str(tmp_path), "--engine", "fast"])
-    assert r.exit_code == 2 and "engine must be one of" in r.output
+    assert r.exit_code == 2 and "'fast' is not one of 'auto', 'compiled', 'reference'" in r.output
 
 
 def test_product_pairs_every_case_with_every_seed():

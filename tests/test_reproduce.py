@@ -183,8 +183,15 @@ def test_reproduce_command(tmp_path):
 def test_amplitude_study_and_frequency_responses(tmp_path):
     from smartbeam_cli.reproduce import amplitude_summary
 
+    calls = []
     st = run_study(PAPER_DIR, OPEN_LOOP, n_seeds=3, noise_seeds=2, noise_scales=(1e-4, 1.0),
-                   amplitude_seeds=2, amplitudes=(0.1, 1.0), with_frf=True, frf_points=12)
+                   amplitude_seeds=2, amplitudes=(0.1, 1.0), with_frf=True, frf_points=12,
+                   progress=lambda *a: calls.append(a))
+    # Progress: each stage announced once, in order, before it runs; then the end.
+    assert [(done, total) for _, done, total in calls] == [(i, 4) for i in range(5)]
+    assert [label.split(":")[0] for label, _, _ in calls] == [
+        "Tables 3-5", "noise study", "amplitude study", "frequency responses", "done"]
+    assert "2 amplitudes x 2 noise levels x 2 realisations" in calls[2][0]
     amp = amplitude_summary(st)
     assert len(amp) == 4 and set(amp.amplitude) == {0.1, 1.0}
     m = st.amplitude_metrics[("hosm", "fused")]

@@ -1,0 +1,84 @@
+"""Benchmark start-up: a whole ``smartbeam run`` and ``--help`` against ``import numpy``.
+
+    python benchmarks/bench_startup.py               # 10 rounds; its section of last_run.md
+    python benchmarks/bench_startup.py --before DIR  # also time the package found in DIR
+                                                     # (a git worktree of an older commit)
+
+Every command is a fresh process, started in turn, round after round, so that a slow phase
+of the machine hits every command alike; the figures are medians and minima over the
+rounds, and the ratios are taken within one run. Byte-code caching is on (as on a user's
+machine) whatever ``PYTHONDONTWRITEBYTECODE`` says, and one warm-up round writes the
+``.pyc`` files and smartbeam's scipy cache before anything is timed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "scenarios" / "fused_hosm.yaml"
+LAST_RUN = Path(__file__).parent / "last_run.md"
+HEADING = "## Start-up"
+
+
+def _commands(out: Path, before: Path | None) -> list[tuple[str, list[str], dict]]:
+    py = sys.executable
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPATH"] = str(ROOT)
+    rows = [
+        ("`python -c \"import numpy\"`", [py, "-c", "import numpy"], env),
+        # What any run must import: numpy, YAML, Typer with its pydantic-based coercion, Rich.
+        ("the libraries' floor: `import numpy, yaml, typer.main, typer._adapters, rich.table`",
+         [py, "-c", "import numpy, yaml, typer.main, typer._adapters, rich.table"], env),
+        ("`smartbeam --help`", [py, "-m", "smartbeam_cli", "--help"], env),
+        (f"`smartbeam run {SCENARIO.relative_to(ROOT)}`",
+         [py, "-m", "smartbeam_cli", "run", str(SCENARIO), "--out", str(out / "now")], env),
+    ]
+    if before is not None:
+        old = {**env, "PYTHONPATH": str(before)}
+        rows.append((f"the same run, package from {before.name}",
+                     [py, "-m", "smartbeam_cli", "run", str(SCENARIO), "--out",
+                      str(out / "before")], old))
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=10)
+    parser.add_argument("--before", type=Path, help="folder holding an older smartbeam_cli")
+    args = parser.parse_args()
+    out = Path(tempfile.mkdtemp(prefix="smartbeam-startup-"))
+    commands = _commands(out, args.before)
+    times: dict[str, list[float]] = {label: [] for label, _, _ in commands}
+    for round_ in range(args.rounds + 1):
+        for label, cmd, env in commands:
+            start = time.perf_counter()
+            # From a neutral folder: `python -m` puts the working folder first on sys.path.
+            subprocess.run(cmd, check=True, capture_output=True, env=env, cwd=out)
+            if round_:  # round 0 warms the byte-code and scipy caches
+                times[label].append(time.perf_counter() - start)
+    base = statistics.median(times[commands[0][0]])
+    lines = [HEADING, "",
+             f"Process start to exit, {args.rounds} rounds, each command in turn "
+             "(benchmarks/bench_startup.py).", "",
+             "| command | median s | min s | median - import numpy, s |",
+             "|---|---:|---:|---:|"]
+    for label, values in times.items():
+        med = statistics.median(values)
+        lines.append(f"| {label} | {med:.3f} | {min(values):.3f} | {med - base:+.3f} |")
+    section = "\n".join(lines) + "\n"
+    print(section)
+    text = LAST_RUN.read_text() if LAST_RUN.exists() else ""
+    head = text.split(HEADING)[0].rstrip("\n")
+    LAST_RUN.write_text((head + "\n\n" if head else "") + section)
+
+
+if __name__ == "__main__":
+    main()
