@@ -76,8 +76,10 @@ def main() -> None:
     section = "\n".join(lines) + "\n"
     print(section)
     text = LAST_RUN.read_text() if LAST_RUN.exists() else ""
-    head = text.split(HEADING)[0].rstrip("\n")
-    LAST_RUN.write_text((head + "\n\n" if head else "") + section)
+    head, _, rest = text.partition(HEADING)
+    tail = rest[rest.index("\n## "):] if "\n## " in rest else ""  # later sections stay
+    head = head.rstrip("\n")
+    LAST_RUN.write_text((head + "\n\n" if head else "") + section + tail)
 
 
 if __name__ == "__main__":

@@ -57,6 +57,14 @@ from smartbeam_cli.observers.base import (
     STEP_SUPER_TWISTING,
 )
 
+# The shape tuples (n * n and m * n zeros) enter run_blocks' parallel loop, which numba
+# unpacks into separate arguments only up to this size (default 100: n = 10 states);
+# beyond it the compile fails. MAX_STATES and MAX_SENSOR_STATES bound what is needed.
+nb.config.PARFOR_MAX_TUPLE_SIZE = max(nb.config.PARFOR_MAX_TUPLE_SIZE, 1024)
+
+#: Largest number of states compiled with unrolled products (tuples); beyond it, loops.
+WIDE_STATES = 8
+
 FF_NONE, FF_ESTIMATED, FF_MEASURED = 0, 1, 2
 FAIL_NONE, FAIL_OBSERVER, FAIL_CONTROLLER, FAIL_PLANT = -1, 0, 1, 2
 NONFINITE, BOUND = 0, 1
@@ -187,12 +195,20 @@ class Kernel(NamedTuple):
 
 
 def _fixed(arr, like):
-    """``arr`` as a tuple of ``len(like)`` floats, a compile-time length (numba only)."""
+    """``arr`` as a tuple of ``len(like)`` floats, a compile-time length (numba only).
+
+    With an array for ``like`` (a wide loop, see :func:`kernel`), ``arr`` itself.
+    """
     raise NotImplementedError("compiled code only")
 
 
 @overload(_fixed)
 def _fixed_impl(arr, like):
+    if isinstance(like, nb.types.Array):
+        def wide(arr, like):
+            return arr
+
+        return wide
     count = like.count
 
     def impl(arr, like):
@@ -202,15 +218,16 @@ def _fixed_impl(arr, like):
 
 
 @_inline
-def _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, std_t, w_t, obs_t,
-             adc_step, adc_range, faulty, f_offset, f_scale, f_stuck, f_present, gated,
-             gate_thr, gate_var, count):
+def _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, orows_t, std_t,
+             w_t, obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck, f_present,
+             gated, gate_thr, gate_var, count):
     """Sensor readings, observer input and innovation of every run (rows of ``S``).
 
     Each reading goes through its faults and converter (:mod:`smartbeam_cli.faults`,
     :mod:`smartbeam_cli.adc`); ``USE`` marks the readings the observer uses (present,
     and passing the gating test), ``HAS`` whether the observer input has one. ``count``:
-    add the gating's rejections to ``REJ``.
+    add the gating's rejections to ``REJ``. The plant is read through ``rows_t``; the
+    gating predicts each reading through ``orows_t``, the rows in the observer's model.
     """
     NM, NO = len(std_t), len(obs_t)
     NS = len(rows_t) // NM
@@ -237,9 +254,9 @@ def _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, s
                 S[USE + i, ln] = 1.0 if present else 0.0
         if gated:
             for ln in range(L):
-                p = rows_t[i * NS] * S[OW, ln]
+                p = orows_t[i * NS] * S[OW, ln]
                 for j in range(1, NS):
-                    p += rows_t[i * NS + j] * S[OW + j, ln]
+                    p += orows_t[i * NS + j] * S[OW + j, ln]
                 nu = S[Z + i, ln] - p
                 if S[USE + i, ln] > 0 and not nu * nu <= gate_thr * gate_var[i]:
                     S[USE + i, ln] = 0.0
@@ -269,14 +286,18 @@ def _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, s
 
 
 @_jit
-def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, has_dh, H, Aw,
-              Bw, M, G, Dprev, Dff, st, ctrl_step, sliding, ff, c, F, gamma, d_gain, x0, wh0,
-              bound, d, seg_end, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck,
-              f_present, gated, gate_thr, gate_var, delay, du_max, u_max, noise, rng, zig_w,
-              zig_k, zig_f, metrics, seg_ise, rej, status, record, rec_x, rec_xh, rec_z, rec_ym,
-              rec_u, rec_ucmd, rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like, o_like,
-              oo_like, v_like, ov_like):
+def run_lanes(Phi, Gam, Ed, Cy, Cyh, rows, obs_rows, std, weights, obs_row, obs_step, vector,
+              has_dh, H, Aw, Bw, M, G, Dprev, Dff, st, ctrl_step, sliding, ff, c, F, gamma,
+              d_gain, x0, wh0, bound, d, seg_end, adc_step, adc_range, faulty, f_offset, f_scale,
+              f_stuck, f_present, gated, gate_thr, gate_var, delay, du_max, u_max, noise, rng,
+              zig_w, zig_k, zig_f, metrics, seg_ise, rej, status, record, rec_x, rec_xh, rec_z,
+              rec_ym, rec_u, rec_ucmd, rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like,
+              o_like, oo_like, v_like, ov_like):
     """Simulate L <= LANES runs of one loop together, as the reference loop does one.
+
+    The plant (``Phi``, ``Gam``, ``Ed``, output row ``Cy``) is read through the sensors'
+    ``rows``; the observer's model has output row ``Cyh`` and sensor rows ``obs_rows``
+    (the plant's own unless a design model differs, padded with zeros to n).
 
     The observer is the step ``obs_step`` (``STEP_*`` of
     :mod:`smartbeam_cli.observers.base`) with state ``w`` of NO entries, ``H``
@@ -321,7 +342,9 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
     actuated = delay > 0 or du_max < np.inf or u_max < np.inf
     lim = min(bound, _BIG)
     Phi_t, rows_t = _fixed(Phi.ravel(), nn_like), _fixed(rows.ravel(), mn_like)
+    orows_t = _fixed(obs_rows.ravel(), mn_like)
     Gam_t, Ed_t, Cy_t = _fixed(Gam, n_like), _fixed(Ed, n_like), _fixed(Cy, n_like)
+    Cyh_t = _fixed(Cyh, n_like)
     c_t, F_t = _fixed(c, n_like), _fixed(F, n_like)
     obs_t, Bw_t = _fixed(obs_row, o_like), _fixed(Bw, o_like)
     Dp_t, Df_t = _fixed(Dprev, o_like), _fixed(Dff, o_like)
@@ -369,9 +392,9 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
         for i in range(NM):
             _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw,
                          S[EPS + i, :L], scratch, fast)
-        _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, std_t, w_t,
-                 obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck, f_present,
-                 gated, gate_thr, gate_var, True)
+        _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, orows_t,
+                 std_t, w_t, obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck,
+                 f_present, gated, gate_thr, gate_var, True)
         # The observer's correction: XH = w + M V.
         if twist:
             _twist_lanes(S, L, INN, Z_INT, V, R_TMP, Z_SAVE, HAS, tau, lam, Wst, rho, masked)
@@ -431,10 +454,10 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
         for ln in range(L):
             uk = S[U, ln]
             y = Cy_t[0] * S[X, ln]
-            yh = Cy_t[0] * S[XH, ln]
+            yh = Cyh_t[0] * S[XH, ln]
             for j in range(1, NS):
                 y += Cy_t[j] * S[X + j, ln]
-                yh += Cy_t[j] * S[XH + j, ln]
+                yh += Cyh_t[j] * S[XH + j, ln]
             err = yh - y
             S[ISE, ln] += err * err
             S[IAE, ln] += abs(err)
@@ -512,9 +535,9 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
         for i in range(NM):
             _noise_lanes(noise, N, i, rng, zig_w, zig_k, zig_f, draw,
                          S[EPS + i, :L], scratch, fast)
-        _measure(S, L, N, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, std_t, w_t,
-                 obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck, f_present,
-                 gated, gate_thr, gate_var, False)
+        _measure(S, L, N, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, orows_t,
+                 std_t, w_t, obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck,
+                 f_present, gated, gate_thr, gate_var, False)
         if twist:
             _twist_lanes(S, L, INN, Z_INT, V, R_TMP, Z_SAVE, HAS, tau, lam, Wst, rho, masked)
             _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[N - 1])
@@ -549,15 +572,16 @@ def run_lanes(Phi, Gam, Ed, Cy, rows, std, weights, obs_row, obs_step, vector, h
 
 
 #: The loop-level arguments of run_lanes, in order (those that batch packs per loop).
-LOOP_ARGS = ("Phi", "Gam", "Ed", "Cy", "rows", "std", "weights", "obs_row", "obs_step",
-             "vector", "has_dh", "H", "Aw", "Bw", "M", "G", "Dprev", "Dff", "st", "ctrl_step",
-             "sliding", "ff", "c", "F", "gamma", "d_gain", "x0", "wh0", "bound", "d",
+LOOP_ARGS = ("Phi", "Gam", "Ed", "Cy", "Cyh", "rows", "obs_rows", "std", "weights", "obs_row",
+             "obs_step", "vector", "has_dh", "H", "Aw", "Bw", "M", "G", "Dprev", "Dff", "st",
+             "ctrl_step", "sliding", "ff", "c", "F", "gamma", "d_gain", "x0", "wh0", "bound", "d",
              "seg_end", "adc_step", "adc_range", "faulty", "f_offset", "f_scale", "f_stuck",
              "f_present", "gated", "gate_thr", "gate_var", "delay", "du_max", "u_max")
 
 
 @nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
-def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std, weights,
+def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, Cyh, rows, obs_rows, std,
+               weights,
                obs_row, obs_step, vector, has_dh, H, Aw, Bw, M, G, Dprev, Dff, st, ctrl_step,
                sliding, ff, c, F, gamma, d_gain, x0, wh0, bound, d, seg_end, adc_step,
                adc_range, faulty, f_offset, f_scale, f_stuck, f_present, gated, gate_thr,
@@ -582,7 +606,8 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, rows, std,
         j = block_loop[i]
         s = block_start[i]
         e = s + block_size[i]
-        run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], rows[j], std[j], weights[j], obs_row[j],
+        run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], Cyh[j], rows[j], obs_rows[j], std[j], weights[j],
+                  obs_row[j],
                   obs_step[j], vector[j], has_dh[j], H[j], Aw[j], Bw[j], M[j], G[j], Dprev[j],
                   Dff[j], st[j], ctrl_step[j], sliding[j], ff[j], c[j], F[j], gamma[j],
                   d_gain[j], x0[j], wh0[j], bound[j], d[j], seg_end[j], adc_step[j],
@@ -608,7 +633,14 @@ def kernel(n: int, m: int, no: int | None = None, nv: int = 1) -> Kernel:
     product, which LLVM could not fuse.
     """
     no = n if no is None else no
-    like = tuple((0.0,) * k for k in (n, m, n * n, m * n, no, no * no, nv, no * nv))
+    sizes = (n, m, n * n, m * n, no, no * no, nv, no * nv)
+    if n > WIDE_STATES:
+        # Beyond WIDE_STATES the unrolled loop's compile time grows fast (n = 12: ~100 s)
+        # and numba's parallel loop refuses long tuples: the shapes are then arrays,
+        # one compiled loop serves every size, and each product is a loop.
+        like = tuple(np.zeros(k) for k in sizes)
+    else:
+        like = tuple((0.0,) * k for k in sizes)
 
     def with_shape(dispatcher):
         @wraps(dispatcher.py_func)

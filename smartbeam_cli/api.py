@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from smartbeam_cli.engine import SimulationResult
-from smartbeam_cli.experiment import Experiment, build, case, describe, resolve_engine, warnings
+from smartbeam_cli.experiment import Experiment, build, describe, resolve_engine, warnings
 from smartbeam_cli.experiment import run as _run
 from smartbeam_cli.scenario import load_scenario, parse_yaml, scenario_from_dict
 
@@ -153,7 +153,7 @@ def run_many(scenario: ScenarioLike, seeds: int | Sequence[int] = 100,
     import pandas as pd
     import yaml
 
-    from smartbeam_cli.batch import simulate_product
+    from smartbeam_cli.experiment import simulate_experiments
     from smartbeam_cli.sweep import realisation_seeds
 
     base = load(scenario, overrides)
@@ -163,13 +163,13 @@ def run_many(scenario: ScenarioLike, seeds: int | Sequence[int] = 100,
     seeds = [int(s) for s in seeds]
     keys = list(grid or {})
     points = list(itertools.product(*(list(grid[k]) for k in keys))) if keys else [()]
-    cases = []
+    experiments = []
     for values in points:
         items = [*overrides, *(f"{k}={yaml.safe_dump(v, default_flow_style=True).strip()}"
                                .replace("\n...", "") for k, v in zip(keys, values,
                                                                     strict=True))]
-        cases.append(case(load(raw, items) if items else base))
-    res = simulate_product(cases, seeds)
+        experiments.append(load(raw, items) if items else base)
+    res = simulate_experiments(experiments, seeds)
     rows = []
     for j, values in enumerate(points):
         for r, seed in enumerate(seeds):

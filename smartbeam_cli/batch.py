@@ -87,11 +87,15 @@ def _shape(case: LoopCase) -> tuple[int, int, int, int, int]:
     """``(n, m, N, NO, NV)``: the compiled loop a case needs (see :func:`_kernel.kernel`)."""
     loop = case.loop
     pack = loop.observer.packing()
-    n = loop.plant.n
+    # With a design model other than the plant, the smaller of the two is padded with
+    # zeros to the larger: a padded plant state stays 0, a padded estimate reaches
+    # neither the control nor y_hat.
+    n = max(loop.plant.n, loop.model.n)
     no = pack["Aw"].shape[0]
     # Observers with a disturbance model share one shape (n + 2): padding w with zeros
-    # changes no number, and each shape costs ~20 s of compiling on first use.
-    no = n if no == n else n + 2 * ((no - n + 1) // 2)
+    # changes no number, and each shape costs ~20 s of compiling on first use. The
+    # estimate x_hat is w's first n entries, so w has at least n.
+    no = n if no <= n else n + 2 * ((no - n + 1) // 2)
     return n, len(loop.sensors), len(case.disturbance), no, pack["H"].shape[0]
 
 
@@ -122,6 +126,7 @@ class _Packed:
         self.n, self.m, self.N, self.no, self.nv = n, m, N, no, nv
         z = np.zeros
         self.Phi, self.Gam, self.Ed, self.Cy = z((L, n, n)), z((L, n)), z((L, n)), z((L, n))
+        self.Cyh, self.obs_rows = z((L, n)), z((L, m, n))
         self.rows, self.std, self.weights = z((L, m, n)), z((L, m)), z((L, m))
         self.obs_row, self.obs_step = z((L, no)), z(L, dtype=np.int64)
         self.vector, self.has_dh = z(L, dtype=np.bool_), z(L, dtype=np.bool_)
@@ -156,8 +161,12 @@ class _Packed:
         loop = case.loop
         p = loop.plant
         no, nv = self.no, self.nv
-        self.Phi[j], self.Gam[j], self.Ed[j], self.Cy[j] = p.Phi, p.Gamma[:, 0], p.E_d[:, 0], p.C[0]
-        self.rows[j] = loop.sensors.rows
+        n = self.n
+        self.Phi[j], self.Cy[j] = _padded(p.Phi, (n, n)), _padded(p.C[0], (n,))
+        self.Gam[j], self.Ed[j] = _padded(p.Gamma[:, 0], (n,)), _padded(p.E_d[:, 0], (n,))
+        self.rows[j] = _padded(loop.sensors.rows, (self.m, n))
+        self.Cyh[j] = _padded(loop.model.C[0], (n,))
+        self.obs_rows[j] = _padded(loop.model_rows, (self.m, n))
         self.std[j] = np.sqrt(loop.sensors.variances)
         self.weights[j] = loop.observer_input.weights
         self.obs_row[j] = _padded(np.asarray(loop.observer_input.row), (no,))
@@ -169,12 +178,13 @@ class _Packed:
         self.M[j], self.G[j] = _padded(obs["M"], (no, nv)), _padded(obs["G"], (no, nv))
         self.Dprev[j], self.Dff[j] = _padded(obs["Dprev"], (no,)), _padded(obs["Dff"], (no,))
         self.st[j] = obs["st"]
-        ctrl = loop.controller.packing(self.n)
+        ctrl = loop.controller.packing(loop.model.n)
         self.ctrl_step[j], self.sliding[j] = ctrl["step"], ctrl["sliding"]
-        self.c[j], self.F[j] = ctrl["c"], ctrl["F"]
+        self.c[j], self.F[j] = _padded(ctrl["c"], (self.n,)), _padded(ctrl["F"], (self.n,))
         self.gamma[j], self.d_gain[j] = ctrl["gamma"], ctrl["d_gain"]
         self.ff[j] = _FF[loop.controller.feedforward]
-        self.x0[j], self.wh0[j] = case.x0, _padded(np.asarray(case.x_hat0), (no,))
+        self.x0[j] = _padded(np.asarray(case.x0, dtype=float), (self.n,))
+        self.wh0[j] = _padded(np.asarray(case.x_hat0), (no,))
         self.adc_step[j], self.adc_range[j] = loop.sensors.adc_step, loop.sensors.adc_range
         if loop.gating is not None:
             self.gated[j] = True
@@ -395,6 +405,8 @@ def _with_attenuation(metrics, seg_ise, rej, index, cases) -> tuple[np.ndarray, 
         for name, values in versus.items():
             out[runs, col[name]] = values
         loop = cases[j].loop
+        if loop.design is not None:  # x_hat and x in different coordinates: no state error
+            out[runs, col["state_error_rms"]] = np.nan
         if loop.gating is not None:
             for i, sensor in enumerate(loop.sensors.names):
                 out[runs, col[rejected_metric(sensor)]] = rej[runs, i]
@@ -474,10 +486,11 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
         raise SimulationError(_message(int(status[0]), int(status[1]), int(status[2]),
                                        case.loop.plant.tau, case.state_bound))
     loop = case.loop
-    C = loop.plant.C[0]
+    x, x_hat = x[:, :loop.plant.n], x_hat[:, :loop.model.n]  # the padding of _shape
     return SimulationResult(
         t=np.arange(N) * loop.plant.tau, d=np.asarray(case.disturbance, dtype=float), x=x,
-        x_hat=x_hat, y=x @ C, y_hat=x_hat @ C, y_meas=y_meas, z=z, u=u, s=s, d_hat=d_hat,
+        x_hat=x_hat, y=x @ loop.plant.C[0], y_hat=x_hat @ loop.model.C[0], y_meas=y_meas, z=z,
+        u=u, s=s, d_hat=d_hat,
         innovation=innovation, u_command=u_cmd,
         actuated=loop.actuation.limited or loop.actuation.delay > 0,
         saturation_fraction=float(metrics[0, K.METRICS.index("saturation_fraction")]),
@@ -486,4 +499,5 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
         segment_ends=case.segments,
         open_loop=case.open_loop, open_loop_stable=open_loop_stable(loop.plant.Phi),
         sensor_names=list(loop.sensors.names),
-        fused=isinstance(loop.observer_input, MinimumVarianceFusion))
+        fused=isinstance(loop.observer_input, MinimumVarianceFusion),
+        separate_design=loop.design is not None)

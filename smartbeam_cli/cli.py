@@ -741,7 +741,9 @@ def design(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False) -
         print(json.dumps(report, indent=2))
         return
     console.rule(f"design of {report['scenario']}")
-    for block in ("plant", "observer_input", "observer", "controller"):
+    for block in ("plant", "design_model", "observer_input", "observer", "controller"):
+        if block not in report:
+            continue
         table = Table(title=block, show_header=False)
         table.add_column("name")
         table.add_column("value")
@@ -756,6 +758,67 @@ def design(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False) -
                                                       else "[red]no[/]")
         checks.add_row(c["block"], c["name"], mark, _fmt(c["value"]))
     console.print(checks)
+
+
+@app.command()
+def model(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False,
+          out: Annotated[Path | None, typer.Option(
+              "--out", help="Also write model.json and the mode-shape figure modes.png/svg "
+              "to OUT/<name>/.", show_default=False)] = None) -> None:
+    """Modal analysis of the plant (and the design model): frequencies, damping, gains."""
+    from smartbeam_cli.experiment import fe_model, model_report
+    from smartbeam_cli.scenario import load_scenario
+
+    try:
+        sc = load_scenario(scenario, set_)
+        report = {"scenario": sc.name, "plant": model_report(sc.plant)}
+        if sc.design_model is not None:
+            report["design_model"] = model_report(sc.design_model)
+        files = None
+        if out is not None:
+            from smartbeam_cli.atomic import write_folder_atomically
+            from smartbeam_cli.output import to_json
+
+            files = {"model.json": to_json(report)}
+            if sc.plant.model == "beam":
+                from smartbeam_cli.figures import mode_shapes
+
+                files.update(mode_shapes(fe_model(sc.plant), max(sc.plant.modes, 3),
+                                         f"{sc.name}: mode shapes of the beam"))
+            write_folder_atomically(out / sc.name, files, replaces=MODEL_FILES,
+                                    anchors=(("model.json", ("scenario", "plant")),))
+    except SmartbeamError as exc:
+        raise _fail(exc) from None
+    if json_:
+        print(json.dumps(report, indent=2))
+        return
+    for which in ("plant", "design_model"):
+        if which not in report:
+            continue
+        r = report[which]
+        table = Table(title=f"{sc.name}: {which} ({r['model']}"
+                            + (f", {r['elements']} elements)" if "elements" in r else ")"))
+        table.add_column("mode", justify="right")
+        table.add_column("frequency (Hz)", justify="right")
+        table.add_column("damping", justify="right")
+        gains = {**{f"{k} gain": v for k, v in r.get("actuator_gains", {}).items()},
+                 **{f"{k} gain": v for k, v in r.get("sensor_gains", {}).items()}}
+        for name in gains:
+            table.add_column(name, justify="right")
+        for i, f in enumerate(r["frequencies_hz"]):
+            table.add_row(str(i + 1), f"{f:.4g}", f"{r['damping'][i]:.4g}",
+                          *(f"{g[i]:.4g}" for g in gains.values()))
+        console.print(table)
+        for row in r["paper"]:
+            console.print(f"mode {row['mode']}: {row['smartbeam_hz']:.3f} Hz against the paper's "
+                          f"{row['paper_hz']} Hz ({row['difference_hz']:+.3f} Hz, "
+                          f"{row['difference_percent']:+.1f} %)", highlight=False)
+    if files is not None:
+        console.print(f"wrote {out / sc.name}/", highlight=False, markup=False)
+
+
+#: What a ``model --out`` folder holds.
+MODEL_FILES = ("model.json", "modes.png", "modes.svg")
 
 
 @app.command()

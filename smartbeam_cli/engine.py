@@ -29,11 +29,13 @@ class Loop:
     Attributes
     ----------
     plant : DiscretePlant
-        The simulated plant (also the observer's and controller's model).
+        The simulated plant (also the observer's and controller's model unless
+        ``design`` is given).
     sensors : SensorArray
-        The sensors read each sample.
+        The sensors read each sample (their rows in the plant's coordinates).
     observer_input : ObserverInput
-        Fusion of all sensors, or one selected sensor.
+        Fusion of all sensors, or one selected sensor (rows in the design model's
+        coordinates).
     observer : Observer
         State observer.
     controller : Controller
@@ -49,10 +51,27 @@ class Loop:
     actuation: Actuation | None = None
     #: Fault-tolerant fusion's test (default: every reading is used).
     gating: Gating | None = None
+    #: The model the observer and controller were designed on, when it is not the plant
+    #: (``design_model:``); x_hat lives in its coordinates.
+    design: DiscretePlant | None = None
+    #: The sensors' rows in the design model's coordinates (with ``design``).
+    design_rows: np.ndarray | None = None
 
     def __post_init__(self):
         if self.actuation is None:
             object.__setattr__(self, "actuation", Actuation(self.plant.tau))
+        if (self.design is None) != (self.design_rows is None):
+            raise ValueError("give design and design_rows together")
+
+    @property
+    def model(self) -> DiscretePlant:
+        """The observer's and controller's model: ``design``, or the plant itself."""
+        return self.plant if self.design is None else self.design
+
+    @property
+    def model_rows(self) -> np.ndarray:
+        """The sensors' rows as the observer sees them, (m, n_model)."""
+        return self.sensors.rows if self.design_rows is None else self.design_rows
 
 
 @dataclass(frozen=True)
@@ -145,6 +164,9 @@ class SimulationResult:
     open_loop_stable: bool = True
     sensor_names: list[str] = field(default_factory=list)
     fused: bool = False
+    #: The observer was designed on a model other than the plant: x_hat and x have
+    #: different coordinates (no state error).
+    separate_design: bool = False
 
     def columns(self) -> dict[str, np.ndarray]:
         """The columns of ``timeseries.csv``, in order: name -> one value per sample."""
@@ -156,7 +178,7 @@ class SimulationResult:
                     "u_cmd": self.u_command, **cols}
         for i in range(self.x.shape[1]):
             cols[f"x{i + 1}"] = self.x[:, i]
-        for i in range(self.x.shape[1]):
+        for i in range(self.x_hat.shape[1]):  # the design model's states
             cols[f"xhat{i + 1}"] = self.x_hat[:, i]
         for i, name in enumerate(self.sensor_names):
             cols[f"z_{name}"] = self.z[:, i]
@@ -214,14 +236,14 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
     faults = fault_table(loop.sensors.faults, plant.tau, N + 1)
     x = np.zeros((N + 1, n))
     x[0] = 0.0 if x0 is None else x0
-    x_hat = np.zeros((N, n))
+    x_hat = np.zeros((N, loop.model.n))
     z = np.zeros((N + 1, m))
     y_meas = np.zeros(N + 1)
     u, u_cmd = np.zeros(N), np.zeros(N)
     s = np.full(N, np.nan)
     innovation = np.zeros(N)
     d_hat = np.full(N, np.nan)
-    state = obs.initial_state(np.zeros(n) if x_hat0 is None else x_hat0)
+    state = obs.initial_state(np.zeros(loop.model.n) if x_hat0 is None else x_hat0)
     row = loop.observer_input.row
     d_estimate = 0.0  # feed-forward estimate of d(k) before any is known
     source, gate, act = loop.observer_input, loop.gating, loop.actuation
@@ -239,7 +261,7 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
         held = np.where(present, reading, held)
         use = present
         if gate is not None:
-            accepted = gate.accept(reading - loop.sensors.rows @ obs.prior(state))
+            accepted = gate.accept(reading - loop.model_rows @ obs.prior(state))
             if k < N:  # the extra measurement after the last sample is not counted
                 rejected = rejected + (present & ~accepted)
             use = present & accepted
@@ -275,7 +297,7 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
 
     return SimulationResult(
         t=np.arange(N) * plant.tau, d=d, x=x[:N], x_hat=x_hat, y=x[:N] @ plant.C[0],
-        y_hat=x_hat @ plant.C[0], y_meas=y_meas[:N], z=z[:N], u=u, s=s, d_hat=d_hat,
+        y_hat=x_hat @ loop.model.C[0], y_meas=y_meas[:N], z=z[:N], u=u, s=s, d_hat=d_hat,
         innovation=innovation, u_command=u_cmd, saturation_fraction=at_limit / N if N else 0.0,
         actuated=act.limited or act.delay > 0,
         rejected_fraction=rejected / N if gate is not None and N else None,
@@ -285,6 +307,7 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
         open_loop_stable=open_loop_stable(plant.Phi),
         sensor_names=list(loop.sensors.names),
         fused=isinstance(loop.observer_input, MinimumVarianceFusion),
+        separate_design=loop.design is not None,
     )
 
 

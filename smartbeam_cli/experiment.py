@@ -6,6 +6,7 @@ This is the only module that knows both the scenario schema and the blocks.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import math
@@ -19,6 +20,7 @@ import scipy
 from smartbeam_cli import __version__
 from smartbeam_cli._json import complex_list, finite_or_none
 from smartbeam_cli.actuator import Actuation
+from smartbeam_cli.beam import Beam, FEModel, Patch, assemble, modal_model
 from smartbeam_cli.controllers import LQR, OpenLoop, ReachingLawDSMC, StateFeedback
 from smartbeam_cli.engine import Loop, LoopCase, SimulationResult, simulate
 from smartbeam_cli.errors import DesignError, SimulationError, SmartbeamError
@@ -28,7 +30,7 @@ from smartbeam_cli.fusion import Gating, MinimumVarianceFusion, SingleSensor, Ve
 from smartbeam_cli.metrics import compute_metrics, definition
 from smartbeam_cli.observers import HOSMObserver, KalmanObserver, LuenbergerObserver
 from smartbeam_cli.plant import ContinuousPlant, paper_beam
-from smartbeam_cli.scenario import Scenario
+from smartbeam_cli.scenario import DesignModelSpec, Scenario
 from smartbeam_cli.sensors import Sensor, SensorArray
 
 
@@ -42,6 +44,8 @@ class Experiment:
     schedule: Schedule
     x0: np.ndarray
     x_hat0: np.ndarray
+    #: The modal multipliers of this realisation of an uncertain plant (realisation()).
+    draw: dict | None = None
 
 
 def build(scenario: Scenario, source: str | None = None) -> Experiment:
@@ -60,8 +64,8 @@ def build(scenario: Scenario, source: str | None = None) -> Experiment:
 
 
 #: Largest model the compiled loop takes: states, and sensors x states.
-MAX_STATES = 16
-MAX_SENSOR_STATES = 256
+MAX_STATES = 40
+MAX_SENSOR_STATES = 320
 
 
 @contextlib.contextmanager
@@ -83,40 +87,215 @@ def _designing(key: str):
                           f"{key}", key=key) from None
 
 
-def _build(sc: Scenario) -> Experiment:
-    p = sc.plant
-    with _designing("plant"):
-        continuous = paper_beam() if p.A is None else ContinuousPlant(p.A, p.B, p.E, p.C)
-        n = continuous.n
-        discrete = continuous.discretize(p.tau)
-        plant = discrete.to_observable_canonical() if p.canonical else discrete
-        T_inv = np.linalg.inv(plant.transform)
-        if not (np.all(np.isfinite(plant.Phi)) and np.all(np.isfinite(T_inv))):
-            raise DesignError("the discrete model is not finite (tau too large for A?)",
-                              key="plant.tau")
+#: Second word of the uncertain plant's seed: each realisation's draw is a stream of its
+#: own, apart from the sensor noise (seeded by the run's seed alone) and the drives.
+UNCERTAINTY_STREAM = 0x756E6365  # "unce"
 
+
+def uncertainty_draw(p, seed: int) -> dict:
+    """The modal multipliers of realisation ``seed`` of an uncertain beam spec ``p``.
+
+    Each multiplier is lognormal with mean 1 and the relative standard deviation the
+    spec gives (so it stays positive). They are drawn in a fixed order, every one of
+    them even where its deviation is 0, so that changing one deviation moves no other
+    draw: frequency (one per mode), damping (one per mode), each actuator's gains, then
+    each sensor's (one per mode, in patch order).
+    """
+    u = p.uncertainty
+    rng = np.random.default_rng([seed, UNCERTAINTY_STREAM])
+
+    def factors(sigma: float) -> np.ndarray:
+        z = rng.standard_normal(p.modes)
+        s2 = np.log1p(sigma**2)
+        return np.exp(np.sqrt(s2) * z - s2 / 2)
+
+    draw = {"frequency": factors(u.frequency), "damping": factors(u.damping)}
+    draw["actuator_gain"] = {q.name: factors(u.actuator_gain) for q in p.patches
+                             if q.role != "sensor"}
+    draw["sensor_gain"] = {q.name: factors(u.sensor_gain) for q in p.patches
+                           if q.role == "sensor"}
+    return draw
+
+
+def realisation(experiment: Experiment, seed: int) -> Experiment:
+    """The experiment with realisation ``seed`` of its uncertain plant (else itself).
+
+    Only the simulated plant and the sensors' rows change; the observer and the
+    controller stay designed on the nominal model.
+    """
+    p = experiment.scenario.plant
+    if p.model != "beam" or p.uncertainty is None:
+        return experiment
+    draw = uncertainty_draw(p, seed)
+    with _designing("plant.uncertainty"):
+        continuous, rows = continuous_model(p, scale=draw)
+        plant = continuous.discretize(p.tau, cache=False)  # modal coordinates, T = I
+    loop = experiment.loop
+    sensors = SensorArray([dataclasses.replace(s, row=rows[s.name])
+                           for s in loop.sensors.sensors])
+    return dataclasses.replace(experiment, loop=dataclasses.replace(
+        loop, plant=plant, sensors=sensors), draw=draw)
+
+
+def uncertain(experiment: Experiment) -> bool:
+    """Whether each seed of ``experiment`` simulates a plant of its own."""
+    p = experiment.scenario.plant
+    return p.model == "beam" and p.uncertainty is not None
+
+
+def simulate_experiments(experiments, seeds, jobs: int | None = None):
+    """Every experiment with every seed, as :func:`.batch.simulate_product` does cases.
+
+    Run ``j * len(seeds) + r`` is experiment ``j`` with ``seeds[r]``; an uncertain plant
+    is drawn anew for each seed (:func:`realisation`), the others share one loop.
+    """
+    from smartbeam_cli.batch import simulate_batch
+
+    seeds = [int(s) for s in seeds]
+    cases, index = [], []
+    for e in experiments:
+        if uncertain(e):
+            index += range(len(cases), len(cases) + len(seeds))
+            cases += [case(realisation(e, s)) for s in seeds]
+        else:
+            index += [len(cases)] * len(seeds)
+            cases.append(case(e))
+    return simulate_batch(cases, seeds * len(experiments), np.asarray(index, dtype=np.int64),
+                          jobs=jobs)
+
+
+def fe_model(p) -> FEModel:
+    """The finite-element model of a ``model: beam`` plant spec (cached per spec)."""
+    key = p.model_dump_json(include={"beam", "patches", "elements"})
+    if key not in _FE_MODELS:
+        beam = Beam(**p.beam.model_dump())
+        _FE_MODELS[key] = assemble(beam, [Patch(**q.model_dump()) for q in p.patches],
+                                   p.elements)
+    return _FE_MODELS[key]
+
+
+_FE_MODELS: dict[str, FEModel] = {}
+
+
+def continuous_model(p, prefix: str = "plant", scale=None):
+    """``(ContinuousPlant, rows)`` of a plant spec.
+
+    ``rows`` maps each sensor patch's name to its output row (``None`` for ``model:
+    matrices``); ``scale`` holds modal multipliers (:func:`.beam.modal_model`).
+    """
+    if p.model != "beam":
+        return (paper_beam() if p.A is None else ContinuousPlant(p.A, p.B, p.E, p.C)), None
+    try:
+        modal = modal_model(fe_model(p), p.modes, p.damping, scale)
+        names = list(modal.rows)
+        if not names:
+            raise DesignError("a loop needs at least one patch with role sensor",
+                              key="plant.patches")
+        output = p.output or names[0]
+        if output not in modal.rows:
+            raise DesignError(f"no sensor patch named {output!r}; sensor patches are {names}",
+                              key="plant.output")
+    except DesignError as exc:
+        raise DesignError(exc.reason, key=(exc.key or "plant").replace("plant", prefix, 1)) \
+            from None
+    return ContinuousPlant(modal.A, modal.B, modal.E, modal.rows[output]), modal.rows
+
+
+def _discrete(p, tau: float, canonical: bool, prefix: str, scale=None):
+    """``(ContinuousPlant, rows, DiscretePlant, T_inv)`` of a plant spec at ``tau``."""
+    with _designing(prefix):
+        continuous, rows = continuous_model(p, prefix, scale)
+        discrete = continuous.discretize(tau)
+        model = discrete.to_observable_canonical() if canonical else discrete
+        T_inv = np.linalg.inv(model.transform)
+        if not (np.all(np.isfinite(model.Phi)) and np.all(np.isfinite(T_inv))):
+            raise DesignError("the discrete model is not finite (tau too large for A?)",
+                              key=f"{prefix}.tau")
     # The compiled loop unrolls its products into tuples of n * n and m * n numbers, which
     # numba refuses beyond ~1000 (n = 32 failed to compile, n = 16 took 10 s).
-    if n > MAX_STATES:
-        raise DesignError(f"the model has {n} states; the compiled engine handles at most "
-                          f"{MAX_STATES}", key="plant.A")
-    if n * len(sc.sensors) > MAX_SENSOR_STATES:
-        raise DesignError(f"{len(sc.sensors)} sensors x {n} states = "
-                          f"{n * len(sc.sensors)}, more than the compiled engine's "
-                          f"{MAX_SENSOR_STATES}", key="sensors")
+    if continuous.n > MAX_STATES:
+        raise DesignError(f"the model has {continuous.n} states; the compiled engine handles "
+                          f"at most {MAX_STATES}",
+                          key=f"{prefix}.modes" if p.model == "beam" else f"{prefix}.A")
+    return continuous, rows, model, T_inv
+
+
+def _sensor_rows(sc: Scenario, continuous, rows, T_inv, prefix: str) -> np.ndarray:
+    """Every sensor's output row in a model's simulated coordinates, (m, n)."""
+    n = continuous.n
+    out = []
+    for i, s in enumerate(sc.sensors):
+        if rows is not None:  # a beam: the patch of the sensor's name
+            if s.name not in rows:
+                raise DesignError(f"no sensor patch named {s.name!r} on the {prefix}'s beam; "
+                                  f"sensor patches are {list(rows)}", key=f"sensors.{i}.name")
+            row = rows[s.name]
+        else:
+            row = continuous.C[0] if s.row is None else np.asarray(s.row, dtype=float)
+            if row.shape != (n,):
+                raise DesignError(f"row must have {n} entries to match the {prefix}, got "
+                                  f"{row.size}", key=f"sensors.{i}.row")
+        # Rows are given in the model's coordinates; the loop runs in the transformed ones.
+        out.append(row @ T_inv)
+    return np.array(out)
+
+
+def design_spec(plant, design):
+    """The design model's full spec: the plant's keys, overridden by those ``design`` sets.
+
+    ``design_model: {modes: 2}`` is the plant's beam with two modes. A design model of
+    another ``model`` (the paper's matrices for a beam plant) inherits nothing but ``tau``.
+    The plant's ``uncertainty``, ``initial_state`` and ``state_bound`` are the simulated
+    plant's alone.
+    """
+    given = design.model_dump(include=design.model_fields_set)
+    if given.get("model", plant.model) != plant.model:
+        base = {"tau": plant.tau}
+    else:
+        base = plant.model_dump(exclude_unset=True,
+                                exclude={"uncertainty", "initial_state", "state_bound"})
+    return type(plant).model_validate({**base, **given, "tau": plant.tau})
+
+
+def _build(sc: Scenario) -> Experiment:
+    p = sc.plant
+    dm = None if sc.design_model is None else design_spec(p, sc.design_model)
+    if dm is None and p.uncertainty is not None:
+        # The observer and the controller know the nominal beam; each realisation of
+        # the plant is drawn from it (realisation()).
+        dm = design_spec(p, DesignModelSpec())
+    if dm is None:
+        continuous, rows, plant, T_inv = _discrete(p, p.tau, p.canonical, "plant")
+        design, design_rows = None, None
+    else:
+        # The plant is simulated in its own coordinates; canonical applies to the design.
+        continuous, rows, plant, T_inv = _discrete(p, p.tau, False, "plant")
+        d_cont, d_rows, design, d_T_inv = _discrete(dm, p.tau, dm.canonical, "design_model")
+        design_rows = _sensor_rows(sc, d_cont, d_rows, d_T_inv, "design_model")
+    if rows is not None:
+        for i, s in enumerate(sc.sensors):
+            if s.row is not None and (dm is None or dm.model == "beam"):
+                raise DesignError("a beam's sensor rows come from its patches; leave row out",
+                                  key=f"sensors.{i}.row")
+    n = continuous.n
+    model = plant if design is None else design
+    n_model = model.n
+    if max(n, n_model) * len(sc.sensors) > MAX_SENSOR_STATES:
+        raise DesignError(f"{len(sc.sensors)} sensors x {max(n, n_model)} states = "
+                          f"{max(n, n_model) * len(sc.sensors)}, more than the compiled "
+                          f"engine's {MAX_SENSOR_STATES}", key="sensors")
+    measuring = _sensor_rows(sc, continuous, rows, T_inv, "plant")
     sensors = []
     for i, s in enumerate(sc.sensors):
-        row = continuous.C[0] if s.row is None else np.asarray(s.row, dtype=float)
-        if row.shape != (n,):
-            raise DesignError(f"row must have {n} entries, got {row.size}",
-                              key=f"sensors.{i}.row")
-        # Rows are given in the model's coordinates; the loop runs in the plant's.
         adc = None if s.adc is None else (s.adc.bits, s.adc.range)
         faults = tuple(Fault(f.kind, f.start, f.duration, getattr(f, "value", 0.0),
                              getattr(f, "rate", 0.0), getattr(f, "factor", 1.0))
                        for f in s.faults)
-        sensors.append(Sensor(s.name, row @ T_inv, s.variance, adc, faults))
+        sensors.append(Sensor(s.name, measuring[i], s.variance, adc, faults))
     array = SensorArray(sensors)
+    # What the observer sees: the same sensors with their rows in the design model.
+    seen = array if design is None else SensorArray(
+        [Sensor(s.name, r, s.variance) for s, r in zip(sensors, design_rows, strict=True)])
     o = sc.observer
     vector = o.kind == "kalman" and o.measurement == "vector"
     if vector and not sc.fusion.enabled:
@@ -124,32 +303,32 @@ def _build(sc: Scenario) -> Experiment:
                           f"sensor {sc.fusion.sensor!r} contradicts it (set fusion.enabled: "
                           "true, or measurement: fused)", key="observer.measurement")
     if vector:
-        observer_input = VectorMeasurement(array)
+        observer_input = VectorMeasurement(seen)
     elif sc.fusion.enabled:
-        observer_input = MinimumVarianceFusion(array)
+        observer_input = MinimumVarianceFusion(seen)
     else:
-        observer_input = SingleSensor(array, sc.fusion.sensor)
+        observer_input = SingleSensor(seen, sc.fusion.sensor)
 
     schedule = Schedule([_segment(s, i, sc.seed) for i, s in enumerate(sc.excitation)])
     disturbance = schedule.signal(p.tau)
 
     with _designing("observer"):
         if o.kind == "hosm":
-            observer = HOSMObserver(plant, observer_input.row, o.A22s, o.lam, o.W, o.rho)
+            observer = HOSMObserver(model, observer_input.row, o.A22s, o.lam, o.W, o.rho)
         elif o.kind == "kalman":
-            observer = _kalman(o, plant, observer_input, disturbance)
+            observer = _kalman(o, model, observer_input, disturbance)
         else:
             poles = [complex(x.replace(" ", "")) if isinstance(x, str) else x for x in o.poles]
-            observer = LuenbergerObserver(plant, observer_input.row, poles)
+            observer = LuenbergerObserver(model, observer_input.row, poles)
 
     c = sc.controller
     with _designing("controller"):
         if c.kind == "dsmc":
-            controller = ReachingLawDSMC(plant, c.c, c.q_tau, c.eps_tau, c.feedforward)
+            controller = ReachingLawDSMC(model, c.c, c.q_tau, c.eps_tau, c.feedforward)
         elif c.kind == "lqr":
-            controller = LQR(plant, c.q_output, c.q_state, c.r, c.feedforward)
+            controller = LQR(model, c.q_output, c.q_state, c.r, c.feedforward)
         elif c.kind == "state_feedback":
-            controller = StateFeedback(plant, c.gain)
+            controller = StateFeedback(model, c.gain)
         else:
             controller = OpenLoop()
     if controller.feedforward == "estimated" and not observer.has_disturbance_estimate:
@@ -158,7 +337,7 @@ def _build(sc: Scenario) -> Experiment:
         raise DesignError(f"the {o.kind} observer gives no disturbance estimate; use "
                           f"feedforward: none or measured{hint}", key="controller.feedforward")
     x0 = _vector(p.initial_state, n, "plant.initial_state")
-    x_hat0 = _vector(o.initial_estimate, n, "observer.initial_estimate")
+    x_hat0 = _vector(o.initial_estimate, n_model, "observer.initial_estimate")
     limits = getattr(c, "limits", None)
     actuation = Actuation(p.tau, math.inf if limits is None or limits.u_max is None
                           else limits.u_max,
@@ -170,10 +349,11 @@ def _build(sc: Scenario) -> Experiment:
         # for the observers that have none (fusion.Gating).
         S = array.variances.copy()
         if isinstance(observer, KalmanObserver):
-            P = observer.P[:n, :n]
-            S = S + np.einsum("ij,jk,ik->i", array.rows, P, array.rows)
+            P = observer.P[:n_model, :n_model]
+            S = S + np.einsum("ij,jk,ik->i", seen.rows, P, seen.rows)
         gating = Gating(sc.fusion.gating.threshold, S)
-    loop = Loop(plant, array, observer_input, observer, controller, actuation, gating)
+    loop = Loop(plant, array, observer_input, observer, controller, actuation, gating,
+                design, design_rows)
     return Experiment(sc, loop, disturbance, schedule, x0, x_hat0)
 
 
@@ -326,6 +506,10 @@ def run(experiment: Experiment, seed: int | None = None, source: str | None = No
     """
     source = source or experiment.scenario.name
     seed = experiment.scenario.seed if seed is None else seed
+    try:
+        experiment = realisation(experiment, seed)
+    except SmartbeamError as exc:
+        raise exc.located(source=source) from None
     c = case(experiment)
     try:
         engine = resolve_engine(experiment, engine)
@@ -346,6 +530,47 @@ def run(experiment: Experiment, seed: int | None = None, source: str | None = No
                                   f"{np.max(np.abs(result.y)):.3g} V): scale the drive or the "
                                   "initial state down", source=source)
     return result, metrics
+
+
+def model_report(spec) -> dict:
+    """Modal analysis of a plant spec (``smartbeam model``), without designing anything.
+
+    For ``model: beam``: the finite-element model's natural frequencies, the damping,
+    each mode's actuator and sensor gains (mass-normalised modes), and the first two
+    frequencies beside the paper's Table 1 (5.5 and 30.4 Hz); a beam without the
+    actuators a loop needs (a bare beam) gives the frequencies only. For ``model:
+    matrices``: the frequencies and damping of the eigenvalues of ``A``.
+    """
+    from smartbeam_cli.beam import PAPER_FREQUENCIES_HZ, damping_ratios
+
+    out: dict = {"model": spec.model}
+    if spec.model == "beam":
+        fe = fe_model(spec)
+        count = min(spec.modes, fe.K.shape[0])
+        freqs = fe.frequencies_hz(max(count, 2))
+        out.update(elements=len(fe.nodes) - 1, modes=count,
+                   frequencies_hz=freqs[:count].tolist(),
+                   damping=damping_ratios(spec.damping, count).tolist())
+        roles = [p.role for p in fe.patches]
+        if roles.count("control") == 1 and roles.count("disturbance") == 1:
+            modal = modal_model(fe, count, spec.damping)
+            out["actuator_gains"] = {k: v.tolist() for k, v in modal.actuator_gains.items()}
+            out["sensor_gains"] = {k: v.tolist() for k, v in modal.sensor_gains.items()}
+        out["patches"] = [{"name": p.name, "role": p.role, "position": p.position,
+                           "side": p.side, "length": p.length} for p in fe.patches]
+    else:
+        A = continuous_model(spec)[0].A
+        lam = np.linalg.eigvals(A)
+        lam = lam[np.argsort(np.abs(lam))]
+        pairs = [v for v in lam if v.imag > 0]
+        freqs = np.array([abs(v) / (2 * np.pi) for v in pairs])
+        out.update(modes=len(pairs), frequencies_hz=freqs.tolist(),
+                   damping=[float(-v.real / abs(v)) for v in pairs])
+    out["paper"] = [{"mode": i + 1, "paper_hz": paper, "smartbeam_hz": float(freqs[i]),
+                     "difference_hz": float(freqs[i] - paper),
+                     "difference_percent": float(100 * (freqs[i] / paper - 1))}
+                    for i, paper in enumerate(PAPER_FREQUENCIES_HZ) if i < len(freqs)]
+    return out
 
 
 def describe(experiment: Experiment) -> dict:
@@ -369,17 +594,22 @@ def describe(experiment: Experiment) -> dict:
     checks = [dict(block="observer", **c) for c in obs.get("checks", [])]
     checks += [dict(block="controller", **c) for c in ctrl.get("checks", [])]
     checks += [dict(block="excitation", **c) for c in experiment.schedule.checks(plant.tau)]
+    def matrices(model):
+        return {
+            "tau": model.tau,
+            "Phi_tau": model.Phi.tolist(),
+            "Gamma_tau": model.Gamma[:, 0].tolist(),
+            "E_tau": model.E_d[:, 0].tolist(),
+            "C": model.C[0].tolist(),
+            "T": model.transform.tolist(),
+            "open_loop_eigenvalues": complex_list(np.linalg.eigvals(model.Phi)),
+        }
+
+    design = {} if loop.design is None else {"design_model": matrices(loop.design)}
     return {
         "scenario": experiment.scenario.name,
-        "plant": {
-            "tau": plant.tau,
-            "Phi_tau": plant.Phi.tolist(),
-            "Gamma_tau": plant.Gamma[:, 0].tolist(),
-            "E_tau": plant.E_d[:, 0].tolist(),
-            "C": plant.C[0].tolist(),
-            "T": plant.transform.tolist(),
-            "open_loop_eigenvalues": complex_list(np.linalg.eigvals(plant.Phi)),
-        },
+        "plant": matrices(plant),
+        **design,
         "observer_input": {
             "label": loop.observer_input.label,
             "variance": loop.observer_input.variance,
@@ -416,6 +646,16 @@ def warnings(experiment: Experiment, metrics: dict | None = None) -> list[str]:
     return out
 
 
+def _realisation_record(sc: Scenario, seed: int) -> dict:
+    """``{"plant_realisation": the draw's multipliers}`` for an uncertain plant, else ``{}``."""
+    if sc.plant.model != "beam" or sc.plant.uncertainty is None:
+        return {}
+    draw = uncertainty_draw(sc.plant, seed)
+    return {"plant_realisation": {
+        k: ({n: v.tolist() for n, v in d.items()} if isinstance(d, dict) else d.tolist())
+        for k, d in draw.items()}}
+
+
 def metrics_document(experiment: Experiment, metrics: dict, seed: int,
                      engine: str = "reference") -> dict:
     """The content of ``metrics.json``: values, definitions and where they came from.
@@ -446,6 +686,7 @@ def metrics_document(experiment: Experiment, metrics: dict, seed: int,
             "scenario_sha256": digest,
             "drive_files": drives,
             "run_sha256": run_sha256(digest, seed, engine, drives),
+            **_realisation_record(sc, seed),
             "scenario": resolved,
         },
     }

@@ -57,6 +57,35 @@ def run_files(result, title: str) -> dict[str, bytes]:
     return _save(run_figure(result, title), "figure")
 
 
+def mode_shapes(fe, count: int, title: str) -> dict[str, bytes]:
+    """``modes.png``/``.svg``: the first ``count`` mode shapes of a finite-element beam.
+
+    Each shape is its deflection at the nodes, scaled to a peak of 1; the patches are
+    drawn above (top) and below (bottom) the beam line.
+    """
+    plt = _pyplot()
+    w, phi = fe.modes(count)
+    x = fe.nodes
+    fig, ax = plt.subplots(figsize=(8.4, 3.6))
+    for i in range(len(w)):
+        shape = np.concatenate(([0.0], phi[0::2, i]))  # the clamp, then each node's w
+        ax.plot(x, shape / np.max(np.abs(shape)), lw=1.2,
+                label=f"mode {i + 1}: {w[i] / (2 * np.pi):.2f} Hz")
+    colours = {"control": "tab:red", "disturbance": "tab:orange", "sensor": "tab:green"}
+    for p in fe.patches:
+        y = 1.12 if p.side == "top" else -1.22
+        ax.add_patch(plt.Rectangle((p.position, y), min(p.length, fe.beam.length - p.position),
+                                   0.1, color=colours[p.role], alpha=0.7, lw=0))
+        ax.text(p.position, y + (0.13 if p.side == "top" else -0.12), p.name, fontsize=7)
+    ax.axhline(0, color="0.5", lw=0.6)
+    ax.set(xlabel="distance from the clamp (m)", ylabel="deflection (peak 1)", title=title,
+           xlim=(0, fe.beam.length), ylim=(-1.5, 1.5))
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, "modes")
+
+
 def open_loop(study: Study) -> dict[str, bytes]:
     """Paper Fig. 2: the beam's output without control."""
     plt = _pyplot()

@@ -20,7 +20,8 @@ DEFINITIONS = {
     "innovation_ise": ("V^2", "sum_k (C xhat_prior(k) - y_meas(k))^2, prediction vs measurement "
                               "(over the samples with a measurement)"),
     "innovation_iae": ("V", "sum_k |C xhat_prior(k) - y_meas(k)|"),
-    "state_error_rms": ("state units", "sqrt(mean_k ||xhat(k) - x(k)||^2)"),
+    "state_error_rms": ("state units", "sqrt(mean_k ||xhat(k) - x(k)||^2) (NaN when the "
+                                       "design model is not the plant)"),
     "output_ise": ("V^2", "sum_k y(k)^2, true controlled output"),
     "output_iae": ("V", "sum_k |y(k)|"),
     "max_abs_output": ("V", "max_k |y(k)|"),
@@ -82,7 +83,9 @@ def compute_metrics(result: SimulationResult) -> dict[str, float]:
     from smartbeam_cli.baseline import attenuation, from_output, segment_bounds
 
     e_y = result.y_hat - result.y
-    e_x = result.x_hat - result.x
+    # With a design model other than the plant, x_hat and x live in different coordinates.
+    e_x = (np.full_like(result.x, np.nan) if getattr(result, "separate_design", False)
+           else result.x_hat - result.x)
     if np.all(np.isnan(result.d_hat)):
         d_rms = float("nan")
     else:

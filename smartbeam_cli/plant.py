@@ -85,13 +85,14 @@ class ContinuousPlant:
         """Number of states."""
         return self.A.shape[0]
 
-    def discretize(self, tau: float) -> DiscretePlant:
+    def discretize(self, tau: float, cache: bool = True) -> DiscretePlant:
         """Zero-order-hold discretisation at sampling interval ``tau`` (s).
 
         Both inputs are held over the interval (the disturbance actuator is
         driven by the same sampled hardware), so ``scipy.signal.cont2discrete``
         is applied to ``[B E]`` at once (its result is cached, see
-        :mod:`smartbeam_cli.cache`).
+        :mod:`smartbeam_cli.cache`, unless ``cache`` is false: a plant drawn once per
+        realisation would fill the cache with entries never read again).
         """
         if not tau > 0:
             raise DesignError(f"sampling interval must be > 0 s, got {tau}", key="plant.tau")
@@ -105,7 +106,7 @@ class ContinuousPlant:
             return {"Phi": Phi, "Gd": Gd, "Cd": Cd}
 
         d = cached("cont2discrete-zoh", {"A": self.A, "BE": BE, "C": self.C, "tau": float(tau)},
-                   zoh)
+                   zoh) if cache else zoh()
         return DiscretePlant(Phi=d["Phi"], Gamma=d["Gd"][:, :1], E_d=d["Gd"][:, 1:], C=d["Cd"],
                              tau=tau)
 

@@ -76,15 +76,86 @@ class _Spec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+class BeamSpec(_Spec):
+    """The host beam of a finite-element plant (default: the paper's Table 1)."""
+
+    length: Positive = Field(0.45, description="m")
+    width: Positive = Field(0.0135, description="m")
+    thickness: Positive = Field(0.001, description="m")
+    youngs_modulus: Positive = Field(71e9, description="Pa")
+    density: Positive = Field(2700.0, description="kg/m^3")
+
+
+class PatchSpec(_Spec):
+    """A bonded piezo patch (defaults: the paper's Table 2, PZT)."""
+
+    name: Annotated[StrictStr, Field(min_length=1, max_length=100,
+                                     pattern=r"^[A-Za-z0-9_.-]+$")]
+    role: Literal["control", "disturbance", "sensor"]
+    position: NonNegative = Field(description="near edge from the clamp, m")
+    side: Literal["top", "bottom"] = "top"
+    length: Positive = Field(0.0765, description="m")
+    width: Positive = Field(0.0135, description="m")
+    thickness: Positive = Field(0.0005, description="m")
+    youngs_modulus: Positive = Field(47.62e9, description="Pa")
+    density: Positive = Field(7500.0, description="kg/m^3")
+    d31: FiniteFloat = Field(-247e-12, description="piezoelectric strain constant, m/V")
+    g31: FiniteFloat = Field(-9e-3, description="piezoelectric stress constant, V m/N")
+
+
+#: The paper's four patches (Section 2): sensors at 10 and 105 mm on the bottom, the
+#: control actuator at 10 mm and the disturbance actuator at 375 mm on the top.
+PAPER_PATCHES = (
+    PatchSpec(name="sensor_I", role="sensor", position=0.010, side="bottom"),
+    PatchSpec(name="sensor_II", role="sensor", position=0.105, side="bottom"),
+    PatchSpec(name="control", role="control", position=0.010, side="top"),
+    PatchSpec(name="disturbance", role="disturbance", position=0.375, side="top"),
+)
+
+
+class UncertaintySpec(_Spec):
+    """Relative standard deviations of the simulated beam's modal parameters."""
+
+    frequency: NonNegative = Field(0.0, description="of each natural frequency")
+    damping: NonNegative = Field(0.0, description="of each damping ratio")
+    actuator_gain: NonNegative = Field(0.0, description="of each actuator's modal gains")
+    sensor_gain: NonNegative = Field(0.0, description="of each sensor's modal gains")
+
+
 class PlantSpec(_Spec):
-    """Plant model. Omit ``A, B, E, C`` for the paper's beam (Section 2, Eq. 1)."""
+    """Plant model: the paper's beam, your own matrices, or a finite-element beam.
+
+    Omit ``A, B, E, C`` for the paper's printed beam; ``model: beam`` builds them from a
+    beam with piezo patches (:mod:`smartbeam_cli.beam`).
+    """
 
     tau: Annotated[float, _NUMBER, Field(gt=0, le=10.0, allow_inf_nan=False)] = Field(
         description="sampling interval, s, at most 10 (paper: 0.01)")
+    model: Literal["matrices", "beam"] = Field(
+        "matrices", description="matrices: A, B, E, C (or the paper's); beam: finite elements")
     A: Matrix | None = Field(None, description="continuous system matrix, n x n, 1/s")
     B: Vector | None = Field(None, description="control-input column, n entries")
     E: Vector | None = Field(None, description="disturbance-input column, n entries")
     C: Vector | None = Field(None, description="controlled-output row, n entries")
+    beam: BeamSpec = Field(BeamSpec(), description="model: beam: the host beam")
+    patches: Annotated[list[PatchSpec], Field(max_length=64)] = Field(
+        default_factory=lambda: list(PAPER_PATCHES),
+        description="model: beam: the patches (default: the paper's four; [] for a bare "
+                    "beam)")
+    modes: Annotated[int, _NUMBER, Field(strict=True, ge=1, le=20)] = Field(
+        2, description="model: beam: modes kept (2 states each)")
+    damping: Annotated[list[Annotated[float, _NUMBER, Field(ge=0, lt=1,
+                                                            allow_inf_nan=False)]],
+                       Field(min_length=1, max_length=64)] | None = Field(
+        None, description="model: beam: modal damping ratios, the last repeated (default: "
+                          "the paper model's 0.0204, 0.0020)")
+    elements: Annotated[int, _NUMBER, Field(strict=True, ge=1, le=2000)] = Field(
+        60, description="model: beam: mesh density, nodes at most length / elements apart")
+    output: StrictStr | None = Field(None, description="model: beam: the sensor patch whose "
+                                                       "voltage is y (default: the first)")
+    uncertainty: UncertaintySpec | None = Field(
+        None, description="model: beam: modal parameters drawn per realisation (simulated "
+                          "plant only)")
     canonical: bool = Field(True, description="transform to observable canonical form")
     initial_state: Vector | None = Field(None, description="x(0) in the simulated coordinates")
     state_bound: Positive | None = Field(None, description="stop the run when any |x_i| or "
@@ -93,6 +164,21 @@ class PlantSpec(_Spec):
     @model_validator(mode="after")
     def _all_or_none(self):
         given = [m is not None for m in (self.A, self.B, self.E, self.C)]
+        if self.model == "beam":
+            if any(given):
+                raise ValueError("model: beam builds A, B, E, C from the beam and its patches; "
+                                 "leave them out (or use model: matrices)")
+            return self
+        # A key of model: beam set to something other than its default (a resolved
+        # scenario, model_dump()'s output, holds every default and must load again).
+        fields = type(self).model_fields
+        beam_keys = [k for k in ("beam", "patches", "modes", "damping", "elements", "output",
+                                 "uncertainty")
+                     if k in self.model_fields_set and getattr(self, k) != fields[k].get_default(
+                         call_default_factory=True)]
+        if beam_keys:
+            raise ValueError(f"{', '.join(beam_keys)} belong to model: beam (this plant is "
+                             "model: matrices)")
         if any(given) and not all(given):
             raise ValueError("give all of A, B, E, C or none of them (the paper's beam)")
         if self.A is not None:
@@ -105,6 +191,16 @@ class PlantSpec(_Spec):
                     raise ValueError(f"{name} must have {n} entries to match A, got "
                                      f"{len(getattr(self, name))}")
         return self
+
+
+class DesignModelSpec(PlantSpec):
+    """The model the observer and the controller are designed on.
+
+    It takes the keys of ``plant:``; ``tau`` is the plant's.
+    """
+
+    tau: Annotated[float, _NUMBER, Field(gt=0, le=10.0, allow_inf_nan=False)] | None = Field(
+        None, description="the plant's sampling interval (may be left out)")
 
 
 def _not_subnormal(value: float) -> float:
@@ -410,6 +506,21 @@ class Scenario(_Spec):
                           Field(discriminator="kind")]
     excitation: Annotated[list[AnySegmentSpec], Field(min_length=1, max_length=10_000)]
     loop: LoopSpec = Field(LoopSpec(), description="timing of the digital loop")
+    design_model: DesignModelSpec | None = Field(
+        None, description="the model the observer and controller are designed on (default: "
+                          "the plant itself)")
+
+    @field_validator("design_model")
+    @classmethod
+    def _same_tau(cls, v, info):
+        plant = info.data.get("plant")
+        if v is not None and plant is not None and v.tau is not None and v.tau != plant.tau:
+            raise ValueError(f"tau {v.tau:g} differs from the plant's {plant.tau:g}: the loop "
+                             "has one sampling interval (leave design_model.tau out)")
+        if v is not None and v.uncertainty is not None:
+            raise ValueError("uncertainty belongs to the simulated plant, not to the design "
+                             "model")
+        return v
 
     @field_validator("controller", mode="before")
     @classmethod

@@ -25,7 +25,7 @@ import pandas as pd
 import yaml
 
 from smartbeam_cli import __version__
-from smartbeam_cli.batch import METRICS, LoopCase, simulate_product
+from smartbeam_cli.batch import METRICS
 from smartbeam_cli.errors import ScenarioError, SmartbeamError
 from smartbeam_cli.scenario import read_scenario_file, scenario_from_dict
 
@@ -268,24 +268,43 @@ def simulate_points(source: str, raw: dict, text: str | None, point_overrides: l
     fails gives a failed row; the others are unaffected. Module-level so that
     worker processes and Dask can run it.
     """
+    from smartbeam_cli.experiment import simulate_experiments, uncertain, uncertainty_draw
+
     frames: list[pd.DataFrame] = []
-    groups: dict[tuple, list[tuple[int, LoopCase]]] = {}
+    groups: dict[tuple, list] = {}  # shape -> [(point, Experiment)]
     for pid, ovr in zip(point_ids, point_overrides, strict=True):
         try:
-            c = _point_case(source, raw, text, ovr)
+            e = _point_experiment(source, raw, text, ovr)
         except SmartbeamError as exc:
             nan = np.full((len(seeds), len(METRICS)), np.nan)
             frames.append(_rows([pid] * len(seeds), np.arange(len(seeds)), seeds, nan,
                                 [f"design: {exc.reason}"] * len(seeds)))
             continue
-        groups.setdefault((c.loop.plant.n, len(c.loop.sensors), len(c.disturbance)),
-                          []).append((pid, c))
+        groups.setdefault((e.loop.plant.n, len(e.loop.sensors), len(e.disturbance)),
+                          []).append((pid, e))
     for members in groups.values():
-        cases = [c for _, c in members]
-        result = simulate_product(cases, seeds, jobs=1)
+        experiments = [e for _, e in members]
+        try:
+            result = simulate_experiments(experiments, seeds, jobs=1)
+        except SmartbeamError as exc:  # a realisation of an uncertain plant failed
+            nan = np.full((len(seeds) * len(members), len(METRICS)), np.nan)
+            frames.append(_rows(np.repeat([pid for pid, _ in members], len(seeds)),
+                                np.tile(np.arange(len(seeds)), len(members)),
+                                seeds * len(members), nan,
+                                [f"design: {exc.reason}"] * (len(seeds) * len(members))))
+            continue
+        # Each run of an uncertain plant records the natural-frequency multipliers drawn.
+        draws = {}
+        for j, e in enumerate(experiments):
+            if uncertain(e):
+                for r, seed in enumerate(seeds):
+                    for i, f in enumerate(uncertainty_draw(e.scenario.plant, seed)["frequency"]):
+                        draws.setdefault(f"plant_frequency_scale_{i + 1}", np.full(
+                            len(seeds) * len(members), np.nan))[j * len(seeds) + r] = f
         frames.append(_rows(np.repeat([pid for pid, _ in members], len(seeds)),
-                            np.tile(np.arange(len(seeds)), len(cases)), seeds * len(cases),
-                            result.metrics, result.messages, result.names))
+                            np.tile(np.arange(len(seeds)), len(members)),
+                            seeds * len(members), result.metrics, result.messages,
+                            result.names, draws))
     return pd.concat(frames, ignore_index=True)
 
 
@@ -296,25 +315,26 @@ def prepare(plan: SweepPlan) -> None:
     left to :func:`run_sweep` to report.
     """
     from smartbeam_cli.batch import prepare as prepare_loop
+    from smartbeam_cli.experiment import case
 
     try:
-        first = _point_case(plan.source, plan.raw, plan.text,
-                            plan.point_overrides(plan.points[0]))
+        first = _point_experiment(plan.source, plan.raw, plan.text,
+                                  plan.point_overrides(plan.points[0]))
     except SmartbeamError:
         return
-    prepare_loop(first)
+    prepare_loop(case(first))
 
 
-def _point_case(source: str, raw: dict, text: str | None, overrides: list[str]) -> LoopCase:
-    """The loop of one grid point: the scenario with the point's overrides, designed."""
-    from smartbeam_cli.experiment import build, case
+def _point_experiment(source: str, raw: dict, text: str | None, overrides: list[str]):
+    """One grid point: the scenario with the point's overrides, designed."""
+    from smartbeam_cli.experiment import build
 
-    return case(build(scenario_from_dict(raw, source=source, overrides=overrides, text=text),
-                      source=source))
+    return build(scenario_from_dict(raw, source=source, overrides=overrides, text=text),
+                 source=source)
 
 
 def _rows(points, realisations, seeds, metrics: np.ndarray, messages,
-          names=METRICS) -> pd.DataFrame:
+          names=METRICS, extra: dict | None = None) -> pd.DataFrame:
     """One row per run: the table's columns, built column-wise."""
     frame = pd.DataFrame({
         "point": np.asarray(points, dtype=np.int64),
@@ -325,6 +345,8 @@ def _rows(points, realisations, seeds, metrics: np.ndarray, messages,
     })
     for c, name in enumerate(names):
         frame[name] = metrics[:, c]
+    for name, values in (extra or {}).items():
+        frame[name] = values
     return frame
 
 

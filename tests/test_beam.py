@@ -1,0 +1,161 @@
+"""The finite-element smart beam (smartbeam_cli.beam) against closed forms.
+
+References: the cantilever's characteristic equation cos(bL) cosh(bL) = -1 (its roots
+solved here by scipy), Euler-Bernoulli statics (tip load, uniform moment), the composite
+section by the transformed-section method, and the full finite-element model's own
+frequency response (no modal truncation) for the reduced model.
+"""
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from smartbeam_cli.beam import Beam, Patch, assemble, bonded, modal_model
+from smartbeam_cli.errors import DesignError
+
+BARE = Beam()  # the paper's Table 1 aluminium beam
+EI = BARE.youngs_modulus * BARE.width * BARE.thickness**3 / 12
+RHO_A = BARE.density * BARE.width * BARE.thickness
+
+
+def cantilever_roots(count):
+    """The first roots b_n L of cos x cosh x + 1 = 0 (1.87510, 4.69409, 7.85476, ...)."""
+    f = lambda x: np.cos(x) * np.cosh(x) + 1  # noqa: E731
+    return np.array([brentq(f, (n + 0.5) * np.pi - 1.5, (n + 0.5) * np.pi + 1.5)
+                     for n in range(count)])
+
+
+def test_roots_are_the_textbook_ones():
+    np.testing.assert_allclose(cantilever_roots(3), [1.87510, 4.69409, 7.85476], atol=1e-5)
+
+
+def test_bare_beam_frequencies_match_the_analytic_cantilever_at_the_default_mesh():
+    analytic = cantilever_roots(3) ** 2 / (2 * np.pi * BARE.length**2) * np.sqrt(EI / RHO_A)
+    got = assemble(BARE, ()).frequencies_hz(3)
+    np.testing.assert_allclose(got, analytic, rtol=1e-3)  # the issue's 0.1 %
+    assert abs(got[0] - 4.0907) < 1e-3  # 1.8751^2 / (2 pi 0.45^2) sqrt(EI / rho A)
+
+
+def test_frequencies_converge_with_the_mesh_at_the_hermite_rate():
+    analytic = cantilever_roots(3) ** 2 / (2 * np.pi * BARE.length**2) * np.sqrt(EI / RHO_A)
+    errors = [abs(assemble(BARE, (), e).frequencies_hz(3)[2] / analytic[2] - 1)
+              for e in (4, 8, 16)]
+    # Cubic Hermite elements: the frequency error falls as h^4 (16x per halving).
+    assert errors[0] / errors[1] > 10 and errors[1] / errors[2] > 10
+    assert errors[2] < 1e-4
+
+
+def test_static_tip_deflection_under_a_tip_load():
+    fe = assemble(BARE, (), 7)
+    load = np.zeros(fe.K.shape[0])
+    load[-2] = 0.1  # N, on the tip's deflection
+    w = fe.static(load)
+    assert w[-2] == pytest.approx(0.1 * BARE.length**3 / (3 * EI), rel=1e-10)
+    assert w[-1] == pytest.approx(0.1 * BARE.length**2 / (2 * EI), rel=1e-10)  # tip slope
+
+
+def transformed_section(beam, patches):
+    """Neutral axis and E I of the beam with patches, by the transformed-section method:
+    each patch as aluminium ``E_p / E_b`` times as wide."""
+    areas, centres, own = [beam.width * beam.thickness], [0.0], [beam.thickness**2 / 12]
+    for p in patches:
+        n = p.youngs_modulus / beam.youngs_modulus
+        areas.append(n * p.width * p.thickness)
+        side = 1 if p.side == "top" else -1
+        centres.append(side * (beam.thickness + p.thickness) / 2)
+        own.append(p.thickness**2 / 12)
+    areas, centres, own = map(np.array, (areas, centres, own))
+    z_n = areas @ centres / areas.sum()
+    return z_n, beam.youngs_modulus * np.sum(areas * (own + (centres - z_n) ** 2))
+
+
+def test_an_actuator_over_the_whole_beam_bends_it_at_the_closed_form_curvature():
+    act = Patch("control", "control", 0.0, "top", length=BARE.length)
+    sense = Patch("s", "sensor", 0.0, "bottom", length=BARE.length, thickness=0.0002,
+                  youngs_modulus=60e9)  # unlike the actuator: the section is asymmetric
+    fe = assemble(BARE, (act, sense), 10)
+    z_n, ei = transformed_section(BARE, (act, sense))
+    assert z_n > 0  # the thicker, stiffer top layer lifts the neutral axis
+    z_a = (BARE.thickness + act.thickness) / 2 - z_n
+    moment = -act.youngs_modulus * act.d31 * act.width * z_a  # N m per volt
+    kappa = moment / ei
+    w = fe.static(fe.forces["control"])  # 1 V
+    assert kappa > 0  # d31 < 0: the top layer shortens, the beam bends upwards
+    assert w[-2] == pytest.approx(kappa * BARE.length**2 / 2, rel=1e-9)
+    assert w[-1] == pytest.approx(kappa * BARE.length, rel=1e-9)
+    # The sensor's open-circuit voltage under that uniform curvature:
+    # V = -g31 E_s t_s (z_s - z_n) kappa.
+    z_s = -(BARE.thickness + sense.thickness) / 2 - z_n
+    expected = -sense.g31 * sense.youngs_modulus * sense.thickness * z_s * kappa
+    assert fe.outputs["s"] @ w == pytest.approx(expected, rel=1e-9)
+
+
+def test_the_reduced_model_with_every_mode_is_the_full_model():
+    fe = assemble(elements=6)
+    modes = fe.K.shape[0]
+    modal = modal_model(fe, modes, damping=[0.01])
+    hz = np.array([3.0, 20.0, 47.0])
+    full = fe.frf(hz, "disturbance", "sensor_I", [0.01])
+    s = 2j * np.pi * hz
+    reduced = [modal.rows["sensor_I"] @ np.linalg.solve(x * np.eye(2 * modes) - modal.A,
+                                                         modal.E[:, 0]) for x in s]
+    np.testing.assert_allclose(reduced, full, rtol=1e-8)
+
+
+def _reduced_frf(modal, hz, key, sensor):
+    col = getattr(modal, key)[:, 0]
+    eye = np.eye(len(col))
+    return np.array([modal.rows[sensor] @ np.linalg.solve(2j * np.pi * f * eye - modal.A, col)
+                     for f in hz])
+
+
+@pytest.mark.parametrize("actuator, key", [("control", "B"), ("disturbance", "E")])
+@pytest.mark.parametrize("sensor", ["sensor_I", "sensor_II"])
+def test_the_truncated_model_converges_to_the_full_one_below_its_last_mode(actuator, key,
+                                                                          sensor):
+    fe = assemble()
+    hz = np.linspace(1.0, 37.0, 40)  # up to 1.5 x the second mode
+    full = fe.frf(hz, actuator, sensor, None)
+    err = {r: np.max(np.abs(_reduced_frf(modal_model(fe, r), hz, key, sensor) - full))
+           / np.max(np.abs(full)) for r in (2, 20)}
+    # A patch's moment pair bends the beam only under the patch when static, so the
+    # higher modes' static residual is a few percent of the peak response (the
+    # modal model has no feedthrough): measured 1-15 % of the peak with 2 modes,
+    # 0.1-2.8 % with 20.
+    assert err[20] < 0.03 and err[20] < err[2] < 0.2
+
+
+def test_modal_state_space_has_the_modal_eigenvalues():
+    fe = assemble()
+    modal = modal_model(fe, 3, damping=[0.02, 0.01])
+    w = 2 * np.pi * modal.frequencies_hz
+    zeta = np.array([0.02, 0.01, 0.01])  # the last ratio repeated
+    expected = np.concatenate([-zeta * w + 1j * w * np.sqrt(1 - zeta**2),
+                               -zeta * w - 1j * w * np.sqrt(1 - zeta**2)])
+    got = np.linalg.eigvals(modal.A)
+    np.testing.assert_allclose(np.sort_complex(got), np.sort_complex(expected), rtol=1e-10)
+
+
+def test_the_papers_disturbance_patch_overhangs_the_free_end():
+    dist = [p for p in assemble().patches if p.role == "disturbance"][0]
+    assert bonded(BARE, dist) == pytest.approx(0.075)  # 0.45 - 0.375, not 0.0765
+
+
+@pytest.mark.parametrize("patches, key, reason", [
+    ((Patch("a", "control", 0.5),), "plant.patches.0.position", "must lie on the beam"),
+    ((Patch("a", "control", 0.1), Patch("b", "sensor", 0.15)), "plant.patches.1.position",
+     "overlaps patch 'a' on the top side"),
+    ((Patch("a", "control", 0.1), Patch("a", "sensor", 0.2)), "plant.patches.1.name",
+     "two patches are named 'a'"),
+    ((Patch("a", "control", 0.1, thickness=0.0),), "plant.patches.0.thickness", "positive"),
+])
+def test_bad_patches_are_refused_naming_the_key(patches, key, reason):
+    with pytest.raises(DesignError) as err:
+        assemble(BARE, patches)
+    assert err.value.key == key and reason in err.value.reason
+
+
+def test_a_loop_needs_one_control_and_one_disturbance_actuator():
+    fe = assemble(BARE, (Patch("s", "sensor", 0.1, "bottom"),))
+    with pytest.raises(DesignError, match="exactly one patch with role control"):
+        modal_model(fe, 2)

@@ -1,0 +1,198 @@
+"""A finite-element beam as the plant, and a design model other than the simulated plant.
+
+Oracles: the loop with a design model equal to the plant (but in other coordinates) gives
+the loop's numbers without one; the compiled engine (its wide form, for more than
+WIDE_STATES states) meets the reference loop on a 6-mode, 3-sensor beam; the scenario's
+sensors are the beam's patches.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from smartbeam_cli import _kernel as K
+from smartbeam_cli.batch import simulate_one
+from smartbeam_cli.cli import app
+from smartbeam_cli.errors import DesignError, ScenarioError
+from smartbeam_cli.experiment import build, case, run
+from smartbeam_cli.scenario import load_scenario
+
+from .test_batch import assert_metrics_agree, assert_signals_agree, reference
+
+PAPER = "scenarios/paper/hosm_fused.yaml"
+SPILLOVER = "scenarios/physical/spillover_lqg.yaml"
+THREE_SENSORS = [
+    'plant.patches=[{name: sensor_I, role: sensor, position: 0.01, side: bottom}, '
+    '{name: sensor_II, role: sensor, position: 0.105, side: bottom}, '
+    '{name: sensor_III, role: sensor, position: 0.25, side: bottom}, '
+    '{name: control, role: control, position: 0.01}, '
+    '{name: disturbance, role: disturbance, position: 0.375}]',
+    "sensors+={name: sensor_III, variance: 2.0e-6}",
+    "observer.measurement=vector", "fusion.enabled=true", "excitation.0.duration=1",
+    "excitation.1.duration=1",
+]
+
+
+def test_a_design_model_equal_to_the_plant_changes_no_number_but_the_state_error():
+    # The plant is then simulated in its own coordinates and the observer designed in
+    # the canonical ones: the same loop, written differently.
+    plain = build(load_scenario(PAPER))
+    split = build(load_scenario(PAPER, ["design_model={canonical: true}"]))
+    assert split.loop.design is not None
+    assert not np.allclose(split.loop.plant.Phi, split.loop.design.Phi)
+    for engine in ("reference", "compiled"):
+        r1, m1 = run(plain, engine=engine)
+        r2, m2 = run(split, engine=engine)
+        np.testing.assert_allclose(r2.u, r1.u, rtol=1e-7, atol=1e-12)
+        np.testing.assert_allclose(r2.y, r1.y, rtol=1e-7, atol=1e-12)
+        np.testing.assert_allclose(r2.x_hat, r1.x_hat, rtol=1e-7, atol=1e-12)
+        assert np.isnan(m2["state_error_rms"]) and np.isfinite(m1["state_error_rms"])
+        for name, value in m1.items():
+            if name != "state_error_rms":
+                assert m2[name] == pytest.approx(value, rel=1e-6, abs=1e-12), name
+
+
+def test_compiled_meets_reference_on_a_six_mode_beam_with_three_sensors():
+    c = case(build(load_scenario(SPILLOVER, [*THREE_SENSORS, "design_model.modes=3"])))
+    assert c.loop.plant.n == 12 and c.loop.model.n == 6 and len(c.loop.sensors) == 3
+    assert 12 > K.WIDE_STATES  # this shape runs through the wide (looped) kernel
+    ref, fast = reference(c, 5), simulate_one(c, 5)
+    assert ref.x.shape == fast.x.shape == (200, 12) and fast.x_hat.shape == (200, 6)
+    assert_signals_agree(ref, fast)
+    from smartbeam_cli.metrics import compute_metrics
+
+    assert_metrics_agree(compute_metrics(ref), compute_metrics(fast))
+
+
+def test_the_wide_kernel_gives_the_unrolled_kernels_numbers(monkeypatch):
+    c = case(build(load_scenario(PAPER, ["excitation.0.duration=1", "excitation.1.duration=1"])))
+    unrolled = simulate_one(c, 3)
+    K.kernel.cache_clear()
+    monkeypatch.setattr(K, "WIDE_STATES", 0)
+    try:
+        wide = simulate_one(c, 3)
+    finally:
+        K.kernel.cache_clear()
+    assert_signals_agree(unrolled, wide, rtol=1e-12)
+
+
+def test_sensors_are_the_beams_patches():
+    sc = load_scenario(SPILLOVER)
+    loop = build(sc).loop
+    assert loop.plant.n == 12 and loop.model.n == 4
+    # Different places, different rows: sensor I (root) and II (105 mm) differ.
+    assert not np.allclose(loop.sensors.rows[0], loop.sensors.rows[1])
+    with pytest.raises(DesignError) as err:
+        build(load_scenario(SPILLOVER, ["sensors.1.name=sensor_X"]))
+    assert err.value.key == "sensors.1.name" and "sensor patches are" in err.value.reason
+    with pytest.raises(DesignError) as err:
+        build(load_scenario(SPILLOVER, ["sensors.0.row=[1, 0, 0, 0]"]))
+    assert err.value.key == "sensors.0.row"
+
+
+@pytest.mark.parametrize("overrides, key, reason", [
+    (["fusion.enabled=true"], "fusion.enabled", "same output row"),
+    (["plant.modes=21"], "plant.modes", "less than or equal to 20"),
+    (["plant.A=[[1]]", "plant.B=[1]", "plant.E=[1]", "plant.C=[1]"], "plant",
+     "model: beam builds A, B, E, C"),
+    (["design_model.tau=0.02"], "design_model", "differs from the plant's"),
+    (["plant.output=sensor_Z"], "plant.output", "no sensor patch named 'sensor_Z'"),
+    (["plant.patches=[{name: c, role: control, position: 0.6}]"], "plant.patches.0.position",
+     "must lie on the beam"),
+    (["plant.damping=[1.5]"], "plant.damping.0", "less than 1"),
+])
+def test_bad_beam_input_names_the_key(overrides, key, reason):
+    with pytest.raises((DesignError, ScenarioError)) as err:
+        build(load_scenario(SPILLOVER, overrides), source="s.yaml")
+    assert key in err.value.one_line() and reason in err.value.one_line()
+
+
+def test_model_command_reports_frequencies_and_the_papers(tmp_path):
+    r = CliRunner().invoke(app, ["model", SPILLOVER, "--json", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output)
+    plant = doc["plant"]
+    assert len(plant["frequencies_hz"]) == 6 and plant["frequencies_hz"][0] == pytest.approx(
+        4.532, abs=1e-3)
+    first = plant["paper"][0]
+    assert first["paper_hz"] == 5.5
+    assert first["difference_hz"] == pytest.approx(plant["frequencies_hz"][0] - 5.5)
+    assert set(plant["sensor_gains"]) == {"sensor_I", "sensor_II"}
+    assert len(doc["design_model"]["frequencies_hz"]) == 2
+    assert {"model.json", "modes.png", "modes.svg"} <= {
+        p.name for p in (tmp_path / "spillover_lqg").iterdir()}
+    # A bare beam: modal analysis only, matching the analytic cantilever's 4.09 Hz.
+    r = CliRunner().invoke(app, ["model", SPILLOVER, "--set", "plant.patches=[]"])
+    assert r.exit_code == 0, r.output
+    assert "mode 1: 4.091 Hz against the paper's 5.5 Hz" in r.output
+    # The paper's printed model: 5.54 and 30.39 Hz from the eigenvalues of its A.
+    r = CliRunner().invoke(app, ["model", PAPER, "--json"])
+    freqs = json.loads(r.output)["plant"]["frequencies_hz"]
+    assert freqs == pytest.approx([5.541, 30.389], abs=1e-3)
+
+
+UNCERTAIN = "scenarios/physical/uncertain_beam.yaml"
+
+
+def test_uncertainty_draws_are_reproducible_per_seed_and_lognormal():
+    from smartbeam_cli.experiment import uncertainty_draw
+
+    p = load_scenario(UNCERTAIN, ["plant.uncertainty.frequency=0.05"]).plant
+    a, b, c = uncertainty_draw(p, 3), uncertainty_draw(p, 3), uncertainty_draw(p, 4)
+    np.testing.assert_array_equal(a["frequency"], b["frequency"])
+    assert not np.allclose(a["frequency"], c["frequency"])
+    f = np.array([uncertainty_draw(p, s)["frequency"] for s in range(3000)]).ravel()
+    # Lognormal with mean 1 and standard deviation 0.05 (standard errors 0.0007, 0.0005).
+    assert f.mean() == pytest.approx(1.0, abs=0.003) and f.std() == pytest.approx(0.05, abs=0.002)
+    assert f.min() > 0
+    # A deviation of 0 draws exactly 1, and moves no other draw.
+    q = load_scenario(UNCERTAIN, ["plant.uncertainty.frequency=0.05",
+                                  "plant.uncertainty.damping=0"]).plant
+    np.testing.assert_array_equal(uncertainty_draw(q, 3)["damping"], 1.0)
+    np.testing.assert_array_equal(uncertainty_draw(q, 3)["frequency"], a["frequency"])
+
+
+def test_an_uncertain_plant_keeps_the_nominal_design_and_the_sensor_noise():
+    from smartbeam_cli.experiment import realisation
+
+    nominal = build(load_scenario(UNCERTAIN, ["plant.uncertainty=null",
+                                              "design_model={}"]))
+    uncertain = build(load_scenario(UNCERTAIN))
+    # The design is the nominal beam's, whatever the realisation.
+    np.testing.assert_array_equal(uncertain.loop.design.Phi, nominal.loop.design.Phi)
+    r0, m0 = run(nominal, seed=3, engine="reference")
+    r1, m1 = run(uncertain, seed=3, engine="reference")
+    drawn = realisation(uncertain, 3)
+    assert not np.allclose(drawn.loop.plant.Phi, nominal.loop.plant.Phi)
+    # The sensor noise is the same stream with or without the plant's draw.
+    noise0 = r0.z - r0.x @ nominal.loop.sensors.rows.T
+    noise1 = r1.z - r1.x @ drawn.loop.sensors.rows.T
+    np.testing.assert_allclose(noise1, noise0, rtol=0, atol=1e-12)
+    assert m1["output_ise"] != m0["output_ise"]
+    # Zero deviations: the nominal loop's numbers.
+    zero = build(load_scenario(UNCERTAIN, ["plant.uncertainty={}"]))
+    _, mz = run(zero, seed=3, engine="reference")
+    assert mz["output_ise"] == pytest.approx(m0["output_ise"], rel=1e-9)
+
+
+def test_a_sweep_draws_each_seeds_plant_and_records_it(tmp_path):
+    from smartbeam_cli.experiment import uncertainty_draw
+    from smartbeam_cli.sweep import plan_sweep, simulate_points
+
+    plan = plan_sweep(UNCERTAIN, ["plant.uncertainty.frequency=0,0.03"], n_seeds=2)
+    table = simulate_points(plan.source, plan.raw, plan.text,
+                            [plan.point_overrides(pt) for pt in plan.points],
+                            list(range(len(plan.points))), plan.seeds)
+    assert len(table) == 4 and (table.status == "ok").all()
+    certain, drawn = table[table.point == 0], table[table.point == 1]
+    assert drawn.plant_frequency_scale_1.nunique() == 2
+    np.testing.assert_array_equal(certain.plant_frequency_scale_1, 1.0)
+    # Each row is the compiled run of that seed's plant: the reference loop agrees.
+    sc = load_scenario(UNCERTAIN, ["plant.uncertainty.frequency=0.03"])
+    for _, row in drawn.iterrows():
+        seed = int(row.seed)
+        assert row.plant_frequency_scale_1 == uncertainty_draw(sc.plant, seed)["frequency"][0]
+        _, m = run(build(sc), seed=seed, engine="reference")
+        assert row.output_ise == pytest.approx(m["output_ise"], rel=1e-9)
