@@ -249,12 +249,21 @@ def design_spec(plant, design):
     plant's alone.
     """
     given = design.model_dump(include=design.model_fields_set)
+    if given.get("model") is None:
+        given.pop("model", None)
     if given.get("model", plant.model) != plant.model:
         base = {"tau": plant.tau}
     else:
         base = plant.model_dump(exclude_unset=True,
                                 exclude={"uncertainty", "initial_state", "state_bound"})
-    return type(plant).model_validate({**base, **given, "tau": plant.tau})
+    from pydantic import ValidationError
+
+    try:
+        return type(plant).model_validate({**base, **given, "tau": plant.tau})
+    except ValidationError as exc:  # the plant's keys and these do not fit together
+        first = exc.errors()[0]
+        where = ".".join(["design_model", *map(str, first["loc"])])
+        raise DesignError(first["msg"].removeprefix("Value error, "), key=where) from None
 
 
 def _build(sc: Scenario) -> Experiment:

@@ -201,6 +201,15 @@ class DesignModelSpec(PlantSpec):
 
     tau: Annotated[float, _NUMBER, Field(gt=0, le=10.0, allow_inf_nan=False)] | None = Field(
         None, description="the plant's sampling interval (may be left out)")
+    model: Literal["matrices", "beam"] | None = Field(
+        None, description="matrices or beam (default: the plant's; its other keys are then "
+                          "the plant's unless given here)")
+
+    @model_validator(mode="after")
+    def _all_or_none(self):
+        # Checked on the merged spec (the plant's keys overridden by these), see
+        # experiment.design_spec; only a model given here is checked on its own.
+        return self if self.model is None else PlantSpec._all_or_none(self)
 
 
 def _not_subnormal(value: float) -> float:

@@ -35,6 +35,14 @@ THREE_SENSORS = [
 ]
 
 
+def test_a_design_model_inherits_the_plants_keys():
+    loop = build(load_scenario(SPILLOVER, ["design_model={modes: 3, canonical: false}"])).loop
+    assert loop.model.n == 6 and loop.plant.n == 12  # the plant's beam, three modes
+    with pytest.raises(DesignError) as err:  # a matrices plant has no modes
+        build(load_scenario(PAPER, ["design_model={modes: 3}"]))
+    assert err.value.key == "design_model" and "belong to model: beam" in err.value.reason
+
+
 def test_a_design_model_equal_to_the_plant_changes_no_number_but_the_state_error():
     # The plant is then simulated in its own coordinates and the observer designed in
     # the canonical ones: the same loop, written differently.
@@ -102,6 +110,7 @@ def test_sensors_are_the_beams_patches():
     (["plant.patches=[{name: c, role: control, position: 0.6}]"], "plant.patches.0.position",
      "must lie on the beam"),
     (["plant.damping=[1.5]"], "plant.damping.0", "less than 1"),
+    (["design_model={model: matrices, modes: 3}"], "design_model", "modes belong to model: beam"),
 ])
 def test_bad_beam_input_names_the_key(overrides, key, reason):
     with pytest.raises((DesignError, ScenarioError)) as err:

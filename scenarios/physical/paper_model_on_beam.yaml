@@ -2,7 +2,8 @@
 # as the plant: the situation of a real experiment, where the identified model is not the
 # structure. Its sensor_I row is the printed C; the paper's identified model and the
 # physical beam differ in frequency (5.5 / 30.4 Hz against 4.53 / 24.68 Hz) and in gain
-# (`smartbeam model` prints both), and the loop shows what that costs.
+# (`smartbeam model` prints both), and the loop shows what that costs: it diverges
+# (seed 1: the control grows without bound; a real rig's amplifier would saturate).
 name: paper_model_on_beam
 description: HOSM observer + LQR designed on the paper's model, on the finite-element beam
 seed: 1

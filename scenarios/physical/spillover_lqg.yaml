@@ -3,7 +3,11 @@
 # rule, not tuned: Bryson's rule r = (y_max / u_max)^2 with this beam's open-loop peak
 # output on sensor_I (1.1 mV, scenarios/physical/beam_open_loop.yaml) and the paper's
 # 1.8 V of control. Compare with spillover_design_6_modes.yaml, the same loop designed on
-# all six modes, and beam_open_loop.yaml; `smartbeam compare` lays the three side by side.
+# all six modes (run each: the two fill the same table cells of `compare`). Measured
+# (seed 1): designed on 2 modes the loop keeps the 2- to 5-mode beams stable (+21 dB) and
+# destabilises the 6-mode one (-873 dB): mode 6, 355 Hz, lies far above the 50 Hz
+# Nyquist frequency (aliased to 45 Hz; no anti-aliasing filter is modelled). Designed on
+# all six modes: +13.9 dB.
 name: spillover_lqg
 description: LQG designed on 2 modes, on the 6-mode finite-element beam
 seed: 1
