@@ -4,7 +4,12 @@ The same per-sample sequence as the reference loop
 :func:`smartbeam_cli.engine.simulate` (measure, fuse, correct, control,
 predict, advance the plant), compiled for each loop shape by :func:`kernel`:
 ``run_lanes`` (a block of runs of one loop side by side; also records every
-signal of a single run) and ``run_blocks`` (blocks in parallel). Its products
+signal of a single run) and ``run_blocks`` (blocks in parallel). Up to
+:data:`WIDE_STATES` states the shape is a compile-time constant and the products are
+unrolled over tuples; beyond, the same source runs over arrays (one compile serves every
+size: the unrolled loop took ~100 s to compile at 12 states). The plant is read through
+its own rows and output row, the observer's model through its own (a design model other
+than the plant, :attr:`smartbeam_cli.engine.Loop.design`). Its products
 are summed left to right, where numpy's (BLAS) may group or fuse terms: the two
 agree to ~5e-13 relative on the metrics. No fused multiply-add: with it (15 %
 faster) a run's numbers depended on its place in the batch, the vector code and
