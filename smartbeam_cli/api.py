@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from smartbeam_cli.engine import SimulationResult
+from smartbeam_cli.errors import ScenarioError
 from smartbeam_cli.experiment import Experiment, build, describe, resolve_engine, warnings
 from smartbeam_cli.experiment import run as _run
 from smartbeam_cli.scenario import load_scenario, parse_yaml, scenario_from_dict
@@ -124,6 +125,8 @@ def run(scenario: ScenarioLike, seed: int | None = None, engine: str = "auto",
     """
     experiment = load(scenario, overrides)
     seed = experiment.scenario.seed if seed is None else int(seed)
+    if not 0 <= seed < 2**64:
+        raise ScenarioError(f"must be an integer in [0, 2^64), got {seed}", source="seed")
     engine = resolve_engine(experiment, engine)
     result, metrics = _run(experiment, seed, engine=engine)
     return Run(experiment, seed, engine, result, metrics, warnings(experiment, metrics))
@@ -153,7 +156,7 @@ def run_many(scenario: ScenarioLike, seeds: int | Sequence[int] = 100,
     import pandas as pd
     import yaml
 
-    from smartbeam_cli.experiment import simulate_experiments
+    from smartbeam_cli.experiment import draw_columns, simulate_experiments
     from smartbeam_cli.sweep import realisation_seeds
 
     base = load(scenario, overrides)
@@ -176,7 +179,8 @@ def run_many(scenario: ScenarioLike, seeds: int | Sequence[int] = 100,
             b = j * len(seeds) + r
             rows.append({"point": j, "seed": seed, **dict(zip(keys, values, strict=True)),
                          "failed": res.messages[b] or "",
-                         **dict(zip(res.names, res.metrics[b], strict=True))})
+                         **dict(zip(res.names, res.metrics[b], strict=True)),
+                         **draw_columns(experiments[j], seed)})
     return pd.DataFrame(rows)
 
 

@@ -9,7 +9,8 @@ Model
 -----
 - **Beam**: a cantilever clamped at ``x = 0``, two-node Hermite (cubic) elements with
   deflection ``w`` and slope ``w'`` at each node; consistent mass matrices. Nodes lie at
-  every patch edge, and between them at most ``length / elements`` apart.
+  every patch edge (edges closer than a tenth of an element merged), and between them at
+  most ``length / elements`` apart (at most 500 elements).
 - **Patched sections**: a patch (which may overhang the free end: :func:`bonded`) bonded
   on the ``top`` (``z > 0``) or ``bottom`` adds its layer to the elements it covers:
   mass per length ``sum rho_i b_i t_i`` and bending stiffness
@@ -239,6 +240,9 @@ def _check(beam: Beam, patches) -> None:
             if not (np.isfinite(value) and value > 0):
                 raise DesignError(f"must be a positive number, got {value!r}",
                                   key=f"{key}.{attr}")
+        if p.width > beam.width * (1 + 1e-12):
+            raise DesignError(f"{p.width:g} m is wider than the beam ({beam.width:g} m)",
+                              key=f"{key}.width")
         if not 0 <= p.position < beam.length:
             raise DesignError(f"must lie on the beam, 0 <= position < {beam.length:g} m, got "
                               f"{p.position:g}", key=f"{key}.position")
@@ -252,21 +256,39 @@ def _check(beam: Beam, patches) -> None:
 def bonded(beam: Beam, patch: Patch) -> float:
     """The length of ``patch`` bonded on the beam, m: a patch may overhang the free end.
 
-    The overhang neither bends nor senses, and its mass is left out. (The paper's
-    disturbance patch, 76.5 mm from 375 mm, overhangs its 450 mm beam by 1.5 mm.)
+    The overhang neither bends nor is strained: it is a rigid extension of the tip (its
+    mass and inertia are added there), and a sensor's charge comes from its bonded part
+    only while its capacitance is the whole patch's. (The paper's disturbance patch,
+    76.5 mm from 375 mm, overhangs its 450 mm beam by 1.5 mm.)
     """
     return min(patch.position + patch.length, beam.length) - patch.position
 
 
+#: Patch edges closer than this share of the element length are merged (a sliver element
+#: between them makes the eigenproblem ill-conditioned: 10 um between two edges moved the
+#: first frequency by 14 %).
+MERGE_FRACTION = 0.1
+#: Most elements: beyond ~500 the stiffness matrix's conditioning costs accuracy (the
+#: bare beam's first frequency: 2e-8 off at 60 elements, 2e-5 at 500, 2e-3 at 2000).
+MAX_ELEMENTS = 500
+
+
 def _mesh(beam: Beam, patches, elements: int) -> np.ndarray:
-    edges = {0.0, beam.length}
-    for p in patches:
-        edges |= {p.position, min(p.position + p.length, beam.length)}
-    edges = np.array(sorted(edges))
-    edges = edges[np.concatenate(([True], np.diff(edges) > 1e-9 * beam.length))]
+    """The nodes: at the patch edges, and between them at most ``length / elements`` apart.
+
+    Edges closer than MERGE_FRACTION of an element to the last one kept are merged.
+    """
     h = beam.length / elements
-    nodes = [edges[:1]]
-    for a, b in zip(edges[:-1], edges[1:], strict=True):
+    gap = MERGE_FRACTION * h
+    edges = sorted({p.position for p in patches}
+                   | {min(p.position + p.length, beam.length) for p in patches})
+    kept = [0.0]
+    for e in edges:
+        if e - kept[-1] >= gap and beam.length - e >= gap:
+            kept.append(e)
+    kept.append(beam.length)
+    nodes = [np.array(kept[:1])]
+    for a, b in zip(kept[:-1], kept[1:], strict=True):
         k = max(1, int(np.ceil((b - a) / h - 1e-9)))
         nodes.append(np.linspace(a, b, k + 1)[1:])
     return np.concatenate(nodes)
@@ -292,8 +314,9 @@ def assemble(beam: Beam | None = None, patches=None, elements: int = 60) -> FEMo
     beam = Beam() if beam is None else beam
     patches = paper_patches() if patches is None else tuple(patches)
     _check(beam, patches)
-    if elements < 1:
-        raise DesignError(f"must be at least 1, got {elements}", key="plant.elements")
+    if not 1 <= elements <= MAX_ELEMENTS:
+        raise DesignError(f"must lie in 1..{MAX_ELEMENTS}, got {elements}",
+                          key="plant.elements")
     nodes = _mesh(beam, patches, elements)
     n_dof = 2 * len(nodes)
     K, M = np.zeros((n_dof, n_dof)), np.zeros((n_dof, n_dof))
@@ -316,11 +339,25 @@ def assemble(beam: Beam | None = None, patches=None, elements: int = 60) -> FEMo
             z = (beam.thickness + p.thickness) / 2 * (1 if p.side == "top" else -1) - z_n
             slopes = np.zeros(n_dof)
             slopes[2 * e + 1], slopes[2 * e + 3] = -1.0, 1.0  # theta_right - theta_left
-            if p.role == "sensor":
+            if p.role == "sensor":  # the charge of the bonded part on the whole electrode
                 outputs[p.name] += (-p.g31 * p.youngs_modulus * p.thickness * z
-                                    / bonded(beam, p) * slopes)
+                                    / p.length * slopes)
             else:
                 forces[p.name] += -p.youngs_modulus * p.d31 * p.width * z * slopes
+    mids = (nodes[:-1] + nodes[1:]) / 2
+    for i, p in enumerate(patches):
+        if not np.any((p.position < mids) & (mids < p.position + p.length)):
+            raise DesignError(f"the patch covers no element: {bonded(beam, p):g} m bonded is "
+                              f"shorter than the mesh resolves ({MERGE_FRACTION:g} x "
+                              f"{beam.length / elements:g} m); raise plant.elements",
+                              key=f"plant.patches.{i}.length")
+        overhang = p.position + p.length - beam.length
+        if overhang > 0:
+            # The overhang is a rigid extension of the tip: its mass, the moment of its
+            # mass about the tip and its moment of inertia, on the tip's w and w'.
+            m = p.density * p.width * p.thickness * overhang
+            tip = slice(n_dof - 2, n_dof)
+            M[tip, tip] += m * np.array([[1.0, overhang / 2], [overhang / 2, overhang**2 / 3]])
     free = slice(2, n_dof)  # the clamp: w = w' = 0 at node 0
     return FEModel(nodes, K[free, free], M[free, free],
                    {k: v[free] for k, v in forces.items()},

@@ -553,9 +553,14 @@ def reproduce(
     hardware_scenarios: Annotated[Path | None, typer.Option(
         "--hardware-scenarios", help="Folder of the hardware conditions (default: hardware/ "
         "beside --scenarios).", show_default=False)] = None,
+    physical: Annotated[bool, typer.Option("--physical/--no-physical", help="Run the "
+                                           "physical-beam scenarios.")] = True,
+    physical_scenarios: Annotated[Path | None, typer.Option(
+        "--physical-scenarios", help="Folder of the physical-beam scenarios (default: "
+        "physical/ beside --scenarios).", show_default=False)] = None,
     hardware_seeds: Annotated[int, typer.Option(
         "--hardware-seeds", min=2, max=100_000, help="Realisations per case and hardware "
-        "condition.")] = 200,
+        "condition, and per physical-beam scenario.")] = 200,
 ) -> None:
     """Reproduce the paper: Tables 3-5 with CIs over seeds, claims, noise study, REPORT.md."""
     from smartbeam_cli.atomic import check_replaceable
@@ -573,7 +578,8 @@ def reproduce(
     command = (f"smartbeam reproduce --seeds {seeds} --noise-seeds {noise_seeds} "
                f"--amplitude-seeds {amplitude_seeds}" + ("" if frf else " --no-frf")
                + ("" if beyond else " --no-beyond")
-               + (f" --hardware-seeds {hardware_seeds}" if hardware else " --no-hardware"))
+               + (f" --hardware-seeds {hardware_seeds}" if hardware else " --no-hardware")
+               + ("" if physical else " --no-physical"))
     try:
         # Before minutes of work: is --out a folder reproduce may replace, is there memory?
         check_replaceable(out, REPRODUCTION_FILES, REPRODUCTION_ANCHORS)
@@ -581,7 +587,7 @@ def reproduce(
 
         # ~25 metrics of 8 bytes a run, held about four times (batch, per case, tables).
         runs = ((7 + 16 * beyond) * seeds + 6 * 25 * noise_seeds + 6 * 25 * 9 * amplitude_seeds
-                + 6 * 8 * hardware_seeds * hardware)
+                + 6 * 8 * hardware_seeds * hardware + 10 * hardware_seeds * physical)
         check_memory(400 * 2**20 + runs * 25 * 8 * 4,
                      f"a reproduction of {runs:,} runs", source="reproduce")
         from rich.progress import (
@@ -608,7 +614,10 @@ def reproduce(
                               if beyond else None,
                               hardware=(hardware_scenarios or scenarios.parent / "hardware")
                               if hardware else None,
-                              hardware_seeds=min(hardware_seeds, seeds), progress=progress)
+                              hardware_seeds=min(hardware_seeds, seeds),
+                              physical=(physical_scenarios or scenarios.parent / "physical")
+                              if physical else None,
+                              physical_seeds=min(hardware_seeds, seeds), progress=progress)
         with console.status("writing tables, figures and REPORT.md"):
             names = write_reproduction(study, out, command, with_figures=figures)
     except SmartbeamError as exc:
@@ -766,14 +775,14 @@ def model(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False,
               "--out", help="Also write model.json and the mode-shape figure modes.png/svg "
               "to OUT/<name>/.", show_default=False)] = None) -> None:
     """Modal analysis of the plant (and the design model): frequencies, damping, gains."""
-    from smartbeam_cli.experiment import fe_model, model_report
+    from smartbeam_cli.experiment import design_spec, fe_model, model_report
     from smartbeam_cli.scenario import load_scenario
 
     try:
         sc = load_scenario(scenario, set_)
         report = {"scenario": sc.name, "plant": model_report(sc.plant)}
         if sc.design_model is not None:
-            report["design_model"] = model_report(sc.design_model)
+            report["design_model"] = model_report(design_spec(sc.plant, sc.design_model))
         files = None
         if out is not None:
             from smartbeam_cli.atomic import write_folder_atomically
@@ -806,10 +815,13 @@ def model(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False,
         for name in gains:
             table.add_column(name, justify="right")
         for i, f in enumerate(r["frequencies_hz"]):
-            table.add_row(str(i + 1), f"{f:.4g}", f"{r['damping'][i]:.4g}",
-                          *(f"{g[i]:.4g}" for g in gains.values()))
+            table.add_row(str(i + 1), f"{f:.4g}", f"{r['damping'][i]:.3g}",
+                          *(f"{g[i]:.3g}" for g in gains.values()))
+        if gains:
+            table.caption = ("gains of the mass-normalised modes: actuators N/(V sqrt(kg)), "
+                             "sensors V/(m sqrt(kg))")
         console.print(table)
-        for row in r["paper"]:
+        for row in r.get("paper", []):
             console.print(f"mode {row['mode']}: {row['smartbeam_hz']:.3f} Hz against the paper's "
                           f"{row['paper_hz']} Hz ({row['difference_hz']:+.3f} Hz, "
                           f"{row['difference_percent']:+.1f} %)", highlight=False)

@@ -129,6 +129,10 @@ def realisation(experiment: Experiment, seed: int) -> Experiment:
     draw = uncertainty_draw(p, seed)
     with _designing("plant.uncertainty"):
         continuous, rows = continuous_model(p, scale=draw)
+        # y is the beam's true output: what its output patch reads with its nominal gain
+        # (the sensors, sensor_I among them, read with their drawn gains).
+        true_output = continuous_model(p, scale={**draw, "sensor_gain": {}})[0].C
+        continuous = ContinuousPlant(continuous.A, continuous.B, continuous.E, true_output)
         plant = continuous.discretize(p.tau, cache=False)  # modal coordinates, T = I
     loop = experiment.loop
     sensors = SensorArray([dataclasses.replace(s, row=rows[s.name])
@@ -160,8 +164,37 @@ def simulate_experiments(experiments, seeds, jobs: int | None = None):
         else:
             index += [len(cases)] * len(seeds)
             cases.append(case(e))
-    return simulate_batch(cases, seeds * len(experiments), np.asarray(index, dtype=np.int64),
-                          jobs=jobs)
+    result = simulate_batch(cases, seeds * len(experiments),
+                            np.asarray(index, dtype=np.int64), jobs=jobs)
+    # A run whose signals stayed finite but whose sums of squares overflowed a double
+    # failed, as `smartbeam run` says (experiment.run); the batch leaves them infinite.
+    for name in ("output_ise", "observer_ise", "innovation_ise"):
+        column = result.metrics[:, result.names.index(name)]
+        for b in np.flatnonzero(np.isinf(column)):
+            if result.messages[b] is None:
+                result.messages[b] = (f"{name} overflowed: the loop diverges (scale the drive "
+                                      "or the initial state down)")
+    return result
+
+
+def draw_columns(experiment: Experiment, seed: int) -> dict[str, float]:
+    """The modal multipliers of realisation ``seed``, one named value each ({} if certain).
+
+    ``plant_frequency_scale_<mode>``, ``plant_damping_scale_<mode>``,
+    ``plant_actuator_gain_scale_<patch>_<mode>``, ``plant_sensor_gain_scale_<patch>_<mode>``
+    (modes from 1): what a sweep row records of the plant it simulated.
+    """
+    if not uncertain(experiment):
+        return {}
+    draw = uncertainty_draw(experiment.scenario.plant, seed)
+    out = {}
+    for kind in ("frequency", "damping"):
+        out.update({f"plant_{kind}_scale_{i + 1}": float(v) for i, v in enumerate(draw[kind])})
+    for kind in ("actuator_gain", "sensor_gain"):
+        for name, values in draw[kind].items():
+            out.update({f"plant_{kind}_scale_{name}_{i + 1}": float(v)
+                        for i, v in enumerate(values)})
+    return out
 
 
 def fe_model(p) -> FEModel:
@@ -545,20 +578,30 @@ def model_report(spec) -> dict:
     """Modal analysis of a plant spec (``smartbeam model``), without designing anything.
 
     For ``model: beam``: the finite-element model's natural frequencies, the damping,
-    each mode's actuator and sensor gains (mass-normalised modes), and the first two
-    frequencies beside the paper's Table 1 (5.5 and 30.4 Hz); a beam without the
-    actuators a loop needs (a bare beam) gives the frequencies only. For ``model:
-    matrices``: the frequencies and damping of the eigenvalues of ``A``.
+    each mode's actuator and sensor gains (mass-normalised modes: modal force per volt,
+    N/(V sqrt(kg)), and volts per unit of modal coordinate, V/(m sqrt(kg))); a beam
+    without the actuators a loop needs (a bare beam) gives the frequencies only. For
+    ``model: matrices``: the frequencies and damping of the eigenvalues of ``A``. For the
+    paper's beam (its printed model, or the default geometry), ``paper`` sets the kept
+    modes' frequencies beside Table 1's 5.5 and 30.4 Hz.
+
+    Raises
+    ------
+    DesignError
+        More modes than the mesh's degrees of freedom, a bad patch.
     """
     from smartbeam_cli.beam import PAPER_FREQUENCIES_HZ, damping_ratios
+    from smartbeam_cli.scenario import PAPER_PATCHES, BeamSpec
 
     out: dict = {"model": spec.model}
     if spec.model == "beam":
         fe = fe_model(spec)
-        count = min(spec.modes, fe.K.shape[0])
-        freqs = fe.frequencies_hz(max(count, 2))
-        out.update(elements=len(fe.nodes) - 1, modes=count,
-                   frequencies_hz=freqs[:count].tolist(),
+        if spec.modes > fe.K.shape[0]:
+            raise DesignError(f"must lie in 1..{fe.K.shape[0]} (the mesh's degrees of "
+                              f"freedom), got {spec.modes}", key="plant.modes")
+        count = spec.modes
+        freqs = fe.frequencies_hz(count)
+        out.update(elements=len(fe.nodes) - 1, modes=count, frequencies_hz=freqs.tolist(),
                    damping=damping_ratios(spec.damping, count).tolist())
         roles = [p.role for p in fe.patches]
         if roles.count("control") == 1 and roles.count("disturbance") == 1:
@@ -567,6 +610,7 @@ def model_report(spec) -> dict:
             out["sensor_gains"] = {k: v.tolist() for k, v in modal.sensor_gains.items()}
         out["patches"] = [{"name": p.name, "role": p.role, "position": p.position,
                            "side": p.side, "length": p.length} for p in fe.patches]
+        papers = spec.beam == BeamSpec() and list(spec.patches) == list(PAPER_PATCHES)
     else:
         A = continuous_model(spec)[0].A
         lam = np.linalg.eigvals(A)
@@ -575,10 +619,12 @@ def model_report(spec) -> dict:
         freqs = np.array([abs(v) / (2 * np.pi) for v in pairs])
         out.update(modes=len(pairs), frequencies_hz=freqs.tolist(),
                    damping=[float(-v.real / abs(v)) for v in pairs])
-    out["paper"] = [{"mode": i + 1, "paper_hz": paper, "smartbeam_hz": float(freqs[i]),
-                     "difference_hz": float(freqs[i] - paper),
-                     "difference_percent": float(100 * (freqs[i] / paper - 1))}
-                    for i, paper in enumerate(PAPER_FREQUENCIES_HZ) if i < len(freqs)]
+        papers = spec.A is None
+    if papers:
+        out["paper"] = [{"mode": i + 1, "paper_hz": paper, "smartbeam_hz": float(freqs[i]),
+                         "difference_hz": float(freqs[i] - paper),
+                         "difference_percent": float(100 * (freqs[i] / paper - 1))}
+                        for i, paper in enumerate(PAPER_FREQUENCIES_HZ) if i < len(freqs)]
     return out
 
 

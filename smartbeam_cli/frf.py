@@ -125,11 +125,14 @@ def linear_loop(loop: Loop) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     n, no = p.n, obs.n_state
     G_u, E = p.Gamma[:, 0], p.E_d[:, 0]
     source = loop.observer_input
-    Hm = source.rows if source.vector else source.row[None, :]
+    # What the observer reads of the plant: the sensors' rows in the plant's coordinates
+    # (the observer's own rows, source.row(s), are the design model's).
+    rows = loop.sensors.rows
+    Hm = rows if source.vector else (np.asarray(source.weights) @ rows)[None, :]
     Pw = np.eye(no) - obs.M @ obs.H
     Px = obs.M @ Hm
     Kw = np.zeros(no)
-    Kw[:n] = ctrl.F
+    Kw[:loop.model.n] = ctrl.F
     g_d = 0.0
     if ctrl.feedforward == "estimated":
         Kw = Kw + ctrl.d_gain * obs.Dff

@@ -32,6 +32,7 @@ from smartbeam_cli.reproduce import (
     hardware_table,
     holding_ranges,
     noise_summary,
+    physical_table,
     shipped_scale,
     tables,
 )
@@ -256,6 +257,7 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
         *_attenuation_section(study),
         *(_beyond_section(study) if study.beyond else []),
         *(_hardware_section(study) if study.hardware else []),
+        *(_physical_section(study) if study.physical else []),
         *(_amplitude_section(study, amp) if amp is not None else []),
         *(_frf_section(study) if study.frf else []),
         "## Noise level",
@@ -449,6 +451,30 @@ def _beyond_section(study: Study) -> list[str]:
     return out
 
 
+def _physical_section(study: Study) -> list[str]:
+    table = physical_table(study)
+    n = len(study.physical_seeds)
+    out = ["## The physical beam: finite elements, a design model, uncertainty (not in the "
+           "paper)", "",
+           "Each scenario of scenarios/physical/: the paper's beam and patches as a "
+           "finite-element model (`smartbeam model`: 4.51 and 24.60 Hz against the paper's "
+           f"5.5 and 30.4 Hz), over the tables' first {n} realisations; an uncertain plant "
+           "is drawn anew for each. Medians (some realisations may diverge); every column: "
+           "physical.csv. docs/paper-notes.md discusses them.", "",
+           "| scenario | observer + controller | plant | designed on | attenuation (median, "
+           "10th percentile) | worse than open loop | failed | peak control |",
+           "|---|---|---|---|---:|---:|---:|---:|"]
+    for r in table.itertuples():
+        plant = r.plant + (", uncertain" if r.uncertain else "")
+        out.append(f"| {r.scenario} | {r.observer} + {r.controller} | {plant} | "
+                   f"{r.design_model} | {_db(r.attenuation_db_median)}, "
+                   f"{_db(r.attenuation_db_p10)} | {_pct(r.fraction_worse_than_open_loop)} | "
+                   f"{_pct(r.fraction_failed)} | {_fmt(r.max_abs_control_median)} V |")
+    out += [""] + [f"- `{name}`: {sc.description}"
+                   for name, sc in study.physical_scenarios.items()] + [""]
+    return out
+
+
 def _hardware_section(study: Study) -> list[str]:
     table = hardware_table(study)
     n = len(study.hardware_seeds)
@@ -599,6 +625,8 @@ def write_reproduction(study: Study, out: Path, command: str,
                                                                         float_format="%.10g")
     if study.hardware:
         files["hardware.csv"] = hardware_table(study).to_csv(index=False, float_format="%.10g")
+    if study.physical:
+        files["physical.csv"] = physical_table(study).to_csv(index=False, float_format="%.10g")
     if study.frf:
         files["frf_cases.csv"] = frf_table(study).to_csv(index=False, float_format="%.10g")
         files["frf_modes.csv"] = frf_modes(study).to_csv(index=False, float_format="%.10g")

@@ -105,6 +105,12 @@ class Study:
     hardware: dict = field(default_factory=dict)
     hardware_seeds: list = field(default_factory=list)
     hardware_scenarios: dict = field(default_factory=dict)
+    #: "The physical beam": scenario name -> {metric: ndarray over ``physical_seeds``}
+    #: (an uncertain plant drawn anew for each), and the runs' failure messages.
+    physical: dict = field(default_factory=dict)
+    physical_seeds: list = field(default_factory=list)
+    physical_scenarios: dict = field(default_factory=dict)
+    physical_failed: dict = field(default_factory=dict)
 
 
 def _baseline_key(sc: Scenario) -> tuple:
@@ -129,6 +135,20 @@ def _load_baselines(folder: Path) -> dict:
     if missing:
         raise ScenarioError(f"missing the baselines (observer, measurement, controller) "
                             f"{missing}", source=str(folder))
+    return found
+
+
+def _load_physical(folder: Path) -> dict:
+    """The physical-beam scenarios of ``folder`` (scenarios/physical), keyed by name."""
+    if not folder.is_dir():
+        raise ScenarioError("no such folder (run from a smartbeam checkout, or pass "
+                            "--physical-scenarios)", source=str(folder))
+    found = {}
+    for path in sorted(folder.glob("*.yaml")):
+        sc = load_scenario(path)
+        found[sc.name] = (sc, path)
+    if not found:
+        raise ScenarioError("holds no scenario", source=str(folder))
     return found
 
 
@@ -222,7 +242,8 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
               noise_scales=NOISE_SCALES, seed: int | None = None, amplitude_seeds: int = 0,
               amplitudes=AMPLITUDES, with_frf: bool = False, frf_points: int = 80,
               baselines: Path | None = None, hardware: Path | None = None,
-              hardware_seeds: int = 200, progress=None) -> Study:
+              hardware_seeds: int = 200, physical: Path | None = None,
+              physical_seeds: int = 200, progress=None) -> Study:
     """Simulate everything a reproduction reports.
 
     Parameters
@@ -252,13 +273,17 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     hardware : Path, optional
         The hardware conditions (``scenarios/hardware``): the six cases under each one,
         over the tables' first ``hardware_seeds`` realisations ("Real hardware").
+    physical, physical_seeds : Path, int, optional
+        The physical-beam scenarios (``scenarios/physical``), each over the tables' first
+        ``physical_seeds`` realisations, an uncertain plant drawn anew for each ("The
+        physical beam").
     progress : callable, optional
         Called as ``progress(label, done, total)`` when each stage starts (``done``
         stages of ``total`` finished), and once more with ``done == total`` at the end.
     """
     labels = _stages(n_seeds, noise_seeds, len(noise_scales), amplitude_seeds, len(amplitudes),
                      baselines is not None, hardware is not None, min(hardware_seeds, n_seeds),
-                     with_frf, frf_points)
+                     with_frf, frf_points, physical is not None, min(physical_seeds, n_seeds))
     stages, n_stages, done = iter(labels), len(labels), 0
 
     def stage():
@@ -350,6 +375,9 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
                 b = (c_i * len(study_keys) + j) * n_h
                 study.hardware[name][k] = {mt: hres.metrics[b:b + n_h, col]
                                            for col, mt in enumerate(hres.names)}
+    if physical is not None:
+        stage()
+        _physical_study(study, _load_physical(physical), seeds[:physical_seeds])
     if with_frf:
         stage()
         from smartbeam_cli.frf import measure
@@ -363,8 +391,22 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     return study
 
 
+def _physical_study(study: Study, scenarios: dict, seeds: list) -> None:
+    """Fill the study's physical-beam part: each scenario over ``seeds``."""
+    from smartbeam_cli.experiment import simulate_experiments
+
+    study.physical_seeds = list(seeds)
+    for name, (sc, path) in scenarios.items():
+        experiment = build(sc, source=str(path))
+        res = simulate_experiments([experiment], seeds)
+        study.physical_scenarios[name] = sc
+        study.physical[name] = {mt: res.metrics[:, c] for c, mt in enumerate(res.names)}
+        study.physical_failed[name] = [m for m in res.messages if m]
+
+
 def _stages(n_seeds, noise_seeds, n_scales, amplitude_seeds, n_amplitudes, beyond, hardware,
-            hardware_seeds, with_frf, frf_points) -> list[str]:
+            hardware_seeds, with_frf, frf_points, physical=False,
+            physical_seeds=0) -> list[str]:
     """The labels of :func:`run_study`'s stages, in order, each with its size."""
     out = [f"Tables 3-5: 7 cases x {n_seeds:,} realisations",
            f"noise study: 6 cases x {n_scales} noise levels x {noise_seeds:,} realisations"]
@@ -376,6 +418,8 @@ def _stages(n_seeds, noise_seeds, n_scales, amplitude_seeds, n_amplitudes, beyon
                    "realisations")
     if hardware:
         out.append(f"real hardware: 6 cases x each condition x {hardware_seeds:,} realisations")
+    if physical:
+        out.append(f"physical beam: each scenario x {physical_seeds:,} realisations")
     if with_frf:
         out.append(f"frequency responses: 6 cases x {frf_points} frequencies (stepped sine)")
     return out
@@ -791,3 +835,36 @@ __all__ = ["AMPLITUDES", "BEYOND_CONTROLLERS", "BEYOND_OBSERVERS", "CLAIMS", "PA
            "beyond_table", "beyond_winners", "beyond_wins", "evaluate_claims",
            "geometric_mean_ratio", "holding_ranges", "noise_summary", "run_study",
            "shipped_scale", "tables", "verdict"]
+
+
+def physical_table(study: Study) -> pd.DataFrame:
+    """Per physical-beam scenario: its plant and design model, and the loop's outcome.
+
+    Medians over the realisations (robust where some diverge), the 10th percentile of
+    the attenuation, the share of realisations worse than the open loop and the share
+    that failed (a signal non-finite, or its sum of squares overflowing).
+    """
+    rows = []
+    for name, m in study.physical.items():
+        sc = study.physical_scenarios[name]
+        p, dm = sc.plant, sc.design_model
+        att = m["attenuation_db"]
+        n = len(att)
+        rows.append({
+            "scenario": name, "observer": sc.observer.kind, "controller": sc.controller.kind,
+            "plant": f"{p.model}" + (f", {p.modes} modes" if p.model == "beam" else ""),
+            "design_model": ("the nominal plant" if p.model == "beam" and p.uncertainty
+                             else "the plant") if dm is None else (
+                "the paper's printed model" if dm.model == "matrices" else
+                f"beam, {dm.modes if 'modes' in dm.model_fields_set else p.modes} modes"),
+            "uncertain": p.model == "beam" and p.uncertainty is not None,
+            "attenuation_db_median": float(np.nanmedian(att)) if np.isfinite(att).any()
+            else np.nan,
+            "attenuation_db_p10": float(np.nanpercentile(att, 10)) if np.isfinite(att).any()
+            else np.nan,
+            "fraction_worse_than_open_loop": float(np.mean(att < 0)),
+            "fraction_failed": len(study.physical_failed.get(name, [])) / n if n else np.nan,
+            "max_abs_control_median": float(np.nanmedian(m["max_abs_control"]))
+            if np.isfinite(m["max_abs_control"]).any() else np.nan,
+        })
+    return pd.DataFrame(rows)

@@ -149,10 +149,11 @@ class PlantSpec(_Spec):
                        Field(min_length=1, max_length=64)] | None = Field(
         None, description="model: beam: modal damping ratios, the last repeated (default: "
                           "the paper model's 0.0204, 0.0020)")
-    elements: Annotated[int, _NUMBER, Field(strict=True, ge=1, le=2000)] = Field(
+    elements: Annotated[int, _NUMBER, Field(strict=True, ge=1, le=500)] = Field(
         60, description="model: beam: mesh density, nodes at most length / elements apart")
-    output: StrictStr | None = Field(None, description="model: beam: the sensor patch whose "
-                                                       "voltage is y (default: the first)")
+    output: Annotated[StrictStr, Field(min_length=1)] | None = Field(
+        None, description="model: beam: the sensor patch whose voltage is y (default: the "
+                          "first)")
     uncertainty: UncertaintySpec | None = Field(
         None, description="model: beam: modal parameters drawn per realisation (simulated "
                           "plant only)")
@@ -207,6 +208,11 @@ class DesignModelSpec(PlantSpec):
 
     @model_validator(mode="after")
     def _all_or_none(self):
+        own = [k for k in ("initial_state", "state_bound", "uncertainty")
+               if getattr(self, k) is not None]
+        if own:
+            raise ValueError(f"{', '.join(own)} belong to the simulated plant (plant:), not "
+                             "to the design model")
         # Checked on the merged spec (the plant's keys overridden by these), see
         # experiment.design_spec; only a model given here is checked on its own.
         return self if self.model is None else PlantSpec._all_or_none(self)
@@ -526,9 +532,6 @@ class Scenario(_Spec):
         if v is not None and plant is not None and v.tau is not None and v.tau != plant.tau:
             raise ValueError(f"tau {v.tau:g} differs from the plant's {plant.tau:g}: the loop "
                              "has one sampling interval (leave design_model.tau out)")
-        if v is not None and v.uncertainty is not None:
-            raise ValueError("uncertainty belongs to the simulated plant, not to the design "
-                             "model")
         return v
 
     @field_validator("controller", mode="before")

@@ -268,7 +268,7 @@ def simulate_points(source: str, raw: dict, text: str | None, point_overrides: l
     fails gives a failed row; the others are unaffected. Module-level so that
     worker processes and Dask can run it.
     """
-    from smartbeam_cli.experiment import simulate_experiments, uncertain, uncertainty_draw
+    from smartbeam_cli.experiment import draw_columns, simulate_experiments
 
     frames: list[pd.DataFrame] = []
     groups: dict[tuple, list] = {}  # shape -> [(point, Experiment)]
@@ -293,14 +293,13 @@ def simulate_points(source: str, raw: dict, text: str | None, point_overrides: l
                                 seeds * len(members), nan,
                                 [f"design: {exc.reason}"] * (len(seeds) * len(members))))
             continue
-        # Each run of an uncertain plant records the natural-frequency multipliers drawn.
-        draws = {}
+        # Each run of an uncertain plant records the modal multipliers drawn for it.
+        draws: dict[str, np.ndarray] = {}
         for j, e in enumerate(experiments):
-            if uncertain(e):
-                for r, seed in enumerate(seeds):
-                    for i, f in enumerate(uncertainty_draw(e.scenario.plant, seed)["frequency"]):
-                        draws.setdefault(f"plant_frequency_scale_{i + 1}", np.full(
-                            len(seeds) * len(members), np.nan))[j * len(seeds) + r] = f
+            for r, seed in enumerate(seeds):
+                for name, value in draw_columns(e, seed).items():
+                    draws.setdefault(name, np.full(len(seeds) * len(members), np.nan))[
+                        j * len(seeds) + r] = value
         frames.append(_rows(np.repeat([pid for pid, _ in members], len(seeds)),
                             np.tile(np.arange(len(seeds)), len(members)),
                             seeds * len(members), result.metrics, result.messages,

@@ -121,8 +121,8 @@ def test_the_truncated_model_converges_to_the_full_one_below_its_last_mode(actua
     # A patch's moment pair bends the beam only under the patch when static, so the
     # higher modes' static residual is a few percent of the peak response (the
     # modal model has no feedthrough): measured 1-15 % of the peak with 2 modes,
-    # 0.1-2.8 % with 20.
-    assert err[20] < 0.03 and err[20] < err[2] < 0.2
+    # 0.1-3.1 % with 20.
+    assert err[20] < 0.04 and err[20] < err[2] < 0.2
 
 
 def test_modal_state_space_has_the_modal_eigenvalues():
@@ -159,3 +159,49 @@ def test_a_loop_needs_one_control_and_one_disturbance_actuator():
     fe = assemble(BARE, (Patch("s", "sensor", 0.1, "bottom"),))
     with pytest.raises(DesignError, match="exactly one patch with role control"):
         modal_model(fe, 2)
+
+
+def test_patch_edges_a_sliver_apart_are_merged_not_meshed():
+    def first_two(gap):
+        ps = (Patch("sensor_I", "sensor", 0.01, "bottom"),
+              Patch("sensor_II", "sensor", 0.0865 + gap, "bottom"),
+              Patch("control", "control", 0.01), Patch("disturbance", "disturbance", 0.375))
+        return assemble(patches=ps).frequencies_hz(2)
+
+    touching = first_two(0.0)
+    # 10 um, 1 um and 0.1 um apart: before merging, a sliver element moved f1 by 14-100 %.
+    for gap in (1e-5, 1e-6, 1e-7):
+        np.testing.assert_allclose(first_two(gap), touching, rtol=1e-3)
+
+
+def test_a_patch_the_mesh_cannot_resolve_and_one_wider_than_the_beam_are_refused():
+    with pytest.raises(DesignError, match="covers no element") as err:
+        assemble(BARE, (Patch("s", "sensor", 0.2, "bottom", length=1e-5),))
+    assert err.value.key == "plant.patches.0.length"
+    with pytest.raises(DesignError, match="wider than the beam") as err:
+        assemble(BARE, (Patch("s", "sensor", 0.2, "bottom", width=0.02),))
+    assert err.value.key == "plant.patches.0.width"
+    with pytest.raises(DesignError, match="must lie in 1..500"):
+        assemble(BARE, (), 501)
+
+
+def test_an_overhang_is_a_rigid_tip_extension_and_senses_on_its_whole_capacitance():
+    # A 50 mm sensor from 0.44 m: 10 mm bonded, 40 mm beyond the 0.45 m tip.
+    over = Patch("s", "sensor", 0.44, "bottom", length=0.05)
+    fe = assemble(BARE, (over,), 45)
+    load = np.zeros(fe.K.shape[0])
+    load[-2] = 1.0  # 1 N at the tip: the bonded part's curvature is that of the tip region
+    w = fe.static(load)
+    z_n, _ = transformed_section(BARE, (over,))
+    z_s = -(BARE.thickness + over.thickness) / 2 - z_n
+    # kappa = w'' = M / EI with M(x) = (L - x) N: its mean over the bonded 10 mm is the
+    # slope change over it divided by 10 mm; the voltage divides the charge by 50 mm.
+    theta = np.concatenate(([0.0], w[1::2]))
+    i = int(np.argmin(np.abs(fe.nodes - 0.44)))
+    charge_term = -over.g31 * over.youngs_modulus * over.thickness * z_s * (theta[-1] - theta[i])
+    assert fe.outputs["s"] @ w == pytest.approx(charge_term / 0.05, rel=1e-9)
+    # The overhang's mass m at the tip, its first and second moments about the tip.
+    m = over.density * over.width * over.thickness * 0.04
+    bare = assemble(BARE, (Patch("s", "sensor", 0.44, "bottom", length=0.01),), 45)
+    np.testing.assert_allclose(fe.M[-2:, -2:] - bare.M[-2:, -2:],
+                               m * np.array([[1, 0.02], [0.02, 0.04**2 / 3]]), rtol=1e-12)

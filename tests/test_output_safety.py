@@ -431,7 +431,7 @@ def test_reproduce_killed_while_writing_keeps_the_older_reproduction(tmp_path):
     args = ["reproduce", "--out", tmp_path / "paper", "--scenarios", SCENARIOS / "paper",
             "--open-loop", SCENARIOS / "open_loop.yaml", "--seeds", "4", "--noise-seeds", "2",
             # What is killed is the writing: the studies beyond the tables only add time.
-            "--amplitude-seeds", "0", "--no-frf", "--no-beyond", "--no-hardware",
+            "--amplitude-seeds", "0", "--no-frf", "--no-beyond", "--no-hardware", "--no-physical",
             "--no-figures"]
     assert invoke(*args).exit_code == 0
     before = snapshot(tmp_path / "paper")

@@ -7,6 +7,7 @@ sensors are the beam's patches.
 """
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,6 +112,9 @@ def test_sensors_are_the_beams_patches():
      "must lie on the beam"),
     (["plant.damping=[1.5]"], "plant.damping.0", "less than 1"),
     (["design_model={model: matrices, modes: 3}"], "design_model", "modes belong to model: beam"),
+    (["design_model.initial_state=[0.1, 0, 0, 0]"], "design_model",
+     "initial_state belong to the simulated plant"),
+    (["plant.output=''"], "plant.output", "at least 1 character"),
 ])
 def test_bad_beam_input_names_the_key(overrides, key, reason):
     with pytest.raises((DesignError, ScenarioError)) as err:
@@ -124,7 +128,7 @@ def test_model_command_reports_frequencies_and_the_papers(tmp_path):
     doc = json.loads(r.output)
     plant = doc["plant"]
     assert len(plant["frequencies_hz"]) == 6 and plant["frequencies_hz"][0] == pytest.approx(
-        4.532, abs=1e-3)
+        4.506, abs=1e-3)
     first = plant["paper"][0]
     assert first["paper_hz"] == 5.5
     assert first["difference_hz"] == pytest.approx(plant["frequencies_hz"][0] - 5.5)
@@ -132,10 +136,17 @@ def test_model_command_reports_frequencies_and_the_papers(tmp_path):
     assert len(doc["design_model"]["frequencies_hz"]) == 2
     assert {"model.json", "modes.png", "modes.svg"} <= {
         p.name for p in (tmp_path / "spillover_lqg").iterdir()}
-    # A bare beam: modal analysis only, matching the analytic cantilever's 4.09 Hz.
-    r = CliRunner().invoke(app, ["model", SPILLOVER, "--set", "plant.patches=[]"])
+    # A bare beam: modal analysis only, the analytic cantilever's 4.09 Hz, and no
+    # comparison with the paper's patched beam.
+    r = CliRunner().invoke(app, ["model", SPILLOVER, "--set", "plant.patches=[]", "--json"])
     assert r.exit_code == 0, r.output
-    assert "mode 1: 4.091 Hz against the paper's 5.5 Hz" in r.output
+    bare = json.loads(r.output)["plant"]
+    assert bare["frequencies_hz"][0] == pytest.approx(4.0907, abs=1e-4)
+    assert "paper" not in bare and "sensor_gains" not in bare
+    # More modes than the mesh has degrees of freedom: refused, as a run refuses them.
+    r = CliRunner().invoke(app, ["model", SPILLOVER, "--set", "plant.elements=1",
+                                 "--set", "plant.modes=20"])
+    assert r.exit_code == 2 and "plant.modes: must lie in 1.." in r.output
     # The paper's printed model: 5.54 and 30.39 Hz from the eigenvalues of its A.
     r = CliRunner().invoke(app, ["model", PAPER, "--json"])
     freqs = json.loads(r.output)["plant"]["frequencies_hz"]
@@ -205,3 +216,75 @@ def test_a_sweep_draws_each_seeds_plant_and_records_it(tmp_path):
         assert row.plant_frequency_scale_1 == uncertainty_draw(sc.plant, seed)["frequency"][0]
         _, m = run(build(sc), seed=seed, engine="reference")
         assert row.output_ise == pytest.approx(m["output_ise"], rel=1e-9)
+
+
+def test_the_analytic_frf_of_a_loop_designed_on_another_model_is_the_stepped_sines():
+    from smartbeam_cli import frf
+
+    c = frf.without_noise(case(build(load_scenario(SPILLOVER, [
+        "plant.modes=2", "design_model={damping: [0.05, 0.01], canonical: true}"]))))
+    # The observer's rows (design model, canonical) are not the plant's (modal): the
+    # closed loop must read the plant through the plant's rows.
+    assert not np.allclose(c.loop.observer_input.row, c.loop.sensors.rows[0])
+    hz = np.array([3.0, 4.53, 10.0, 24.68, 30.0])
+    got, want = frf.stepped_sine(c, hz, 0.4), frf.analytic(c, hz)
+    assert np.max(np.abs(got.magnitude_db - want.magnitude_db)) < 0.01
+    assert np.max(np.degrees(np.abs(np.angle(got.response / want.response)))) < 0.05
+
+
+def test_a_diverging_run_is_a_failed_sweep_row_as_it_is_a_failed_run():
+    from smartbeam_cli.experiment import simulate_experiments
+
+    # Spillover at 2400x the control authority: y passes 1e154 V (its square overflows)
+    # within 20 s, and stays finite (it overflows at 29 s).
+    e = build(load_scenario(SPILLOVER, ["controller.r=4e-7", "excitation.1.duration=15"]))
+    res = simulate_experiments([e], [1])
+    assert np.isinf(res.metrics[0, res.names.index("output_ise")])
+    assert "output_ise overflowed" in res.messages[0]
+
+
+def test_run_many_records_each_realisations_draw():
+    from smartbeam_cli import run_many
+    from smartbeam_cli.experiment import uncertainty_draw
+
+    table = run_many(UNCERTAIN, seeds=[3, 4], overrides=["excitation.0.duration=1",
+                                                         "excitation.1.duration=1"])
+    p = load_scenario(UNCERTAIN).plant
+    for _, row in table.iterrows():
+        draw = uncertainty_draw(p, int(row.seed))
+        assert row.plant_frequency_scale_2 == draw["frequency"][1]
+        assert row.plant_sensor_gain_scale_sensor_II_1 == draw["sensor_gain"]["sensor_II"][0]
+    assert table.output_ise.nunique() == 2
+
+
+def test_the_api_refuses_a_negative_seed_in_one_line():
+    from smartbeam_cli import run as api_run
+
+    with pytest.raises(ScenarioError, match=r"seed: must be an integer in \[0, 2\^64\)"):
+        api_run(UNCERTAIN, seed=-1)
+
+
+def test_reproduce_runs_the_physical_scenarios_on_the_tables_realisations(tmp_path):
+    from smartbeam_cli.report import write_reproduction
+    from smartbeam_cli.reproduce import physical_table, run_study
+
+    root = Path(__file__).resolve().parents[1] / "scenarios"
+    calls = []
+    st = run_study(root / "paper", root / "open_loop.yaml", n_seeds=3, noise_seeds=2,
+                   noise_scales=(1.0,), physical=root / "physical", physical_seeds=2,
+                   progress=lambda *a: calls.append(a[0]))
+    assert "physical beam: each scenario x 2 realisations" in calls
+    assert st.physical_seeds == st.seeds[:2]
+    table = physical_table(st).set_index("scenario")
+    assert set(table.index) >= {"spillover_lqg", "uncertain_beam", "paper_model_on_beam"}
+    assert table.loc["uncertain_beam", "design_model"] == "the nominal plant"
+    assert table.loc["spillover_lqg", "design_model"] == "beam, 2 modes"
+    # Each row is its scenario's own runs: the reference loop, seed by seed, agrees.
+    sc = load_scenario(SPILLOVER)
+    for r, seed in enumerate(st.physical_seeds):
+        _, m = run(build(sc), seed=seed, engine="reference")
+        assert st.physical["spillover_lqg"]["output_ise"][r] == pytest.approx(
+            m["output_ise"], rel=1e-9)
+    names = write_reproduction(st, tmp_path / "r", "cmd", with_figures=False)
+    assert "physical.csv" in names
+    assert "## The physical beam" in (tmp_path / "r" / "REPORT.md").read_text()

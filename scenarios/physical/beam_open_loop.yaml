@@ -2,8 +2,8 @@
 # Geometry and materials are the paper's Tables 1-2 and Section 2 (the defaults of
 # `plant: {model: beam}`): an aluminium cantilever 450 x 13.5 x 1 mm with four PZT patches,
 # sensors at 10 and 105 mm (bottom), the control actuator at 10 mm and the disturbance
-# actuator at 375 mm (top). `smartbeam model` prints its frequencies: 4.53 and 24.68 Hz,
-# 18 % below the paper's 5.5 and 30.4 Hz (docs/paper-notes.md). The drive is a sine at each
+# actuator at 375 mm (top). `smartbeam model` prints its frequencies: 4.51 and 24.60 Hz,
+# 18-19 % below the paper's 5.5 and 30.4 Hz (docs/paper-notes.md). The drive is a sine at each
 # of the model's own first two frequencies.
 name: beam_open_loop
 description: finite-element beam (6 modes), open loop
@@ -33,5 +33,5 @@ observer:
 controller: none
 
 excitation:
-  - {kind: sine, frequency: 4.53, amplitude: 0.4, duration: 5.0}
-  - {kind: sine, frequency: 24.68, amplitude: 0.4, duration: 5.0}
+  - {kind: sine, frequency: 4.51, amplitude: 0.4, duration: 5.0}
+  - {kind: sine, frequency: 24.6, amplitude: 0.4, duration: 5.0}

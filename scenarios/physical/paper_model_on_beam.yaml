@@ -1,9 +1,9 @@
 # The paper's printed 4-state model (Eq. 1) as the design model, the finite-element beam
 # as the plant: the situation of a real experiment, where the identified model is not the
 # structure. Its sensor_I row is the printed C; the paper's identified model and the
-# physical beam differ in frequency (5.5 / 30.4 Hz against 4.53 / 24.68 Hz) and in gain
-# (`smartbeam model` prints both), and the loop shows what that costs: it diverges
-# (seed 1: the control grows without bound; a real rig's amplifier would saturate).
+# physical beam differ in frequency (5.5 / 30.4 Hz against 4.51 / 24.60 Hz) and in gain
+# (`smartbeam model` prints the frequencies of both, and the beam's modal gains), and the
+# loop shows what that costs.
 name: paper_model_on_beam
 description: HOSM observer + LQR designed on the paper's model, on the finite-element beam
 seed: 1
@@ -42,5 +42,5 @@ controller:
   feedforward: none
 
 excitation:
-  - {kind: sine, frequency: 4.53, amplitude: 0.4, duration: 5.0}
-  - {kind: sine, frequency: 24.68, amplitude: 0.4, duration: 5.0}
+  - {kind: sine, frequency: 4.51, amplitude: 0.4, duration: 5.0}
+  - {kind: sine, frequency: 24.6, amplitude: 0.4, duration: 5.0}

@@ -1,9 +1,5 @@
-# The reference for spillover_lqg.yaml: the same LQG designed on all six modes it controls.
-# the loop controls the 6-mode beam. The LQG (Kalman filter + LQR) below is designed by
-# rule, not tuned: Bryson's rule r = (y_max / u_max)^2 with this beam's open-loop peak
-# output on sensor_I (1.1 mV, scenarios/physical/beam_open_loop.yaml) and the paper's
-# 1.8 V of control. Compare with spillover_design_6_modes.yaml, the same loop designed on
-# all six modes, and beam_open_loop.yaml; `smartbeam compare` lays the three side by side.
+# The reference for spillover_lqg.yaml: the same LQG (Bryson's rule, as there), designed
+# on all six modes of the finite-element beam it controls, so that no mode spills over.
 name: spillover_design_6_modes
 description: LQG designed on all 6 modes of the finite-element beam
 seed: 1
@@ -36,9 +32,9 @@ controller:
   kind: lqr
   q_output: 1.0
   q_state: 0.0
-  r: 4.0e-7                  # (0.00114 V / 1.8 V)^2, Bryson's rule as above
+  r: 9.7e-4                  # (0.0561 V / 1.8026 V)^2, Bryson's rule as above
   feedforward: none
 
 excitation:
-  - {kind: sine, frequency: 4.53, amplitude: 0.4, duration: 5.0}
-  - {kind: sine, frequency: 24.68, amplitude: 0.4, duration: 5.0}
+  - {kind: sine, frequency: 4.51, amplitude: 0.4, duration: 5.0}
+  - {kind: sine, frequency: 24.6, amplitude: 0.4, duration: 5.0}

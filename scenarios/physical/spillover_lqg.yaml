@@ -1,13 +1,14 @@
 # Spillover: the observer and the controller are designed on a 2-mode model of the beam,
 # the loop controls the 6-mode beam. The LQG (Kalman filter + LQR) below is designed by
 # rule, not tuned: Bryson's rule r = (y_max / u_max)^2 with this beam's open-loop peak
-# output on sensor_I (1.1 mV, scenarios/physical/beam_open_loop.yaml) and the paper's
-# 1.8 V of control. Compare with spillover_design_6_modes.yaml, the same loop designed on
-# all six modes (run each: the two fill the same table cells of `compare`). Measured
-# (seed 1): designed on 2 modes the loop keeps the 2- to 5-mode beams stable (+21 dB) and
-# destabilises the 6-mode one (-873 dB): mode 6, 355 Hz, lies far above the 50 Hz
-# Nyquist frequency (aliased to 45 Hz; no anti-aliasing filter is modelled). Designed on
-# all six modes: +13.9 dB.
+# output on sensor_I under this drive (0.0561 V, scenarios/physical/beam_open_loop.yaml)
+# and the paper's HOSM + DSMC peak control (1.8026 V, scenarios/paper/hosm_fused.yaml).
+# Compare with spillover_design_6_modes.yaml, the same loop designed on all six modes
+# (run each: the two fill the same table cells of `compare`). Measured (seed 1): at this
+# r the 2-mode design attenuates by 17.9 dB (18.2 dB on a 2-mode beam; the 6-mode design:
+# 15.7 dB); with more control authority, `--set controller.r=1e-5`, the unmodelled modes
+# (up to 355 Hz, far above the 50 Hz Nyquist frequency: no anti-aliasing filter is
+# modelled) spill over and the loop diverges, where the 6-mode design keeps 14.3 dB.
 name: spillover_lqg
 description: LQG designed on 2 modes, on the 6-mode finite-element beam
 seed: 1
@@ -40,9 +41,9 @@ controller:
   kind: lqr
   q_output: 1.0
   q_state: 0.0
-  r: 4.0e-7                  # (0.00114 V / 1.8 V)^2, Bryson's rule as above
+  r: 9.7e-4                  # (0.0561 V / 1.8026 V)^2, Bryson's rule as above
   feedforward: none
 
 excitation:
-  - {kind: sine, frequency: 4.53, amplitude: 0.4, duration: 5.0}
-  - {kind: sine, frequency: 24.68, amplitude: 0.4, duration: 5.0}
+  - {kind: sine, frequency: 4.51, amplitude: 0.4, duration: 5.0}
+  - {kind: sine, frequency: 24.6, amplitude: 0.4, duration: 5.0}
