@@ -1,0 +1,597 @@
+"""Independent end-to-end oracles: every recorded signal and metric against the equations.
+
+What this file is for: correctness of the whole chain (drive -> sensors -> fusion ->
+observer -> controller -> actuator -> plant -> metrics), not only "compiled engine =
+reference engine". Each oracle rebuilds the loop from the paper's and README's equations
+in this file, with numpy/scipy only. It reads from smartbeam only the scenario's discrete
+model (Phi, Gamma, E_d, C), the drive d(k), the sensor rows and the HOSM gains and the
+conventional observer's Ke (each of those two checked here against its defining property);
+every other gain (the DSMC's F, gamma and feed-forward gain, the LQR, the Kalman filter)
+is recomputed here from the equations. It never calls smartbeam's step, simulate or
+metrics functions.
+
+- ``recurrence_oracle``: a plain per-sample recurrence of the equations, for every
+  observer x controller kind (nonlinear blocks included: the implicit super-twisting
+  step written out from its definition, the DSMC switching term, saturation, rate
+  limit and delay).
+- ``dlsim_oracle``: for the linear loops, the augmented closed loop [x; w] as one
+  state-space model simulated by ``scipy.signal.dlsim``.
+- the open loop: its exact discrete response (a convolution with the Markov
+  parameters) and the analytic steady-state amplitude and phase |H(e^{jwT})| A.
+
+The sensor noise is the same as the engines': ``numpy.random.default_rng(seed)
+.standard_normal((N + 1, m)) * sqrt(R)`` (the draw the engines document: README,
+"For developers", and ``SensorArray.draw_noise``'s docstring), so the comparison is
+exact up to floating-point reordering.
+
+Tolerance: 1e-9 of each signal's largest magnitude (metrics: 1e-9 relative). The two
+engines already agree to ~1e-12; a recurrence summing its products in another order
+differs by rounding (~1e-15 per step), amplified by the loop's slowest mode (|z| =
+0.996, ~250 samples) to ~1e-12; 1e-9 leaves room for that and is far below any real
+error (a wrong amplitude, sign or index moves signals by >1e-3 relative).
+
+Both engines meet the oracles on the paper beam (n = 4) with two sensors, the loop
+shapes ``tests/test_batch.py`` already compiles: no new numba compilation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.optimize
+import scipy.signal
+
+from smartbeam_cli.experiment import build, run
+from smartbeam_cli.scenario import load_scenario
+
+SCENARIO = "scenarios/paper/hosm_fused.yaml"
+#: 1.5 s of each of the paper's two modes: 300 samples, enough for every branch below
+#: (the tests count the branches they exercise).
+SHORT = ("excitation=[{kind: sine, frequency: 5.5, amplitude: 0.4, duration: 1.5}, "
+         "{kind: sine, frequency: 30.4, amplitude: 0.4, duration: 1.5}]")
+ENGINES = ("reference", "compiled")
+SIGNALS = ("x", "x_hat", "y", "y_hat", "u", "s", "d_hat", "innovation", "y_meas",
+           "y_open_loop")
+RTOL = 1e-9
+
+OBSERVERS = {
+    "hosm": [],
+    "hosm_rho": ["observer.rho=0.3"],  # the bisection branch of the super-twisting step
+    "luenberger": ["observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}"],
+    "kalman": ["observer={kind: kalman}"],
+    "kalman_prediction": ["observer={kind: kalman, form: prediction, state_variance: 1e-6}"],
+    "kalman_vector": ["observer={kind: kalman, measurement: vector}"],
+    "kalman_walk": ["observer={kind: kalman, disturbance: random_walk, "
+                    "disturbance_variance: 1e-4}"],
+    "kalman_sine_vector_prediction": [
+        "observer={kind: kalman, disturbance: sinusoid, frequency: 30.4, form: prediction, "
+        "disturbance_variance: 1e-6, measurement: vector}"],
+}
+CONTROLLERS = {
+    "dsmc": [],
+    "dsmc_linear": ["controller.eps_tau=0"],
+    "lqr": ["controller={kind: lqr, r: 1e-3}"],
+    "state_feedback": ["controller={kind: state_feedback, gain: [0.5, 0.1, 0.0, 0.2]}"],
+    "none": ["controller={kind: none}"],
+}
+FEEDFORWARD = {
+    "dsmc_measured": ["controller.feedforward=measured"],
+    "dsmc_estimated": ["controller.feedforward=estimated"],
+    "lqr_measured": ["controller={kind: lqr, q_state: 1e-3, r: 1e-3, feedforward: measured}"],
+    "lqr_estimated": ["controller={kind: lqr, r: 1e-3, feedforward: estimated}"],
+}
+ESTIMATING = ("hosm", "kalman_walk", "kalman_sine_vector_prediction")
+HARDWARE = {
+    "saturation_slew": ["controller.limits={u_max: 0.03, slew_rate: 3}"],
+    "delay": ["loop.delay=1"],
+    "delay_saturation": ["loop.delay=1", "controller.limits={u_max: 0.08}"],
+}
+INPUTS = {"fused": [], "sensor_II": ["fusion={enabled: false, sensor: sensor_II}"]}
+LINEAR_OBSERVERS = [o for o in OBSERVERS if not o.startswith("hosm")]
+LINEAR_CONTROLLERS = ["dsmc_linear", "lqr", "state_feedback", "none"]
+
+
+def experiment(*overrides):
+    return build(load_scenario(SCENARIO, [SHORT, *overrides]))
+
+
+# --- the equations ------------------------------------------------------------------------
+
+def model(exp):
+    """The discrete model and the measurement set-up, from the scenario's spec."""
+    sc, pl = exp.scenario, exp.loop.plant
+    Phi, Gam, E, C = pl.Phi, pl.Gamma[:, 0], pl.E_d[:, 0], pl.C[0]
+    R = np.array([s.variance for s in sc.sensors])
+    S = np.vstack([C] * len(R))  # every shipped sensor measures the output row C
+    np.testing.assert_allclose(exp.loop.sensors.rows, S, rtol=0, atol=1e-12)
+    names = [s.name for s in sc.sensors]
+    if sc.fusion.enabled:
+        omega = (1 / R) / np.sum(1 / R)  # Eq. 13-14: inverse-variance weights
+    else:
+        omega = np.eye(len(R))[names.index(sc.fusion.sensor)]
+    vector = sc.observer.kind == "kalman" and sc.observer.measurement == "vector"
+    return Phi, Gam, E, C, S, R, omega, vector
+
+
+def segment_ends(sc):
+    return tuple(np.cumsum([int(round(s.duration / sc.plant.tau)) for s in sc.excitation]))
+
+
+def hosm_gains(Phi, E, c, A22s):
+    """Eq. 8 in closed form: G_n = E / (c E), G_l = (Phi - A22s I) G_n.
+
+    From T E = [0; c E] and c T^-1 = [0 1]: T^-1 e_n = E / (c E), and
+    T^-1 [A12; A22] = Phi T^-1 e_n, so G_l = T^-1 [A12; A22 - A22s] = (Phi - A22s) G_n.
+    """
+    Gn = E / (c @ E)
+    return (Phi - A22s * np.eye(len(E))) @ Gn, Gn
+
+
+def kalman_design(spec, Phi, Gam, E, rows, R, d):
+    """Aw, Bw, H, the current-form gain M, Dprev and Dff, from the DARE (scipy)."""
+    n = len(Gam)
+    pv = float(np.mean(d**2)) if spec.process_variance == "auto" else spec.process_variance
+    Q = pv * np.outer(E, E) + (spec.state_variance or 0.0) * np.eye(n)
+    if spec.disturbance == "none":
+        Ad, h = np.zeros((0, 0)), np.zeros(0)
+    elif spec.disturbance == "random_walk":
+        Ad, h = np.ones((1, 1)), np.ones(1)
+    else:
+        th = 2 * math.pi * spec.frequency * 0.01
+        Ad, h = np.array([[math.cos(th), math.sin(th)], [-math.sin(th), math.cos(th)]]), \
+            np.array([1.0, 0.0])
+    q = len(h)
+    Aw = np.block([[Phi, np.outer(E, h)], [np.zeros((q, n)), Ad]])
+    Bw = np.concatenate([Gam, np.zeros(q)])
+    H = np.hstack([rows, np.zeros((len(rows), q))])
+    Qw = scipy.linalg.block_diag(Q, (spec.disturbance_variance or 0.0) * np.eye(q))
+    Rm = np.diag(R)
+    if len(rows) > 1 and np.allclose(rows, rows[0]):
+        # Equal rows: the filter sees them only through H^T R^-1 H (one merged row).
+        P = scipy.linalg.solve_discrete_are(Aw.T, H[:1].T, Qw,
+                                            np.array([[1 / np.sum(1 / R)]]))
+    else:
+        P = scipy.linalg.solve_discrete_are(Aw.T, H.T, Qw, Rm)
+    M = P @ H.T @ np.linalg.inv(H @ P @ H.T + Rm)
+    if q:
+        Dff = np.concatenate([np.zeros(n), h])
+        Dprev = np.concatenate([np.zeros(n), h @ np.linalg.inv(Ad)])
+    else:
+        Dff = Dprev = None
+    return Aw, Bw, H, M, Dprev, Dff
+
+
+def controller_law(exp, Phi, Gam, E, C):
+    """(Kx, gamma, c, g_d, feedforward): u = Kx x_hat + gamma sgn(c x_hat) + g_d d_ff."""
+    spec = exp.scenario.controller
+    n = len(Gam)
+    if spec.kind == "dsmc":
+        c = np.asarray(spec.c, dtype=float)
+        cG = c @ Gam
+        F = -(c @ Phi - c + spec.q_tau * c) / cG  # Eq. 19
+        return F, -spec.eps_tau / cG, c, -(c @ E) / cG, spec.feedforward  # Eq. 19-20
+    if spec.kind == "lqr":
+        Q = spec.q_output * np.outer(C, C) + spec.q_state * np.eye(n)
+        P = scipy.linalg.solve_discrete_are(Phi, Gam[:, None], Q, np.array([[spec.r]]))
+        S = spec.r + Gam @ P @ Gam
+        return -(Gam @ P @ Phi) / S, 0.0, None, -(Gam @ P @ E) / S, spec.feedforward
+    if spec.kind == "state_feedback":
+        return -np.asarray(spec.gain, dtype=float), 0.0, None, 0.0, "none"
+    return np.zeros(n), 0.0, None, 0.0, "none"
+
+
+def super_twisting(e_free, z, tau, lam, W, rho):
+    """The implicit super-twisting step, from its defining equations (branch returned).
+
+    e = e_free + tau v, v = -lam |e|^rho sigma + z', z' = z - tau W sigma,
+    sigma in Sgn(e). With w = e_free + tau z: |w| <= tau^2 W gives e = 0 and
+    sigma = w / (tau^2 W); else sigma = sgn(w) and r = |e| solves
+    r + tau lam r^rho = |w| - tau^2 W.
+    """
+    w = e_free + tau * z
+    dead = tau * tau * W
+    if abs(w) <= dead:
+        sigma, e = w / dead, 0.0
+    else:
+        sigma = math.copysign(1.0, w)
+        b = abs(w) - dead
+        r = scipy.optimize.brentq(lambda r: r + tau * lam * r**rho - b, 0.0, b, xtol=1e-300,
+                                  rtol=1e-15, maxiter=500)
+        e = sigma * r
+    z_new = z - tau * W * sigma
+    v = (e - e_free) / tau
+    # The step satisfies its own equations (checked here, not assumed):
+    assert abs(e - (e_free + tau * (-lam * abs(e) ** rho * sigma + z_new))) <= 1e-12 * max(
+        abs(w), 1e-300)
+    return v, z_new, abs(w) <= dead
+
+
+def recurrence_oracle(exp, seed):
+    """Every recorded signal of one run, by the per-sample equations (module docstring)."""
+    sc = exp.scenario
+    Phi, Gam, E, C, S, R, omega, vector = model(exp)
+    n, m, tau = len(Gam), len(R), sc.plant.tau
+    d = exp.disturbance
+    N = len(d)
+    noise = np.random.default_rng(seed).standard_normal((N + 1, m)) * np.sqrt(R)
+    o = sc.observer
+    if vector:
+        yw = (1 / R) / np.sum(1 / R)  # what is recorded as y_meas (README)
+    else:
+        yw = omega
+    row = yw @ S
+    if o.kind == "hosm":
+        Gl, Gn = hosm_gains(Phi, E, row, o.A22s)
+        CE = row @ E
+    elif o.kind == "luenberger":
+        Ke = exp.loop.observer.Ke
+        # Ke is read from the design; its defining property is checked here.
+        np.testing.assert_allclose(np.sort(np.linalg.eigvals(Phi - np.outer(Ke, row)).real),
+                                   np.sort(np.asarray(o.poles, dtype=float)), atol=1e-9)
+        Aw, Bw, H, M, G = Phi, Gam, row[None, :], np.zeros((n, 1)), Ke[:, None]
+        Dprev = Dff = None
+    else:
+        rows = S if vector else row[None, :]
+        Rv = R if vector else np.array([1 / np.sum(1 / R) if sc.fusion.enabled
+                                        else R[np.argmax(omega)]])
+        Aw, Bw, H, M, Dprev, Dff = kalman_design(o, Phi, Gam, E, rows, Rv, d)
+        if o.form == "prediction":
+            M, G = np.zeros_like(M), Aw @ M  # L = Aw M
+        else:
+            G = np.zeros_like(M)
+    Kx, gamma, c, g_d, ff = controller_law(exp, Phi, Gam, E, C)
+    lim = getattr(sc.controller, "limits", None)
+    u_max = math.inf if lim is None or lim.u_max is None else lim.u_max
+    du = math.inf if lim is None or lim.slew_rate is None else lim.slew_rate * tau
+    delay = sc.loop.delay
+
+    out = {k: np.full(N, np.nan) for k in ("y", "y_hat", "u", "u_cmd", "s", "d_hat",
+                                           "innovation", "y_meas")}
+    out["x"], out["x_hat"] = np.zeros((N, n)), np.zeros((N, n))
+    x = np.array(exp.x0, dtype=float)
+    x0 = x.copy()
+    if o.kind == "hosm":
+        w, zint = np.array(exp.x_hat0, dtype=float), 0.0
+    else:
+        w = np.concatenate([exp.x_hat0, np.zeros(len(Aw) - n)])
+    queue, last = [0.0] * delay, 0.0
+    branches = {"inside": 0, "outside": 0, "s+": 0, "s-": 0, "sat": 0, "slew": 0}
+    d_est = 0.0
+    for k in range(N + 1):
+        z = S @ x + noise[k]
+        ym = yw @ z
+        mu = z if vector else np.array([omega @ z])
+        prior = w[:n].copy()
+        if o.kind == "hosm":
+            v, zint, inside = super_twisting(row @ prior - omega @ z, zint, tau, o.lam, o.W,
+                                             o.rho)
+            branches["inside" if inside else "outside"] += k < N
+            xh = prior + tau * v * Gn
+            if k > 0:
+                out["d_hat"][k - 1] = tau * zint / CE  # the equivalent injection
+            d_est = out["d_hat"][k - 1] if k > 0 else 0.0
+        else:
+            wh = w + M @ (mu - H @ w)
+            xh = wh[:n]
+            if Dprev is not None:
+                if k > 0:
+                    out["d_hat"][k - 1] = Dprev @ wh
+                d_est = Dff @ wh
+        if k == N:
+            break
+        out["x"][k], out["x_hat"][k] = x, xh
+        out["y"][k], out["y_hat"][k], out["y_meas"][k] = C @ x, C @ xh, ym
+        out["innovation"][k] = row @ prior - ym
+        d_ff = {"measured": d[k], "estimated": d_est}.get(ff, 0.0)
+        sw = 0.0
+        if c is not None:
+            out["s"][k] = c @ xh
+            sw = gamma * np.sign(out["s"][k])
+            branches["s+" if out["s"][k] > 0 else "s-"] += 1
+        ucmd = Kx @ xh + sw + g_d * d_ff
+        out["u_cmd"][k] = ucmd
+        queue.append(ucmd)
+        delayed = queue.pop(0)
+        u = min(max(delayed, last - du), last + du)
+        branches["slew"] += u != delayed
+        u2 = min(max(u, -u_max), u_max)
+        branches["sat"] += u2 != u
+        last = u = u2
+        out["u"][k] = u
+        if o.kind == "hosm":
+            w = Phi @ xh + Gam * u - Gl * (row @ xh - omega @ z)  # Eq. 6, discrete
+        else:
+            w = Aw @ wh + Bw * u - G @ (H @ wh - mu)
+        x = Phi @ x + Gam * u + E * d[k]
+    # The open-loop baseline: the same plant, drive and x(0), u = 0.
+    xo, yo = x0.copy(), np.zeros(N)
+    for k in range(N):
+        yo[k] = C @ xo
+        xo = Phi @ xo + E * d[k]
+    out["y_open_loop"] = yo
+    return out, branches
+
+
+def readme_metrics(sig, sc, open_loop):
+    """Every metric by the README's definitions (section "Metrics")."""
+    y, yo = sig["y"], sig["y_open_loop"]
+    ends = segment_ends(sc)
+    starts = (0, *ends[:-1])
+
+    def db(a, b, p=10):
+        if a == 0 and b == 0:
+            return 0.0
+        return p * math.log10(a / b) if b else math.inf
+
+    out = {
+        "observer_ise": np.sum((sig["y_hat"] - y) ** 2),
+        "observer_iae": np.sum(np.abs(sig["y_hat"] - y)),
+        "innovation_ise": np.sum(sig["innovation"] ** 2),
+        "innovation_iae": np.sum(np.abs(sig["innovation"])),
+        "state_error_rms": np.sqrt(np.mean(np.sum((sig["x_hat"] - sig["x"]) ** 2, axis=1))),
+        "output_ise": np.sum(y**2), "output_iae": np.sum(np.abs(y)),
+        "max_abs_output": np.max(np.abs(y)), "max_abs_control": np.max(np.abs(sig["u"])),
+        "disturbance_estimate_rms_error": (
+            math.nan if np.all(np.isnan(sig["d_hat"]))
+            else np.sqrt(np.mean((sig["d_hat"] - sig["d"]) ** 2))),
+        "n_samples": len(y),
+        "saturation_fraction": np.mean(sig["u"] != np.concatenate(
+            [np.zeros(sc.loop.delay), sig["u_cmd"]])[: len(y)]),
+        "open_loop_output_ise": np.sum(yo**2), "open_loop_output_iae": np.sum(np.abs(yo)),
+        "open_loop_max_abs_output": np.max(np.abs(yo)),
+    }
+    out["attenuation_db"] = db(out["open_loop_output_ise"], out["output_ise"])
+    out["peak_attenuation_db"] = db(out["open_loop_max_abs_output"], out["max_abs_output"], 20)
+    for i, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        out[f"segment_{i}_attenuation_db"] = db(np.sum(yo[a:b] ** 2), np.sum(y[a:b] ** 2))
+    if open_loop:
+        assert np.allclose(y, yo, rtol=0, atol=1e-12 * np.max(np.abs(yo)))
+    return {k: float(v) for k, v in out.items()}
+
+
+def assert_matches(result, metrics, sig, sc, open_loop):
+    for name in SIGNALS:
+        got, want = np.asarray(getattr(result, name), float), np.asarray(sig[name], float)
+        assert got.shape == want.shape, name
+        assert np.array_equal(np.isnan(got), np.isnan(want)), f"{name}: NaN pattern"
+        if np.all(np.isnan(want)):
+            continue
+        scale = max(np.nanmax(np.abs(want)), 1e-300)
+        err = np.nanmax(np.abs(got - want))
+        assert err <= RTOL * scale, f"{name}: off by {err:.3g} (scale {scale:.3g})"
+    want = readme_metrics({**sig, "d": result.d}, sc, open_loop)
+    assert set(metrics) == set(want)
+    for name, value in want.items():
+        if math.isnan(value):
+            assert math.isnan(metrics[name]), name
+        elif name.endswith("_db"):
+            assert metrics[name] == pytest.approx(value, abs=1e-8), name
+        else:
+            assert metrics[name] == pytest.approx(value, rel=RTOL, abs=1e-300), name
+
+
+def check_against_recurrence(overrides, seed=3):
+    """Both engines against one recurrence oracle; returns each engine's result."""
+    exp = experiment(*overrides)
+    sig, branches = recurrence_oracle(exp, seed)
+    results = {}
+    for engine in ENGINES:
+        result, metrics = run(exp, seed, engine=engine)
+        np.testing.assert_array_equal(result.d, exp.disturbance)
+        assert_matches(result, metrics, sig, exp.scenario,
+                       exp.scenario.controller.kind == "none")
+        results[engine] = result
+    return exp, results, branches
+
+
+# --- the recurrence oracle: every observer x controller -----------------------------------
+
+def _observer_controller_combos():
+    # rho != 1/2 (a bisection in the reference loop, 10x slower) with two controllers only.
+    return [(o, c) for o in OBSERVERS for c in CONTROLLERS
+            if o != "hosm_rho" or c in ("dsmc", "none")]
+
+
+@pytest.mark.parametrize("obs,ctrl", _observer_controller_combos())
+def test_every_observer_and_controller_meets_the_recurrence(obs, ctrl):
+    _, results, br = check_against_recurrence(OBSERVERS[obs] + CONTROLLERS[ctrl])
+    if obs.startswith("hosm"):
+        # Both branches of the implicit step: exact sliding and the reaching phase.
+        assert br["inside"] > 0 and br["outside"] > 0, br
+    if ctrl == "dsmc":
+        assert br["s+"] > 0 and br["s-"] > 0, br  # the switching term takes both signs
+    if ctrl != "none":
+        assert np.max(np.abs(results["reference"].u)) > 1e-3  # the control acts
+
+
+@pytest.mark.parametrize("obs", ["hosm", "luenberger", "kalman"])
+def test_single_sensor_input_meets_the_recurrence(obs):
+    check_against_recurrence(OBSERVERS[obs] + INPUTS["sensor_II"])
+
+
+def _feedforward_combos():
+    out = [(o, f) for o in ("hosm", "luenberger", "kalman_vector") for f in FEEDFORWARD
+           if f.endswith("measured")]
+    out += [(o, f) for o in ESTIMATING for f in FEEDFORWARD if f.endswith("estimated")]
+    return out
+
+
+@pytest.mark.parametrize("obs,ff", _feedforward_combos())
+def test_every_feedforward_meets_the_recurrence(obs, ff):
+    check_against_recurrence(OBSERVERS[obs] + FEEDFORWARD[ff])
+
+
+@pytest.mark.parametrize("hw", HARDWARE)
+@pytest.mark.parametrize("obs,ctrl", [("hosm", "dsmc"), ("kalman", "lqr")])
+def test_actuator_limits_and_delay_meet_the_recurrence(obs, ctrl, hw):
+    _, results, br = check_against_recurrence(OBSERVERS[obs] + CONTROLLERS[ctrl]
+                                              + HARDWARE[hw])
+    result = results["compiled"]
+    if "saturation" in hw:
+        assert br["sat"] > 0, br
+        assert result.saturation_fraction > 0
+    if "slew" in hw:
+        assert br["slew"] > 0, br
+    if "delay" in hw:
+        # u(k) is the command of k - 1 (here unlimited in between).
+        j = np.flatnonzero(np.abs(result.u_command[:-1]) < 0.05)
+        np.testing.assert_allclose(result.u[j + 1], result.u_command[j], rtol=0, atol=1e-15)
+
+
+def test_hosm_gains_are_eq8():
+    """G_l, G_n of the design equal Eq. 8's closed form, and place the error eigenvalues."""
+    exp = experiment()
+    Phi, Gam, E, C, *_ = model(exp)
+    Gl, Gn = hosm_gains(Phi, E, C, 0.05)
+    np.testing.assert_allclose(exp.loop.observer.Gl, Gl, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(exp.loop.observer.Gn, Gn, rtol=1e-9, atol=1e-12)
+    # Phi - G_l c has eigenvalues A22s and the invariant zeros of (Phi, E, c), the
+    # zeros of c (zI - Phi)^-1 E (numerator of scipy's transfer function).
+    num, _ = scipy.signal.ss2tf(Phi, E[:, None], C[None, :], np.zeros((1, 1)))
+    zeros = np.roots(np.trim_zeros(num[0], "f"))
+    want = np.sort_complex(np.concatenate([zeros, [0.05]]))
+    got = np.sort_complex(np.linalg.eigvals(Phi - np.outer(Gl, C)))
+    np.testing.assert_allclose(got, want, atol=1e-8)
+
+
+# --- the linear loops as one state-space model (scipy.signal.dlsim) -----------------------
+
+def dlsim_oracle(exp, seed):
+    """The linear loop [x; w] driven by [d; noise], simulated by scipy.signal.dlsim."""
+    sc = exp.scenario
+    Phi, Gam, E, C, S, R, omega, vector = model(exp)
+    n, m = len(Gam), len(R)
+    d = exp.disturbance
+    N = len(d)
+    noise = np.random.default_rng(seed).standard_normal((N + 1, m)) * np.sqrt(R)
+    o = sc.observer
+    yw = (1 / R) / np.sum(1 / R) if vector else omega
+    row = yw @ S
+    if o.kind == "luenberger":
+        Aw, Bw, H, M, G = Phi, Gam, row[None, :], np.zeros((n, 1)), exp.loop.observer.Ke[:, None]
+        Dprev = Dff = None
+    else:
+        rows = S if vector else row[None, :]
+        Rv = R if vector else np.array([1 / np.sum(1 / R) if sc.fusion.enabled
+                                        else R[np.argmax(omega)]])
+        Aw, Bw, H, M, Dprev, Dff = kalman_design(o, Phi, Gam, E, rows, Rv, d)
+        M, G = (np.zeros_like(M), Aw @ M) if o.form == "prediction" else (M, np.zeros_like(M))
+    Kx, gamma, c, g_d, ff = controller_law(exp, Phi, Gam, E, C)
+    assert gamma == 0.0
+    nw = len(Aw)
+    Wm = np.eye(m) if vector else omega[None, :]  # measurement mu = Wm z
+    # xi = [x; w], v = [d; n_1..n_m]. Each quantity as (row block on xi, on v).
+    mu_xi, mu_v = np.hstack([Wm @ S, np.zeros((len(Wm), nw))]), np.hstack(
+        [np.zeros((len(Wm), 1)), Wm])
+    wh_xi = np.hstack([np.zeros((nw, n)), np.eye(nw)]) + M @ (mu_xi - np.hstack(
+        [np.zeros((len(H), n)), H]))
+    wh_v = M @ mu_v
+    dff_xi, dff_v = np.zeros((1, n + nw)), np.zeros((1, 1 + m))
+    if ff == "measured":
+        dff_v[0, 0] = 1.0
+    elif ff == "estimated":
+        dff_xi, dff_v = Dff @ wh_xi, Dff @ wh_v
+    u_xi = Kx @ wh_xi[:n] + g_d * dff_xi
+    u_v = Kx @ wh_v[:n] + g_d * dff_v
+    u_xi, u_v = np.atleast_2d(u_xi), np.atleast_2d(u_v)
+    A = np.vstack([np.hstack([Phi, np.zeros((n, nw))]) + Gam[:, None] @ u_xi,
+                   (Aw - G @ H) @ wh_xi + G @ mu_xi + Bw[:, None] @ u_xi])
+    B = np.vstack([np.hstack([E[:, None], np.zeros((n, m))]) + Gam[:, None] @ u_v,
+                   (Aw - G @ H) @ wh_v + G @ mu_v + Bw[:, None] @ u_v])
+    ym_xi = np.hstack([yw @ S, np.zeros(nw)])[None, :]
+    ym_v = np.concatenate([[0.0], yw])[None, :]
+    inn_xi = np.hstack([np.zeros(n), row, np.zeros(nw - n)])[None, :] - ym_xi
+    outs = [(np.hstack([np.eye(n), np.zeros((n, nw))]), np.zeros((n, 1 + m))),  # x
+            (wh_xi[:n], wh_v[:n]),  # x_hat
+            (u_xi, u_v), (inn_xi, -ym_v), (ym_xi, ym_v)]
+    if Dprev is not None:
+        outs.append((Dprev @ wh_xi[None, :][0][None, :], (Dprev @ wh_v)[None, :]))
+    Cm = np.vstack([a for a, _ in outs])
+    Dm = np.vstack([b for _, b in outs])
+    vin = np.column_stack([np.append(d, 0.0), noise])
+    xi0 = np.concatenate([exp.x0, exp.x_hat0, np.zeros(nw - n)])
+    _, yout, _ = scipy.signal.dlsim((A, B, Cm, Dm, sc.plant.tau), vin, x0=xi0)
+    sig = {"x": yout[:N, :n], "x_hat": yout[:N, n:2 * n], "u": yout[:N, 2 * n],
+           "innovation": yout[:N, 2 * n + 1], "y_meas": yout[:N, 2 * n + 2]}
+    sig["y"], sig["y_hat"] = sig["x"] @ C, sig["x_hat"] @ C
+    sig["u_cmd"] = sig["u"]
+    sig["s"] = sig["x_hat"] @ c if c is not None else np.full(N, np.nan)
+    # dhat(k), the estimate of d(k), is known at sample k + 1 (from w_hat(k+1)).
+    sig["d_hat"] = yout[1:, 2 * n + 3] if Dprev is not None else np.full(N, np.nan)
+    _, yo, _ = scipy.signal.dlsim((Phi, E[:, None], C[None, :], np.zeros((1, 1)),
+                                   sc.plant.tau), d, x0=exp.x0)
+    sig["y_open_loop"] = yo[:, 0]
+    return sig
+
+
+def check_against_dlsim(overrides, open_loop):
+    exp = experiment(*overrides)
+    sig = dlsim_oracle(exp, 5)
+    for engine in ENGINES:
+        result, metrics = run(exp, 5, engine=engine)
+        assert_matches(result, metrics, sig, exp.scenario, open_loop)
+
+
+@pytest.mark.parametrize("ctrl", LINEAR_CONTROLLERS)
+@pytest.mark.parametrize("obs", LINEAR_OBSERVERS)
+def test_linear_loops_meet_dlsim(obs, ctrl):
+    check_against_dlsim(OBSERVERS[obs] + CONTROLLERS[ctrl], ctrl == "none")
+
+
+@pytest.mark.parametrize("obs,ff", [("luenberger", "dsmc_measured"),
+                                    ("kalman_vector", "lqr_measured"),
+                                    ("kalman_walk", "lqr_estimated"),
+                                    ("kalman_sine_vector_prediction", "lqr_estimated")])
+def test_linear_feedforward_loops_meet_dlsim(obs, ff):
+    extra = ["controller.eps_tau=0"] if ff.startswith("dsmc") else []
+    check_against_dlsim(OBSERVERS[obs] + FEEDFORWARD[ff] + extra, False)
+
+
+# --- the open loop ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_open_loop_is_the_exact_discrete_response(engine):
+    """y(k) = C Phi^k x0 + sum_j C Phi^(k-1-j) E d(j): a convolution with the Markov
+    parameters, independent of any recurrence, from a non-zero initial state."""
+    exp = experiment("controller={kind: none}", "plant.initial_state=[0.01, -0.02, 0.0, 0.03]")
+    result, metrics = run(exp, 2, engine=engine)
+    Phi, _, E, C, *_ = model(exp)
+    N = len(exp.disturbance)
+    markov, free, P = np.zeros(N), np.zeros(N), np.eye(4)
+    for k in range(N):
+        markov[k] = C @ P @ E  # C Phi^k E
+        free[k] = C @ P @ exp.x0
+        P = P @ Phi
+    y = free + np.concatenate([[0.0], np.convolve(exp.disturbance, markov)[: N - 1]])
+    scale = np.max(np.abs(y))
+    assert np.max(np.abs(result.y - y)) <= 1e-9 * scale
+    assert np.max(np.abs(result.y_open_loop - y)) <= 1e-9 * scale
+    assert np.all(result.u == 0) and np.all(np.isnan(result.s))
+    assert metrics["attenuation_db"] == 0.0 and metrics["peak_attenuation_db"] == 0.0
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.parametrize("f", [5.5, 30.4])
+def test_open_loop_sine_reaches_the_analytic_steady_state(f, engine):
+    """After the transient (|z|max^k < 1e-6), y(k) = |H| A sin(w k T + arg H), with
+    H = C (e^{jwT} I - Phi)^-1 E_tau. A least-squares fit of sin and cos over the last
+    1000 samples recovers |H| A and arg H; the leftover transient is < 1e-5 relative."""
+    A = 0.4
+    exp = experiment("controller={kind: none}",
+                     f"excitation=[{{kind: sine, frequency: {f}, amplitude: {A}, "
+                     "duration: 45}]")
+    result, _ = run(exp, 1, engine=engine)
+    Phi, _, E, C, *_ = model(exp)
+    wT = 2 * np.pi * f * 0.01
+    H = C @ np.linalg.solve(np.exp(1j * wT) * np.eye(4) - Phi, E)
+    k = np.arange(len(result.y))[-1000:]
+    basis = np.column_stack([np.sin(wT * k), np.cos(wT * k)])
+    (a, b), *_ = np.linalg.lstsq(basis, result.y[-1000:], rcond=None)
+    assert math.hypot(a, b) == pytest.approx(abs(H) * A, rel=1e-5)
+    assert math.atan2(b, a) == pytest.approx(np.angle(H), abs=1e-5)
+    # 0.4 |H(30.4 Hz)| = 0.01314 V (issue 17); 0.4 |H(5.5 Hz)|, the first mode's peak.
+    if f == 30.4:
+        assert abs(H) * A == pytest.approx(0.01314, abs=5e-6)
