@@ -66,8 +66,13 @@ def test_run_is_deterministic_and_seed_matters(tmp_path):
 
 
 def test_set_overrides_reach_the_run(tmp_path):
-    # The paper's stated covariances are 10^3.5 x the shipped ones: the observer's
-    # error (noise dominated) must grow accordingly.
+    # The paper's stated covariances are 10^3.5 x the shipped ones. The innovation
+    # c xhat-(k) - y_meas(k) holds the fused measurement's noise (variance
+    # 1 / (1/R_I + 1/R_II) = 1/120 V^2, Eq. 14), independent of the prior, so its ISE is
+    # at least N / 120 (0.9 N / 120 allows the sample's spread, ~5 % at N = 1000); in a
+    # noise-dominated loop every error grows with the noise: the innovation ISE by
+    # 10^3.5 = 3162 within a factor 2 (measured 3023; the HOSM's |e|^(1/2) term is not
+    # linear, so no tighter claim).
     res = invoke("run", MAIN, "--out", tmp_path, "--json",
                  "--set", "sensors.0.variance=1e-2", "--set", "sensors.1.variance=5e-2",
                  "--set", "observer.lam=10")
@@ -76,17 +81,42 @@ def test_set_overrides_reach_the_run(tmp_path):
     assert loud["overrides"] == ["sensors.0.variance=1e-2", "sensors.1.variance=5e-2",
                                  "observer.lam=10"]
     loud = loud["metrics"]
-    quiet = json.loads(invoke("run", MAIN, "--out", tmp_path / "x", "--json").stdout)["metrics"]
-    assert quiet["observer_ise"] < loud["observer_ise"] / 100
+    quiet = json.loads(invoke("run", MAIN, "--out", tmp_path / "x", "--json",
+                              "--set", "observer.lam=10").stdout)["metrics"]
+    ratio = loud["innovation_ise"] / quiet["innovation_ise"]
+    assert 10**3.5 / 2 < ratio < 10**3.5 * 2
+    assert loud["innovation_ise"] > 0.9 * loud["n_samples"] / 120
+    assert quiet["observer_ise"] < loud["observer_ise"] / 10**3
 
 
 def test_open_loop_scenario(tmp_path):
+    import scipy.signal
+
+    from smartbeam_cli.plant import paper_beam
+
     res = invoke("run", SCENARIOS / "open_loop.yaml", "--out", tmp_path, "--json")
     assert res.exit_code == 0, res.output
     m = json.loads(res.stdout)["metrics"]
     assert m["max_abs_control"] == 0.0
-    # Open-loop steady-state amplitude at 30.4 Hz, 0.4 V drive: |H| * 0.4 ~ 0.013 V.
-    assert 0.005 < m["max_abs_output"] < 0.05
+    # The exact response: the paper's continuous model (Eq. 1) discretised by scipy (ZOH,
+    # 0.01 s) in its own coordinates, driven by 0.4 sin(2 pi f k tau) for 500 samples at
+    # 5.5 Hz then 500 at 30.4 Hz (each restarting at phase 0).
+    beam = paper_beam()
+    Ad, Ed, Cd, _, _ = scipy.signal.cont2discrete((beam.A, beam.E, beam.C, np.zeros((1, 1))),
+                                                  0.01, method="zoh")
+    k = np.arange(500)
+    d = np.concatenate([0.4 * np.sin(2 * np.pi * f * k * 0.01) for f in (5.5, 30.4)])
+    _, y, _ = scipy.signal.dlsim((Ad, Ed, Cd, np.zeros((1, 1)), 0.01), d)
+    y = y[:, 0]
+    assert m["max_abs_output"] == pytest.approx(np.max(np.abs(y)), rel=1e-9)
+    assert m["output_ise"] == pytest.approx(np.sum(y**2), rel=1e-9)
+    # It is reached in the 30.4 Hz segment, below the steady-state amplitude
+    # 0.4 |H(e^{j w tau})| = 0.01314 V (H = C (zI - Phi)^-1 E), which the transient of
+    # the first mode (|z| = 0.996, not decayed after 5 s) and the sampling (the crest
+    # is not a sample) keep it under.
+    H = (Cd @ np.linalg.solve(np.exp(2j * np.pi * 30.4 * 0.01) * np.eye(4) - Ad, Ed))[0, 0]
+    assert 0.4 * abs(H) == pytest.approx(0.01314, abs=5e-6)
+    assert np.argmax(np.abs(y)) >= 500 and m["max_abs_output"] < 0.4 * abs(H)
 
 
 def test_compare_writes_paper_tables(tmp_path):
