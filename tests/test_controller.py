@@ -37,14 +37,35 @@ def test_measured_feedforward_cancels_disturbance_in_s(plant):
 
 
 def test_gains_and_printed_law(plant, paper):
+    """The derived F and gamma reproduce the printed law's s coefficient and Eq. 15.
+
+    The printed law u(k) = -[c Phi x - 0.0634 d - 0.99 s - 0.001 sgn(s)] (its factor
+    (c Gamma)^-1 and the sign of its switching term misprinted, docs/paper-notes.md):
+    at any state, (c Gamma) u + c Phi x must be 0.99 s (the printed coefficient) minus
+    eps tau sgn(s) = 0.001 sgn(s) (Eq. 15's sign).
+    """
     ctrl = dsmc(plant)
-    cG = np.array(C_PAPER) @ plant.Gamma[:, 0]
-    assert ctrl.gamma == pytest.approx(-0.001 / cG)
-    # The printed law's s coefficient is 1 - q tau.
-    assert 1 - ctrl.q_tau == pytest.approx(paper["controller"]["printed_law"]["s_coefficient"])
-    # Its d coefficient is not (c E / c Gamma) -- documented in docs/paper-notes.md.
-    printed_d = paper["controller"]["printed_law"]["d_coefficient"]
-    assert abs(abs(ctrl.d_gain) - printed_d) > 0.01
+    c = np.array(C_PAPER)
+    cG = c @ plant.Gamma[:, 0]
+    printed = paper["controller"]["printed_law"]
+    rng = np.random.default_rng(0)
+    for x in rng.standard_normal((20, 4)):
+        u, s = ctrl.control(x, 0.0)
+        assert s == pytest.approx(c @ x, rel=1e-12)
+        assert cG * u + c @ plant.Phi @ x == pytest.approx(
+            printed["s_coefficient"] * s - 0.001 * np.sign(s), rel=1e-10, abs=1e-14)
+    assert ctrl.gamma * cG == pytest.approx(-0.001, rel=1e-12)
+    # Eq. 20's disturbance gain: (c Gamma) g_d = -c E_tau, so that c x(k+1) does not see d(k).
+    assert ctrl.d_gain * cG == pytest.approx(-(c @ plant.E_d[:, 0]), rel=1e-12)
+    x = np.array([0.02, -0.01, 0.03, 0.01])
+    with_ff = dsmc(plant, feedforward="measured")
+    u0, _ = with_ff.control(x, 0.0)
+    u1, _ = with_ff.control(x, 1.0)
+    assert c @ (plant.step(x, u1, 1.0) - plant.step(x, u0, 0.0)) == pytest.approx(0, abs=1e-15)
+    # Its size: |c E / c Gamma| = 0.00123 (docs/paper-notes.md), 50 x below the printed
+    # 0.0634, which no combination of the paper's quantities gives.
+    assert abs(ctrl.d_gain) == pytest.approx(0.00123, rel=5e-3)
+    assert printed["d_coefficient"] / abs(ctrl.d_gain) > 50
 
 
 def test_closed_loop_eigenvalues_are_sliding_ones_plus_reaching_rate(plant):

@@ -34,25 +34,35 @@ def test_fused_variance_is_eq14_by_monte_carlo(variances):
 
 
 def test_fusion_is_unbiased_and_beats_every_sensor():
+    # Inverse-variance weights of R = 0.01, 0.05: 100 / 120 and 20 / 120 = 5/6 and 1/6.
     sensors = array([0.01, 0.05])
     fusion = MinimumVarianceFusion(sensors)
-    assert fusion.weights.sum() == pytest.approx(1.0)
-    assert fusion.variance < sensors.variances.min()
+    np.testing.assert_allclose(fusion.weights, [5 / 6, 1 / 6], rtol=1e-12)
+    assert fusion.variance == pytest.approx(1 / 120, rel=1e-12)
+    # Two different readings: (0.7 / 0.01 - 0.2 / 0.05) / 120 = (70 - 4) / 120 = 0.55;
+    # equal weights would give 0.25, the weights swapped -0.05.
+    assert fusion.combine(np.array([0.7, -0.2])) == pytest.approx(0.55, rel=1e-12)
+    # Unbiased: the same true output through both sensors comes back unchanged.
     x = np.array([0.3, 1, 2, 3])
-    assert fusion.combine(sensors.measure(x, np.zeros(2))) == pytest.approx(0.3)
+    assert fusion.combine(sensors.measure(x, np.zeros(2))) == pytest.approx(0.3, rel=1e-12)
+    # Minimum variance by Monte Carlo: any other weights summing to one do worse.
+    noise = sensors.draw_noise(np.random.default_rng(1), 100_000)
+    best = np.var(fusion.combine(noise))
+    for w in (0.5, 0.7, 0.95, 1.0):
+        assert np.var(noise @ np.array([w, 1 - w])) > best
 
 
 def test_two_sensor_form_of_eq13_corrected():
     # z = z_i + R_i (R_i + R_j)^-1 (z_j - z_i) gives Eq. 14; the printed form starting
-    # from z_j does not (its weights are 1 + w and -w).
+    # from z_j, z_j + R_i (R_i + R_j)^-1 (z_i - z_j), has the weights -1/6 and 7/6 and a
+    # variance 0.01 / 36 + 49 * 0.05 / 36 = 0.0683 V^2, above both sensors'.
     Ri, Rj = 0.01, 0.05
     fusion = MinimumVarianceFusion(array([Ri, Rj]))
     zi, zj = 0.7, -0.2
-    corrected = zi + Ri / (Ri + Rj) * (zj - zi)
-    assert fusion.combine(np.array([zi, zj])) == pytest.approx(corrected)
-    printed_weights = np.array([-Ri / (Ri + Rj), 1 + Ri / (Ri + Rj)])
-    printed_variance = printed_weights**2 @ np.array([Ri, Rj])
-    assert printed_variance > Rj > 1 / (1 / Ri + 1 / Rj)
+    assert fusion.combine(np.array([zi, zj])) == pytest.approx(0.7 - 0.9 / 6, rel=1e-12)
+    printed = zj + Ri / (Ri + Rj) * (zi - zj)  # -0.2 + 0.9 / 6 = -0.05
+    assert abs(fusion.combine(np.array([zi, zj])) - printed) == pytest.approx(0.6)
+    assert fusion.variance == pytest.approx(1 / 120, rel=1e-12)  # not 0.0683
 
 
 def test_single_sensor_reads_the_named_sensor():
