@@ -69,8 +69,9 @@ def test_hosm_gains_match_printed_with_A22s_005(plant, paper):
     obs = hosm(plant, 0.05)
     assert_close_except(obs.Gl, paper["G_l"]["value"], paper["G_l"]["abs_tol"])
     # The printed G_n is C E_tau times Eq. 8's G_n, i.e. E_tau (sign misprint in element 3).
+    assert paper["G_n"]["misprints"] == [2]
     assert_close_except(obs.Gn * obs.CE, paper["G_n"]["value"], paper["G_n"]["abs_tol"],
-                        paper["G_n"]["misprints"])
+                        {2: "sign"})
 
 
 def test_printed_Gl_is_not_matched_by_nearby_A22s(plant, paper):

@@ -53,10 +53,12 @@ def test_modes_match_table1():
 def test_discrete_matrices_match_printed(plant, paper):
     p = paper
     phi = p["Phi_tau_first_column"]
-    assert_close_except(plant.Phi[:, 0], phi["value"], phi["abs_tol"], phi["misprints"])
+    # The misprints the data file lists, each with its kind (docs/paper-notes.md).
+    assert phi["misprints"] == [1] and p["E_tau"]["misprints"] == [1, 2]
+    assert_close_except(plant.Phi[:, 0], phi["value"], phi["abs_tol"], {1: "last_digit"})
     assert_close_except(plant.Gamma[:, 0], p["Gamma_tau"]["value"], p["Gamma_tau"]["abs_tol"])
     assert_close_except(plant.E_d[:, 0], p["E_tau"]["value"], p["E_tau"]["abs_tol"],
-                        p["E_tau"]["misprints"])
+                        {1: "tenfold", 2: "sign"})
 
 
 def test_printed_E_tau_misprints_are_what_notes_say(plant, paper):
