@@ -16,6 +16,23 @@ from smartbeam_cli.sweep import parse_grid, plan_sweep, realisation_seeds, run_s
 
 SCENARIO = "scenarios/paper/hosm_fused.yaml"
 runner = CliRunner()
+#: sweep.csv and summary.csv hold %.10g text: a value read back lies within half a unit of
+#: its 10th significant digit of the double written, at most 5e-10 relative (6e-10 leaves
+#: room for the parse's last ulp). Comparisons of numbers go through sweep.parquet (full
+#: doubles) instead, and each CSV value is checked against it at this precision.
+CSV_REL = 6e-10
+#: The sweep runs the compiled engine, ``smartbeam run`` the reference loop at these
+#: lengths: they agree to ~5e-13 relative (README, "Engine"); 1e-10 leaves 200x room, and
+#: 1e-10 dB absolute for attenuations near 0 dB.
+ENGINE_REL = 1e-10
+
+
+def assert_csv_is_parquet(csv: pd.DataFrame, parquet: pd.DataFrame, columns):
+    for name in columns:
+        a, b = csv[name].to_numpy(float), parquet[name].to_numpy(float)
+        assert np.array_equal(np.isnan(a), np.isnan(b)), name
+        ok = ~np.isnan(b)
+        np.testing.assert_allclose(a[ok], b[ok], rtol=CSV_REL, atol=0, err_msg=name)
 
 
 @pytest.mark.parametrize(("item", "key", "values"), [
@@ -98,7 +115,9 @@ def test_each_row_is_the_run_command_with_that_seed_and_point(tmp_path):
                          "--set", "fusion.sensor=sensor_II")
     assert r.exit_code == 0, r.output
     assert len(table) == 4 * 3 and (table.status == "ok").all()
-    for _, row in table.iloc[[0, 5, 11]].iterrows():
+    parquet = pd.read_parquet(tmp_path / "s" / "sweep.parquet")
+    assert_csv_is_parquet(table, parquet, METRICS)
+    for _, row in parquet.iloc[[0, 5, 11]].iterrows():
         out = tmp_path / f"run{row.point}-{row.realisation}"
         rr = runner.invoke(app, ["run", SCENARIO, "--out", str(out), "--seed", str(row.seed),
                                  "--set", "fusion.sensor=sensor_II",
@@ -109,24 +128,22 @@ def test_each_row_is_the_run_command_with_that_seed_and_point(tmp_path):
         for name in ("observer_ise", "output_ise", "max_abs_control", "attenuation_db",
                      "open_loop_output_ise", "segment_0_attenuation_db",
                      "segment_1_attenuation_db"):
-            assert row[name] == pytest.approx(metrics[name], rel=1e-9)
-    parquet = pd.read_parquet(tmp_path / "s" / "sweep.parquet")
-    pd.testing.assert_frame_equal(parquet[list(METRICS)], table[list(METRICS)], rtol=1e-9,
-                                  check_dtype=False)
+            assert row[name] == pytest.approx(metrics[name], rel=ENGINE_REL, abs=1e-10)
 
 
 def test_summary_is_mean_and_ci_of_the_rows(tmp_path):
     r, table = sweep_cli(tmp_path, "--grid", "observer.lam=10,14", "--seeds", "5")
     assert r.exit_code == 0, r.output
     summary = pd.read_csv(tmp_path / "summary.csv")
-    for point, group in table.groupby("point"):
+    rows = pd.read_parquet(tmp_path / "sweep.parquet")  # full doubles, not %.10g text
+    for point, group in rows.groupby("point"):
         ci = mean_ci(group.output_ise)
         s = summary[summary.point == point].iloc[0]
-        assert s.output_ise_mean == pytest.approx(ci.mean, rel=1e-9)
-        assert s.output_ise_ci_low == pytest.approx(ci.low, rel=1e-9)
+        assert s.output_ise_mean == pytest.approx(ci.mean, rel=CSV_REL)
+        assert s.output_ise_ci_low == pytest.approx(ci.low, rel=CSV_REL)
         assert s.runs == 5 and s.failed == 0
         att = mean_ci(group.segment_1_attenuation_db)
-        assert s.segment_1_attenuation_db_mean == pytest.approx(att.mean, rel=1e-9)
+        assert s.segment_1_attenuation_db_mean == pytest.approx(att.mean, rel=CSV_REL)
 
 
 def test_failed_points_and_runs_are_reported_and_the_rest_kept(tmp_path):
@@ -227,7 +244,8 @@ def test_points_of_different_shapes_are_batched_apart_and_match_single_runs(tmp_
                          "--grid", f"sensors={one},{two}", "--seeds", "2")
     assert r.exit_code == 0, r.output
     assert sorted(set(table.n_samples)) == [700, 1000] and (table.status == "ok").all()
-    for _, row in table.iloc[[1, 2, 7]].iterrows():
+    rows = pd.read_parquet(tmp_path / "s" / "sweep.parquet")  # full doubles
+    for _, row in rows.iloc[[1, 2, 7]].iterrows():
         out = tmp_path / f"run{row.point}"
         sensors = one if row.point % 2 == 0 else two
         rr = runner.invoke(app, ["run", SCENARIO, "--out", str(out), "--seed", str(row.seed),
@@ -235,5 +253,5 @@ def test_points_of_different_shapes_are_batched_apart_and_match_single_runs(tmp_
                                  "--set", f"excitation.1.duration={row['excitation.1.duration']}"])
         assert rr.exit_code == 0, rr.output
         metrics = json.loads((out / "hosm_fused" / "metrics.json").read_text())["metrics"]
-        assert row.output_ise == pytest.approx(metrics["output_ise"], rel=1e-9)
+        assert row.output_ise == pytest.approx(metrics["output_ise"], rel=ENGINE_REL)
         assert row.n_samples == metrics["n_samples"]
