@@ -46,19 +46,46 @@ def test_same_seeds_same_files(small_study, tmp_path):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
 
 
-def test_tables_hold_every_printed_cell_with_its_ratio(small_study):
+def test_tables_hold_every_printed_cell_with_its_ratio(small_study, paper):
+    """Each printed cell: the paper's value from its own transcription, the mean and the
+    95 % Student-t interval of the six realisations by scipy.stats, the ratio to the
+    printed value, and smartbeam's value at the scenario's seed by a single run."""
+    from scipy import stats
+
+    from smartbeam_cli.experiment import build, run
+    from smartbeam_cli.scenario import load_scenario
+
     tabs = tables(small_study)
     # 12 printed cells each; Tables 4-5 add the open loop's 4 (not in the paper).
     assert [len(tabs[t]) for t in ("table3", "table4", "table5")] == [12, 16, 16]
-    t4 = tabs["table4"].set_index(["observer_input", "metric"])
-    assert t4.loc[("fused", "output_ise"), "paper"] == 0.0175  # Table 4, as printed
+    kinds = {"HOSM": "hosm", "conventional": "luenberger"}
+    files = {("hosm", "sensor_I"): "hosm_sensor_i", ("hosm", "sensor_II"): "hosm_sensor_ii",
+             ("hosm", "fused"): "hosm_fused", ("luenberger", "sensor_I"): "conventional_sensor_i",
+             ("luenberger", "sensor_II"): "conventional_sensor_ii",
+             ("luenberger", "fused"): "conventional_fused"}
+    single = {}
     for name in ("table3", "table4", "table5"):
         df = tabs[name]
         printed = df[df.paper.notna()]
         assert len(printed) == 12
-        np.testing.assert_allclose(printed["ratio"], printed["mean"] / printed["paper"])
-        assert (df.ci_low <= df["mean"]).all() and (df["mean"] <= df.ci_high).all()
-        assert (df.realisations == 6).all()
+        for _, row in printed.iterrows():
+            kind = kinds[row.observer]
+            cell = (paper[name][kind] if name == "table3" else paper[name])[row.observer_input]
+            assert row.paper == cell[row.metric]
+            values = np.asarray(small_study.metrics[(kind, row.observer_input)][row.metric])
+            assert len(values) == row.realisations == 6
+            mean = float(np.mean(values))
+            low, high = stats.t.interval(0.95, 5, loc=mean, scale=stats.sem(values))
+            assert row["mean"] == pytest.approx(mean, rel=1e-12)
+            assert (row.ci_low, row.ci_high) == pytest.approx((low, high), rel=1e-9)
+            assert row.ratio == pytest.approx(mean / cell[row.metric], rel=1e-12)
+            key = (kind, row.observer_input)
+            if key not in single:
+                exp = build(load_scenario(PAPER_DIR / f"{files[key]}.yaml"))
+                single[key] = run(exp, engine="reference")[1]
+            assert row.smartbeam == pytest.approx(single[key][row.metric], rel=1e-9)
+    t4 = tabs["table4"].set_index(["observer_input", "metric"])
+    assert t4.loc[("fused", "output_ise"), "paper"] == 0.0175  # Table 4, as printed
     # The open-loop rows are the open-loop scenario's own runs.
     ol = tabs["table5"][tabs["table5"].observer.str.startswith("open loop")].set_index("metric")
     assert ol.loc["output_ise", "mean"] == pytest.approx(
