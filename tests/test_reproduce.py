@@ -29,9 +29,17 @@ ROOT = Path(__file__).resolve().parent.parent
 PAPER_DIR, OPEN_LOOP = ROOT / "scenarios" / "paper", ROOT / "scenarios" / "open_loop.yaml"
 
 
+#: The small reproduction of these tests; tests/data/reproduce_small/ holds its files.
+SMALL = {"n_seeds": 6, "noise_seeds": 3, "noise_scales": (1e-4, 1.0)}
+CHANGE_DETECTOR = ROOT / "tests" / "data" / "reproduce_small"
+#: The files of results/paper/ the small study writes and the change detector reads.
+DETECTED = ("table3.csv", "table4.csv", "table5.csv", "attenuation.csv", "noise_study.csv",
+            "claims.json")
+
+
 @pytest.fixture(scope="module")
 def small_study():
-    return run_study(PAPER_DIR, OPEN_LOOP, n_seeds=6, noise_seeds=3, noise_scales=(1e-4, 1.0))
+    return run_study(PAPER_DIR, OPEN_LOOP, **SMALL)
 
 
 def test_same_seeds_same_files(small_study, tmp_path):
@@ -327,3 +335,62 @@ def test_hardware_runs_the_six_cases_under_each_condition_paired():
     assert row.attenuation_change_db == pytest.approx(np.mean(change))
     gated = table.loc[("faults_gated", "HOSM", "fused")]
     assert gated.rejected_fraction_sensor_I_mean > 0.3  # the biased sensor is left out
+
+
+def _assert_same_numbers(got, want, where):
+    """Equal structure and text; numbers equal to floating-point reordering (1e-9 rel)."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and list(got) == list(want), where
+        for k in want:
+            _assert_same_numbers(got[k], want[k], f"{where}.{k}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            _assert_same_numbers(g, w, f"{where}[{i}]")
+    elif isinstance(want, float) and not isinstance(want, bool):
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-12, nan_ok=True), where
+    else:
+        assert got == want, where
+
+
+def test_change_detector_for_results_paper(small_study, tmp_path):
+    """CHANGE DETECTOR, not a correctness test: it proves nothing about the numbers.
+
+    The small reproduction (6 realisations, noise study at 2 scales x 3) is written as
+    `smartbeam reproduce` writes results/paper/ and compared with the files committed in
+    tests/data/reproduce_small/. Any change of a number anywhere in the chain shows here;
+    whether the new number is right is for the oracles (tests/test_oracles.py,
+    tests/test_exact_values.py) to say. A commit that regenerates the files
+    (``PYTHONPATH=. python tests/test_reproduce.py``) must say why they changed.
+
+    Tolerance: 1e-9 relative (1e-12 absolute for values near 0, such as dB near 0):
+    the batch engine is bit-reproducible on one machine; another numpy, BLAS or
+    summation order moves the metrics by ~1e-13 relative, and the %.10g text by 5e-10.
+    """
+    write_reproduction(small_study, tmp_path / "r", "cmd", with_figures=False)
+    for name in DETECTED:
+        got, want = tmp_path / "r" / name, CHANGE_DETECTOR / name
+        if name.endswith(".json"):
+            _assert_same_numbers(json.loads(got.read_text()), json.loads(want.read_text()),
+                                 name)
+            continue
+        a, b = pd.read_csv(got), pd.read_csv(want)
+        assert list(a.columns) == list(b.columns) and len(a) == len(b), name
+        for col in b.columns:
+            if pd.api.types.is_numeric_dtype(b[col]) and not pd.api.types.is_bool_dtype(b[col]):
+                np.testing.assert_allclose(a[col].to_numpy(float), b[col].to_numpy(float),
+                                           rtol=1e-9, atol=1e-12, err_msg=f"{name}: {col}")
+            else:
+                assert a[col].astype(str).tolist() == b[col].astype(str).tolist(), (name, col)
+
+
+if __name__ == "__main__":  # regenerate the change detector's files (say why in the commit)
+    import shutil
+    import tempfile
+
+    out = Path(tempfile.mkdtemp()) / "r"
+    write_reproduction(run_study(PAPER_DIR, OPEN_LOOP, **SMALL), out, "cmd", with_figures=False)
+    CHANGE_DETECTOR.mkdir(parents=True, exist_ok=True)
+    for name in DETECTED:
+        shutil.copyfile(out / name, CHANGE_DETECTOR / name)
+    print(f"wrote {len(DETECTED)} files to {CHANGE_DETECTOR}")
