@@ -69,7 +69,7 @@ def test_durations_round_to_whole_samples():
 
 @pytest.mark.parametrize("method", ["linear", "logarithmic"])
 def test_chirp_in_closed_form(method):
-    T, f0, f1, A = 2.0, 1.0, 20.0, 0.3
+    T, f0, f1, A = 2.0, 2.0, 20.0, 0.3
     d = Chirp(T, f0, f1, A, method).signal(TAU)
     t = np.arange(200) * TAU
     if method == "linear":  # phase 2 pi (f0 t + (f1 - f0) t^2 / (2 T))
@@ -84,7 +84,7 @@ def test_chirp_in_closed_form(method):
                                rtol=1e-12)
     assert f_inst[0] == f0 and f_inst[-1] == pytest.approx(f0 + (f1 - f0) * 1.99 / 2
                                                            if method == "linear"
-                                                           else f0 * 20 ** (1.99 / 2))
+                                                           else f0 * 10 ** (1.99 / 2))
 
 
 def test_random_is_band_limited_with_the_exact_rms_and_its_own_seed():
