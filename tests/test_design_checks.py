@@ -163,3 +163,53 @@ def test_metric_definitions_name_their_segment_and_sensor():
     assert definition("segment_3_attenuation_db")[1].endswith("excitation segment 3")
     assert "sensor_II" in definition("rejected_fraction_sensor_II")[1]
     assert definition("output_ise") == ("V^2", "sum_k y(k)^2, true controlled output")
+
+
+def test_excitation_validation_boundaries():
+    """Each hard check at its boundary: the last valid value passes, the next fails."""
+    from smartbeam_cli.errors import DesignError
+
+    def refused(seg, match):
+        with pytest.raises(DesignError, match=match):
+            seg.validate(0.01, 2)
+
+    Chirp(0.01, 1.0, 2.0, 1.0).validate(0.01, 0)  # one sample is enough
+    refused(Chirp(0.004, 1.0, 2.0, 1.0), "shorter than one sample")
+    refused(Chirp(1.0, 50.0, 2.0, 1.0), "excitation.2.f0")
+    refused(Chirp(1.0, 1.0, 50.0, 1.0), "excitation.2.f1")
+    RandomNoise(1.0, 0.1, (0.0, 49.9), 1).validate(0.01, 0)  # f_lo = 0 is allowed
+    # Two samples pass the length check (their bins, 0 and 50 Hz, then fail the band's).
+    refused(RandomNoise(0.02, 0.1, (0.0, 49.9), 1), "holds no frequency")
+    refused(RandomNoise(0.01, 0.1, (0.0, 10.0), 1), "shorter than two samples")
+    refused(RandomNoise(1.0, 0.1, (10.0, 10.0), 1), "0 <= f_lo < f_hi")
+    refused(RandomNoise(1.0, 0.1, (-1.0, 10.0), 1), "0 <= f_lo < f_hi")
+    refused(RandomNoise(1.0, 0.1, (50.0, 60.0), 1), "starts at 50 Hz")
+    refused(RandomNoise(1.0, 0.1, (10.0, 50.0), 1), "ends at 50 Hz")
+    # A 1 s segment has bins every 1 Hz: [10, 10.5] holds 10 Hz (at its lower edge),
+    # [9.5, 10] at its upper edge, [10.2, 10.8] none, [0, 0.5] only the mean (0 Hz).
+    RandomNoise(1.0, 0.1, (10.0, 10.5), 1).validate(0.01, 0)
+    RandomNoise(1.0, 0.1, (9.5, 10.0), 1).validate(0.01, 0)
+    refused(RandomNoise(1.0, 0.1, (10.2, 10.8), 1), "holds no frequency")
+    refused(RandomNoise(1.0, 0.1, (0.0, 0.5), 1), "holds no frequency")
+    # An empty band draws nothing; an odd length keeps its length and RMS.
+    np.testing.assert_array_equal(RandomNoise(1.0, 0.1, (10.2, 10.8), 1).signal(0.01), 0.0)
+    odd = RandomNoise(4.01, 0.25, (2.0, 10.0), 11).signal(0.01)
+    assert len(odd) == 401 and math.sqrt(np.mean(odd**2)) == pytest.approx(0.25, rel=1e-12)
+    # The schedule's rate bound passes tau on: the sampled random drive's slope.
+    sched = Schedule([RandomNoise(1.0, 0.1, (1.0, 20.0), 4)])
+    d = sched.signal(0.01)
+    assert sched.rate_bound(0.01) == pytest.approx(np.max(np.abs(np.diff(d))) / 0.01)
+
+
+def test_adc_and_amplifier_warning_boundaries():
+    from smartbeam_cli.actuator import max_abs_warning
+    from smartbeam_cli.adc import adc_step, quantise
+
+    assert adc_step(12, 1.0) == 2.0 / 4096
+    # Mid-tread: 0.3 V on a 0.25 V grid -> 0.25; 0.4 -> 0.5 (rint); beyond +/- 1 V clipped.
+    np.testing.assert_array_equal(quantise(np.array([0.3, 0.4, -0.13, 1.7, -3.0]), 0.25, 1.0),
+                                  [0.25, 0.5, -0.25, 1.0, -1.0])
+    np.testing.assert_array_equal(quantise(np.array([0.3, 7.0]), np.array([0.0, 0.0]), np.inf),
+                                  [0.3, 7.0])  # no converter
+    assert max_abs_warning(200.0) is None and max_abs_warning(float("nan")) is None
+    assert "200.1 V exceeds 200 V" in max_abs_warning(200.1)
