@@ -213,3 +213,22 @@ def test_adc_and_amplifier_warning_boundaries():
                                   [0.3, 7.0])  # no converter
     assert max_abs_warning(200.0) is None and max_abs_warning(float("nan")) is None
     assert "200.1 V exceeds 200 V" in max_abs_warning(200.1)
+
+
+def test_file_drive_is_reread_when_it_changes_and_errors_name_the_segment(tmp_path):
+    from smartbeam_cli.errors import DesignError
+
+    path = tmp_path / "d.csv"
+    path.write_text("t,v\n0,1\n0.01,2\n0.02,3\n")
+    seg = FileSignal(path, "v", "t", index=3)
+    np.testing.assert_array_equal(seg.signal(0.01), [1, 2, 3])
+    path.write_text("t,v\n0,-1\n0.01,-2\n0.02,-3\n0.03,-4\n")  # a new version of the file
+    np.testing.assert_array_equal(seg.signal(0.01), [-1, -2, -3, -4])
+    path.write_text("t,v\n0,1\n0.01,x\n")
+    with pytest.raises(DesignError, match="line 3: v = 'x' is not a finite number") as exc:
+        seg.signal(0.01)
+    assert exc.value.key == "excitation.3.column"
+    missing = FileSignal(tmp_path / "none.csv", "v", "t", index=3)
+    with pytest.raises(DesignError, match="no such file") as exc:
+        missing.signal(0.01)
+    assert exc.value.key == "excitation.3.path"
