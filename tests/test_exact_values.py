@@ -445,3 +445,32 @@ def test_file_drive_is_reread_when_it_changes_and_errors_name_the_segment(tmp_pa
     with pytest.raises(DesignError, match="no such file") as exc:
         missing.signal(0.01)
     assert exc.value.key == "excitation.3.path"
+
+
+def test_fault_windows_and_observer_inputs_by_hand():
+    from smartbeam_cli.errors import DesignError
+    from smartbeam_cli.faults import Fault
+    from smartbeam_cli.fusion import MinimumVarianceFusion, SingleSensor, VectorMeasurement
+    from smartbeam_cli.sensors import Sensor, SensorArray
+
+    # start 0: from sample 0; 0.03 s from 0.02 s: samples 2, 3, 4; clipped to 0..n-1.
+    assert Fault("bias", 0.0, 0.03).samples(0.01, 10) == slice(0, 3)
+    assert Fault("bias", 0.02, 0.03).samples(0.01, 10) == slice(2, 5)
+    assert Fault("bias", 0.05, 1.0).samples(0.01, 10) == slice(5, 10)
+    assert Fault("bias", -0.05, 0.05).samples(0.01, 10) == slice(0, 0)  # over before 0
+    row = np.array([1.0, 0.0, 0.0, 0.0])
+    two = SensorArray([Sensor("a", row, 0.01), Sensor("b", row, 0.05)])
+    assert MinimumVarianceFusion(two).label == "fused"
+    assert SingleSensor(two, "b").label == "b"
+    vec = VectorMeasurement(two)
+    assert vec.label == "vector" and vec.variance == pytest.approx(1 / 120, rel=1e-12)
+    np.testing.assert_allclose(vec.weights, [5 / 6, 1 / 6], rtol=1e-12)
+    # Rows that differ by 1e-9 relative are different quantities: refused, naming the key.
+    other = SensorArray([Sensor("a", row, 0.01), Sensor("b", row * (1 + 1e-9), 0.05)])
+    with pytest.raises(DesignError, match="same output row") as exc:
+        MinimumVarianceFusion(other)
+    assert exc.value.key == "fusion.enabled"
+    quiet = two.without_noise()
+    assert [s.variance for s in quiet.sensors] == [0.0, 0.0]
+    np.testing.assert_array_equal(quiet.variances, 0.0)
+    np.testing.assert_array_equal(two.variances, [0.01, 0.05])  # the original is kept
