@@ -474,3 +474,25 @@ def test_fault_windows_and_observer_inputs_by_hand():
     assert [s.variance for s in quiet.sensors] == [0.0, 0.0]
     np.testing.assert_array_equal(quiet.variances, 0.0)
     np.testing.assert_array_equal(two.variances, [0.01, 0.05])  # the original is kept
+
+
+def test_fusion_over_the_sensors_in_use_renormalises_its_weights():
+    from smartbeam_cli.fusion import MinimumVarianceFusion
+    from smartbeam_cli.sensors import Sensor, SensorArray
+
+    row = np.array([1.0, 0.0, 0.0, 0.0])
+    three = SensorArray([Sensor("a", row, 0.01), Sensor("b", row, 0.05),
+                         Sensor("c", row, 0.02)])
+    fusion = MinimumVarianceFusion(three)  # weights 100, 20, 50 over 170
+    z = np.array([0.7, -0.2, np.nan])
+    assert fusion.combine_used(z, np.array([True, True, False])) == pytest.approx(0.55)
+    assert fusion.combine_used(z, np.array([False, True, False])) == pytest.approx(-0.2)
+    full = np.array([0.7, -0.2, 0.1])
+    assert fusion.combine_used(full, np.ones(3, bool)) == pytest.approx((70 - 4 + 5) / 170)
+    assert math.isnan(fusion.combine_used(z, np.zeros(3, bool)))
+    # A reading with its noise and the faults' scale and offset (README "Hardware").
+    x = np.array([0.3, 1.0, 2.0, 3.0])
+    np.testing.assert_allclose(three.measure(x, np.array([0.1, -0.1, 0.2])),
+                               [0.4, 0.2, 0.5], rtol=1e-12)
+    np.testing.assert_allclose(three.measure(x, np.array([0.1, -0.1, 0.2]), 3.0, 0.5),
+                               [1.1, 0.5, 1.4], rtol=1e-12)
