@@ -496,3 +496,24 @@ def test_fusion_over_the_sensors_in_use_renormalises_its_weights():
                                [0.4, 0.2, 0.5], rtol=1e-12)
     np.testing.assert_allclose(three.measure(x, np.array([0.1, -0.1, 0.2]), 3.0, 0.5),
                                [1.1, 0.5, 1.4], rtol=1e-12)
+
+
+def test_overlapping_faults_add_up_by_hand():
+    from smartbeam_cli.faults import Fault, fault_table
+
+    table = fault_table([[Fault("bias", 0.0, 0.05, value=0.1),
+                          Fault("bias", 0.02, 0.05, value=0.2),
+                          Fault("drift", 0.03, 0.02, rate=1.0),
+                          Fault("noise_burst", 0.0, 0.03, factor=4.0),
+                          Fault("noise_burst", 0.01, 0.01, factor=9.0)],
+                         [Fault("stuck", 0.01, 0.02), Fault("dropout", 0.04, 0.01)]],
+                        0.01, 8)
+    # offset: bias 0.1 on 0..4, 0.2 on 2..6, drift 1 V/s (t - 0.03) on 3..4.
+    np.testing.assert_allclose(table.offset[:, 0], [0.1, 0.1, 0.3, 0.3, 0.31, 0.2, 0.2, 0.0],
+                               rtol=0, atol=1e-15)
+    # noise scale: sqrt(4) on 0..2, times sqrt(9) on 1.
+    np.testing.assert_allclose(table.noise_scale[:, 0], [2, 6, 2, 1, 1, 1, 1, 1], rtol=1e-15)
+    assert table.stuck.dtype == bool and table.present.dtype == bool
+    assert table.stuck[:, 1].tolist() == [False, True, True, False, False, False, False, False]
+    assert table.present[:, 1].tolist() == [True] * 4 + [False] + [True] * 3
+    assert not table.stuck[:, 0].any() and table.present[:, 0].all()
