@@ -517,3 +517,17 @@ def test_overlapping_faults_add_up_by_hand():
     assert table.stuck[:, 1].tolist() == [False, True, True, False, False, False, False, False]
     assert table.present[:, 1].tolist() == [True] * 4 + [False] + [True] * 3
     assert not table.stuck[:, 0].any() and table.present[:, 0].all()
+
+
+def test_sensor_array_errors_name_their_keys():
+    from smartbeam_cli.errors import DesignError
+    from smartbeam_cli.sensors import Sensor, SensorArray
+
+    row = np.array([1, 0, 0, 0])  # integers: the rows are kept as floats
+    assert SensorArray([Sensor("a", row, 0.01)]).rows.dtype == np.float64
+    with pytest.raises(DesignError, match="unique") as exc:
+        SensorArray([Sensor("a", row, 0.01), Sensor("a", row, 0.02)])
+    assert exc.value.key == "sensors"
+    with pytest.raises(DesignError, match="variance must be > 0") as exc:
+        SensorArray([Sensor("a", row, 0.01), Sensor("b", row, 0.0)])
+    assert exc.value.key == "sensors.1.variance"
