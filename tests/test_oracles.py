@@ -4,11 +4,11 @@ What this file is for: correctness of the whole chain (drive -> sensors -> fusio
 observer -> controller -> actuator -> plant -> metrics), not only "compiled engine =
 reference engine". Each oracle rebuilds the loop from the paper's and README's equations
 in this file, with numpy/scipy only. It reads from smartbeam only the scenario's discrete
-model (Phi, Gamma, E_d, C), the drive d(k), the sensor rows and the HOSM gains and the
-conventional observer's Ke (each of those two checked here against its defining property);
-every other gain (the DSMC's F, gamma and feed-forward gain, the LQR, the Kalman filter)
-is recomputed here from the equations. It never calls smartbeam's step, simulate or
-metrics functions.
+model (Phi, Gamma, E_d, C), the drive d(k), the sensor rows and the conventional
+observer's Ke (checked here against its placed eigenvalues); every other gain (the HOSM's
+G_l and G_n from Eq. 8's closed form, the DSMC's F, gamma and feed-forward gain, the LQR,
+the Kalman filter by scipy's DARE) is recomputed here from the equations. It never calls
+smartbeam's step, simulate or metrics functions.
 
 - ``recurrence_oracle``: a plain per-sample recurrence of the equations, for every
   observer x controller kind (nonlinear blocks included: the implicit super-twisting
