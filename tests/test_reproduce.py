@@ -29,9 +29,17 @@ ROOT = Path(__file__).resolve().parent.parent
 PAPER_DIR, OPEN_LOOP = ROOT / "scenarios" / "paper", ROOT / "scenarios" / "open_loop.yaml"
 
 
+#: The small reproduction of these tests; tests/data/reproduce_small/ holds its files.
+SMALL = {"n_seeds": 6, "noise_seeds": 3, "noise_scales": (1e-4, 1.0)}
+CHANGE_DETECTOR = ROOT / "tests" / "data" / "reproduce_small"
+#: The files of results/paper/ the small study writes and the change detector reads.
+DETECTED = ("table3.csv", "table4.csv", "table5.csv", "attenuation.csv", "noise_study.csv",
+            "claims.json")
+
+
 @pytest.fixture(scope="module")
 def small_study():
-    return run_study(PAPER_DIR, OPEN_LOOP, n_seeds=6, noise_seeds=3, noise_scales=(1e-4, 1.0))
+    return run_study(PAPER_DIR, OPEN_LOOP, **SMALL)
 
 
 def test_same_seeds_same_files(small_study, tmp_path):
@@ -46,19 +54,46 @@ def test_same_seeds_same_files(small_study, tmp_path):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
 
 
-def test_tables_hold_every_printed_cell_with_its_ratio(small_study):
+def test_tables_hold_every_printed_cell_with_its_ratio(small_study, paper):
+    """Each printed cell: the paper's value from its own transcription, the mean and the
+    95 % Student-t interval of the six realisations by scipy.stats, the ratio to the
+    printed value, and smartbeam's value at the scenario's seed by a single run."""
+    from scipy import stats
+
+    from smartbeam_cli.experiment import build, run
+    from smartbeam_cli.scenario import load_scenario
+
     tabs = tables(small_study)
     # 12 printed cells each; Tables 4-5 add the open loop's 4 (not in the paper).
     assert [len(tabs[t]) for t in ("table3", "table4", "table5")] == [12, 16, 16]
-    t4 = tabs["table4"].set_index(["observer_input", "metric"])
-    assert t4.loc[("fused", "output_ise"), "paper"] == 0.0175  # Table 4, as printed
+    kinds = {"HOSM": "hosm", "conventional": "luenberger"}
+    files = {("hosm", "sensor_I"): "hosm_sensor_i", ("hosm", "sensor_II"): "hosm_sensor_ii",
+             ("hosm", "fused"): "hosm_fused", ("luenberger", "sensor_I"): "conventional_sensor_i",
+             ("luenberger", "sensor_II"): "conventional_sensor_ii",
+             ("luenberger", "fused"): "conventional_fused"}
+    single = {}
     for name in ("table3", "table4", "table5"):
         df = tabs[name]
         printed = df[df.paper.notna()]
         assert len(printed) == 12
-        np.testing.assert_allclose(printed["ratio"], printed["mean"] / printed["paper"])
-        assert (df.ci_low <= df["mean"]).all() and (df["mean"] <= df.ci_high).all()
-        assert (df.realisations == 6).all()
+        for _, row in printed.iterrows():
+            kind = kinds[row.observer]
+            cell = (paper[name][kind] if name == "table3" else paper[name])[row.observer_input]
+            assert row.paper == cell[row.metric]
+            values = np.asarray(small_study.metrics[(kind, row.observer_input)][row.metric])
+            assert len(values) == row.realisations == 6
+            mean = float(np.mean(values))
+            low, high = stats.t.interval(0.95, 5, loc=mean, scale=stats.sem(values))
+            assert row["mean"] == pytest.approx(mean, rel=1e-12)
+            assert (row.ci_low, row.ci_high) == pytest.approx((low, high), rel=1e-9)
+            assert row.ratio == pytest.approx(mean / cell[row.metric], rel=1e-12)
+            key = (kind, row.observer_input)
+            if key not in single:
+                exp = build(load_scenario(PAPER_DIR / f"{files[key]}.yaml"))
+                single[key] = run(exp, engine="reference")[1]
+            assert row.smartbeam == pytest.approx(single[key][row.metric], rel=1e-9)
+    t4 = tabs["table4"].set_index(["observer_input", "metric"])
+    assert t4.loc[("fused", "output_ise"), "paper"] == 0.0175  # Table 4, as printed
     # The open-loop rows are the open-loop scenario's own runs.
     ol = tabs["table5"][tabs["table5"].observer.str.startswith("open loop")].set_index("metric")
     assert ol.loc["output_ise", "mean"] == pytest.approx(
@@ -300,3 +335,62 @@ def test_hardware_runs_the_six_cases_under_each_condition_paired():
     assert row.attenuation_change_db == pytest.approx(np.mean(change))
     gated = table.loc[("faults_gated", "HOSM", "fused")]
     assert gated.rejected_fraction_sensor_I_mean > 0.3  # the biased sensor is left out
+
+
+def _assert_same_numbers(got, want, where):
+    """Equal structure and text; numbers equal to floating-point reordering (1e-9 rel)."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and list(got) == list(want), where
+        for k in want:
+            _assert_same_numbers(got[k], want[k], f"{where}.{k}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            _assert_same_numbers(g, w, f"{where}[{i}]")
+    elif isinstance(want, float) and not isinstance(want, bool):
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-12, nan_ok=True), where
+    else:
+        assert got == want, where
+
+
+def test_change_detector_for_results_paper(small_study, tmp_path):
+    """CHANGE DETECTOR, not a correctness test: it proves nothing about the numbers.
+
+    The small reproduction (6 realisations, noise study at 2 scales x 3) is written as
+    `smartbeam reproduce` writes results/paper/ and compared with the files committed in
+    tests/data/reproduce_small/. Any change of a number anywhere in the chain shows here;
+    whether the new number is right is for the oracles (tests/test_oracles.py,
+    tests/test_exact_values.py) to say. A commit that regenerates the files
+    (``PYTHONPATH=. python tests/test_reproduce.py``) must say why they changed.
+
+    Tolerance: 1e-9 relative (1e-12 absolute for values near 0, such as dB near 0):
+    the batch engine is bit-reproducible on one machine; another numpy, BLAS or
+    summation order moves the metrics by ~1e-13 relative, and the %.10g text by 5e-10.
+    """
+    write_reproduction(small_study, tmp_path / "r", "cmd", with_figures=False)
+    for name in DETECTED:
+        got, want = tmp_path / "r" / name, CHANGE_DETECTOR / name
+        if name.endswith(".json"):
+            _assert_same_numbers(json.loads(got.read_text()), json.loads(want.read_text()),
+                                 name)
+            continue
+        a, b = pd.read_csv(got), pd.read_csv(want)
+        assert list(a.columns) == list(b.columns) and len(a) == len(b), name
+        for col in b.columns:
+            if pd.api.types.is_numeric_dtype(b[col]) and not pd.api.types.is_bool_dtype(b[col]):
+                np.testing.assert_allclose(a[col].to_numpy(float), b[col].to_numpy(float),
+                                           rtol=1e-9, atol=1e-12, err_msg=f"{name}: {col}")
+            else:
+                assert a[col].astype(str).tolist() == b[col].astype(str).tolist(), (name, col)
+
+
+if __name__ == "__main__":  # regenerate the change detector's files (say why in the commit)
+    import shutil
+    import tempfile
+
+    out = Path(tempfile.mkdtemp()) / "r"
+    write_reproduction(run_study(PAPER_DIR, OPEN_LOOP, **SMALL), out, "cmd", with_figures=False)
+    CHANGE_DETECTOR.mkdir(parents=True, exist_ok=True)
+    for name in DETECTED:
+        shutil.copyfile(out / name, CHANGE_DETECTOR / name)
+    print(f"wrote {len(DETECTED)} files to {CHANGE_DETECTOR}")
