@@ -238,20 +238,25 @@ def test_help_text_survives_rich_markup():
 
 
 def test_points_of_different_shapes_are_batched_apart_and_match_single_runs(tmp_path):
+    # A 12-state beam: its compiled loop (the looped kernel) serves every sensor count, so
+    # the two shapes cost no compile of their own (a 1-sensor paper loop cost ~28 s).
+    beam = "scenarios/physical/spillover_lqg.yaml"
     one = "[{name: sensor_I, variance: 1e-5}]"
     two = "[{name: sensor_I, variance: 1e-5}, {name: sensor_II, variance: 2e-5}]"
-    r, table = sweep_cli(tmp_path / "s", "--grid", "excitation.1.duration=2,5",
-                         "--grid", f"sensors={one},{two}", "--seeds", "2")
+    r = runner.invoke(app, ["sweep", beam, "--grid", "excitation.1.duration=2,5",
+                            "--grid", f"sensors={one},{two}", "--seeds", "2",
+                            "--out", str(tmp_path / "s")])
     assert r.exit_code == 0, r.output
+    table = pd.read_csv(tmp_path / "s" / "sweep.csv")
     assert sorted(set(table.n_samples)) == [700, 1000] and (table.status == "ok").all()
     rows = pd.read_parquet(tmp_path / "s" / "sweep.parquet")  # full doubles
     for _, row in rows.iloc[[1, 2, 7]].iterrows():
         out = tmp_path / f"run{row.point}"
         sensors = one if row.point % 2 == 0 else two
-        rr = runner.invoke(app, ["run", SCENARIO, "--out", str(out), "--seed", str(row.seed),
+        rr = runner.invoke(app, ["run", beam, "--out", str(out), "--seed", str(row.seed),
                                  "--set", f"sensors={sensors}",
                                  "--set", f"excitation.1.duration={row['excitation.1.duration']}"])
         assert rr.exit_code == 0, rr.output
-        metrics = json.loads((out / "hosm_fused" / "metrics.json").read_text())["metrics"]
+        metrics = json.loads((out / "spillover_lqg" / "metrics.json").read_text())["metrics"]
         assert row.output_ise == pytest.approx(metrics["output_ise"], rel=ENGINE_REL)
         assert row.n_samples == metrics["n_samples"]
