@@ -205,3 +205,70 @@ def test_an_overhang_is_a_rigid_tip_extension_and_senses_on_its_whole_capacitanc
     bare = assemble(BARE, (Patch("s", "sensor", 0.44, "bottom", length=0.01),), 45)
     np.testing.assert_allclose(fe.M[-2:, -2:] - bare.M[-2:, -2:],
                                m * np.array([[1, 0.02], [0.02, 0.04**2 / 3]]), rtol=1e-12)
+
+
+def test_mode_shapes_are_signed_by_a_positive_tip_deflection():
+    fe = assemble(elements=20)
+    w, phi = fe.modes(8)
+    assert np.all(phi[-2] > 0)  # the tip's deflection: the last free node's first DOF
+    np.testing.assert_allclose(phi.T @ fe.M @ phi, np.eye(8), atol=1e-9)  # mass-normalised
+    np.testing.assert_allclose(phi.T @ fe.K @ phi, np.diag(w**2), rtol=1e-9, atol=1e-9 * w[-1] ** 2)
+
+
+def test_modal_multipliers_scale_what_they_name():
+    fe = assemble(elements=20)
+    base = modal_model(fe, 3, damping=[0.01, 0.02, 0.03])
+    f = np.array([0.9, 1.1, 1.05])
+    z = np.array([2.0, 0.5, 1.5])
+    a, s = np.array([0.8, 1.2, 1.0]), np.array([1.3, 0.7, 0.9])
+    scaled = modal_model(fe, 3, damping=[0.01, 0.02, 0.03], scale={
+        "frequency": f, "damping": z, "actuator_gain": {"control": a},
+        "sensor_gain": {"sensor_II": s}})
+    np.testing.assert_allclose(scaled.frequencies_hz, base.frequencies_hz * f, rtol=1e-12)
+    np.testing.assert_allclose(scaled.damping, [0.02, 0.01, 0.045], rtol=1e-12)
+    np.testing.assert_allclose(scaled.actuator_gains["control"],
+                               base.actuator_gains["control"] * a, rtol=1e-12)
+    np.testing.assert_allclose(scaled.actuator_gains["disturbance"],
+                               base.actuator_gains["disturbance"], rtol=1e-12)
+    np.testing.assert_allclose(scaled.sensor_gains["sensor_II"],
+                               base.sensor_gains["sensor_II"] * s, rtol=1e-12)
+    np.testing.assert_allclose(scaled.sensor_gains["sensor_I"], base.sensor_gains["sensor_I"],
+                               rtol=1e-12)
+    # The state space built from them: x = [q1, dq1, q2, dq2, ...].
+    w = 2 * np.pi * scaled.frequencies_hz
+    for i in range(3):
+        assert scaled.A[2 * i, 2 * i + 1] == 1.0
+        assert scaled.A[2 * i + 1, 2 * i] == pytest.approx(-w[i] ** 2, rel=1e-12)
+        assert scaled.A[2 * i + 1, 2 * i + 1] == pytest.approx(
+            -2 * scaled.damping[i] * w[i], rel=1e-12)
+        assert scaled.B[2 * i + 1, 0] == scaled.actuator_gains["control"][i]
+        assert scaled.E[2 * i + 1, 0] == scaled.actuator_gains["disturbance"][i]
+        assert scaled.rows["sensor_II"][2 * i] == scaled.sensor_gains["sensor_II"][i]
+        assert scaled.rows["sensor_II"][2 * i + 1] == 0.0
+    assert np.count_nonzero(scaled.B) == 3 and np.count_nonzero(scaled.A) == 9
+
+
+def test_damping_ratios_repeat_the_last_and_are_floats():
+    from smartbeam_cli.beam import damping_ratios
+
+    got = damping_ratios([0, 1], 4)
+    assert got.dtype == float and got.tolist() == [0.0, 1.0, 1.0, 1.0]
+    assert damping_ratios(None, 3).tolist() == [0.0204, 0.0020, 0.0020]
+    with pytest.raises(DesignError) as err:
+        damping_ratios([], 2)
+    assert err.value.key == "plant.damping"
+
+
+def test_the_coarsest_mesh_and_the_edges_it_keeps():
+    one = assemble(BARE, (), 1)  # one element: 2 degrees of freedom
+    assert one.K.shape == (2, 2) and len(one.nodes) == 2
+    # Edges exactly a tenth of an element apart are kept; closer ones are merged.
+    h = BARE.length / 10
+    keep = (Patch("a", "sensor", 0.1, "bottom", length=0.1 * h),)
+    assert np.any(np.isclose(assemble(BARE, keep, 10).nodes, 0.1 + 0.1 * h))
+    near_tip = (Patch("a", "sensor", BARE.length - 1.5 * h, "bottom", length=1.45 * h),)
+    nodes = assemble(BARE, near_tip, 10).nodes
+    assert nodes[-1] == BARE.length and not np.any(np.isclose(nodes, BARE.length - 0.05 * h))
+    with pytest.raises(DesignError) as err:
+        modal_model(assemble(BARE, (), 3), 2)
+    assert err.value.key == "plant.patches"
