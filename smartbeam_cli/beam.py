@@ -247,8 +247,9 @@ def _check(beam: Beam, patches) -> None:
             raise DesignError(f"must lie on the beam, 0 <= position < {beam.length:g} m, got "
                               f"{p.position:g}", key=f"{key}.position")
         for q in patches[:i]:
-            if q.side == p.side and p.position < q.position + q.length \
-                    and q.position < p.position + p.length:
+            tol = 1e-9 * beam.length  # patches that touch, up to rounding, do not overlap
+            if q.side == p.side and p.position < q.position + q.length - tol \
+                    and q.position < p.position + p.length - tol:
                 raise DesignError(f"overlaps patch {q.name!r} on the {p.side} side",
                                   key=f"{key}.position")
 

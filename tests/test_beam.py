@@ -209,8 +209,10 @@ def test_an_overhang_is_a_rigid_tip_extension_and_senses_on_its_whole_capacitanc
 
 def test_mode_shapes_are_signed_by_a_positive_tip_deflection():
     fe = assemble(elements=20)
+    _, every = fe.modes()
+    assert np.all(every[-2] > 0)  # the tip's deflection (the last free node's first DOF)
+    assert np.any(every[-2] < 1) and np.any(every[-3] < 0)  # what another sign rule would miss
     w, phi = fe.modes(8)
-    assert np.all(phi[-2] > 0)  # the tip's deflection: the last free node's first DOF
     np.testing.assert_allclose(phi.T @ fe.M @ phi, np.eye(8), atol=1e-9)  # mass-normalised
     np.testing.assert_allclose(phi.T @ fe.K @ phi, np.diag(w**2), rtol=1e-9, atol=1e-9 * w[-1] ** 2)
 
@@ -272,3 +274,55 @@ def test_the_coarsest_mesh_and_the_edges_it_keeps():
     with pytest.raises(DesignError) as err:
         modal_model(assemble(BARE, (), 3), 2)
     assert err.value.key == "plant.patches"
+
+
+def test_assemble_uses_the_beam_and_mesh_it_is_given():
+    short = Beam(length=0.3, thickness=0.002)
+    fe = assemble(short, (), 7)
+    assert fe.beam == short and fe.nodes[-1] == 0.3
+    # f1 scales as t / L^2: 2 x (0.45 / 0.3)^2 = 4.5 x the Table 1 beam's.
+    assert fe.frequencies_hz(1)[0] == pytest.approx(4.5 * 4.090746, rel=1e-4)
+    assert len(assemble(BARE, ()).nodes) == 61  # the default: 60 elements
+    assert np.max(np.diff(assemble(BARE, (), 13).nodes)) <= BARE.length / 13 * (1 + 1e-12)
+    assert assemble().beam == Beam()
+    assert len(assemble(BARE, (), 500).nodes) == 501
+    with pytest.raises(DesignError) as err:
+        assemble(BARE, (), 0)
+    assert err.value.key == "plant.elements"
+
+
+def test_the_defaults_are_the_papers_patches():
+    from smartbeam_cli.scenario import PAPER_PATCHES
+
+    got = {(p.name, p.role, p.position, p.side) for p in assemble().patches}
+    assert got == {("sensor_I", "sensor", 0.010, "bottom"),
+                   ("sensor_II", "sensor", 0.105, "bottom"), ("control", "control", 0.010, "top"),
+                   ("disturbance", "disturbance", 0.375, "top")}
+    assert got == {(p.name, p.role, p.position, p.side) for p in PAPER_PATCHES}
+
+
+@pytest.mark.parametrize("beam, key", [(Beam(length=-0.45), "plant.beam.length"),
+                                       (Beam(thickness=0.0), "plant.beam.thickness"),
+                                       (Beam(density=float("nan")), "plant.beam.density")])
+def test_a_bad_beam_is_refused_naming_its_key(beam, key):
+    with pytest.raises(DesignError) as err:
+        assemble(beam, ())
+    assert err.value.key == key
+
+
+def test_patch_boundaries():
+    # Touching on one side is not overlapping; a patch at the very tip is off the beam.
+    touching = (Patch("a", "sensor", 0.1, "bottom", length=0.05),
+                Patch("b", "sensor", 0.15, "bottom", length=0.05))
+    assert set(assemble(BARE, touching).outputs) == {"a", "b"}  # 0.1 + 0.05 > 0.15 in floats
+    with pytest.raises(DesignError, match="overlaps patch 'a'"):
+        assemble(BARE, (touching[0], Patch("b", "sensor", 0.1499, "bottom", length=0.05)))
+    with pytest.raises(DesignError) as err:
+        assemble(BARE, (Patch("a", "sensor", BARE.length, "bottom"),))
+    assert err.value.key == "plant.patches.0.position"
+
+
+def test_one_mode_and_the_input_columns():
+    modal = modal_model(assemble(elements=20), 1)
+    assert modal.A.shape == (2, 2) and modal.B.shape == (2, 1) and modal.E.shape == (2, 1)
+    assert modal.rows["sensor_I"].shape == (2,)
