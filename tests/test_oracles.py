@@ -209,6 +209,27 @@ def super_twisting(e_free, z, tau, lam, W, rho):
     return v, z_new, abs(w) <= dead
 
 
+def linear_observer(exp, Phi, Gam, E, S, R, omega, vector, row):
+    """``(Aw, Bw, H, M, G, Dprev, Dff)`` of a conventional or Kalman observer, from its
+    equations (the recurrence and the dlsim oracle share it)."""
+    o, sc, n = exp.scenario.observer, exp.scenario, len(Gam)
+    if o.kind == "luenberger":
+        Ke = exp.loop.observer.Ke
+        # Ke is read from the design; its defining property is checked here.
+        np.testing.assert_allclose(np.sort(np.linalg.eigvals(Phi - np.outer(Ke, row)).real),
+                                   np.sort(np.asarray(o.poles, dtype=float)), atol=1e-9)
+        return Phi, Gam, row[None, :], np.zeros((n, 1)), Ke[:, None], None, None
+    rows = S if vector else row[None, :]
+    Rv = R if vector else np.array([1 / np.sum(1 / R) if sc.fusion.enabled
+                                    else R[np.argmax(omega)]])
+    Aw, Bw, H, M, Dprev, Dff = kalman_design(o, Phi, Gam, E, rows, Rv, exp.disturbance)
+    if o.form == "prediction":
+        M, G = np.zeros_like(M), Aw @ M  # L = Aw M
+    else:
+        G = np.zeros_like(M)
+    return Aw, Bw, H, M, G, Dprev, Dff
+
+
 def recurrence_oracle(exp, seed):
     """Every recorded signal of one run, by the per-sample equations (module docstring)."""
     sc = exp.scenario
@@ -226,22 +247,9 @@ def recurrence_oracle(exp, seed):
     if o.kind == "hosm":
         Gl, Gn = hosm_gains(Phi, E, row, o.A22s)
         CE = row @ E
-    elif o.kind == "luenberger":
-        Ke = exp.loop.observer.Ke
-        # Ke is read from the design; its defining property is checked here.
-        np.testing.assert_allclose(np.sort(np.linalg.eigvals(Phi - np.outer(Ke, row)).real),
-                                   np.sort(np.asarray(o.poles, dtype=float)), atol=1e-9)
-        Aw, Bw, H, M, G = Phi, Gam, row[None, :], np.zeros((n, 1)), Ke[:, None]
-        Dprev = Dff = None
     else:
-        rows = S if vector else row[None, :]
-        Rv = R if vector else np.array([1 / np.sum(1 / R) if sc.fusion.enabled
-                                        else R[np.argmax(omega)]])
-        Aw, Bw, H, M, Dprev, Dff = kalman_design(o, Phi, Gam, E, rows, Rv, d)
-        if o.form == "prediction":
-            M, G = np.zeros_like(M), Aw @ M  # L = Aw M
-        else:
-            G = np.zeros_like(M)
+        Aw, Bw, H, M, G, Dprev, Dff = linear_observer(exp, Phi, Gam, E, S, R, omega, vector,
+                                                      row)
     Kx, gamma, c, g_d, ff = controller_law(exp, Phi, Gam, E, C)
     lim = getattr(sc.controller, "limits", None)
     u_max = math.inf if lim is None or lim.u_max is None else lim.u_max
@@ -467,18 +475,9 @@ def dlsim_oracle(exp, seed):
     d = exp.disturbance
     N = len(d)
     noise = np.random.default_rng(seed).standard_normal((N + 1, m)) * np.sqrt(R)
-    o = sc.observer
     yw = (1 / R) / np.sum(1 / R) if vector else omega
     row = yw @ S
-    if o.kind == "luenberger":
-        Aw, Bw, H, M, G = Phi, Gam, row[None, :], np.zeros((n, 1)), exp.loop.observer.Ke[:, None]
-        Dprev = Dff = None
-    else:
-        rows = S if vector else row[None, :]
-        Rv = R if vector else np.array([1 / np.sum(1 / R) if sc.fusion.enabled
-                                        else R[np.argmax(omega)]])
-        Aw, Bw, H, M, Dprev, Dff = kalman_design(o, Phi, Gam, E, rows, Rv, d)
-        M, G = (np.zeros_like(M), Aw @ M) if o.form == "prediction" else (M, np.zeros_like(M))
+    Aw, Bw, H, M, G, Dprev, Dff = linear_observer(exp, Phi, Gam, E, S, R, omega, vector, row)
     Kx, gamma, c, g_d, ff = controller_law(exp, Phi, Gam, E, C)
     assert gamma == 0.0
     nw = len(Aw)
