@@ -59,9 +59,9 @@ def assert_metrics_agree(expected: dict, got: dict, rtol=1e-9):
 OBSERVER_VARIANTS = {
     "hosm": {"hosm": ["observer.kind=hosm"],
              "hosm_rho": ["observer.kind=hosm", "observer.rho=0.3"]},
-    "luenberger": {"conventional": ["observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}"]},
+    "luenberger": {"luenberger": ["observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}"]},
     "kalman": {
-        "kalman_current": ["observer={kind: kalman}"],
+        "kalman": ["observer={kind: kalman}"],
         "kalman_prediction": ["observer={kind: kalman, form: prediction, state_variance: 1e-6}"],
         "kalman_vector": ["observer={kind: kalman, measurement: vector}"],
         "kalman_walk": ["observer={kind: kalman, disturbance: random_walk, "
@@ -92,7 +92,7 @@ ESTIMATING = ("hosm", "hosm_rho", "kalman_walk", "kalman_sine_vector_prediction"
 def _combos():
     combos = [(o, "fused", "ff_none") for o in OBSERVER_SETS]
     combos += [("hosm", "fused", c) for c in CONTROLLER_SETS if c != "ff_none"]
-    combos += [(o, "single", c) for o in ("hosm", "conventional", "kalman_current")
+    combos += [(o, "single", c) for o in ("hosm", "luenberger", "kalman")
                for c in ("ff_none", "open")]
     combos += [(o, "fused", c) for o in ESTIMATING[2:] for c in ("ff_estimated",
                                                                   "lqr_estimated")]

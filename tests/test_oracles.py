@@ -47,6 +47,8 @@ import scipy.signal
 from smartbeam_cli.experiment import build, run
 from smartbeam_cli.scenario import load_scenario
 
+from .test_batch import OBSERVER_SETS
+
 SCENARIO = "scenarios/paper/hosm_fused.yaml"
 #: 1.5 s of each of the paper's two modes: 300 samples, enough for every branch below
 #: (the tests count the branches they exercise).
@@ -57,19 +59,9 @@ SIGNALS = ("x", "x_hat", "y", "y_hat", "u", "s", "d_hat", "innovation", "y_meas"
            "y_open_loop")
 RTOL = 1e-9
 
-OBSERVERS = {
-    "hosm": [],
-    "hosm_rho": ["observer.rho=0.3"],  # the bisection branch of the super-twisting step
-    "luenberger": ["observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}"],
-    "kalman": ["observer={kind: kalman}"],
-    "kalman_prediction": ["observer={kind: kalman, form: prediction, state_variance: 1e-6}"],
-    "kalman_vector": ["observer={kind: kalman, measurement: vector}"],
-    "kalman_walk": ["observer={kind: kalman, disturbance: random_walk, "
-                    "disturbance_variance: 1e-4}"],
-    "kalman_sine_vector_prediction": [
-        "observer={kind: kalman, disturbance: sinusoid, frequency: 30.4, form: prediction, "
-        "disturbance_variance: 1e-6, measurement: vector}"],
-}
+# Every observer variant of the engines' registry (tests/test_batch.py): a kind registered
+# there meets these oracles too.
+OBSERVERS = OBSERVER_SETS
 CONTROLLERS = {
     "dsmc": [],
     "dsmc_linear": ["controller.eps_tau=0"],
