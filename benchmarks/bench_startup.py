@@ -22,9 +22,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from _last_run import write_section  # benchmarks/, first on sys.path when run
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "fused_hosm.yaml"
-LAST_RUN = Path(__file__).parent / "last_run.md"
 HEADING = "## Start-up"
 
 
@@ -75,11 +76,7 @@ def main() -> None:
         lines.append(f"| {label} | {med:.3f} | {min(values):.3f} | {med - base:+.3f} |")
     section = "\n".join(lines) + "\n"
     print(section)
-    text = LAST_RUN.read_text() if LAST_RUN.exists() else ""
-    head, _, rest = text.partition(HEADING)
-    tail = rest[rest.index("\n## "):] if "\n## " in rest else ""  # later sections stay
-    head = head.rstrip("\n")
-    LAST_RUN.write_text((head + "\n\n" if head else "") + section + tail)
+    write_section(HEADING, section)
 
 
 if __name__ == "__main__":

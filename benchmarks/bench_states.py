@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _last_run import write_section  # benchmarks/, first on sys.path when run
 
 from smartbeam_cli import _kernel as K
 from smartbeam_cli.batch import simulate_batch
@@ -29,7 +30,6 @@ from smartbeam_cli.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "physical" / "spillover_design_6_modes.yaml"
-LAST_RUN = Path(__file__).parent / "last_run.md"
 HEADING = "## Model size"
 RUNS = 512
 
@@ -97,14 +97,7 @@ def main() -> None:
                      f"{rel / (n / 4) ** 2:.2f} |")
     section = "\n".join(lines) + "\n"
     print(section)
-    text = LAST_RUN.read_text() if LAST_RUN.exists() else ""
-    if HEADING in text:
-        head, _, rest = text.partition(HEADING)
-        tail = rest[rest.index("\n## "):] if "\n## " in rest else ""
-        text = head.rstrip("\n") + "\n\n" + section + tail
-    else:
-        text = text.rstrip("\n") + "\n\n" + section
-    LAST_RUN.write_text(text)
+    write_section(HEADING, section)
 
 
 if __name__ == "__main__":
