@@ -3,9 +3,10 @@
 What this file is for: correctness of the whole chain (drive -> sensors -> fusion ->
 observer -> controller -> actuator -> plant -> metrics), not only "compiled engine =
 reference engine". Each oracle rebuilds the loop from the paper's and README's equations
-in this file, with numpy/scipy only. It reads from smartbeam only the scenario's discrete
-model (Phi, Gamma, E_d, C), the drive d(k), the sensor rows and the conventional
-observer's Ke (checked here against its placed eigenvalues); every other gain (the HOSM's
+in this file, with numpy/scipy only. It reads from smartbeam only the discrete models (the
+simulated plant's and the design model's Phi, Gamma, E_d, C; an uncertain beam's drawn
+realisation), the drive d(k), the sensor rows and the conventional observer's Ke
+(checked here against its placed eigenvalues); every other gain (the HOSM's
 G_l and G_n from Eq. 8's closed form, the DSMC's F, gamma and feed-forward gain, the LQR,
 the Kalman filter by scipy's DARE) is recomputed here from the equations. It never calls
 smartbeam's step, simulate or metrics functions.
@@ -13,7 +14,9 @@ smartbeam's step, simulate or metrics functions.
 - ``recurrence_oracle``: a plain per-sample recurrence of the equations, for every
   observer x controller kind (nonlinear blocks included: the implicit super-twisting
   step written out from its definition, the DSMC switching term, saturation, rate
-  limit and delay).
+  limit and delay), and for the README's hardware chain (each converter, every fault
+  kind, gating) and the plant kept apart from the design model (the finite-element
+  beam under a reduced design, other coordinates, an uncertain beam's realisation).
 - ``dlsim_oracle``: for the linear loops, the augmented closed loop [x; w] as one
   state-space model simulated by ``scipy.signal.dlsim``.
 - the open loop: its exact discrete response (a convolution with the Markov
@@ -30,8 +33,13 @@ differs by rounding (~1e-15 per step), amplified by the loop's slowest mode (|z|
 0.996, ~250 samples) to ~1e-12; 1e-9 leaves room for that and is far below any real
 error (a wrong amplitude, sign or index moves signals by >1e-3 relative).
 
-Both engines meet the oracles on the paper beam (n = 4) with two sensors, the loop
-shapes ``tests/test_batch.py`` already compiles: no new numba compilation.
+Two loops need more room, each said where it is set: the HOSM + DSMC loop with
+converters (``QUANTISED_HOSM_RTOL``, 1e-6: it amplifies rounding to ~5e-8 in 300
+samples, the engines differ from each other by as much).
+
+Both engines meet the oracles on the loop shapes ``tests/test_batch.py`` and
+``tests/test_physical.py`` compile already (the paper's beam, n = 4, with two sensors;
+the 6-mode beam, n = 12, in the wide kernel): no new numba compilation.
 """
 
 from __future__ import annotations
@@ -44,7 +52,7 @@ import scipy.linalg
 import scipy.optimize
 import scipy.signal
 
-from smartbeam_cli.experiment import build, run
+from smartbeam_cli.experiment import build, realisation, run
 from smartbeam_cli.scenario import load_scenario
 
 from .test_batch import OBSERVER_SETS
@@ -56,7 +64,7 @@ SHORT = ("excitation=[{kind: sine, frequency: 5.5, amplitude: 0.4, duration: 1.5
          "{kind: sine, frequency: 30.4, amplitude: 0.4, duration: 1.5}]")
 ENGINES = ("reference", "compiled")
 SIGNALS = ("x", "x_hat", "y", "y_hat", "u", "s", "d_hat", "innovation", "y_meas",
-           "y_open_loop")
+           "y_open_loop", "z")
 RTOL = 1e-9
 
 # Every observer variant of the engines' registry (tests/test_batch.py): a kind registered
@@ -93,12 +101,19 @@ def experiment(*overrides):
 # --- the equations ------------------------------------------------------------------------
 
 def model(exp):
-    """The discrete model and the measurement set-up, from the scenario's spec."""
-    sc, pl = exp.scenario, exp.loop.plant
+    """The observer's and controller's discrete model and the measurement set-up.
+
+    ``(Phi, Gamma, E, C, S, R, omega, vector)``: the design model's matrices (the plant's
+    unless ``design_model:`` is given), the sensors' rows as the observer sees them, the
+    noise variances, the observer input's weights and whether it reads every sensor.
+    """
+    sc, pl = exp.scenario, exp.loop.model
     Phi, Gam, E, C = pl.Phi, pl.Gamma[:, 0], pl.E_d[:, 0], pl.C[0]
     R = np.array([s.variance for s in sc.sensors])
-    S = np.vstack([C] * len(R))  # every shipped sensor measures the output row C
-    np.testing.assert_allclose(exp.loop.sensors.rows, S, rtol=0, atol=1e-12)
+    S = np.asarray(exp.loop.model_rows, dtype=float)
+    if sc.plant.model == "matrices" and exp.loop.design is None:
+        # Every sensor of a matrices plant without a row of its own measures C.
+        np.testing.assert_allclose(S, np.vstack([C] * len(R)), rtol=0, atol=1e-12)
     names = [s.name for s in sc.sensors]
     if sc.fusion.enabled:
         omega = (1 / R) / np.sum(1 / R)  # Eq. 13-14: inverse-variance weights
@@ -106,6 +121,57 @@ def model(exp):
         omega = np.eye(len(R))[names.index(sc.fusion.sensor)]
     vector = sc.observer.kind == "kalman" and sc.observer.measurement == "vector"
     return Phi, Gam, E, C, S, R, omega, vector
+
+
+def plant_model(exp):
+    """``(Phi, Gamma, E, C, S)`` of the simulated plant and the sensors' rows on it."""
+    pl = exp.loop.plant
+    return pl.Phi, pl.Gamma[:, 0], pl.E_d[:, 0], pl.C[0], np.asarray(exp.loop.sensors.rows)
+
+
+def separate_design(sc):
+    """The observer's model is not the simulated plant: a ``design_model:``, or the
+    nominal beam of an uncertain one (README), so x_hat has no state error."""
+    return sc.design_model is not None or (sc.plant.model == "beam"
+                                           and sc.plant.uncertainty is not None)
+
+
+def front_end(sc, samples):
+    """Each sensor's faults and converter, by the README's definitions ("Scenario format").
+
+    A fault acts on samples round(start / tau) <= k < round((start + duration) / tau);
+    returns (offset, noise scale, stuck, present), each (samples, m), and the converters'
+    steps and ranges (step 0: none).
+    """
+    tau, m = sc.plant.tau, len(sc.sensors)
+    offset, scale = np.zeros((samples, m)), np.ones((samples, m))
+    stuck, present = np.zeros((samples, m), bool), np.ones((samples, m), bool)
+    step, full = np.zeros(m), np.full(m, np.inf)
+    for i, sensor in enumerate(sc.sensors):
+        if sensor.adc is not None:
+            step[i] = 2 * sensor.adc.range / 2**sensor.adc.bits
+            full[i] = sensor.adc.range
+        for f in sensor.faults:
+            for k in range(samples):
+                if not round(f.start / tau) <= k < round((f.start + f.duration) / tau):
+                    continue
+                if f.kind == "bias":
+                    offset[k, i] += f.value
+                elif f.kind == "drift":
+                    offset[k, i] += f.rate * (k * tau - f.start)
+                elif f.kind == "noise_burst":
+                    scale[k, i] *= math.sqrt(f.factor)  # the variance times factor
+                elif f.kind == "stuck":
+                    stuck[k, i] = True
+                else:
+                    present[k, i] = False
+    return offset, scale, stuck, present, step, full
+
+
+def converter(z, step, full):
+    """Mid-tread quantisation to the nearest level (halves to even), then clipping."""
+    return np.array([min(max(q * round(v / q), -r), r) if q > 0 else v
+                     for v, q, r in zip(z, step, full, strict=True)])
 
 
 def segment_ends(sc):
@@ -123,7 +189,8 @@ def hosm_gains(Phi, E, c, A22s):
 
 
 def kalman_design(spec, Phi, Gam, E, rows, R, d):
-    """Aw, Bw, H, the current-form gain M, Dprev and Dff, from the DARE (scipy)."""
+    """Aw, Bw, H, the current-form gain M, Dprev, Dff and the prior covariance P, from
+    the DARE (scipy)."""
     n = len(Gam)
     pv = float(np.mean(d**2)) if spec.process_variance == "auto" else spec.process_variance
     Q = pv * np.outer(E, E) + (spec.state_variance or 0.0) * np.eye(n)
@@ -153,7 +220,7 @@ def kalman_design(spec, Phi, Gam, E, rows, R, d):
         Dprev = np.concatenate([np.zeros(n), h @ np.linalg.inv(Ad)])
     else:
         Dff = Dprev = None
-    return Aw, Bw, H, M, Dprev, Dff
+    return Aw, Bw, H, M, Dprev, Dff, P
 
 
 def controller_law(exp, Phi, Gam, E, C):
@@ -202,46 +269,60 @@ def super_twisting(e_free, z, tau, lam, W, rho):
 
 
 def linear_observer(exp, Phi, Gam, E, S, R, omega, vector, row):
-    """``(Aw, Bw, H, M, G, Dprev, Dff)`` of a conventional or Kalman observer, from its
-    equations (the recurrence and the dlsim oracle share it)."""
+    """``(Aw, Bw, H, M, G, Dprev, Dff, P)`` of a conventional or Kalman observer, from its
+    equations (the recurrence and the dlsim oracle share it; P None without covariance)."""
     o, sc, n = exp.scenario.observer, exp.scenario, len(Gam)
     if o.kind == "luenberger":
         Ke = exp.loop.observer.Ke
         # Ke is read from the design; its defining property is checked here.
         np.testing.assert_allclose(np.sort(np.linalg.eigvals(Phi - np.outer(Ke, row)).real),
                                    np.sort(np.asarray(o.poles, dtype=float)), atol=1e-9)
-        return Phi, Gam, row[None, :], np.zeros((n, 1)), Ke[:, None], None, None
+        return Phi, Gam, row[None, :], np.zeros((n, 1)), Ke[:, None], None, None, None
     rows = S if vector else row[None, :]
     Rv = R if vector else np.array([1 / np.sum(1 / R) if sc.fusion.enabled
                                     else R[np.argmax(omega)]])
-    Aw, Bw, H, M, Dprev, Dff = kalman_design(o, Phi, Gam, E, rows, Rv, exp.disturbance)
+    Aw, Bw, H, M, Dprev, Dff, P = kalman_design(o, Phi, Gam, E, rows, Rv, exp.disturbance)
     if o.form == "prediction":
         M, G = np.zeros_like(M), Aw @ M  # L = Aw M
     else:
         G = np.zeros_like(M)
-    return Aw, Bw, H, M, G, Dprev, Dff
+    return Aw, Bw, H, M, G, Dprev, Dff, P
 
 
-def recurrence_oracle(exp, seed):
-    """Every recorded signal of one run, by the per-sample equations (module docstring)."""
+def recurrence_oracle(exp, seed, plant=None):
+    """Every recorded signal of one run, by the per-sample equations (module docstring).
+
+    The plant (its own matrices and sensor rows) and the observer and controller (the
+    design model's) are kept apart, and each reading passes the README's hardware chain:
+    z = c x + s n + a, the converter, a stuck sensor's hold, a dropout, the gating test
+    against the observer's prediction, fusion renormalised over the readings in use.
+    ``plant``: the experiment whose plant is simulated (an uncertain beam's realisation),
+    by default ``exp``, whose model the observer and the controller are designed on.
+    """
     sc = exp.scenario
     Phi, Gam, E, C, S, R, omega, vector = model(exp)
+    Phi_p, Gam_p, E_p, C_p, S_p = plant_model(exp if plant is None else plant)
     n, m, tau = len(Gam), len(R), sc.plant.tau
     d = exp.disturbance
     N = len(d)
     noise = np.random.default_rng(seed).standard_normal((N + 1, m)) * np.sqrt(R)
+    offset, scale, stuck, present, step, full = front_end(sc, N + 1)
     o = sc.observer
     if vector:
         yw = (1 / R) / np.sum(1 / R)  # what is recorded as y_meas (README)
     else:
         yw = omega
     row = yw @ S
+    P = None
     if o.kind == "hosm":
         Gl, Gn = hosm_gains(Phi, E, row, o.A22s)
         CE = row @ E
     else:
-        Aw, Bw, H, M, G, Dprev, Dff = linear_observer(exp, Phi, Gam, E, S, R, omega, vector,
-                                                      row)
+        Aw, Bw, H, M, G, Dprev, Dff, P = linear_observer(exp, Phi, Gam, E, S, R, omega,
+                                                         vector, row)
+    gating = sc.fusion.gating
+    if gating is not None:  # S_i = R_i + c_i P c_i^T, R_i alone without a covariance
+        Sg = R + (0.0 if P is None else np.einsum("ij,jk,ik->i", S, P[:n, :n], S))
     Kx, gamma, c, g_d, ff = controller_law(exp, Phi, Gam, E, C)
     lim = getattr(sc.controller, "limits", None)
     u_max = math.inf if lim is None or lim.u_max is None else lim.u_max
@@ -250,7 +331,8 @@ def recurrence_oracle(exp, seed):
 
     out = {k: np.full(N, np.nan) for k in ("y", "y_hat", "u", "u_cmd", "s", "d_hat",
                                            "innovation", "y_meas")}
-    out["x"], out["x_hat"] = np.zeros((N, n)), np.zeros((N, n))
+    out["x"], out["x_hat"], out["z"] = np.zeros((N, len(Gam_p))), np.zeros((N, n)), \
+        np.zeros((N, m))
     x = np.array(exp.x0, dtype=float)
     x0 = x.copy()
     if o.kind == "hosm":
@@ -258,23 +340,47 @@ def recurrence_oracle(exp, seed):
     else:
         w = np.concatenate([exp.x_hat0, np.zeros(len(Aw) - n)])
     queue, last = [0.0] * delay, 0.0
-    branches = {"inside": 0, "outside": 0, "s+": 0, "s-": 0, "sat": 0, "slew": 0}
+    branches = {"inside": 0, "outside": 0, "s+": 0, "s-": 0, "sat": 0, "slew": 0,
+                "levels": 0, "clipped": 0, "held": 0, "none_used": 0}
+    rejected = np.zeros(m)
+    held = np.zeros(m)  # each sensor's last reading (0 V before the first)
     d_est = 0.0
     for k in range(N + 1):
-        z = S @ x + noise[k]
-        ym = yw @ z
-        mu = z if vector else np.array([omega @ z])
+        raw = S_p @ x + scale[k] * noise[k] + offset[k]
+        z = converter(raw, step, full)
+        branches["levels"] += int(np.sum((step > 0) & (np.abs(z) < full)))
+        branches["clipped"] += int(np.sum(np.abs(z) == full))
+        z = np.where(stuck[k], held, z)
+        branches["held"] += int(np.sum(stuck[k]))
+        held = np.where(present[k], z, held)
         prior = w[:n].copy()
+        accepted = np.ones(m, bool)
+        if gating is not None:
+            accepted = (z - S @ prior) ** 2 <= gating.threshold * Sg
+            if k < N:
+                rejected += present[k] & ~accepted
+        use = present[k] & accepted
+        wts = np.where(use, yw, 0.0)
+        ym = float(np.where(use, z, 0.0) @ wts / wts.sum()) if wts.sum() > 0 else math.nan
+        if vector:
+            mu, mask = np.where(use, z, 0.0), use
+        else:
+            mu, mask = np.array([ym]), np.array([math.isfinite(ym)])
+        branches["none_used"] += k < N and not mask.any()
         if o.kind == "hosm":
-            v, zint, inside = super_twisting(row @ prior - omega @ z, zint, tau, o.lam, o.W,
-                                             o.rho)
-            branches["inside" if inside else "outside"] += k < N
-            xh = prior + tau * v * Gn
+            if mask[0]:
+                v, zint, inside = super_twisting(row @ prior - ym, zint, tau, o.lam, o.W,
+                                                 o.rho)
+                branches["inside" if inside else "outside"] += k < N
+                xh = prior + tau * v * Gn
+            else:  # no measurement: no injection, the integral term holds
+                xh = prior
             if k > 0:
                 out["d_hat"][k - 1] = tau * zint / CE  # the equivalent injection
             d_est = out["d_hat"][k - 1] if k > 0 else 0.0
         else:
-            wh = w + M @ (mu - H @ w)
+            innov = np.where(mask, mu - H @ w, 0.0)  # a missing channel corrects nothing
+            wh = w + M @ innov
             xh = wh[:n]
             if Dprev is not None:
                 if k > 0:
@@ -283,7 +389,8 @@ def recurrence_oracle(exp, seed):
         if k == N:
             break
         out["x"][k], out["x_hat"][k] = x, xh
-        out["y"][k], out["y_hat"][k], out["y_meas"][k] = C @ x, C @ xh, ym
+        out["z"][k] = np.where(present[k], z, np.nan)
+        out["y"][k], out["y_hat"][k], out["y_meas"][k] = C_p @ x, C @ xh, ym
         out["innovation"][k] = row @ prior - ym
         d_ff = {"measured": d[k], "estimated": d_est}.get(ff, 0.0)
         sw = 0.0
@@ -302,16 +409,19 @@ def recurrence_oracle(exp, seed):
         last = u = u2
         out["u"][k] = u
         if o.kind == "hosm":
-            w = Phi @ xh + Gam * u - Gl * (row @ xh - omega @ z)  # Eq. 6, discrete
+            e_y = row @ xh - ym if mask[0] else 0.0
+            w = Phi @ xh + Gam * u - Gl * e_y  # Eq. 6, discrete
         else:
-            w = Aw @ wh + Bw * u - G @ (H @ wh - mu)
-        x = Phi @ x + Gam * u + E * d[k]
+            w = Aw @ wh + Bw * u - G @ np.where(mask, H @ wh - mu, 0.0)
+        x = Phi_p @ x + Gam_p * u + E_p * d[k]
     # The open-loop baseline: the same plant, drive and x(0), u = 0.
     xo, yo = x0.copy(), np.zeros(N)
     for k in range(N):
-        yo[k] = C @ xo
-        xo = Phi @ xo + E * d[k]
+        yo[k] = C_p @ xo
+        xo = Phi_p @ xo + E_p * d[k]
     out["y_open_loop"] = yo
+    out["rejected"] = rejected / N if gating is not None else None
+    out["separate"] = separate_design(sc)
     return out, branches
 
 
@@ -329,9 +439,12 @@ def readme_metrics(sig, sc, open_loop):
     out = {
         "observer_ise": np.sum((sig["y_hat"] - y) ** 2),
         "observer_iae": np.sum(np.abs(sig["y_hat"] - y)),
-        "innovation_ise": np.sum(sig["innovation"] ** 2),
-        "innovation_iae": np.sum(np.abs(sig["innovation"])),
-        "state_error_rms": np.sqrt(np.mean(np.sum((sig["x_hat"] - sig["x"]) ** 2, axis=1))),
+        # Over the samples with a measurement (none when every sensor is out).
+        "innovation_ise": np.nansum(sig["innovation"] ** 2),
+        "innovation_iae": np.nansum(np.abs(sig["innovation"])),
+        # x_hat in another model's coordinates has no state error.
+        "state_error_rms": math.nan if sig["x_hat"].shape != sig["x"].shape or sig.get(
+            "separate") else np.sqrt(np.mean(np.sum((sig["x_hat"] - sig["x"]) ** 2, axis=1))),
         "output_ise": np.sum(y**2), "output_iae": np.sum(np.abs(y)),
         "max_abs_output": np.max(np.abs(y)), "max_abs_control": np.max(np.abs(sig["u"])),
         "disturbance_estimate_rms_error": (
@@ -347,12 +460,15 @@ def readme_metrics(sig, sc, open_loop):
     out["peak_attenuation_db"] = db(out["open_loop_max_abs_output"], out["max_abs_output"], 20)
     for i, (a, b) in enumerate(zip(starts, ends, strict=True)):
         out[f"segment_{i}_attenuation_db"] = db(np.sum(yo[a:b] ** 2), np.sum(y[a:b] ** 2))
+    if sig.get("rejected") is not None:
+        for name, f in zip([s.name for s in sc.sensors], sig["rejected"], strict=True):
+            out[f"rejected_fraction_{name}"] = f
     if open_loop:
         assert np.allclose(y, yo, rtol=0, atol=1e-12 * np.max(np.abs(yo)))
     return {k: float(v) for k, v in out.items()}
 
 
-def assert_matches(result, metrics, sig, sc, open_loop):
+def assert_matches(result, metrics, sig, sc, open_loop, rtol=RTOL):
     for name in SIGNALS:
         got, want = np.asarray(getattr(result, name), float), np.asarray(sig[name], float)
         assert got.shape == want.shape, name
@@ -361,28 +477,28 @@ def assert_matches(result, metrics, sig, sc, open_loop):
             continue
         scale = max(np.nanmax(np.abs(want)), 1e-300)
         err = np.nanmax(np.abs(got - want))
-        assert err <= RTOL * scale, f"{name}: off by {err:.3g} (scale {scale:.3g})"
+        assert err <= rtol * scale, f"{name}: off by {err:.3g} (scale {scale:.3g})"
     want = readme_metrics({**sig, "d": result.d}, sc, open_loop)
     assert set(metrics) == set(want)
     for name, value in want.items():
         if math.isnan(value):
             assert math.isnan(metrics[name]), name
         elif name.endswith("_db"):
-            assert metrics[name] == pytest.approx(value, abs=1e-8), name
+            assert metrics[name] == pytest.approx(value, abs=10 * rtol), name
         else:
-            assert metrics[name] == pytest.approx(value, rel=RTOL, abs=1e-300), name
+            assert metrics[name] == pytest.approx(value, rel=rtol, abs=1e-300), name
 
 
-def check_against_recurrence(overrides, seed=3):
+def check_against_recurrence(overrides, seed=3, scenario=SCENARIO, rtol=RTOL):
     """Both engines against one recurrence oracle; returns each engine's result."""
-    exp = experiment(*overrides)
-    sig, branches = recurrence_oracle(exp, seed)
+    exp = build(load_scenario(scenario, [SHORT, *overrides]))
+    sig, branches = recurrence_oracle(exp, seed, realisation(exp, seed))
     results = {}
     for engine in ENGINES:
         result, metrics = run(exp, seed, engine=engine)
         np.testing.assert_array_equal(result.d, exp.disturbance)
         assert_matches(result, metrics, sig, exp.scenario,
-                       exp.scenario.controller.kind == "none")
+                       exp.scenario.controller.kind == "none", rtol)
         results[engine] = result
     return exp, results, branches
 
@@ -441,6 +557,65 @@ def test_actuator_limits_and_delay_meet_the_recurrence(obs, ctrl, hw):
         np.testing.assert_allclose(result.u[j + 1], result.u_command[j], rtol=0, atol=1e-15)
 
 
+# Each sensor's converter, every fault kind (two overlapping on one sensor, a window in
+# which no sensor reads), and gating: the README's hardware chain, against the recurrence.
+FAULTS = [
+    "sensors.0.faults=[{kind: bias, start: 0.5, duration: 0.5, value: 0.02}, "
+    "{kind: stuck, start: 1.2, duration: 0.3}, {kind: dropout, start: 1.6, duration: 0.2}, "
+    "{kind: noise_burst, start: 2.2, duration: 0.4, factor: 25}]",
+    "sensors.1.faults=[{kind: drift, start: 0.3, duration: 0.8, rate: 0.02}, "
+    "{kind: bias, start: 0.6, duration: 0.3, value: -0.01}, "
+    "{kind: dropout, start: 1.0, duration: 1.0}]",
+]
+FRONT_END = {
+    # 8 bits over +/-50 mV (a 0.39 mV step), 6 bits over +/-10 mV (clips the peaks).
+    "adc": ["sensors.0.adc={bits: 8, range: 0.05}", "sensors.1.adc={bits: 6, range: 0.01}"],
+    "faults": FAULTS,
+    "gated": [*FAULTS, "fusion.gating={threshold: 100}"],
+}
+# The conventional observer with the LQR: with DSMC its loop diverges under the converters
+# (u reaches 1e22 V in 3 s), which no oracle can follow.
+FRONT_END_LOOPS = {"hosm": "dsmc", "luenberger": "lqr", "kalman": "lqr",
+                   "kalman_vector": "lqr"}
+#: The HOSM + DSMC loop with converters amplifies rounding (1e-14 at sample 150 grows to
+#: 5e-8 of the state's scale by sample 300; the two engines differ from each other by as
+#: much), though every reading is the same level in all three: its tolerance is 1e-6.
+QUANTISED_HOSM_RTOL = 1e-6
+
+
+@pytest.mark.parametrize("fe", FRONT_END)
+@pytest.mark.parametrize("obs", FRONT_END_LOOPS)
+def test_converters_faults_and_gating_meet_the_recurrence(obs, fe):
+    # With a covariance (Kalman) the test is the chi-square one at 3 sigma; the HOSM and
+    # conventional observers' S_i is R_i alone, so their threshold leaves room (README).
+    extra = ["fusion.gating={threshold: 9}"] if fe == "gated" and obs.startswith(
+        "kalman") else []
+    exp, results, br = check_against_recurrence(
+        OBSERVERS[obs] + CONTROLLERS[FRONT_END_LOOPS[obs]] + FRONT_END[fe] + extra,
+        rtol=QUANTISED_HOSM_RTOL if (obs, fe) == ("hosm", "adc") else RTOL)
+    result = results["compiled"]
+    if fe == "adc":
+        assert br["levels"] > 0 and br["clipped"] > 0, br
+        step = 2 * 0.05 / 2**8  # every reading of sensor I is on its grid
+        np.testing.assert_allclose(result.z[:, 0] / step, np.rint(result.z[:, 0] / step),
+                                   rtol=0, atol=1e-9)
+    else:
+        assert br["held"] > 0 and br["none_used"] > 0, br
+        assert np.isnan(result.z[100:160, 1]).all() and np.isnan(result.y_meas[160:180]).all()
+    if fe == "gated":
+        rejected = result.rejected_fraction
+        assert rejected is not None and 0 < rejected[0] < 1, rejected
+
+
+@pytest.mark.parametrize("fe", ["faults", "gated"])
+def test_a_single_faulty_sensor_meets_the_recurrence(fe):
+    """Sensor II alone: while it drops out (1-2 s) the observer predicts only."""
+    _, results, br = check_against_recurrence(OBSERVERS["hosm"] + INPUTS["sensor_II"]
+                                              + FRONT_END[fe])
+    assert br["none_used"] >= 100, br
+    assert np.isnan(results["reference"].innovation[100:200]).all()
+
+
 def test_hosm_gains_are_eq8():
     """G_l, G_n of the design equal Eq. 8's closed form, and place the error eigenvalues."""
     exp = experiment()
@@ -459,28 +634,34 @@ def test_hosm_gains_are_eq8():
 
 # --- the linear loops as one state-space model (scipy.signal.dlsim) -----------------------
 
-def dlsim_oracle(exp, seed):
-    """The linear loop [x; w] driven by [d; noise], simulated by scipy.signal.dlsim."""
+def dlsim_oracle(exp, seed, plant=None):
+    """The linear loop [x; w] driven by [d; noise], simulated by scipy.signal.dlsim.
+
+    x is the plant's state (its own matrices and sensor rows), w the observer's (the
+    design model's); ``plant`` as for :func:`recurrence_oracle`.
+    """
     sc = exp.scenario
     Phi, Gam, E, C, S, R, omega, vector = model(exp)
-    n, m = len(Gam), len(R)
+    Phi_p, Gam_p, E_p, C_p, S_p = plant_model(exp if plant is None else plant)
+    n, m, n_p = len(Gam), len(R), len(Gam_p)
     d = exp.disturbance
     N = len(d)
     noise = np.random.default_rng(seed).standard_normal((N + 1, m)) * np.sqrt(R)
     yw = (1 / R) / np.sum(1 / R) if vector else omega
     row = yw @ S
-    Aw, Bw, H, M, G, Dprev, Dff = linear_observer(exp, Phi, Gam, E, S, R, omega, vector, row)
+    Aw, Bw, H, M, G, Dprev, Dff, _ = linear_observer(exp, Phi, Gam, E, S, R, omega, vector,
+                                                     row)
     Kx, gamma, c, g_d, ff = controller_law(exp, Phi, Gam, E, C)
     assert gamma == 0.0
     nw = len(Aw)
     Wm = np.eye(m) if vector else omega[None, :]  # measurement mu = Wm z
     # xi = [x; w], v = [d; n_1..n_m]. Each quantity as (row block on xi, on v).
-    mu_xi, mu_v = np.hstack([Wm @ S, np.zeros((len(Wm), nw))]), np.hstack(
+    mu_xi, mu_v = np.hstack([Wm @ S_p, np.zeros((len(Wm), nw))]), np.hstack(
         [np.zeros((len(Wm), 1)), Wm])
-    wh_xi = np.hstack([np.zeros((nw, n)), np.eye(nw)]) + M @ (mu_xi - np.hstack(
-        [np.zeros((len(H), n)), H]))
+    wh_xi = np.hstack([np.zeros((nw, n_p)), np.eye(nw)]) + M @ (mu_xi - np.hstack(
+        [np.zeros((len(H), n_p)), H]))
     wh_v = M @ mu_v
-    dff_xi, dff_v = np.zeros((1, n + nw)), np.zeros((1, 1 + m))
+    dff_xi, dff_v = np.zeros((1, n_p + nw)), np.zeros((1, 1 + m))
     if ff == "measured":
         dff_v[0, 0] = 1.0
     elif ff == "estimated":
@@ -488,14 +669,14 @@ def dlsim_oracle(exp, seed):
     u_xi = Kx @ wh_xi[:n] + g_d * dff_xi
     u_v = Kx @ wh_v[:n] + g_d * dff_v
     u_xi, u_v = np.atleast_2d(u_xi), np.atleast_2d(u_v)
-    A = np.vstack([np.hstack([Phi, np.zeros((n, nw))]) + Gam[:, None] @ u_xi,
+    A = np.vstack([np.hstack([Phi_p, np.zeros((n_p, nw))]) + Gam_p[:, None] @ u_xi,
                    (Aw - G @ H) @ wh_xi + G @ mu_xi + Bw[:, None] @ u_xi])
-    B = np.vstack([np.hstack([E[:, None], np.zeros((n, m))]) + Gam[:, None] @ u_v,
+    B = np.vstack([np.hstack([E_p[:, None], np.zeros((n_p, m))]) + Gam_p[:, None] @ u_v,
                    (Aw - G @ H) @ wh_v + G @ mu_v + Bw[:, None] @ u_v])
-    ym_xi = np.hstack([yw @ S, np.zeros(nw)])[None, :]
+    ym_xi = np.hstack([yw @ S_p, np.zeros(nw)])[None, :]
     ym_v = np.concatenate([[0.0], yw])[None, :]
-    inn_xi = np.hstack([np.zeros(n), row, np.zeros(nw - n)])[None, :] - ym_xi
-    outs = [(np.hstack([np.eye(n), np.zeros((n, nw))]), np.zeros((n, 1 + m))),  # x
+    inn_xi = np.hstack([np.zeros(n_p), row, np.zeros(nw - n)])[None, :] - ym_xi
+    outs = [(np.hstack([np.eye(n_p), np.zeros((n_p, nw))]), np.zeros((n_p, 1 + m))),  # x
             (wh_xi[:n], wh_v[:n]),  # x_hat
             (u_xi, u_v), (inn_xi, -ym_v), (ym_xi, ym_v)]
     if Dprev is not None:
@@ -505,22 +686,25 @@ def dlsim_oracle(exp, seed):
     vin = np.column_stack([np.append(d, 0.0), noise])
     xi0 = np.concatenate([exp.x0, exp.x_hat0, np.zeros(nw - n)])
     _, yout, _ = scipy.signal.dlsim((A, B, Cm, Dm, sc.plant.tau), vin, x0=xi0)
-    sig = {"x": yout[:N, :n], "x_hat": yout[:N, n:2 * n], "u": yout[:N, 2 * n],
-           "innovation": yout[:N, 2 * n + 1], "y_meas": yout[:N, 2 * n + 2]}
-    sig["y"], sig["y_hat"] = sig["x"] @ C, sig["x_hat"] @ C
+    j = n_p + n  # the first column after x and x_hat
+    sig = {"x": yout[:N, :n_p], "x_hat": yout[:N, n_p:j], "u": yout[:N, j],
+           "innovation": yout[:N, j + 1], "y_meas": yout[:N, j + 2]}
+    sig["y"], sig["y_hat"] = sig["x"] @ C_p, sig["x_hat"] @ C
+    sig["z"] = sig["x"] @ S_p.T + noise[:N]
     sig["u_cmd"] = sig["u"]
     sig["s"] = sig["x_hat"] @ c if c is not None else np.full(N, np.nan)
     # dhat(k), the estimate of d(k), is known at sample k + 1 (from w_hat(k+1)).
-    sig["d_hat"] = yout[1:, 2 * n + 3] if Dprev is not None else np.full(N, np.nan)
-    _, yo, _ = scipy.signal.dlsim((Phi, E[:, None], C[None, :], np.zeros((1, 1)),
+    sig["d_hat"] = yout[1:, j + 3] if Dprev is not None else np.full(N, np.nan)
+    _, yo, _ = scipy.signal.dlsim((Phi_p, E_p[:, None], C_p[None, :], np.zeros((1, 1)),
                                    sc.plant.tau), d, x0=exp.x0)
     sig["y_open_loop"] = yo[:, 0]
+    sig["separate"] = separate_design(sc)
     return sig
 
 
-def check_against_dlsim(overrides, open_loop):
-    exp = experiment(*overrides)
-    sig = dlsim_oracle(exp, 5)
+def check_against_dlsim(overrides, open_loop, scenario=SCENARIO):
+    exp = build(load_scenario(scenario, [SHORT, *overrides]))
+    sig = dlsim_oracle(exp, 5, realisation(exp, 5))
     for engine in ENGINES:
         result, metrics = run(exp, 5, engine=engine)
         assert_matches(result, metrics, sig, exp.scenario, open_loop)
@@ -586,3 +770,50 @@ def test_open_loop_sine_reaches_the_analytic_steady_state(f, engine):
     # 0.4 |H(30.4 Hz)| = 0.01314 V (issue 17); 0.4 |H(5.5 Hz)|, the first mode's peak.
     if f == 30.4:
         assert abs(H) * A == pytest.approx(0.01314, abs=5e-6)
+
+
+# --- a finite-element plant, a design model other than the plant, an uncertain beam -------
+
+SPILLOVER = "scenarios/physical/spillover_lqg.yaml"
+HOSM_ON_BEAM = ["observer={kind: hosm, A22s: 0.05, lam: 14, W: 4, rho: 0.5}"]
+THREE_PATCHES = [
+    'plant.patches=[{name: sensor_I, role: sensor, position: 0.01, side: bottom}, '
+    '{name: sensor_II, role: sensor, position: 0.105, side: bottom}, '
+    '{name: sensor_III, role: sensor, position: 0.25, side: bottom}, '
+    '{name: control, role: control, position: 0.01}, '
+    '{name: disturbance, role: disturbance, position: 0.375}]',
+    "sensors+={name: sensor_III, variance: 2.0e-6}", "observer.measurement=vector",
+    "fusion.enabled=true", "design_model.modes=3",
+]
+#: name -> (scenario, overrides, linear). The plant: the 6-mode beam (12 states, the
+#: compiled engine's wide kernel) under a 2- or 3-mode design, the paper's beam simulated
+#: in its own coordinates under a design in the canonical ones, and an uncertain 2-mode
+#: beam (its realisation simulated, the nominal design kept).
+BEAM_CASES = {
+    "spillover_lqg": (SPILLOVER, [], True),
+    "spillover_hosm_lqr": (SPILLOVER, HOSM_ON_BEAM, False),
+    "three_patches_vector_kalman": (SPILLOVER, THREE_PATCHES, True),
+    "paper_in_other_coordinates": (SCENARIO, ["design_model={canonical: true}"], False),
+    "uncertain_lqg": ("scenarios/physical/uncertain_beam.yaml", [], True),
+    "uncertain_hosm_lqr": ("scenarios/physical/uncertain_beam_hosm.yaml", [], False),
+}
+
+
+@pytest.mark.parametrize("case", BEAM_CASES)
+def test_beam_plants_and_design_models_meet_the_recurrence(case):
+    scenario, overrides, _ = BEAM_CASES[case]
+    exp, results, br = check_against_recurrence(overrides, scenario=scenario)
+    result = results["compiled"]
+    plant, model_ = realisation(exp, 3).loop.plant, exp.loop.model
+    assert result.x.shape[1] == plant.n and result.x_hat.shape[1] == model_.n
+    if case.startswith("uncertain"):  # the realisation is not the nominal plant
+        assert not np.allclose(plant.Phi, exp.loop.plant.Phi, rtol=1e-6, atol=0)
+    elif case != "paper_in_other_coordinates":
+        assert plant.n > model_.n
+    assert np.max(np.abs(result.u)) > 1e-3
+
+
+@pytest.mark.parametrize("case", [c for c in BEAM_CASES if BEAM_CASES[c][2]])
+def test_linear_beam_loops_meet_dlsim(case):
+    scenario, overrides, _ = BEAM_CASES[case]
+    check_against_dlsim(overrides, False, scenario=scenario)
