@@ -29,12 +29,18 @@ ROOT = Path(__file__).resolve().parent.parent
 PAPER_DIR, OPEN_LOOP = ROOT / "scenarios" / "paper", ROOT / "scenarios" / "open_loop.yaml"
 
 
-#: The small reproduction of these tests; tests/data/reproduce_small/ holds its files.
-SMALL = {"n_seeds": 6, "noise_seeds": 3, "noise_scales": (1e-4, 1.0)}
+#: The small reproduction of these tests, every section but the amplitude study and the
+#: FRFs (test_amplitude_study_and_frequency_responses); tests/data/reproduce_small/ holds
+#: its files.
+SMALL = {"n_seeds": 6, "noise_seeds": 3, "noise_scales": (1e-4, 1.0),
+         "baselines": ROOT / "scenarios" / "baselines",
+         "hardware": ROOT / "scenarios" / "hardware", "hardware_seeds": 4,
+         "physical": ROOT / "scenarios" / "physical", "physical_seeds": 2}
 CHANGE_DETECTOR = ROOT / "tests" / "data" / "reproduce_small"
 #: The files of results/paper/ the small study writes and the change detector reads.
 DETECTED = ("table3.csv", "table4.csv", "table5.csv", "attenuation.csv", "noise_study.csv",
-            "claims.json")
+            "claims.json", "beyond_the_paper.csv", "beyond_the_paper_wins.csv",
+            "hardware.csv", "physical.csv")
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +49,7 @@ def small_study():
 
 
 def test_same_seeds_same_files(small_study, tmp_path):
-    again = run_study(PAPER_DIR, OPEN_LOOP, n_seeds=6, noise_seeds=3, noise_scales=(1e-4, 1.0))
+    again = run_study(PAPER_DIR, OPEN_LOOP, **SMALL)
     write_reproduction(small_study, tmp_path / "a", "cmd", with_figures=False)
     write_reproduction(again, tmp_path / "b", "cmd", with_figures=False)
     names = sorted(p.name for p in (tmp_path / "a").iterdir())
@@ -252,9 +258,8 @@ def test_amplitude_study_and_frequency_responses(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def beyond_study():
-    return run_study(PAPER_DIR, OPEN_LOOP, n_seeds=6, noise_seeds=3, noise_scales=(1e-4, 1.0),
-                     baselines=ROOT / "scenarios" / "baselines")
+def beyond_study(small_study):
+    return small_study  # SMALL has the baselines
 
 
 def test_beyond_runs_every_combination_on_the_tables_realisations(beyond_study):
@@ -314,11 +319,10 @@ def test_report_has_the_beyond_section_and_its_files(beyond_study, tmp_path):
 # ----------------------------------------------------------------- real hardware
 
 
-def test_hardware_runs_the_six_cases_under_each_condition_paired():
+def test_hardware_runs_the_six_cases_under_each_condition_paired(small_study):
     from smartbeam_cli.reproduce import hardware_table
 
-    study = run_study(PAPER_DIR, OPEN_LOOP, n_seeds=6, noise_seeds=3, noise_scales=(1.0,),
-                      hardware=ROOT / "scenarios" / "hardware", hardware_seeds=4)
+    study = small_study  # SMALL has the hardware conditions, over 4 realisations
     names = {p.stem for p in (ROOT / "scenarios" / "hardware").glob("*.yaml")}
     assert set(study.hardware) == names | {"none"}
     key = ("hosm", "fused")
