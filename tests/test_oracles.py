@@ -616,6 +616,21 @@ def test_a_single_faulty_sensor_meets_the_recurrence(fe):
     assert np.isnan(results["reference"].innovation[100:200]).all()
 
 
+def test_every_registered_kind_meets_an_oracle():
+    """A controller kind or fault kind registered without a case here fails: the oracles
+    grow with the registries (the observers' variants come from them already)."""
+    from smartbeam_cli.controllers import CONTROLLERS as REGISTERED
+    from smartbeam_cli.faults import KINDS
+    from smartbeam_cli.observers import OBSERVERS as REGISTERED_OBSERVERS
+
+    kinds = {experiment(*CONTROLLERS[c]).scenario.controller.kind for c in CONTROLLERS}
+    assert kinds == set(REGISTERED)
+    assert {experiment(*OBSERVERS[o]).scenario.observer.kind for o in FRONT_END_LOOPS} == set(
+        REGISTERED_OBSERVERS)
+    faults = {f.kind for sensor in experiment(*FAULTS).scenario.sensors for f in sensor.faults}
+    assert faults == set(KINDS)
+
+
 def test_hosm_gains_are_eq8():
     """G_l, G_n of the design equal Eq. 8's closed form, and place the error eigenvalues."""
     exp = experiment()
