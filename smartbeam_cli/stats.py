@@ -9,6 +9,7 @@ open loop's, a noise-free case's) has exactly that.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,9 +123,19 @@ def fraction(outcomes, confidence: float = 0.95) -> Fraction:
     n, held = int(b.size), int(b.sum())
     if n == 0:
         return Fraction(0, 0, np.nan, np.nan, confidence)
+    low, high = _wilson(held, n, float(confidence))
+    return Fraction(held, n, low, high, confidence)
+
+
+@functools.lru_cache(maxsize=65536)
+def _wilson(held: int, n: int, confidence: float) -> tuple[float, float]:
+    """The Wilson interval of ``held`` in ``n``, remembered.
+
+    A reproduction asks for the same few counts thousands of times (the amplitude study:
+    ~12,000 claims over ~100 distinct counts), and ``binomtest`` also computes the exact
+    test's p-value (~1 ms).
+    """
     ci = scipy.stats.binomtest(held, n).proportion_ci(confidence_level=confidence,
                                                       method="wilson")
     # At 0 and n the bound is exactly 0 or 1; rounding would leave ~1e-18.
-    low = 0.0 if held == 0 else float(ci.low)
-    high = 1.0 if held == n else float(ci.high)
-    return Fraction(held, n, low, high, confidence)
+    return (0.0 if held == 0 else float(ci.low)), (1.0 if held == n else float(ci.high))
