@@ -531,3 +531,70 @@ def test_sensor_array_errors_name_their_keys():
     with pytest.raises(DesignError, match="variance must be > 0") as exc:
         SensorArray([Sensor("a", row, 0.01), Sensor("b", row, 0.0)])
     assert exc.value.key == "sensors.1.variance"
+
+
+# --- the PBH tests (riccati.py) -----------------------------------------------------------
+
+def _pbh_sigma(A, B, z):
+    """The smallest singular value of [A - zI, B]: the PBH margin, by its definition."""
+    return np.linalg.svd(np.hstack([A - z * np.eye(len(A)), B]), compute_uv=False)[-1]
+
+
+def test_uncontrollable_modes_by_the_pbh_definition():
+    from smartbeam_cli.riccati import uncontrollable_modes
+
+    # 2 is moved by B; 0.5 and -1 are not, and 0.5 lies inside the circle. Eigenvalues
+    # come in the diagonal's order, so the inside one is met before -1.
+    A = np.diag([2.0, 0.5, -1.0])
+    bad = uncontrollable_modes(A, np.array([[1.0], [0.0], [0.0]]))
+    assert bad.dtype == complex and bad.tolist() == [-1.0]
+    # B as a row is the same input; outside=0 tests every mode.
+    assert uncontrollable_modes(A, [[1.0, 0.0, 0.0]]).tolist() == [-1.0]
+    assert uncontrollable_modes(A, [1.0, 0.0, 0.0], outside=0.0).tolist() == [0.5, -1.0]
+    # No input at all: every mode outside the circle is uncontrollable.
+    assert uncontrollable_modes(np.diag([2.0, 0.5]), np.zeros((2, 0))).tolist() == [2.0]
+    # The circle's edge is 1 - 1e-12: 1 - 1e-13 is on it, 0.999 inside.
+    edge = np.diag([1 - 1e-13, 0.999])
+    assert uncontrollable_modes(edge, np.zeros((2, 1))).tolist() == [1 - 1e-13]
+
+
+@pytest.mark.parametrize("a2,scale", [(0.2, 1.0), (-4.0, 4.0)])
+def test_pbh_threshold_is_tol_times_the_larger_of_one_and_max_abs_a(a2, scale):
+    """Mode 1 of diag(1, a2) with B = [delta, 1]: B is scaled by max(1, max|A|) / max|B|,
+    and the mode counts as uncontrollable below tol x max(1, max|A|)."""
+    from smartbeam_cli.riccati import uncontrollable_modes
+
+    A = np.diag([1.0, a2])
+    tol = 1e-11
+
+    def verdict(target):  # delta with a PBH margin of target x tol x scale
+        lo, hi = 0.0, 1.0
+        for _ in range(200):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if _pbh_sigma(A, scale * np.array([[mid], [1.0]]), 1.0) < (
+                target * tol * scale) else (lo, mid)
+        return 1.0 in uncontrollable_modes(A, np.array([[hi], [1.0]]), tol=tol).real
+
+    assert verdict(0.5) and not verdict(1.5)
+    # The scaling: B of 1e-12 V is as controllable as B of 1 V.
+    assert uncontrollable_modes(A, 1e-12 * np.array([[1.0], [1.0]])).size == 0
+
+
+def test_unit_circle_modes_keeps_only_the_circle_and_its_own_tolerance():
+    from smartbeam_cli.riccati import unit_circle_modes
+
+    # -1 and 1.5 are both uncontrollable; only -1 is on the circle.
+    A = np.diag([-1.0, 1.5, 0.3])
+    B = np.array([[0.0], [0.0], [1.0]])
+    assert unit_circle_modes(A, B).tolist() == [-1.0]
+    # Its tolerance is 1e-13, not uncontrollable_modes' 1e-11: a margin of 1e-12 passes.
+    A = np.diag([1.0, 0.2])
+    lo, hi = 0.0, 1.0
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if _pbh_sigma(A, np.array([[mid], [1.0]]), 1.0) < 1e-12 else (lo,
+                                                                                          mid)
+    assert unit_circle_modes(A, np.array([[hi], [1.0]])).size == 0
+    from smartbeam_cli.riccati import uncontrollable_modes
+
+    assert uncontrollable_modes(A, np.array([[hi], [1.0]])).tolist() == [1.0]
