@@ -598,3 +598,51 @@ def test_unit_circle_modes_keeps_only_the_circle_and_its_own_tolerance():
     from smartbeam_cli.riccati import uncontrollable_modes
 
     assert uncontrollable_modes(A, np.array([[hi], [1.0]])).tolist() == [1.0]
+
+
+# --- the continuous plant's checks (plant.py) ---------------------------------------------
+
+def test_continuous_plant_stores_floats_and_its_errors_name_their_keys():
+    from smartbeam_cli.errors import DesignError
+    from smartbeam_cli.plant import ContinuousPlant, DiscretePlant
+
+    p = ContinuousPlant([[0, 1], [-2, -3]], [0, 1], [1, 0], [1, 0])  # integers given
+    assert all(M.dtype == np.float64 for M in (p.A, p.B, p.E, p.C))
+    assert (p.B.shape, p.E.shape, p.C.shape) == ((2, 1), (2, 1), (1, 2))
+    bad = {
+        "plant.A": ([[0.0, 1.0, 2.0], [1.0, 0.0, 0.0]], [0, 1], [1, 0], [1, 0]),
+        "plant.B": ([[0.0, 1.0], [-2.0, -3.0]], [0, 1, 2], [1, 0], [1, 0]),
+        "plant.E": ([[0.0, 1.0], [-2.0, -3.0]], [0, 1], [1], [1, 0]),
+        "plant.C": ([[0.0, 1.0], [-2.0, -3.0]], [0, 1], [1, 0], [1, math.inf]),
+    }
+    for key, args in bad.items():
+        with pytest.raises(DesignError) as err:
+            ContinuousPlant(*args)
+        assert err.value.key == key, key
+    with pytest.raises(DesignError) as err:
+        p.discretize(0.0)
+    assert err.value.key == "plant.tau"
+    # An unobservable output has no canonical form: the error names C.
+    d = DiscretePlant(np.diag([0.5, 0.5]), np.ones((2, 1)), np.ones((2, 1)),
+                      np.array([[1.0, 0.0]]), 0.01)
+    with pytest.raises(DesignError) as err:
+        d.to_observable_canonical()
+    assert err.value.key == "plant.C"
+
+
+def test_discretize_caches_unless_told_not_to(tmp_path, monkeypatch):
+    from smartbeam_cli.plant import ContinuousPlant
+
+    monkeypatch.setenv("SMARTBEAM_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("SMARTBEAM_NO_CACHE", raising=False)
+    p = ContinuousPlant([[0.0, 1.0], [-2.0, -3.1]], [0, 1], [1, 0], [1, 0])
+    p.discretize(0.01, cache=False)
+    assert not any(tmp_path.rglob("*.*"))  # a realisation's plant leaves nothing behind
+    d = p.discretize(0.01)
+    assert any(tmp_path.rglob("*.*"))
+    # And the ZOH: Phi = expm(A tau), [Gamma E] = int_0^tau expm(A s) ds [B E].
+    import scipy.linalg
+
+    M = scipy.linalg.expm(np.block([[p.A, np.hstack([p.B, p.E])], [np.zeros((2, 4))]]) * 0.01)
+    np.testing.assert_allclose(d.Phi, M[:2, :2], rtol=1e-12)
+    np.testing.assert_allclose(np.hstack([d.Gamma, d.E_d]), M[:2, 2:], rtol=1e-12)
