@@ -646,3 +646,97 @@ def test_discretize_caches_unless_told_not_to(tmp_path, monkeypatch):
     M = scipy.linalg.expm(np.block([[p.A, np.hstack([p.B, p.E])], [np.zeros((2, 4))]]) * 0.01)
     np.testing.assert_allclose(d.Phi, M[:2, :2], rtol=1e-12)
     np.testing.assert_allclose(np.hstack([d.Gamma, d.E_d]), M[:2, 2:], rtol=1e-12)
+
+
+# --- the observers' own checks, at their boundaries ---------------------------------------
+
+def _design_error(fn, *args, **kwargs):
+    from smartbeam_cli.errors import DesignError
+
+    with pytest.raises(DesignError) as err:
+        fn(*args, **kwargs)
+    return err.value
+
+
+def test_kalman_checks_its_inputs_at_their_boundaries(plant):
+    """Q's symmetry and definiteness at 1e-12 of its largest entry (1e-6 V^2 here, so a
+    tolerance of 1 or of 1e-8 absolute would pass what must fail), the sinusoid's frequency
+    (> 0, below Nyquist), a disturbance model's variance (> 0), each error naming its key."""
+    E, C = plant.E_d[:, 0], plant.C
+    Q = 1e-6 * (np.outer(E, E) / (E @ E) + np.eye(4))
+
+    def kf(Qm=Q, **kw):
+        return KalmanObserver(plant, C, [1e-4], False, "current", Qm, **kw)
+
+    skew = np.zeros((4, 4))
+    skew[0, 1] = 1e-17  # 1e-11 of max|Q|: asymmetric beyond 1e-12
+    assert _design_error(kf, Q + skew).key == "observer.Q"
+    kf(Q + skew / 20)  # 5e-13 of max|Q|: symmetric enough
+    assert _design_error(kf, Q - 1.01e-6 * np.eye(4)).key == "observer.Q"  # min eig -1e-8
+    v = np.linalg.eigh(Q)[1][:, 0]
+    assert _design_error(kf, Q - (1e-6 + 1e-17) * np.outer(v, v)).key == "observer.Q"
+    sine = {"disturbance": "sinusoid", "disturbance_variance": 1e-6}
+    for f in (None, 0.0, 50.0):
+        err = _design_error(kf, frequency=f, **sine)
+        assert err.key == "observer.frequency", f
+    assert "Nyquist frequency 50 Hz" in str(_design_error(kf, frequency=50.0, **sine))
+    assert kf(frequency=0.5, **sine).design_report()["disturbance_frequency_hz"] == 0.5
+    assert _design_error(kf, disturbance="random_walk").key == "observer.disturbance_variance"
+    assert _design_error(kf, disturbance="random_walk",
+                         disturbance_variance=0.0).key == "observer.disturbance_variance"
+
+
+def test_kalman_report_and_detectability_errors(plant):
+    from smartbeam_cli.plant import DiscretePlant
+
+    E = plant.E_d[:, 0]
+    Q = 1e-6 * np.outer(E, E) + 1e-8 * np.eye(4)
+    rows = np.vstack([plant.C, plant.C])
+    rep = KalmanObserver(plant, rows, [1e-4, 2e-4], True, "current", Q).design_report()
+    assert rep["measurement"] == "vector (every sensor)" and rep["disturbance"] == "none"
+    assert "disturbance_frequency_hz" not in rep
+    assert rep["checks"][:2] == [
+        {"name": "(A_w, H) detectable (value: undetectable modes)", "passed": True,
+         "value": 0},
+        {"name": "every mode on the unit circle gets process noise (value: modes without)",
+         "passed": True, "value": 0}]
+    one = KalmanObserver(plant, plant.C, [1e-4], False, "prediction", Q).design_report()
+    assert one["measurement"] == "the observer input" and one["form"] == "prediction"
+    # A random walk the measurement cannot see (row 0): the augmented model's z = 1.
+    err = _design_error(KalmanObserver, plant, np.zeros((1, 4)), [1e-4], False, "current", Q,
+                        "random_walk", 1e-4)
+    assert err.key == "observer" and "the augmented model is not detectable" in str(err)
+    # An unstable mode at 1.23456789 the row does not see: its value to 6 decimals.
+    p = DiscretePlant(np.diag([1.23456789, 0.5]), np.ones((2, 1)), np.ones((2, 1)),
+                      np.array([[0.0, 1.0]]), 0.01)
+    err = _design_error(KalmanObserver, p, p.C, [1e-4], False, "current", np.eye(2))
+    assert err.key == "observer" and str(err).count("the model is not detectable") == 1
+    assert "1.234568" in str(err) and "1.2345679" not in str(err)
+
+
+def test_luenberger_checks_and_complex_poles(plant, tmp_path, monkeypatch):
+    row = plant.C[0]
+    assert _design_error(LuenbergerObserver, plant, row, [0.3, 0.5, 0.2]).key == "observer.poles"
+    err = _design_error(LuenbergerObserver, plant, row, [1.0, 0.5, 0.2, 0.1])  # on the circle
+    assert err.key == "observer.poles" and "inside the unit circle" in str(err)
+    # Complex poles are placed as given (their imaginary parts kept), each set on its own:
+    # two designs on one plant must not share a cached gain.
+    monkeypatch.setenv("SMARTBEAM_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("SMARTBEAM_NO_CACHE", raising=False)
+    for poles in ([0.5 + 0.2j, 0.5 - 0.2j, 0.3, -0.3], [0.6 + 0.1j, 0.6 - 0.1j, 0.2, -0.2]):
+        obs = LuenbergerObserver(plant, row, poles)
+        np.testing.assert_allclose(np.sort_complex(obs.eigenvalues), np.sort_complex(poles),
+                                   atol=1e-9)
+
+
+def test_disturbance_models_in_closed_form():
+    from smartbeam_cli.observers.kalman import disturbance_model
+
+    Ad, h = disturbance_model("none", 0.01)
+    assert Ad.shape == (0, 0) and h.shape == (0,)
+    Ad, h = disturbance_model("random_walk", 0.01)
+    assert Ad.tolist() == [[1.0]] and h.tolist() == [1.0]
+    Ad, h = disturbance_model("sinusoid", 0.01, 12.5)  # theta = 2 pi 12.5 0.01 = pi / 4
+    r = math.sqrt(0.5)
+    np.testing.assert_allclose(Ad, [[r, r], [-r, r]], rtol=0, atol=1e-15)
+    assert h.tolist() == [1.0, 0.0]

@@ -122,6 +122,10 @@ class KalmanObserver(LinearObserver):
             raise DesignError(f"Q must be {n} x {n}, got {Q.shape}", key="observer.Q")
         if not np.allclose(Q, Q.T, rtol=0, atol=1e-12 * max(np.max(np.abs(Q)), 1e-300)):
             raise DesignError("Q must be symmetric", key="observer.Q")
+        # Symmetric to 1e-12 is symmetric as typed; scipy's DARE wants it to ~100 ulps (it
+        # refused 5e-13 with "Matrix q should be symmetric"), and a covariance is only its
+        # symmetric part.
+        Q = 0.5 * (Q + Q.T)
         if np.min(np.linalg.eigvalsh(Q)) < -1e-12 * max(np.max(np.abs(Q)), 1e-300):
             raise DesignError("Q must be positive semi-definite", key="observer.Q")
         if disturbance == "sinusoid" and not (frequency is not None and frequency > 0):
