@@ -740,3 +740,54 @@ def test_disturbance_models_in_closed_form():
     r = math.sqrt(0.5)
     np.testing.assert_allclose(Ad, [[r, r], [-r, r]], rtol=0, atol=1e-15)
     assert h.tolist() == [1.0, 0.0]
+
+
+def test_hosm_checks_at_their_boundaries_with_their_keys(plant, tmp_path, monkeypatch):
+    from smartbeam_cli.observers.hosm import null_space
+    from smartbeam_cli.plant import DiscretePlant
+
+    row = plant.C[0]
+
+    def hosm(A22s=0.05, lam=14.0, W=4.0, rho=0.5, p=plant, c=row):
+        return HOSMObserver(p, c, A22s, lam, W, rho)
+
+    hosm(lam=0.5, W=0.5, rho=0.5)  # positive gains below 1 are gains
+    for kwargs, key in (({"lam": 0.0}, "observer.lam"), ({"W": 0.0}, "observer.W"),
+                        ({"rho": 0.0}, "observer.rho"), ({"rho": 0.51}, "observer.rho"),
+                        ({"A22s": 1.0}, "observer.A22s"), ({"A22s": -1.0}, "observer.A22s")):
+        assert _design_error(hosm, **kwargs).key == key, kwargs
+    # One state, no invariant zero: the report's zero check passes with value 0.
+    one = DiscretePlant(np.array([[0.5]]), np.ones((1, 1)), np.array([[1e-3]]),
+                        np.array([[1.0]]), 0.01)
+    zeros = checks(hosm(p=one, c=[1.0]).design_report())[
+        "invariant zeros of (Phi_tau, E_tau, C) inside unit circle"]
+    assert zeros["passed"] is True and zeros["value"] == 0.0
+    # rank(C E): |c E| against 1e-12 |c| |E|. E = [1e-3, 0], c = [delta, 1]: c E = 1e-3
+    # delta, |c| |E| = 1e-3 (to 1e-24): delta = 2e-12 counts, 5e-13 does not.
+    flat = DiscretePlant(np.diag([0.5, 0.3]), np.ones((2, 1)), np.array([[1e-3], [0.0]]),
+                         np.array([[0.0, 1.0]]), 0.01)
+    assert hosm(p=flat, c=[2e-12, 1.0]).rank_CE == 1
+    err = _design_error(hosm, p=flat, c=[5e-13, 1.0])
+    assert err.key == "observer" and "rank(C E_tau) = 0" in str(err)
+    # diag(a, b), E = [1, -2], c = [1, 1]: c (zI - Phi)^-1 E = (2a - b - z) / ((z-a)(z-b)),
+    # one invariant zero at 2a - b.
+    def two(a, b):
+        return DiscretePlant(np.diag([a, b]), np.ones((2, 1)), np.array([[1.0], [-2.0]]),
+                             np.array([[1.0, 1.0]]), 0.01)
+
+    assert hosm(p=two(0.6, 0.3), c=[1.0, 1.0]).zeros.real == pytest.approx([0.9])
+    err = _design_error(hosm, p=two(0.9, 0.3), c=[1.0, 1.0])  # zero at 1.5
+    assert err.key == "observer" and "outside the unit circle: [(1.5+0j)]" in str(err)
+    err = _design_error(hosm, p=two(0.9, 0.5654321), c=[1.0, 1.0])  # 1.2345679
+    assert "1.234568" in str(err) and "1.2345679" not in str(err)
+    # The feed-forward estimate exists from sample 1 on (that of d(0)); at 0 it is 0.
+    obs = hosm()
+    state = np.concatenate([np.zeros(4), [0.3]])
+    assert obs.disturbance_feedforward(state, 0) == 0.0
+    assert obs.disturbance_feedforward(state, 1) == pytest.approx(0.01 * 0.3 / obs.CE)
+    # null_space is cached by its matrix: two matrices, two null spaces.
+    monkeypatch.setenv("SMARTBEAM_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("SMARTBEAM_NO_CACHE", raising=False)
+    for c in ([[1.0, 0.0, 0.0]], [[0.0, 1.0, 1.0]]):
+        N = null_space(np.array(c))
+        assert N.shape == (3, 2) and np.allclose(np.array(c) @ N, 0, atol=1e-15)
