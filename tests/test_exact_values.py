@@ -791,3 +791,43 @@ def test_hosm_checks_at_their_boundaries_with_their_keys(plant, tmp_path, monkey
     for c in ([[1.0, 0.0, 0.0]], [[0.0, 1.0, 1.0]]):
         N = null_space(np.array(c))
         assert N.shape == (3, 2) and np.allclose(np.array(c) @ N, 0, atol=1e-15)
+
+
+def test_controller_checks_at_their_boundaries_with_their_keys(plant):
+    from smartbeam_cli.plant import DiscretePlant
+
+    def dsmc(c=C_PAPER, q_tau=0.01, eps_tau=0.001, ff="none", p=plant):
+        return ReachingLawDSMC(p, c, q_tau, eps_tau, ff)
+
+    for kwargs, key in (({"c": [1.0, 0.0, 0.0]}, "controller.c"),
+                        ({"q_tau": 0.0}, "controller.q_tau"),
+                        ({"q_tau": 1.0}, "controller.q_tau"),
+                        ({"eps_tau": -1e-9}, "controller.eps_tau"),
+                        ({"eps_tau": math.inf}, "controller.eps_tau"),
+                        ({"ff": "sometimes"}, "controller.feedforward")):
+        assert _design_error(dsmc, **kwargs).key == key, kwargs
+    # c Gamma against 1e-12 |c| |Gamma|, on a plant with |Gamma| = 10 and |c| = 1e3:
+    # c = 1e3 [delta, 1], Gamma = [10, 0], so the test is delta <= 1e-12.
+    p = DiscretePlant(np.diag([0.5, 0.3]), np.array([[10.0], [0.0]]), np.ones((2, 1)),
+                      np.array([[1.0, 0.0]]), 0.01)
+    err = _design_error(dsmc, c=[5e-10, 1e3], p=p)  # delta = 5e-13
+    assert err.key == "controller.c" and "c^T Gamma_tau = 0" in str(err)
+    # delta = 2e-12: solvable; the sliding mode keeps 0.3, the reaching law 1 - q_tau.
+    d = dsmc(c=[2e-9, 1e3], p=p)
+    assert d.c_Gamma == pytest.approx(2e-8, rel=1e-12)
+    np.testing.assert_allclose(np.sort(np.abs(d.closed_loop_eigenvalues)), [0.3, 0.99],
+                               atol=1e-9)
+
+    def lqr(q_output=1.0, q_state=0.0, r=1e-3, ff="none"):
+        return LQR(plant, q_output, q_state, r, ff)
+
+    for kwargs, key in (({"q_output": math.inf}, "controller.q_output"),
+                        ({"q_state": -1.0}, "controller.q_state"),
+                        ({"r": 0.0}, "controller.r"), ({"r": math.inf}, "controller.r"),
+                        ({"ff": "sometimes"}, "controller.feedforward"),
+                        ({"q_output": 0.0}, "controller.q_output")):
+        assert _design_error(lqr, **kwargs).key == key, kwargs
+    assert lqr().design_report()["checks"][0] == {
+        "name": "(Phi_tau, Gamma_tau) stabilisable (value: unstabilisable modes)",
+        "passed": True, "value": 0}
+    assert _design_error(StateFeedback, plant, [1.0, 2.0]).key == "controller.gain"
