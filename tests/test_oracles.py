@@ -129,6 +129,13 @@ def plant_model(exp):
     return pl.Phi, pl.Gamma[:, 0], pl.E_d[:, 0], pl.C[0], np.asarray(exp.loop.sensors.rows)
 
 
+def initial_conditions(sc, n_plant, n_model):
+    """x(0) and x_hat(0) as the scenario gives them (zeros by default)."""
+    x0 = sc.plant.initial_state or [0.0] * n_plant
+    xh0 = sc.observer.initial_estimate or [0.0] * n_model
+    return np.array(x0, dtype=float), np.array(xh0, dtype=float)
+
+
 def separate_design(sc):
     """The observer's model is not the simulated plant: a ``design_model:``, or the
     nominal beam of an uncertain one (README), so x_hat has no state error."""
@@ -163,8 +170,10 @@ def front_end(sc, samples):
                     scale[k, i] *= math.sqrt(f.factor)  # the variance times factor
                 elif f.kind == "stuck":
                     stuck[k, i] = True
-                else:
+                elif f.kind == "dropout":
                     present[k, i] = False
+                else:
+                    raise AssertionError(f"fault kind {f.kind!r} has no oracle")
     return offset, scale, stuck, present, step, full
 
 
@@ -188,7 +197,7 @@ def hosm_gains(Phi, E, c, A22s):
     return (Phi - A22s * np.eye(len(E))) @ Gn, Gn
 
 
-def kalman_design(spec, Phi, Gam, E, rows, R, d):
+def kalman_design(spec, Phi, Gam, E, rows, R, d, tau):
     """Aw, Bw, H, the current-form gain M, Dprev, Dff and the prior covariance P, from
     the DARE (scipy)."""
     n = len(Gam)
@@ -199,7 +208,7 @@ def kalman_design(spec, Phi, Gam, E, rows, R, d):
     elif spec.disturbance == "random_walk":
         Ad, h = np.ones((1, 1)), np.ones(1)
     else:
-        th = 2 * math.pi * spec.frequency * 0.01
+        th = 2 * math.pi * spec.frequency * tau
         Ad, h = np.array([[math.cos(th), math.sin(th)], [-math.sin(th), math.cos(th)]]), \
             np.array([1.0, 0.0])
     q = len(h)
@@ -281,7 +290,8 @@ def linear_observer(exp, Phi, Gam, E, S, R, omega, vector, row):
     rows = S if vector else row[None, :]
     Rv = R if vector else np.array([1 / np.sum(1 / R) if sc.fusion.enabled
                                     else R[np.argmax(omega)]])
-    Aw, Bw, H, M, Dprev, Dff, P = kalman_design(o, Phi, Gam, E, rows, Rv, exp.disturbance)
+    Aw, Bw, H, M, Dprev, Dff, P = kalman_design(o, Phi, Gam, E, rows, Rv, exp.disturbance,
+                                                  sc.plant.tau)
     if o.form == "prediction":
         M, G = np.zeros_like(M), Aw @ M  # L = Aw M
     else:
@@ -333,25 +343,25 @@ def recurrence_oracle(exp, seed, plant=None):
                                            "innovation", "y_meas")}
     out["x"], out["x_hat"], out["z"] = np.zeros((N, len(Gam_p))), np.zeros((N, n)), \
         np.zeros((N, m))
-    x = np.array(exp.x0, dtype=float)
-    x0 = x.copy()
+    x0, xh0 = initial_conditions(sc, len(Gam_p), n)
+    x = x0.copy()
     if o.kind == "hosm":
-        w, zint = np.array(exp.x_hat0, dtype=float), 0.0
+        w, zint = xh0.copy(), 0.0
     else:
-        w = np.concatenate([exp.x_hat0, np.zeros(len(Aw) - n)])
+        w = np.concatenate([xh0, np.zeros(len(Aw) - n)])
     queue, last = [0.0] * delay, 0.0
     branches = {"inside": 0, "outside": 0, "s+": 0, "s-": 0, "sat": 0, "slew": 0,
-                "levels": 0, "clipped": 0, "held": 0, "none_used": 0}
+                "clipped": 0, "held": 0, "none_used": 0, "rejected_at_N": 0}
     rejected = np.zeros(m)
     held = np.zeros(m)  # each sensor's last reading (0 V before the first)
     d_est = 0.0
     for k in range(N + 1):
         raw = S_p @ x + scale[k] * noise[k] + offset[k]
         z = converter(raw, step, full)
-        branches["levels"] += int(np.sum((step > 0) & (np.abs(z) < full)))
-        branches["clipped"] += int(np.sum(np.abs(z) == full))
+        branches["clipped"] += int(np.sum(np.abs(raw) > full))
+        live = z
         z = np.where(stuck[k], held, z)
-        branches["held"] += int(np.sum(stuck[k]))
+        branches["held"] += int(np.sum(stuck[k] & (z != live)))
         held = np.where(present[k], z, held)
         prior = w[:n].copy()
         accepted = np.ones(m, bool)
@@ -359,6 +369,8 @@ def recurrence_oracle(exp, seed, plant=None):
             accepted = (z - S @ prior) ** 2 <= gating.threshold * Sg
             if k < N:
                 rejected += present[k] & ~accepted
+            else:  # the extra measurement after the last sample (for d_hat(N-1)) is gated
+                branches["rejected_at_N"] += int(np.sum(present[k] & ~accepted))
         use = present[k] & accepted
         wts = np.where(use, yw, 0.0)
         ym = float(np.where(use, z, 0.0) @ wts / wts.sum()) if wts.sum() > 0 else math.nan
@@ -478,6 +490,9 @@ def assert_matches(result, metrics, sig, sc, open_loop, rtol=RTOL):
         scale = max(np.nanmax(np.abs(want)), 1e-300)
         err = np.nanmax(np.abs(got - want))
         assert err <= rtol * scale, f"{name}: off by {err:.3g} (scale {scale:.3g})"
+    # The command before delay and limits (u itself above).
+    np.testing.assert_allclose(result.u_command, sig["u_cmd"], rtol=0,
+                               atol=rtol * max(np.max(np.abs(sig["u_cmd"])), 1e-300))
     want = readme_metrics({**sig, "d": result.d}, sc, open_loop)
     assert set(metrics) == set(want)
     for name, value in want.items():
@@ -489,8 +504,11 @@ def assert_matches(result, metrics, sig, sc, open_loop, rtol=RTOL):
             assert metrics[name] == pytest.approx(value, rel=rtol, abs=1e-300), name
 
 
-def check_against_recurrence(overrides, seed=3, scenario=SCENARIO, rtol=RTOL):
-    """Both engines against one recurrence oracle; returns each engine's result."""
+def check_against_recurrence(overrides, seed=3, scenario=SCENARIO, rtol=RTOL, exact_z=False):
+    """Both engines against one recurrence oracle; returns each engine's result.
+
+    ``exact_z``: every reading must be the very level the oracle's converter gives.
+    """
     exp = build(load_scenario(scenario, [SHORT, *overrides]))
     sig, branches = recurrence_oracle(exp, seed, realisation(exp, seed))
     results = {}
@@ -499,6 +517,8 @@ def check_against_recurrence(overrides, seed=3, scenario=SCENARIO, rtol=RTOL):
         np.testing.assert_array_equal(result.d, exp.disturbance)
         assert_matches(result, metrics, sig, exp.scenario,
                        exp.scenario.controller.kind == "none", rtol)
+        if exact_z:
+            np.testing.assert_array_equal(result.z, sig["z"])
         results[engine] = result
     return exp, results, branches
 
@@ -557,20 +577,27 @@ def test_actuator_limits_and_delay_meet_the_recurrence(obs, ctrl, hw):
         np.testing.assert_allclose(result.u[j + 1], result.u_command[j], rtol=0, atol=1e-15)
 
 
-# Each sensor's converter, every fault kind (two overlapping on one sensor, a window in
-# which no sensor reads), and gating: the README's hardware chain, against the recurrence.
+# Each sensor's converter, every fault kind, and gating: the README's hardware chain,
+# against the recurrence. The windows start and end off the sample grid (0.497 s is
+# sample 49.7: rounded to 50), a drift starts after its first sample (negative there),
+# two faults overlap on sensor II, a stuck fault starts where a dropout ends (it holds the
+# reading before the dropout), no sensor reads from 1.6 to 1.8 s, and a bias covers the
+# last 0.1 s and the extra measurement after it (gated too: it gives d_hat(N-1)).
 FAULTS = [
-    "sensors.0.faults=[{kind: bias, start: 0.5, duration: 0.5, value: 0.02}, "
+    "sensors.0.faults=[{kind: bias, start: 0.497, duration: 0.5, value: 0.02}, "
     "{kind: stuck, start: 1.2, duration: 0.3}, {kind: dropout, start: 1.6, duration: 0.2}, "
-    "{kind: noise_burst, start: 2.2, duration: 0.4, factor: 25}]",
-    "sensors.1.faults=[{kind: drift, start: 0.3, duration: 0.8, rate: 0.02}, "
+    "{kind: noise_burst, start: 2.2, duration: 0.4, factor: 25}, "
+    "{kind: bias, start: 2.9, duration: 0.5, value: 0.05}]",
+    "sensors.1.faults=[{kind: drift, start: 0.303, duration: 0.8, rate: 0.02}, "
     "{kind: bias, start: 0.6, duration: 0.3, value: -0.01}, "
-    "{kind: dropout, start: 1.0, duration: 1.0}]",
+    "{kind: dropout, start: 1.0, duration: 1.0}, {kind: stuck, start: 2.0, duration: 0.2}]",
 ]
+#: 8 bits over +/-50 mV (a 0.39 mV step), 6 bits over +/-10 mV (clips the peaks).
+ADC = ["sensors.0.adc={bits: 8, range: 0.05}", "sensors.1.adc={bits: 6, range: 0.01}"]
 FRONT_END = {
-    # 8 bits over +/-50 mV (a 0.39 mV step), 6 bits over +/-10 mV (clips the peaks).
-    "adc": ["sensors.0.adc={bits: 8, range: 0.05}", "sensors.1.adc={bits: 6, range: 0.01}"],
+    "adc": ADC,
     "faults": FAULTS,
+    "adc_faults": [*ADC, *FAULTS],  # the order: c x + s n + a, then the converter, the hold
     "gated": [*FAULTS, "fusion.gating={threshold: 100}"],
 }
 # The conventional observer with the LQR: with DSMC its loop diverges under the converters
@@ -579,41 +606,53 @@ FRONT_END_LOOPS = {"hosm": "dsmc", "luenberger": "lqr", "kalman": "lqr",
                    "kalman_vector": "lqr"}
 #: The HOSM + DSMC loop with converters amplifies rounding (1e-14 at sample 150 grows to
 #: 5e-8 of the state's scale by sample 300; the two engines differ from each other by as
-#: much), though every reading is the same level in all three: its tolerance is 1e-6.
+#: much), though every reading is the same level in all three (asserted): its tolerance
+#: is 1e-6.
 QUANTISED_HOSM_RTOL = 1e-6
+#: With a covariance (Kalman) the test is the chi-square one at 3 sigma, with a state
+#: variance that makes c P c^T 1-3 times R (so that any other P, the posterior one say,
+#: changes decisions); the HOSM and conventional observers' S_i is R_i alone, so their
+#: threshold leaves room for their prediction error (README).
+KALMAN_GATING = ["fusion.gating={threshold: 9}", "observer.state_variance=1e-6"]
 
 
 @pytest.mark.parametrize("fe", FRONT_END)
 @pytest.mark.parametrize("obs", FRONT_END_LOOPS)
 def test_converters_faults_and_gating_meet_the_recurrence(obs, fe):
-    # With a covariance (Kalman) the test is the chi-square one at 3 sigma; the HOSM and
-    # conventional observers' S_i is R_i alone, so their threshold leaves room (README).
-    extra = ["fusion.gating={threshold: 9}"] if fe == "gated" and obs.startswith(
-        "kalman") else []
+    extra = KALMAN_GATING if fe == "gated" and obs.startswith("kalman") else []
+    quantised = fe.startswith("adc")
     exp, results, br = check_against_recurrence(
         OBSERVERS[obs] + CONTROLLERS[FRONT_END_LOOPS[obs]] + FRONT_END[fe] + extra,
-        rtol=QUANTISED_HOSM_RTOL if (obs, fe) == ("hosm", "adc") else RTOL)
+        rtol=QUANTISED_HOSM_RTOL if quantised and obs == "hosm" else RTOL,
+        exact_z=quantised)
     result = results["compiled"]
-    if fe == "adc":
-        assert br["levels"] > 0 and br["clipped"] > 0, br
-        step = 2 * 0.05 / 2**8  # every reading of sensor I is on its grid
-        np.testing.assert_allclose(result.z[:, 0] / step, np.rint(result.z[:, 0] / step),
-                                   rtol=0, atol=1e-9)
-    else:
+    if quantised:
+        assert br["clipped"] > 0, br
+        for i, step in enumerate((2 * 0.05 / 2**8, 2 * 0.01 / 2**6)):  # on each grid
+            z = result.z[:, i][~np.isnan(result.z[:, i])]
+            np.testing.assert_allclose(z / step, np.rint(z / step), rtol=0, atol=1e-9)
+    if fe != "adc":
         assert br["held"] > 0 and br["none_used"] > 0, br
-        assert np.isnan(result.z[100:160, 1]).all() and np.isnan(result.y_meas[160:180]).all()
+        assert np.isnan(result.z[100:200, 1]).all() and np.isnan(result.y_meas[160:180]).all()
+        # Sensor II's stuck fault (2.0-2.2 s) holds its last reading, that of 0.99 s.
+        assert (result.z[200:220, 1] == result.z[99, 1]).all()
     if fe == "gated":
         rejected = result.rejected_fraction
         assert rejected is not None and 0 < rejected[0] < 1, rejected
+        assert br["rejected_at_N"] > 0, br  # the extra measurement is gated, not counted
 
 
 @pytest.mark.parametrize("fe", ["faults", "gated"])
 def test_a_single_faulty_sensor_meets_the_recurrence(fe):
-    """Sensor II alone: while it drops out (1-2 s) the observer predicts only."""
+    """Sensor II alone: while it drops out (1-2 s) the observer predicts only; gated at
+    9 R, its drift and bias are left out too."""
+    extra = ["fusion.gating={threshold: 9}"] if fe == "gated" else []
     _, results, br = check_against_recurrence(OBSERVERS["hosm"] + INPUTS["sensor_II"]
-                                              + FRONT_END[fe])
+                                              + FRONT_END[fe] + extra)
     assert br["none_used"] >= 100, br
     assert np.isnan(results["reference"].innovation[100:200]).all()
+    if fe == "gated":
+        assert results["compiled"].rejected_fraction[1] > 0
 
 
 def test_every_registered_kind_meets_an_oracle():
@@ -699,7 +738,8 @@ def dlsim_oracle(exp, seed, plant=None):
     Cm = np.vstack([a for a, _ in outs])
     Dm = np.vstack([b for _, b in outs])
     vin = np.column_stack([np.append(d, 0.0), noise])
-    xi0 = np.concatenate([exp.x0, exp.x_hat0, np.zeros(nw - n)])
+    x0, xh0 = initial_conditions(sc, n_p, n)
+    xi0 = np.concatenate([x0, xh0, np.zeros(nw - n)])
     _, yout, _ = scipy.signal.dlsim((A, B, Cm, Dm, sc.plant.tau), vin, x0=xi0)
     j = n_p + n  # the first column after x and x_hat
     sig = {"x": yout[:N, :n_p], "x_hat": yout[:N, n_p:j], "u": yout[:N, j],
@@ -711,7 +751,7 @@ def dlsim_oracle(exp, seed, plant=None):
     # dhat(k), the estimate of d(k), is known at sample k + 1 (from w_hat(k+1)).
     sig["d_hat"] = yout[1:, j + 3] if Dprev is not None else np.full(N, np.nan)
     _, yo, _ = scipy.signal.dlsim((Phi_p, E_p[:, None], C_p[None, :], np.zeros((1, 1)),
-                                   sc.plant.tau), d, x0=exp.x0)
+                                   sc.plant.tau), d, x0=x0)
     sig["y_open_loop"] = yo[:, 0]
     sig["separate"] = separate_design(sc)
     return sig
@@ -808,7 +848,15 @@ BEAM_CASES = {
     "spillover_lqg": (SPILLOVER, [], True),
     "spillover_hosm_lqr": (SPILLOVER, HOSM_ON_BEAM, False),
     "three_patches_vector_kalman": (SPILLOVER, THREE_PATCHES, True),
+    # The paper's printed A is within 1e-6 of its discrete canonical form already, so
+    # this case hardly moves a coordinate; the beam's modal coordinates are another world.
     "paper_in_other_coordinates": (SCENARIO, ["design_model={canonical: true}"], False),
+    "beam_in_other_coordinates": (SPILLOVER, ["plant.modes=2",
+                                              "design_model={canonical: true}"], True),
+    # Gating tests the plant's readings against the design model's rows.
+    "beam_in_other_coordinates_hosm_gated": (SPILLOVER, [
+        "plant.modes=2", "design_model={canonical: true}", *HOSM_ON_BEAM, *FAULTS,
+        "fusion.gating={threshold: 100}"], False),
     "uncertain_lqg": ("scenarios/physical/uncertain_beam.yaml", [], True),
     "uncertain_hosm_lqr": ("scenarios/physical/uncertain_beam_hosm.yaml", [], False),
 }
@@ -819,12 +867,24 @@ def test_beam_plants_and_design_models_meet_the_recurrence(case):
     scenario, overrides, _ = BEAM_CASES[case]
     exp, results, br = check_against_recurrence(overrides, scenario=scenario)
     result = results["compiled"]
-    plant, model_ = realisation(exp, 3).loop.plant, exp.loop.model
+    real = realisation(exp, 3).loop
+    plant, model_ = real.plant, exp.loop.model
     assert result.x.shape[1] == plant.n and result.x_hat.shape[1] == model_.n
-    if case.startswith("uncertain"):  # the realisation is not the nominal plant
+    if case.startswith("uncertain"):
+        # The realisation is not the nominal plant, and its sensors read with their drawn
+        # gains, but y is the output patch with its nominal gain (README).
         assert not np.allclose(plant.Phi, exp.loop.plant.Phi, rtol=1e-6, atol=0)
+        assert not np.allclose(real.sensors.rows, exp.loop.sensors.rows, rtol=1e-6, atol=0)
+        np.testing.assert_array_equal(plant.C, exp.loop.plant.C)
+    elif case.startswith("beam_in_other"):
+        # One beam in two coordinate systems: other matrices, the same eigenvalues.
+        assert not np.allclose(plant.Phi, model_.Phi, rtol=1e-3, atol=1e-6)
+        np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(plant.Phi)),
+                                   np.sort_complex(np.linalg.eigvals(model_.Phi)), atol=1e-12)
     elif case != "paper_in_other_coordinates":
         assert plant.n > model_.n
+    if case.endswith("gated"):
+        assert 0 < result.rejected_fraction[0] < 1
     assert np.max(np.abs(result.u)) > 1e-3
 
 
