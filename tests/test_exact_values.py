@@ -818,6 +818,12 @@ def test_controller_checks_at_their_boundaries_with_their_keys(plant):
     np.testing.assert_allclose(np.sort(np.abs(d.closed_loop_eigenvalues)), [0.3, 0.99],
                                atol=1e-9)
 
+    # A mode Gamma cannot move (1.5): the closed loop keeps it, an unstable design of c.
+    bad = DiscretePlant(np.diag([0.5, 1.5]), np.array([[10.0], [0.0]]), np.ones((2, 1)),
+                        np.array([[1.0, 0.0]]), 0.01)
+    err = _design_error(dsmc, c=[1.0, 1.0], p=bad)
+    assert err.key == "controller.c" and "max |z| = 1.5" in str(err)
+
     def lqr(q_output=1.0, q_state=0.0, r=1e-3, ff="none"):
         return LQR(plant, q_output, q_state, r, ff)
 
