@@ -580,11 +580,13 @@ def test_actuator_limits_and_delay_meet_the_recurrence(obs, ctrl, hw):
 # Each sensor's converter, every fault kind, and gating: the README's hardware chain,
 # against the recurrence. The windows start and end off the sample grid (0.497 s is
 # sample 49.7: rounded to 50), a drift starts after its first sample (negative there),
-# two faults overlap on sensor II, a stuck fault starts where a dropout ends (it holds the
-# reading before the dropout), no sensor reads from 1.6 to 1.8 s, and a bias covers the
-# last 0.1 s and the extra measurement after it (gated too: it gives d_hat(N-1)).
+# two faults overlap on sensor II, sensor I is stuck from the start (at 0 V), a stuck
+# fault starts where a dropout ends (it holds the reading before the dropout), no sensor
+# reads from 1.6 to 1.8 s, and a bias covers the last 0.1 s and the extra measurement
+# after it (gated too: it gives d_hat(N-1)).
 FAULTS = [
-    "sensors.0.faults=[{kind: bias, start: 0.497, duration: 0.5, value: 0.02}, "
+    "sensors.0.faults=[{kind: stuck, start: 0.0, duration: 0.05}, "
+    "{kind: bias, start: 0.497, duration: 0.5, value: 0.02}, "
     "{kind: stuck, start: 1.2, duration: 0.3}, {kind: dropout, start: 1.6, duration: 0.2}, "
     "{kind: noise_burst, start: 2.2, duration: 0.4, factor: 25}, "
     "{kind: bias, start: 2.9, duration: 0.5, value: 0.05}]",
@@ -634,8 +636,10 @@ def test_converters_faults_and_gating_meet_the_recurrence(obs, fe):
     if fe != "adc":
         assert br["held"] > 0 and br["none_used"] > 0, br
         assert np.isnan(result.z[100:200, 1]).all() and np.isnan(result.y_meas[160:180]).all()
-        # Sensor II's stuck fault (2.0-2.2 s) holds its last reading, that of 0.99 s.
+        # Sensor II's stuck fault (2.0-2.2 s) holds its last reading, that of 0.99 s;
+        # sensor I, stuck from the start, reads 0 V until 0.05 s.
         assert (result.z[200:220, 1] == result.z[99, 1]).all()
+        assert (result.z[:5, 0] == 0.0).all() and (result.z[5:10, 0] != 0.0).any()
     if fe == "gated":
         rejected = result.rejected_fraction
         assert rejected is not None and 0 < rejected[0] < 1, rejected
