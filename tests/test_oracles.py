@@ -577,6 +577,17 @@ def test_actuator_limits_and_delay_meet_the_recurrence(obs, ctrl, hw):
         np.testing.assert_allclose(result.u[j + 1], result.u_command[j], rtol=0, atol=1e-15)
 
 
+def test_a_longer_delay_through_both_limits_meets_the_recurrence():
+    """Three samples of delay, then the rate limit and the saturation, with the LQG (two
+    samples already destabilise HOSM + DSMC: x reaches 1e41)."""
+    _, results, br = check_against_recurrence(
+        OBSERVERS["kalman"] + CONTROLLERS["lqr"]
+        + ["loop.delay=3", "controller.limits={u_max: 0.03, slew_rate: 3}"])
+    result = results["compiled"]
+    assert br["sat"] > 0 and br["slew"] > 0, br
+    assert (result.u[:3] == 0).all()  # nothing reaches the plant before sample 3
+
+
 # Each sensor's converter, every fault kind, and gating: the README's hardware chain,
 # against the recurrence. The windows start and end off the sample grid (0.497 s is
 # sample 49.7: rounded to 50), a drift starts after its first sample (negative there),
