@@ -490,6 +490,12 @@ def assert_matches(result, metrics, sig, sc, open_loop, rtol=RTOL):
         scale = max(np.nanmax(np.abs(want)), 1e-300)
         err = np.nanmax(np.abs(got - want))
         assert err <= rtol * scale, f"{name}: off by {err:.3g} (scale {scale:.3g})"
+    N = len(sig["y"])
+    np.testing.assert_allclose(result.t, np.arange(N) * sc.plant.tau, rtol=1e-15, atol=0)
+    assert result.open_loop == (sc.controller.kind == "none")
+    lim = getattr(sc.controller, "limits", None)
+    assert result.actuated == (sc.loop.delay > 0 or (lim is not None and (
+        lim.u_max is not None or lim.slew_rate is not None)))  # u_cmd gets a column
     # The command before delay and limits (u itself above).
     np.testing.assert_allclose(result.u_command, sig["u_cmd"], rtol=0,
                                atol=rtol * max(np.max(np.abs(sig["u_cmd"])), 1e-300))
@@ -616,7 +622,12 @@ FRONT_END = {
 # The conventional observer with the LQR: with DSMC its loop diverges under the converters
 # (u reaches 1e22 V in 3 s), which no oracle can follow.
 FRONT_END_LOOPS = {"hosm": "dsmc", "luenberger": "lqr", "kalman": "lqr",
-                   "kalman_vector": "lqr"}
+                   "kalman_vector": "lqr", "kalman_vector_walk": "lqr"}
+#: The observers of these loops: the registry's, and a vector filter with a disturbance
+#: model (its extra measurement after the last sample reads every sensor, faults and all).
+FRONT_END_OBSERVERS = {**OBSERVERS, "kalman_vector_walk": [
+    "observer={kind: kalman, measurement: vector, disturbance: random_walk, "
+    "disturbance_variance: 1e-4}"]}
 #: The HOSM + DSMC loop with converters amplifies rounding (1e-14 at sample 150 grows to
 #: 5e-8 of the state's scale by sample 300; the two engines differ from each other by as
 #: much), though every reading is the same level in all three (asserted): its tolerance
@@ -635,7 +646,7 @@ def test_converters_faults_and_gating_meet_the_recurrence(obs, fe):
     extra = KALMAN_GATING if fe == "gated" and obs.startswith("kalman") else []
     quantised = fe.startswith("adc")
     exp, results, br = check_against_recurrence(
-        OBSERVERS[obs] + CONTROLLERS[FRONT_END_LOOPS[obs]] + FRONT_END[fe] + extra,
+        FRONT_END_OBSERVERS[obs] + CONTROLLERS[FRONT_END_LOOPS[obs]] + FRONT_END[fe] + extra,
         rtol=QUANTISED_HOSM_RTOL if quantised and obs == "hosm" else RTOL,
         exact_z=quantised)
     result = results["compiled"]
@@ -679,7 +690,8 @@ def test_every_registered_kind_meets_an_oracle():
 
     kinds = {experiment(*CONTROLLERS[c]).scenario.controller.kind for c in CONTROLLERS}
     assert kinds == set(REGISTERED)
-    assert {experiment(*OBSERVERS[o]).scenario.observer.kind for o in FRONT_END_LOOPS} == set(
+    assert {experiment(*FRONT_END_OBSERVERS[o]).scenario.observer.kind
+            for o in FRONT_END_LOOPS} == set(
         REGISTERED_OBSERVERS)
     faults = {f.kind for sensor in experiment(*FAULTS).scenario.sensors for f in sensor.faults}
     assert faults == set(KINDS)
@@ -699,6 +711,29 @@ def test_hosm_gains_are_eq8():
     want = np.sort_complex(np.concatenate([zeros, [0.05]]))
     got = np.sort_complex(np.linalg.eigvals(Phi - np.outer(Gl, C)))
     np.testing.assert_allclose(got, want, atol=1e-8)
+
+
+@pytest.mark.parametrize("start", ["growing", "kicked"])
+@pytest.mark.parametrize("engine", ENGINES)
+def test_the_state_bound_stops_the_run_at_the_first_sample_beyond_it(engine, start):
+    """plant.state_bound: the run stops at the first k with |x_hat(k)| or |x(k+1)| above
+    it (README), and says which block and when. "kicked": x(0) = 0.1 and the estimate 0,
+    so the plant's next state is the first beyond 0.05."""
+    from smartbeam_cli.errors import SimulationError
+
+    extra = ["plant.initial_state=[0.1, 0.0, 0.0, 0.0]"] if start == "kicked" else []
+    sig, _ = recurrence_oracle(experiment(*extra), 3)
+    x_next = np.vstack([sig["x"][1:], np.full((1, sig["x"].shape[1]), np.nan)])
+    bound = 0.05 if start == "kicked" else 0.5 * float(np.max(np.abs(sig["x"])))
+    k = int(np.argmax(np.nanmax(np.abs(np.hstack([sig["x_hat"], x_next])), axis=1) > bound))
+    block = "observer (state estimate)" if np.max(np.abs(sig["x_hat"][k])) > bound else \
+        "plant (state)"
+    if start == "kicked":
+        assert (k, block) == (0, "plant (state)")
+    bounded = build(load_scenario(SCENARIO, [SHORT, *extra, f"plant.state_bound={bound!r}"]))
+    with pytest.raises(SimulationError) as err:
+        run(bounded, 3, engine=engine)
+    assert f"sample {k} (t = {k * 0.01:.6g} s): {block} exceeds the bound" in str(err.value)
 
 
 # --- the linear loops as one state-space model (scipy.signal.dlsim) -----------------------
@@ -863,6 +898,9 @@ BEAM_CASES = {
     "spillover_lqg": (SPILLOVER, [], True),
     "spillover_hosm_lqr": (SPILLOVER, HOSM_ON_BEAM, False),
     "three_patches_vector_kalman": (SPILLOVER, THREE_PATCHES, True),
+    # Its extra measurement after the last sample reads three different rows.
+    "three_patches_vector_walk": (SPILLOVER, [*THREE_PATCHES, "observer.disturbance=random_walk",
+                                              "observer.disturbance_variance=1e-4"], True),
     # The paper's printed A is within 1e-6 of its discrete canonical form already, so
     # this case hardly moves a coordinate; the beam's modal coordinates are another world.
     "paper_in_other_coordinates": (SCENARIO, ["design_model={canonical: true}"], False),
