@@ -837,3 +837,122 @@ def test_controller_checks_at_their_boundaries_with_their_keys(plant):
         "name": "(Phi_tau, Gamma_tau) stabilisable (value: unstabilisable modes)",
         "passed": True, "value": 0}
     assert _design_error(StateFeedback, plant, [1.0, 2.0]).key == "controller.gain"
+
+
+def test_excitation_errors_name_their_keys_and_say_why():
+    """Each hard check of a segment (the Python API's layer, below the scenario schema)
+    with the key of its segment and the numbers of its message."""
+    from smartbeam_cli.errors import DesignError
+
+    def error(*segments):
+        with pytest.raises(DesignError) as err:
+            Schedule(list(segments)).signal(TAU)
+        return err.value.key, str(err.value)
+
+    ok = Segment("sine", 1.0, 0.4, 5.0)
+    cases = [
+        ((ok, Segment("sine", 0.004, 0.4, 5.0)), "excitation.1.duration", "0.004 s"),
+        ((ok, Segment("sine", 1.0, 0.4, 50.0)), "excitation.1.frequency",
+         "Nyquist rate 50 Hz"),
+        ((ok, Chirp(0.004, 1.0, 5.0, 0.4)), "excitation.1.duration", "shorter than one"),
+        ((ok, Chirp(1.0, 1.0, 50.0, 0.4)), "excitation.1.f1", "Nyquist rate 50 Hz"),
+        ((RandomNoise(0.01, 0.1, (1.0, 5.0), 1),), "excitation.0.duration", "two samples"),
+        ((RandomNoise(1.0, 0.1, (5.0, 5.0), 1),), "excitation.0.band", "0 <= f_lo < f_hi"),
+        ((RandomNoise(1.0, 0.1, (50.0, 60.0), 1),), "excitation.0.band",
+         "starts at 50 Hz, at or above the Nyquist rate 50 Hz"),
+        ((RandomNoise(1.0, 0.1, (1.0, 50.0), 1),), "excitation.0.band",
+         "ends at 50 Hz, at or above the Nyquist rate 50 Hz"),
+        # 1 s: bins every 1 Hz; [1.2, 1.8] holds none (resolution 1 Hz, 1 s).
+        ((RandomNoise(1.0, 0.1, (1.2, 1.8), 1),), "excitation.0.band",
+         "no frequency of a 1 s segment (resolution 1 Hz)"),
+    ]
+    for segments, key, text in cases:
+        got_key, message = error(*segments)
+        assert got_key == key and text in message, (key, message)
+    # A band from 0 to 0.5 Hz holds no bin above 0 Hz of a 1 s segment; one to 1 Hz does.
+    assert error(RandomNoise(1.0, 0.1, (0.0, 0.5), 1))[0] == "excitation.0.band"
+    Schedule([RandomNoise(1.0, 0.1, (0.0, 1.0), 1)]).signal(TAU)
+    with pytest.raises(DesignError) as err:
+        Schedule([])
+    assert err.value.key == "excitation"
+    # The sample limit, 10,000,000: at it a schedule is valid (its length counted only);
+    # one more sample is not, and the count is written out in full.
+    from smartbeam_cli import excitation
+
+    at_limit = Schedule([Segment("zero", 50_000.0, 0.0), Segment("zero", 50_000.0, 0.0)])
+    assert len(at_limit.signal(TAU)) == 10_000_000
+    big = [Segment("zero", 50_000.0, 0.0), Segment("zero", 50_000.01, 0.0)]
+    key, message = error(*big)
+    assert key == "excitation" and "10,000,001 samples at tau = 0.01 s" in message
+    assert "limit of 10,000,000" in message
+    key, message = error(Segment("zero", 2e13, 0.0))
+    assert "2e+15 samples" in message  # from 10^15 on, in powers of ten
+    assert excitation.MAX_SAMPLES == 10_000_000
+
+
+def test_excitation_soft_checks_at_their_boundaries(tmp_path):
+    from smartbeam_cli.errors import DesignError
+
+    # A duration within 1e-9 of a whole number of samples (relative; absolute below one
+    # sample) is whole.
+    def duration_check(duration, tau=TAU):
+        (c,) = [c for c in Segment("sine", duration, 0.4, 5.0).checks(tau, 3)
+                if c["key"] == "excitation.3.duration"]
+        return c
+
+    assert duration_check(1.0 * (1 + 0.5e-9))["passed"] is True  # 100 + 5e-8 samples
+    assert duration_check(1.0 * (1 + 2e-9))["passed"] is False  # 100 + 2e-7 samples
+    assert duration_check(0.01 * (1 + 0.5e-9))["passed"] is True  # 1 + 5e-10 samples
+    assert duration_check(0.01 * (1 + 1.5e-9))["passed"] is False  # 1 + 1.5e-9
+    c = duration_check(1.005)
+    assert c["passed"] is False and c["soft"] is True
+    # 40 Hz is exactly 80 % of Nyquist: passes; 40.1 Hz does not, with its period.
+    (ny,) = [c for c in Segment("sine", 1.0, 0.4, 40.0).checks(TAU, 0)
+             if c["key"] == "excitation.0.frequency"]
+    assert ny["passed"] is True and ny["value"] == pytest.approx(0.8)
+    (ny,) = [c for c in Segment("sine", 1.0, 0.4, 40.1).checks(TAU, 0)
+             if c["key"] == "excitation.0.frequency"]
+    assert ny["passed"] is False and "(2.49 samples a period)" in ny["message"]
+    assert "the sampled sine is poorly resolved" in ny["message"]
+    keys = [c["key"] for c in Chirp(1.005, 1.0, 45.0, 0.4).checks(TAU, 2)]
+    assert keys == ["excitation.2.duration", "excitation.2.f0", "excitation.2.f1"]
+    assert "the sampled chirp is poorly resolved there" in Chirp(
+        1.0, 1.0, 45.0, 0.4).checks(TAU, 2)[2]["message"]
+    rn = RandomNoise(1.005, 0.1, (1.0, 45.0), 1).checks(TAU, 4)
+    assert [c["key"] for c in rn] == ["excitation.4.duration", "excitation.4.band"]
+    assert "the band's top is poorly resolved" in rn[1]["message"]
+    # The sampled noise's slope; one sample has none.
+    assert RandomNoise(0.01, 0.1, (1.0, 5.0), 1).rate_bound(TAU) == 0.0
+    d = RandomNoise(0.02, 0.1, (1.0, 5.0), 1).signal(TAU)
+    assert RandomNoise(0.02, 0.1, (1.0, 5.0), 1).rate_bound(TAU) == pytest.approx(
+        abs(d[1] - d[0]) / TAU)
+    # A file drive's aliasing check needs at least 8 rows sampled faster than tau. Over 8
+    # rows at 5 ms, 0.5 + cos(25 Hz) + 2 cos(75 Hz): the offset is not power, the tones'
+    # bins hold (4 x 1)^2 and (4 x 2)^2, and 75 Hz lies above the loop's 50 Hz: 64 / 80.
+    fast = tmp_path / "f.csv"
+    t = np.arange(8) * 0.005
+    v = 0.5 + np.cos(2 * np.pi * 25 * t) + 2 * np.cos(2 * np.pi * 75 * t)
+    rows = [f"{float(a)!r},{float(b)!r}\n" for a, b in zip(t, v, strict=True)]
+    fast.write_text("t,v\n" + "".join(rows))
+    (check,) = FileSignal(fast, "v", "t").checks(TAU, 1)
+    assert check["key"] == "excitation.1.path" and check["soft"] is True
+    assert check["value"] == pytest.approx(0.8, abs=1e-12) and check["passed"] is False
+    assert "80 % of the file's power lies above the Nyquist rate 50 Hz of the loop (file " \
+        "sampled every 0.005 s)" in check["message"]
+    assert FileSignal(fast, "v", "t").checks(0.005, 1) == []  # not faster than tau
+    seven = tmp_path / "s.csv"
+    seven.write_text("t,v\n" + "".join(rows[:7]))
+    assert FileSignal(seven, "v", "t").checks(TAU, 1) == []  # too short to tell
+    # A file shorter than its segment: its span and the segment's, in seconds.
+    short = tmp_path / "short.csv"
+    short.write_text("t,v\n1.0,0\n1.02,1\n1.04,0\n")
+    with pytest.raises(DesignError) as err:
+        FileSignal(short, "v", "t", duration=0.06).validate(TAU, 5)
+    assert err.value.key == "excitation.5.duration"
+    assert "spans 0.04 s, shorter than the segment's 6 samples (0.05 s from the first" in \
+        str(err.value)
+    FileSignal(short, "v", "t", duration=0.05).validate(TAU, 5)  # 5 samples: 0 .. 0.04 s
+    FileSignal(short, "v", "t", duration=0.01).validate(TAU, 5)  # one sample is a segment
+    with pytest.raises(DesignError) as err:
+        FileSignal(short, "v", "t", duration=0.004).validate(TAU, 5)
+    assert err.value.key == "excitation.5.duration"
