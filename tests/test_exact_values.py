@@ -862,9 +862,9 @@ def test_excitation_errors_name_their_keys_and_say_why():
          "starts at 50 Hz, at or above the Nyquist rate 50 Hz"),
         ((RandomNoise(1.0, 0.1, (1.0, 50.0), 1),), "excitation.0.band",
          "ends at 50 Hz, at or above the Nyquist rate 50 Hz"),
-        # 1 s: bins every 1 Hz; [1.2, 1.8] holds none (resolution 1 Hz, 1 s).
-        ((RandomNoise(1.0, 0.1, (1.2, 1.8), 1),), "excitation.0.band",
-         "no frequency of a 1 s segment (resolution 1 Hz)"),
+        # 2 s: bins every 0.5 Hz; [1.2, 1.4] holds none.
+        ((RandomNoise(2.0, 0.1, (1.2, 1.4), 1),), "excitation.0.band",
+         "no frequency of a 2 s segment (resolution 0.5 Hz)"),
     ]
     for segments, key, text in cases:
         got_key, message = error(*segments)
@@ -956,3 +956,34 @@ def test_excitation_soft_checks_at_their_boundaries(tmp_path):
     with pytest.raises(DesignError) as err:
         FileSignal(short, "v", "t", duration=0.004).validate(TAU, 5)
     assert err.value.key == "excitation.5.duration"
+
+
+def test_drive_file_errors_and_edge_cases(tmp_path):
+    """A drive file's errors name its segment (index: the scenario's position)."""
+    from smartbeam_cli.errors import DesignError
+
+    def error(seg):
+        with pytest.raises(DesignError) as err:
+            seg.validate(TAU, 2)
+        return err.value.key, str(err.value)
+
+    back = tmp_path / "back.csv"
+    back.write_text("t,v\n0,0\n0.01,1\n0.01,2\n")  # the third row's time repeats
+    key, message = error(FileSignal(back, "v", "t", index=2))
+    assert key == "excitation.2.time_column"
+    assert "line 4: time 0.01 s does not increase (previous 0.01 s)" in message
+    folder = tmp_path / "folder.csv"
+    folder.mkdir()
+    key, message = error(FileSignal(folder, "v", "t", index=2))
+    assert key == "excitation.2.path" and "is not a regular file" in message
+    key, message = error(FileSignal(tmp_path / "none.csv", "v", "t", index=2))
+    assert key == "excitation.2.path" and "no such file" in message
+    # A constant file sampled faster than the loop has no power at all: nothing aliases.
+    flat = tmp_path / "flat.csv"
+    flat.write_text("t,v\n" + "".join(f"{k * 0.005!r},0.3\n" for k in range(8)))
+    (check,) = FileSignal(flat, "v", "t").checks(TAU, 0)
+    assert check["passed"] is True and check["value"] == 0.0
+    # A 0 Hz sine is a constant: infinitely many samples a period.
+    (ny,) = [c for c in Segment("sine", 1.0, 0.4, 0.0).checks(TAU, 0)
+             if c["key"] == "excitation.0.frequency"]
+    assert ny["passed"] is True and "(inf samples a period)" in ny["message"]

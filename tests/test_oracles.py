@@ -622,9 +622,11 @@ FRONT_END = {
 # The conventional observer with the LQR: with DSMC its loop diverges under the converters
 # (u reaches 1e22 V in 3 s), which no oracle can follow.
 FRONT_END_LOOPS = {"hosm": "dsmc", "luenberger": "lqr", "kalman": "lqr",
-                   "kalman_vector": "lqr", "kalman_vector_walk": "lqr"}
+                   "kalman_walk": "lqr", "kalman_vector": "lqr", "kalman_vector_walk": "lqr"}
 #: The observers of these loops: the registry's, and a vector filter with a disturbance
-#: model (its extra measurement after the last sample reads every sensor, faults and all).
+#: model (its extra measurement after the last sample reads every sensor, faults and all;
+#: the fused filter with one, kalman_walk, reads their renormalised fusion: the HOSM's
+#: integral term sees only the sign of its error there).
 FRONT_END_OBSERVERS = {**OBSERVERS, "kalman_vector_walk": [
     "observer={kind: kalman, measurement: vector, disturbance: random_walk, "
     "disturbance_variance: 1e-4}"]}
