@@ -823,6 +823,12 @@ def test_controller_checks_at_their_boundaries_with_their_keys(plant):
                         np.array([[1.0, 0.0]]), 0.01)
     err = _design_error(dsmc, c=[1.0, 1.0], p=bad)
     assert err.key == "controller.c" and "max |z| = 1.5" in str(err)
+    # On the circle is not inside it: a mode at exactly 1 that Gamma cannot move.
+    edge = DiscretePlant(np.diag([0.5, 1.0]), np.array([[10.0], [0.0]]), np.ones((2, 1)),
+                         np.array([[1.0, 0.0]]), 0.01)
+    assert "max |z| = 1)" in str(_design_error(dsmc, c=[1.0, 1.0], p=edge))
+    err = _design_error(StateFeedback, edge, [0.05, 0.0])
+    assert err.key == "controller.gain" and "max |z| = 1)" in str(err)
 
     def lqr(q_output=1.0, q_state=0.0, r=1e-3, ff="none"):
         return LQR(plant, q_output, q_state, r, ff)
@@ -887,6 +893,8 @@ def test_excitation_errors_name_their_keys_and_say_why():
     assert "limit of 10,000,000" in message
     key, message = error(Segment("zero", 2e13, 0.0))
     assert "2e+15 samples" in message  # from 10^15 on, in powers of ten
+    key, message = error(Segment("zero", 1e13, 0.0))
+    assert "1e+15 samples" in message
     assert excitation.MAX_SAMPLES == 10_000_000
 
 
