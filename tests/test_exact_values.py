@@ -535,9 +535,27 @@ def test_sensor_array_errors_name_their_keys():
 
 # --- the PBH tests (riccati.py) -----------------------------------------------------------
 
+def _design_error(fn, *args, **kwargs):
+    from smartbeam_cli.errors import DesignError
+
+    with pytest.raises(DesignError) as err:
+        fn(*args, **kwargs)
+    return err.value
+
+
 def _pbh_sigma(A, B, z):
     """The smallest singular value of [A - zI, B]: the PBH margin, by its definition."""
     return np.linalg.svd(np.hstack([A - z * np.eye(len(A)), B]), compute_uv=False)[-1]
+
+
+def _delta_with_margin(A, scale, margin):
+    """delta in [0, 1] at which B = scale [delta, 1] gives mode 1 of A the PBH margin
+    ``margin`` (scipy's root finder on the singular value, which grows with delta)."""
+    import scipy.optimize
+
+    return scipy.optimize.brentq(
+        lambda delta: _pbh_sigma(A, scale * np.array([[delta], [1.0]]), 1.0) - margin,
+        0.0, 1.0, xtol=1e-300, rtol=4 * np.finfo(float).eps)
 
 
 def test_uncontrollable_modes_by_the_pbh_definition():
@@ -567,13 +585,9 @@ def test_pbh_threshold_is_tol_times_the_larger_of_one_and_max_abs_a(a2, scale):
     A = np.diag([1.0, a2])
     tol = 1e-11
 
-    def verdict(target):  # delta with a PBH margin of target x tol x scale
-        lo, hi = 0.0, 1.0
-        for _ in range(200):
-            mid = (lo + hi) / 2
-            lo, hi = (mid, hi) if _pbh_sigma(A, scale * np.array([[mid], [1.0]]), 1.0) < (
-                target * tol * scale) else (lo, mid)
-        return 1.0 in uncontrollable_modes(A, np.array([[hi], [1.0]]), tol=tol).real
+    def verdict(target):  # with a PBH margin of target x tol x scale
+        delta = _delta_with_margin(A, scale, target * tol * scale)
+        return 1.0 in uncontrollable_modes(A, np.array([[delta], [1.0]]), tol=tol).real
 
     assert verdict(0.5) and not verdict(1.5)
     # The scaling: B of 1e-12 V is as controllable as B of 1 V.
@@ -589,21 +603,16 @@ def test_unit_circle_modes_keeps_only_the_circle_and_its_own_tolerance():
     assert unit_circle_modes(A, B).tolist() == [-1.0]
     # Its tolerance is 1e-13, not uncontrollable_modes' 1e-11: a margin of 1e-12 passes.
     A = np.diag([1.0, 0.2])
-    lo, hi = 0.0, 1.0
-    for _ in range(200):
-        mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if _pbh_sigma(A, np.array([[mid], [1.0]]), 1.0) < 1e-12 else (lo,
-                                                                                          mid)
-    assert unit_circle_modes(A, np.array([[hi], [1.0]])).size == 0
+    B = np.array([[_delta_with_margin(A, 1.0, 1e-12)], [1.0]])
+    assert unit_circle_modes(A, B).size == 0
     from smartbeam_cli.riccati import uncontrollable_modes
 
-    assert uncontrollable_modes(A, np.array([[hi], [1.0]])).tolist() == [1.0]
+    assert uncontrollable_modes(A, B).tolist() == [1.0]
 
 
 # --- the continuous plant's checks (plant.py) ---------------------------------------------
 
 def test_continuous_plant_stores_floats_and_its_errors_name_their_keys():
-    from smartbeam_cli.errors import DesignError
     from smartbeam_cli.plant import ContinuousPlant, DiscretePlant
 
     p = ContinuousPlant([[0, 1], [-2, -3]], [0, 1], [1, 0], [1, 0])  # integers given
@@ -616,18 +625,12 @@ def test_continuous_plant_stores_floats_and_its_errors_name_their_keys():
         "plant.C": ([[0.0, 1.0], [-2.0, -3.0]], [0, 1], [1, 0], [1, math.inf]),
     }
     for key, args in bad.items():
-        with pytest.raises(DesignError) as err:
-            ContinuousPlant(*args)
-        assert err.value.key == key, key
-    with pytest.raises(DesignError) as err:
-        p.discretize(0.0)
-    assert err.value.key == "plant.tau"
+        assert _design_error(ContinuousPlant, *args).key == key, key
+    assert _design_error(p.discretize, 0.0).key == "plant.tau"
     # An unobservable output has no canonical form: the error names C.
     d = DiscretePlant(np.diag([0.5, 0.5]), np.ones((2, 1)), np.ones((2, 1)),
                       np.array([[1.0, 0.0]]), 0.01)
-    with pytest.raises(DesignError) as err:
-        d.to_observable_canonical()
-    assert err.value.key == "plant.C"
+    assert _design_error(d.to_observable_canonical).key == "plant.C"
 
 
 def test_discretize_caches_unless_told_not_to(tmp_path, monkeypatch):
@@ -649,14 +652,6 @@ def test_discretize_caches_unless_told_not_to(tmp_path, monkeypatch):
 
 
 # --- the observers' own checks, at their boundaries ---------------------------------------
-
-def _design_error(fn, *args, **kwargs):
-    from smartbeam_cli.errors import DesignError
-
-    with pytest.raises(DesignError) as err:
-        fn(*args, **kwargs)
-    return err.value
-
 
 def test_kalman_checks_its_inputs_at_their_boundaries(plant):
     """Q's symmetry and definiteness at 1e-12 of its largest entry (1e-6 V^2 here, so a
@@ -848,12 +843,10 @@ def test_controller_checks_at_their_boundaries_with_their_keys(plant):
 def test_excitation_errors_name_their_keys_and_say_why():
     """Each hard check of a segment (the Python API's layer, below the scenario schema)
     with the key of its segment and the numbers of its message."""
-    from smartbeam_cli.errors import DesignError
 
     def error(*segments):
-        with pytest.raises(DesignError) as err:
-            Schedule(list(segments)).signal(TAU)
-        return err.value.key, str(err.value)
+        err = _design_error(lambda: Schedule(list(segments)).signal(TAU))
+        return err.key, str(err)
 
     ok = Segment("sine", 1.0, 0.4, 5.0)
     cases = [
@@ -878,9 +871,7 @@ def test_excitation_errors_name_their_keys_and_say_why():
     # A band from 0 to 0.5 Hz holds no bin above 0 Hz of a 1 s segment; one to 1 Hz does.
     assert error(RandomNoise(1.0, 0.1, (0.0, 0.5), 1))[0] == "excitation.0.band"
     Schedule([RandomNoise(1.0, 0.1, (0.0, 1.0), 1)]).signal(TAU)
-    with pytest.raises(DesignError) as err:
-        Schedule([])
-    assert err.value.key == "excitation"
+    assert _design_error(Schedule, []).key == "excitation"
     # The sample limit, 10,000,000: at it a schedule is valid (its length counted only);
     # one more sample is not, and the count is written out in full.
     from smartbeam_cli import excitation
@@ -899,8 +890,6 @@ def test_excitation_errors_name_their_keys_and_say_why():
 
 
 def test_excitation_soft_checks_at_their_boundaries(tmp_path):
-    from smartbeam_cli.errors import DesignError
-
     # A duration within 1e-9 of a whole number of samples (relative; absolute below one
     # sample) is whole.
     def duration_check(duration, tau=TAU):
@@ -954,26 +943,22 @@ def test_excitation_soft_checks_at_their_boundaries(tmp_path):
     # A file shorter than its segment: its span and the segment's, in seconds.
     short = tmp_path / "short.csv"
     short.write_text("t,v\n1.0,0\n1.02,1\n1.04,0\n")
-    with pytest.raises(DesignError) as err:
-        FileSignal(short, "v", "t", duration=0.06).validate(TAU, 5)
-    assert err.value.key == "excitation.5.duration"
+    err = _design_error(FileSignal(short, "v", "t", duration=0.06).validate, TAU, 5)
+    assert err.key == "excitation.5.duration"
     assert "spans 0.04 s, shorter than the segment's 6 samples (0.05 s from the first" in \
-        str(err.value)
+        str(err)
     FileSignal(short, "v", "t", duration=0.05).validate(TAU, 5)  # 5 samples: 0 .. 0.04 s
     FileSignal(short, "v", "t", duration=0.01).validate(TAU, 5)  # one sample is a segment
-    with pytest.raises(DesignError) as err:
-        FileSignal(short, "v", "t", duration=0.004).validate(TAU, 5)
-    assert err.value.key == "excitation.5.duration"
+    assert _design_error(FileSignal(short, "v", "t", duration=0.004).validate, TAU,
+                         5).key == "excitation.5.duration"
 
 
 def test_drive_file_errors_and_edge_cases(tmp_path):
     """A drive file's errors name its segment (index: the scenario's position)."""
-    from smartbeam_cli.errors import DesignError
 
     def error(seg):
-        with pytest.raises(DesignError) as err:
-            seg.validate(TAU, 2)
-        return err.value.key, str(err.value)
+        err = _design_error(seg.validate, TAU, 2)
+        return err.key, str(err)
 
     back = tmp_path / "back.csv"
     back.write_text("t,v\n0,0\n0.01,1\n0.01,2\n")  # the third row's time repeats

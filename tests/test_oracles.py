@@ -94,8 +94,8 @@ LINEAR_OBSERVERS = [o for o in OBSERVERS if not o.startswith("hosm")]
 LINEAR_CONTROLLERS = ["dsmc_linear", "lqr", "state_feedback", "none"]
 
 
-def experiment(*overrides):
-    return build(load_scenario(SCENARIO, [SHORT, *overrides]))
+def experiment(*overrides, scenario=SCENARIO):
+    return build(load_scenario(scenario, [SHORT, *overrides]))
 
 
 # --- the equations ------------------------------------------------------------------------
@@ -515,7 +515,7 @@ def check_against_recurrence(overrides, seed=3, scenario=SCENARIO, rtol=RTOL, ex
 
     ``exact_z``: every reading must be the very level the oracle's converter gives.
     """
-    exp = build(load_scenario(scenario, [SHORT, *overrides]))
+    exp = experiment(*overrides, scenario=scenario)
     sig, branches = recurrence_oracle(exp, seed, realisation(exp, seed))
     results = {}
     for engine in ENGINES:
@@ -732,7 +732,7 @@ def test_the_state_bound_stops_the_run_at_the_first_sample_beyond_it(engine, sta
         "plant (state)"
     if start == "kicked":
         assert (k, block) == (0, "plant (state)")
-    bounded = build(load_scenario(SCENARIO, [SHORT, *extra, f"plant.state_bound={bound!r}"]))
+    bounded = experiment(*extra, f"plant.state_bound={bound!r}")
     with pytest.raises(SimulationError) as err:
         run(bounded, 3, engine=engine)
     assert f"sample {k} (t = {k * 0.01:.6g} s): {block} exceeds the bound" in str(err.value)
@@ -810,7 +810,7 @@ def dlsim_oracle(exp, seed, plant=None):
 
 
 def check_against_dlsim(overrides, open_loop, scenario=SCENARIO):
-    exp = build(load_scenario(scenario, [SHORT, *overrides]))
+    exp = experiment(*overrides, scenario=scenario)
     sig = dlsim_oracle(exp, 5, realisation(exp, 5))
     for engine in ENGINES:
         result, metrics = run(exp, 5, engine=engine)
