@@ -455,8 +455,8 @@ def readme_metrics(sig, sc, open_loop):
         "innovation_ise": np.nansum(sig["innovation"] ** 2),
         "innovation_iae": np.nansum(np.abs(sig["innovation"])),
         # x_hat in another model's coordinates has no state error.
-        "state_error_rms": math.nan if sig["x_hat"].shape != sig["x"].shape or sig.get(
-            "separate") else np.sqrt(np.mean(np.sum((sig["x_hat"] - sig["x"]) ** 2, axis=1))),
+        "state_error_rms": math.nan if sig["separate"] else np.sqrt(np.mean(np.sum(
+            (sig["x_hat"] - sig["x"]) ** 2, axis=1))),
         "output_ise": np.sum(y**2), "output_iae": np.sum(np.abs(y)),
         "max_abs_output": np.max(np.abs(y)), "max_abs_control": np.max(np.abs(sig["u"])),
         "disturbance_estimate_rms_error": (
