@@ -2,22 +2,33 @@
 
 It imports nothing of smartbeam's but its errors, so every module may use it. What it
 may touch: only the output folder it is given and, inside that folder's parent,
-its own hidden staging entries (``.smartbeam-tmp-*``). It never removes anything it
-did not stage itself, except stale staging entries that a killed smartbeam process left
-(recognised by their name and by nobody holding their lock).
+its own hidden staging folders (``.smartbeam-tmp-*``). It removes only what it can
+prove it wrote, never by name alone:
+
+- a result folder is replaced only if every entry in it is accounted for: a file
+  listed, with its SHA-256, in the folder's manifest (:data:`MANIFEST`, written with
+  the folder), a subfolder that is itself accounted for (a sweep's journal), or one
+  of smartbeam's staging folders; a folder holding anything else (a user's file, a
+  user's folder named like a result, an edited result) is refused, never touched;
+- a staging folder left by a killed process is removed only if nobody holds its lock
+  (its writer died) and it holds smartbeam's staging mark (:data:`STAGE_MARK`) or is
+  itself an accounted-for result folder (the old folder of an exchange) or empty.
+  An entry a user named with the staging prefix is never removed.
 
 How a result folder is replaced (:func:`write_folder_atomically`):
 
 1. Under an exclusive ``flock`` on the parent folder, a staging folder
-   ``.smartbeam-tmp-<name>.<random>`` is made beside the target and locked by its
-   writer for as long as it lives.
-2. The files are written into it (each flushed to disk), without the parent lock,
-   so concurrent writers of different folders do not wait for each other's I/O.
-3. Under the parent lock again: stale staging entries (whose lock nobody holds:
+   ``.smartbeam-tmp-<name>.<random>`` is made beside the target, marked as
+   smartbeam's, and locked by its writer for as long as it lives.
+2. The files and their manifest are written into it (each flushed to disk), without
+   the parent lock, so concurrent writers of different folders do not wait for each
+   other's I/O.
+3. Under the parent lock again: stale staging folders (whose lock nobody holds:
    their process died) are removed, the existing folder is checked to hold only
-   files smartbeam writes there, and the staging folder and the target are
-   exchanged in one ``renameat2(RENAME_EXCHANGE)`` (Linux; ``renamex_np(RENAME_SWAP)``
-   on macOS). The old folder, now at the staging path, is removed.
+   what its manifest accounts for, the mark is removed, and the staging folder and
+   the target are exchanged in one ``renameat2(RENAME_EXCHANGE)`` (Linux;
+   ``renamex_np(RENAME_SWAP)`` on macOS). The old folder, now at the staging path,
+   is removed.
 
 A reader that looks the folder up by its path sees the old folder or the new one,
 complete, and never neither. Writers of one folder are serialised by the lock, so the
@@ -31,7 +42,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import errno
-import fnmatch
+import hashlib
 import json
 import os
 import shutil
@@ -47,9 +58,14 @@ try:
 except ImportError:  # pragma: no cover - Windows: no advisory locks on folders
     fcntl = None
 
-#: Prefix of every staging entry (folder or file) smartbeam makes; hidden, and named so
-#: that no result of a user's can be mistaken for one.
+#: Prefix of every staging folder smartbeam makes; hidden. The name alone proves
+#: nothing (a user may name anything so): see :data:`STAGE_MARK`.
 STAGING_PREFIX = ".smartbeam-tmp-"
+#: The file every staging folder holds while it is being written, with :data:`_MARK_TEXT`.
+STAGE_MARK = ".smartbeam-staging"
+_MARK_TEXT = "smartbeam staging folder: removed when its writer finishes or is found dead\n"
+#: What smartbeam wrote into a result folder: JSON, file name -> list of SHA-256 digests.
+MANIFEST = ".smartbeam-manifest.json"
 
 
 def _umask() -> int:
@@ -113,18 +129,47 @@ def _release(fd: int | None) -> None:
 
 
 def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path, ignore_errors=True)
-    else:
+    """Remove one of smartbeam's own folders (or files), its staging mark last.
+
+    So that a process killed half-way leaves a folder that still holds the mark, which
+    the next write recognises as smartbeam's and removes (:func:`_clean_stale`).
+    """
+    if not (path.is_dir() and not path.is_symlink()):
         with contextlib.suppress(FileNotFoundError):
             path.unlink()
+        return
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(path):
+            if entry.name == STAGE_MARK:
+                continue
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path, ignore_errors=True)
+            else:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(entry.path)
+    shutil.rmtree(path, ignore_errors=True)
+
+
+def _is_staging(path: Path) -> bool:
+    """``path`` is a folder that smartbeam is staging (it holds the staging mark)."""
+    mark = path / STAGE_MARK
+    try:
+        return (path.is_dir() and not path.is_symlink() and mark.is_file()
+                and not mark.is_symlink() and mark.stat().st_size <= 4096
+                and mark.read_text(encoding="utf-8") == _MARK_TEXT)
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 def _clean_stale(folder: Path) -> list[str]:
-    """Remove staging entries in ``folder`` whose writer died; return their names.
+    """Remove staging folders in ``folder`` whose writer died and that are provably ours.
 
-    A live writer holds an ``flock`` on its staging entry; the kernel drops it when the
-    process ends, however it ends (SIGKILL included). Call with ``folder`` locked.
+    A live writer holds an ``flock`` on its staging folder; the kernel drops it when
+    the process ends, however it ends (SIGKILL included). An unlocked entry with the
+    staging prefix is removed only if it is an empty folder, holds the staging mark,
+    or is a result folder every entry of which its manifest accounts for (the old
+    folder of an exchange); anything else of that name is a user's, and stays. Call
+    with ``folder`` locked. Returns the removed names.
     """
     removed = []
     if fcntl is None:  # pragma: no cover - without locks, liveness cannot be told
@@ -135,6 +180,8 @@ def _clean_stale(folder: Path) -> list[str]:
         return removed
     for entry in entries:
         path = Path(entry.path)
+        if entry.is_symlink() or not entry.is_dir():
+            continue  # smartbeam stages only folders
         try:
             fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
         except OSError:
@@ -145,8 +192,9 @@ def _clean_stale(folder: Path) -> list[str]:
             os.close(fd)
             continue  # a live writer's
         try:
-            _remove(path)
-            removed.append(entry.name)
+            if _is_staging(path) or _unaccounted(path) == []:
+                _remove(path)
+                removed.append(entry.name)
         finally:
             os.close(fd)
     return removed
@@ -207,136 +255,230 @@ def _resolved(target: Path) -> Path:
     return target.parent.resolve() / target.name
 
 
-def check_replaceable(target: Path, replaces: Iterable[str], anchors=()) -> None:
-    """See :func:`_check_replaceable`; an unusable path (too long, say) is an OutputError."""
-    try:
-        _check_replaceable(target, replaces, anchors)
-    except OSError as exc:
-        raise _output_error(exc, Path(target)) from None
+def _digest(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
 
 
-def _is_anchor(path: Path, keys: tuple[str, ...]) -> bool:
-    """``path`` is a small JSON object holding ``keys``: a document smartbeam wrote."""
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_manifest(path: Path) -> dict[str, list[str]] | None:
+    """The manifest at ``path``: None if it is absent or not one smartbeam wrote."""
     try:
-        if not path.is_file() or path.stat().st_size > 64 * 2**20:
-            return False
+        if path.is_symlink() or not path.is_file() or path.stat().st_size > 64 * 2**20:
+            return None
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError):
-        return False
-    return isinstance(doc, dict) and all(k in doc for k in keys)
+        return None
+    if not (isinstance(doc, dict) and all(isinstance(v, list) and all(isinstance(d, str)
+                                                                        for d in v)
+                                          for v in doc.values())):
+        return None
+    return doc
 
 
-def _check_replaceable(target: Path, replaces: Iterable[str], anchors=()) -> None:
-    """Refuse unless ``target`` is absent or a folder holding only names in ``replaces``.
+#: How deep accounted-for subfolders may nest (a sweep's journal is one level).
+_MAX_DEPTH = 4
 
-    Parameters
-    ----------
-    target : Path
-        The folder a command would replace as a whole.
-    replaces : iterable of str
-        ``fnmatch`` patterns of the entries smartbeam writes into such a folder.
-    anchors : sequence of (str, tuple of str)
-        Documents that identify such a folder: a relative path and the keys of the JSON
-        object smartbeam writes there (a run's ``metrics.json`` with its provenance). A
-        folder that holds anything must hold one of them, so that a user's own
-        ``metrics.json`` in a folder of that name is never taken for smartbeam's.
+
+def _unaccounted(folder: Path, depth: int = 0) -> list[str]:
+    """The entries of ``folder`` smartbeam cannot prove it wrote there (empty: all are).
+
+    An entry is accounted for if it is the manifest, a regular file whose current
+    SHA-256 the manifest lists under its name, a subfolder that is itself accounted
+    for, or a staging folder of smartbeam's. Raises OSError if ``folder`` cannot be read.
+    """
+    names = sorted(os.listdir(folder))
+    doc = _read_manifest(folder / MANIFEST)
+    known = doc or {}
+    foreign = []
+    for name in names:
+        path = folder / name
+        if name == MANIFEST and doc is not None:
+            continue
+        if path.is_symlink():
+            foreign.append(name)
+        elif path.is_dir():
+            if name.startswith(STAGING_PREFIX) and _is_staging(path):
+                continue
+            if depth >= _MAX_DEPTH or _unaccounted(path, depth + 1):
+                foreign.append(name)
+        elif not (path.is_file() and name in known and _file_digest(path) in known[name]):
+            foreign.append(name)
+    return foreign
+
+
+def check_replaceable(target: Path) -> None:
+    """Refuse unless ``target`` is absent, or a folder all of whose entries smartbeam wrote.
+
+    What smartbeam wrote is what the folder's manifest lists, with the content it had
+    (see the module docstring); a file a user added, edited or named like a result,
+    a user's folder, or a folder written by a smartbeam older than the manifests is
+    refused, and nothing is touched.
 
     Raises
     ------
     OutputError
-        ``target`` is a file, a symbolic link, or a folder holding anything else
-        (a user's own folder passed as ``--out``, say): it is never replaced.
+        ``target`` is a file, a symbolic link, or a folder holding anything smartbeam
+        cannot prove it wrote: it is never replaced.
     """
     target = Path(target)
-    if target.is_symlink():
-        raise OutputError("is a symbolic link; refusing to replace it", source=str(target))
-    if not target.exists():
-        return
-    if not target.is_dir():
-        raise OutputError("exists and is not a folder; refusing to replace it", source=str(target))
-    patterns = tuple(replaces)
     try:
-        names = sorted(os.listdir(target))
+        parent = _resolved(target).parent
+        if fcntl is None or not parent.is_dir():
+            _check_replaceable(target)
+            return
+        # Under the parent's lock: a writer exchanging the folder meanwhile would show
+        # this check a manifest of one folder and the files of the other.
+        with _locked(parent):
+            _check_replaceable(target)
     except OSError as exc:
         raise _output_error(exc, target) from None
-    foreign = [n for n in names if not any(fnmatch.fnmatchcase(n, p) for p in patterns)]
+
+
+def _check_replaceable(target: Path) -> None:
+    """:func:`check_replaceable`, for a caller that holds the parent's lock."""
+    try:
+        if target.is_symlink():
+            raise OutputError("is a symbolic link; refusing to replace it", source=str(target))
+        if not target.exists():
+            return
+        if not target.is_dir():
+            raise OutputError("exists and is not a folder; refusing to replace it",
+                              source=str(target))
+        foreign = _unaccounted(target)
+    except OSError as exc:
+        raise _output_error(exc, target) from None
     if foreign:
         shown = ", ".join(repr(n) for n in foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         noun = "entry" if len(foreign) == 1 else "entries"
-        raise OutputError(f"holds {len(foreign)} {noun} smartbeam does not write there "
-                          f"({shown}); refusing to replace it (choose another --out)",
-                          source=str(target))
-    if anchors and any(not n.startswith(STAGING_PREFIX) for n in names) and not any(
-            _is_anchor(target / rel, keys) for rel, keys in anchors):
-        wanted = " or ".join(rel for rel, _ in anchors)
-        raise OutputError(f"holds files named like smartbeam's but no {wanted} written by "
-                          "smartbeam: they may be a user's; refusing to replace it (choose "
-                          "another --out)", source=str(target))
+        why = ("but no manifest of what smartbeam wrote there: they may be a user's (or an "
+               "older smartbeam's results)" if _read_manifest(target / MANIFEST) is None else
+               "that smartbeam did not write there or that changed since: they may be a user's")
+        raise OutputError(f"holds {len(foreign)} {noun} ({shown}) {why}; refusing to replace "
+                          "it (move them, or choose another --out)", source=str(target))
 
 
-def write_folder_atomically(target: Path, files: dict[str, str | bytes],
-                            replaces: Iterable[str] | None = None, anchors=()) -> None:
+def _missing_ancestors(folder: Path) -> list[Path]:
+    """``folder`` and its ancestors that do not exist yet, innermost first."""
+    missing = []
+    for p in (folder, *folder.parents):
+        if p.exists() or p.is_symlink():
+            break
+        missing.append(p)
+    return missing
+
+
+def _remove_made(made: list[Path]) -> None:
+    """Remove the folders this write made (innermost first), where they are still empty."""
+    for p in made:
+        try:
+            os.rmdir(p)
+        except OSError:
+            return
+
+
+def _new_stage(folder: Path, name: str) -> Path:
+    """A new marked staging folder for ``name`` in ``folder`` (call with ``folder`` locked)."""
+    stage = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{name[:40]}.", dir=folder))
+    try:
+        _write(stage / STAGE_MARK, _MARK_TEXT)
+    except BaseException:
+        _remove(stage)
+        raise
+    return stage
+
+
+def _manifest_text(files: dict[str, bytes]) -> str:
+    return json.dumps({n: [_digest(c)] for n, c in files.items()}, indent=1,
+                      sort_keys=True) + "\n"
+
+
+def _as_bytes(files: dict[str, str | bytes]) -> dict[str, bytes]:
+    return {n: c.encode("utf-8") if isinstance(c, str) else c for n, c in files.items()}
+
+
+def write_folder_atomically(target: Path, files: dict[str, str | bytes]) -> None:
     """Write ``files`` (name -> text or bytes) as the folder ``target``, replacing it as a whole.
 
     See the module docstring for how. Safe against concurrent writers (serialised) and
     readers (never a missing or half-written folder), and against a crash or SIGKILL at
     any point (the old folder or the new one is in place; staging left by a killed
-    writer is removed by the next write in the same parent folder).
+    writer is removed by the next write in the same parent folder). The folder gets a
+    manifest (:data:`MANIFEST`) of what was written, which is what lets a later write
+    replace it.
 
     Parameters
     ----------
     target : Path
         Folder to write.
     files : dict
-        File name -> content (``str``, written as UTF-8, or ``bytes``).
-    replaces : iterable of str, optional
-        ``fnmatch`` patterns of what an existing ``target`` may hold to be replaced
-        (default: the names in ``files``). Anything else there is a user's, and the
-        folder is then refused, never removed.
+        File name -> content (``str``, written as UTF-8, or ``bytes``). A name may
+        hold one ``/``: the file then goes into that subfolder, which gets a manifest
+        of its own (a sweep's journal).
 
     Raises
     ------
     OutputError
-        ``target`` cannot be written, or is not smartbeam's to replace.
+        ``target`` cannot be written, or is not smartbeam's to replace
+        (:func:`check_replaceable`).
     """
     shown = Path(target)  # errors name the path as the user gave it
     target = _resolved(target)
-    patterns = tuple(files) if replaces is None else tuple(replaces)
-    check_replaceable(shown, patterns, anchors)
+    check_replaceable(shown)
     parent = target.parent
     _check_ancestors(shown.parent)
-    stage, held = None, None
+    data = _as_bytes(files)
+    groups: dict[str, dict[str, bytes]] = {}
+    for name, content in data.items():
+        sub, _, base = name.rpartition("/")
+        groups.setdefault(sub, {})[base] = content
+    stage, held, made = None, None, _missing_ancestors(parent)
     try:
         parent.mkdir(parents=True, exist_ok=True)
         with _locked(parent):
-            stage = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{target.name[:40]}.",
-                                          dir=parent))
+            stage = _new_stage(parent, target.name)
             held = _hold(stage)
         os.chmod(stage, FOLDER_MODE)
-        for name, content in files.items():
-            _write(stage / name, content)
+        for sub, group in sorted(groups.items()):
+            where = stage / sub if sub else stage
+            if sub:
+                where.mkdir(mode=FOLDER_MODE)
+            for name, content in group.items():
+                _write(where / name, content)
+            _write(where / MANIFEST, _manifest_text(group))
         with _locked(parent):
             _clean_stale(parent)
-            check_replaceable(shown, patterns, anchors)  # again: another may have written
+            _check_replaceable(shown)  # again: another may have written
+            # Unmarked, the stage is still provably ours: its manifest accounts for it.
+            os.unlink(stage / STAGE_MARK)
             if target.exists():
                 if not _exchange(stage, target):  # pragma: no cover - no RENAME_EXCHANGE
-                    old = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{target.name[:40]}.",
-                                                dir=parent))
+                    old = _new_stage(parent, target.name)
                     os.rename(target, old / target.name)
                     os.rename(stage, target)
                     stage = old
-                # ``stage`` now holds the old folder: remove it before anyone else can look.
+                # ``stage`` now holds the old folder: mark it as smartbeam's staging again
+                # (a kill while it is removed leaves it recognisable), then remove it.
+                _write(stage / STAGE_MARK, _MARK_TEXT)
                 _remove(stage)
             else:
                 os.rename(stage, target)
             stage = None
             _fsync_dir(parent)
+            made = []
     except OSError as exc:
         raise _output_error(exc, shown) from None
     finally:
         _release(held)
         if stage is not None:
             _remove(stage)
+        _remove_made(made)
 
 
 def _check_ancestors(folder: Path) -> None:
@@ -352,66 +494,61 @@ def _check_ancestors(folder: Path) -> None:
 
 
 def _stage_file(folder: Path, name: str) -> tuple[Path, int | None]:
-    """A new staging file for ``name`` in ``folder``, and the fd holding its lock.
+    """A new marked staging folder for file ``name`` in ``folder``, and the fd of its lock.
 
-    Made under the folder's lock, so that no cleaner sees it before it is held.
+    Made under the folder's lock, so that no cleaner sees it before it is held. The
+    file is written as ``<stage>/<name>`` and renamed out of it into place.
     """
     with _locked(folder):
-        fd, tmp = tempfile.mkstemp(prefix=f"{STAGING_PREFIX}{name[:40]}.", dir=folder)
-        os.close(fd)
-        return Path(tmp), _hold(Path(tmp))
+        stage = _new_stage(folder, name)
+        return stage, _hold(stage)
 
 
 def write_files_atomically(folder: Path, files: dict[str, str | bytes]) -> None:
-    """Write each file of ``files`` into ``folder`` by locked temp file + rename (per file).
+    """Write each file of ``files`` into ``folder`` by locked staging + rename (per file).
 
     Each file is replaced whole; writers of one folder are serialised while they
-    rename, and a temp file left by a killed writer is removed by the next write.
+    rename, and a staging folder left by a killed writer is removed by the next write.
+    For a cache, whose files are recomputed when they are missing: nothing checks
+    whose a replaced file was (see :func:`write_owned_files`).
     """
     folder = Path(folder)
     _check_ancestors(folder)
+    made = _missing_ancestors(folder)
     for name, content in files.items():
-        tmp, held = None, None
+        stage, held = None, None
         try:
             folder.mkdir(parents=True, exist_ok=True)
-            tmp, held = _stage_file(folder, name)
-            _write(tmp, content)
+            stage, held = _stage_file(folder, name)
+            _write(stage / name, content)
             with _locked(folder):
                 _clean_stale(folder)
-                os.replace(tmp, folder / name)
-                tmp = None
+                os.replace(stage / name, folder / name)
+                made = []
         except OSError as exc:
             raise _output_error(exc, folder / name) from None
         finally:
             _release(held)
-            if tmp is not None:
-                with contextlib.suppress(OSError):
-                    tmp.unlink()
+            if stage is not None:
+                _remove(stage)
+            _remove_made(made)
 
 
 # --------------------------------------------------------------------------- owned files
 
 
-def _digest(data: bytes) -> str:
-    import hashlib
-
-    return hashlib.sha256(data).hexdigest()
-
-
 def _manifest(folder: Path, name: str) -> dict[str, list[str]]:
-    try:
-        doc = json.loads((folder / name).read_text(encoding="utf-8"))
-    except FileNotFoundError:
+    path = folder / name
+    if not (path.exists() or path.is_symlink()):
         return {}
-    except (OSError, UnicodeDecodeError, ValueError):
+    doc = _read_manifest(path)
+    if doc is None:
         raise OutputError("is not a manifest smartbeam wrote; refusing to trust it (remove it "
-                          "yourself or choose another --out)", source=str(folder / name)) from None
-    if not (isinstance(doc, dict) and all(isinstance(v, list) for v in doc.values())):
-        raise OutputError("is not a manifest smartbeam wrote", source=str(folder / name))
+                          "yourself or choose another --out)", source=str(path))
     return doc
 
 
-def check_owned(folder: Path, names: Iterable[str], manifest: str) -> None:
+def check_owned(folder: Path, names: Iterable[str], manifest: str = MANIFEST) -> None:
     """Refuse unless every existing file of ``names`` in ``folder`` is one smartbeam wrote.
 
     smartbeam records what it wrote there in the JSON ``manifest`` (name -> SHA-256s);
@@ -437,7 +574,7 @@ def check_owned(folder: Path, names: Iterable[str], manifest: str) -> None:
             raise OutputError("exists and is not a file smartbeam wrote; refusing to replace "
                               "it", source=str(path))
         try:
-            digest = _digest(path.read_bytes())
+            digest = _file_digest(path)
         except OSError as exc:
             raise _output_error(exc, path) from None
         if digest not in known.get(name, []):
@@ -446,7 +583,8 @@ def check_owned(folder: Path, names: Iterable[str], manifest: str) -> None:
                               source=str(path))
 
 
-def write_owned_files(folder: Path, files: dict[str, str | bytes], manifest: str) -> None:
+def write_owned_files(folder: Path, files: dict[str, str | bytes],
+                      manifest: str = MANIFEST) -> None:
     """Replace a set of files in ``folder`` that smartbeam owns (see :func:`check_owned`).
 
     Every file is staged first; then, under the folder's lock, the manifest is widened
@@ -457,45 +595,38 @@ def write_owned_files(folder: Path, files: dict[str, str | bytes], manifest: str
     folder = Path(folder)
     _check_ancestors(folder)
     check_owned(folder, files, manifest)
-    data = {n: c.encode("utf-8") if isinstance(c, str) else c for n, c in files.items()}
-    staged: dict[str, Path] = {}
-    held: list[int | None] = []
+    data = _as_bytes(files)
+    stage, held, made = None, None, _missing_ancestors(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        for name in data:
-            staged[name], fd = _stage_file(folder, name)
-            held.append(fd)
+        stage, held = _stage_file(folder, "files")
         for name, content in data.items():
-            _write(staged[name], content)
+            _write(stage / name, content)
         with _locked(folder):
             _clean_stale(folder)
             check_owned(folder, files, manifest)  # again, under the lock
             known = _manifest(folder, manifest)
             wide = {n: sorted(set(known.get(n, [])) | ({_digest(data[n])} if n in data
                                                        else set())) for n in {*known, *data}}
-            _replace_text(folder, manifest, json.dumps(wide, indent=1, sort_keys=True) + "\n")
+            _replace_text(stage, folder, manifest, json.dumps(wide, indent=1, sort_keys=True)
+                          + "\n")
             for name in data:
-                os.replace(staged.pop(name), folder / name)
+                os.replace(stage / name, folder / name)
             narrow = {**known, **{n: [_digest(c)] for n, c in data.items()}}
-            _replace_text(folder, manifest, json.dumps(narrow, indent=1, sort_keys=True) + "\n")
+            _replace_text(stage, folder, manifest, json.dumps(narrow, indent=1,
+                                                              sort_keys=True) + "\n")
             _fsync_dir(folder)
+            made = []
     except OSError as exc:
         raise _output_error(exc, folder) from None
     finally:
-        for fd in held:
-            _release(fd)
-        for tmp in staged.values():
-            with contextlib.suppress(OSError):
-                tmp.unlink()
+        _release(held)
+        if stage is not None:
+            _remove(stage)
+        _remove_made(made)
 
 
-def _replace_text(folder: Path, name: str, text: str) -> None:
-    """Write one small file by temp file + rename (the caller holds the folder's lock)."""
-    fd, tmp = tempfile.mkstemp(prefix=f"{STAGING_PREFIX}{name[:40]}.", dir=folder)
-    os.close(fd)
-    try:
-        _write(tmp, text)
-        os.replace(tmp, folder / name)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+def _replace_text(stage: Path, folder: Path, name: str, text: str) -> None:
+    """Write one small file through ``stage`` into ``folder`` (the caller holds the lock)."""
+    _write(stage / name, text)
+    os.replace(stage / name, folder / name)

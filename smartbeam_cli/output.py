@@ -29,10 +29,6 @@ CLOSED_LOOP_TABLES = {"table4": "hosm", "table5": "luenberger", "table_kalman": 
 OPEN_LOOP_ROW = "open_loop"
 #: Columns of the attenuation table, per observer kind.
 ATTENUATION_METRICS = ("attenuation_db", "peak_attenuation_db")
-#: What a ``run`` result folder holds: the only names it may hold to be replaced.
-RUN_FILES = ("metrics.json", "metrics.csv", "timeseries.csv", "figure.png", "figure.svg")
-#: What identifies a run folder as smartbeam's (see atomic.check_replaceable).
-RUN_ANCHORS = (("metrics.json", ("metrics", "provenance", "smartbeam_version")),)
 
 
 def to_json(obj) -> str:

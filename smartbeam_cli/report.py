@@ -498,11 +498,12 @@ def _hardware_section(study: Study) -> list[str]:
                       f"{_fmt(r.max_abs_control_mean)} V"]
         out.append(f"| {name} | " + " | ".join(cells) + " |")
     out += [""] + [f"- `{name}`: {text}" for name, text in descriptions.items()] + [""]
-    gated = table[table.filter(like="rejected_fraction_").notna().any(axis=1)]
+    shares = [c for c in table.columns if c.startswith("rejected_fraction_")
+              and c.endswith("_mean")]
+    gated = table[table[shares].notna().any(axis=1)]
     for r in gated[gated.observer_input == "fused"].itertuples():
         fractions = ", ".join(f"{c.removeprefix('rejected_fraction_').removesuffix('_mean')} "
-                              f"{_pct(getattr(r, c))}" for c in gated.columns
-                              if c.startswith("rejected_fraction_"))
+                              f"{_pct(getattr(r, c))}" for c in shares)
         out.append(f"- `{r.condition}`, {r.observer}/{r.observer_input}: gating left out "
                    f"{fractions} of the readings.")
     return out + [""]
@@ -567,10 +568,6 @@ def _frf_section(study: Study) -> list[str]:
     return out + ["", "![frequency responses](fig_frf_cases.png)", ""]
 
 
-#: What a reproduction folder holds (``fnmatch`` patterns): an existing ``--out`` is replaced
-#: only if it holds nothing else, so a user's own folder is never taken for one.
-REPRODUCTION_FILES = ("REPORT.md", "claims.json", "*.csv", "*.json", "fig*.png", "fig*.svg")
-REPRODUCTION_ANCHORS = (("claims.json", ("realisations", "claims")),)
 
 
 def frf_table(study: Study) -> pd.DataFrame:
@@ -635,6 +632,5 @@ def write_reproduction(study: Study, out: Path, command: str,
 
         files.update(all_figures(study, summary, best_scale(summary), amp))
     files["REPORT.md"] = report(study, tabs, summary, command, amp)
-    write_folder_atomically(out, files, replaces=REPRODUCTION_FILES,
-                            anchors=REPRODUCTION_ANCHORS)
+    write_folder_atomically(out, files)
     return sorted(files)

@@ -596,26 +596,46 @@ def _finite_mean(values) -> float:
     return float(finite.mean()) if finite.size else float("nan")
 
 
+def _finite_sem(values) -> float:
+    """Standard error of :func:`_finite_mean` (scipy.stats.sem; NaN below 2 values)."""
+    from scipy import stats
+
+    values = np.asarray(values, dtype=float)
+    finite = values[np.isfinite(values)]
+    return float(stats.sem(finite)) if finite.size >= 2 else float("nan")
+
+
 def hardware_table(study: Study) -> pd.DataFrame:
-    """Per condition and case: each index's mean and the paired change of the attenuation.
+    """Per condition and case: each index's mean, its standard error, the paired change.
 
     ``attenuation_change_db`` is the mean over the realisations of the case's attenuation
     under the condition minus its attenuation without it (same noise: paired); the
-    rejected fractions appear where the condition gates the fusion.
+    rejected fractions appear where the condition gates the fusion. Each ``<index>_mean``
+    has its ``<index>_sem`` (standard error of the mean over the finite realisations):
+    quantisers, limits and gating switch on the state, so these means are Monte-Carlo
+    statistics that another machine's rounding moves within their standard error
+    (docs/testing.md), and :mod:`smartbeam_cli.resultcheck` compares them so.
     """
     rows = []
     plain = study.hardware.get("none", {})
     for name, by_case in study.hardware.items():
         for (o, i), m in by_case.items():
             row = {"condition": name, "observer": OBSERVER_NAMES[o], "observer_input": i}
+            change = m["attenuation_db"] - plain[(o, i)]["attenuation_db"]
+            series = {**{f"{mt}": m[mt] for mt in HARDWARE_METRICS},
+                      **{mt: m[mt] for mt in sorted(k for k in m
+                                                    if k.startswith("rejected_fraction_"))}}
             for mt in HARDWARE_METRICS:
-                row[f"{mt}_mean"] = _finite_mean(m[mt])
-            row["attenuation_change_db"] = _finite_mean(m["attenuation_db"]
-                                                        - plain[(o, i)]["attenuation_db"])
-            for mt in sorted(k for k in m if k.startswith("rejected_fraction_")):
-                row[f"{mt}_mean"] = _finite_mean(m[mt])
+                row[f"{mt}_mean"] = _finite_mean(series[mt])
+            row["attenuation_change_db"] = _finite_mean(change)
+            for mt in series:
+                if mt.startswith("rejected_fraction_"):
+                    row[f"{mt}_mean"] = _finite_mean(series[mt])
             row["failed"] = int(np.sum(np.isnan(m["output_ise"])))
             row["realisations"] = len(m["output_ise"])
+            for mt, values in series.items():
+                row[f"{mt}_sem"] = _finite_sem(values)
+            row["attenuation_change_db_sem"] = _finite_sem(change)
             rows.append(row)
     return pd.DataFrame(rows)
 

@@ -371,12 +371,8 @@ def _tasks(plan: SweepPlan) -> list[list[int]]:
     return [ids[i: i + per_task] for i in range(0, len(ids), per_task)]
 
 
-#: What a sweep's folder holds: an existing ``--out`` is replaced only if it holds nothing else.
+#: The subfolder of a sweep's folder that journals an unfinished sweep.
 JOURNAL = ".journal"
-SWEEP_FILES = ("sweep.csv", "sweep.parquet", "summary.csv", "sweep.json", JOURNAL)
-#: A finished sweep's description, or an unfinished one's journal manifest.
-SWEEP_ANCHORS = (("sweep.json", ("fingerprint", "grid", "seeds")),
-                 (f"{JOURNAL}/manifest.json", ("fingerprint", "tasks")))
 _TASK_FILE = re.compile(r"^task-(\d{6})\.parquet$")
 
 
@@ -440,11 +436,11 @@ class _Journal:
         """
         import pyarrow.parquet as pq
 
-        from smartbeam_cli.atomic import STAGING_PREFIX
+        from smartbeam_cli.atomic import MANIFEST, STAGING_PREFIX
 
         frames = {}
         for f in sorted(self.dir.iterdir()):
-            if f.name == "manifest.json" or f.name.startswith(STAGING_PREFIX):
+            if f.name in ("manifest.json", MANIFEST) or f.name.startswith(STAGING_PREFIX):
                 continue  # a killed writer's temp file: removed by the next write
             match = _TASK_FILE.match(f.name)
             if not match or int(match[1]) >= len(self.tasks):
@@ -471,7 +467,7 @@ class _Journal:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        from smartbeam_cli.atomic import write_files_atomically
+        from smartbeam_cli.atomic import write_owned_files
 
         table = pa.Table.from_pandas(frame, preserve_index=False)
         meta = dict(table.schema.metadata or {})
@@ -479,7 +475,8 @@ class _Journal:
                                          "rows": len(frame)}).encode()
         buf = io.BytesIO()
         pq.write_table(table.replace_schema_metadata(meta), buf)
-        write_files_atomically(self.dir, {f"task-{task:06d}.parquet": buf.getvalue()})
+        # Recorded in the journal's manifest: what lets the results replace the journal.
+        write_owned_files(self.dir, {f"task-{task:06d}.parquet": buf.getvalue()})
 
 
 def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
@@ -516,7 +513,9 @@ def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
     journal = _Journal(out, plan.fingerprint(), tasks, len(plan.seeds))
     # The journal's own checks first: they say what is wrong with a damaged one.
     previous = journal.existing()
-    check_replaceable(out, SWEEP_FILES, SWEEP_ANCHORS)
+    if previous is not None and (not resume or previous["fingerprint"] == journal.fingerprint):
+        journal.done()  # a damaged journal is named as such, before the folder's check
+    check_replaceable(out)
     # Before the journal is started: an unreachable scheduler writes nothing.
     client = _connect(scheduler) if scheduler is not None else None
     finished: dict[int, pd.DataFrame] = {}
@@ -676,4 +675,4 @@ def _write_results(plan: SweepPlan, out: Path, table: pd.DataFrame) -> None:
         "sweep.parquet": parquet.getvalue(),
         "summary.csv": summarise(plan, table).to_csv(index=False, float_format="%.10g"),
         "sweep.json": to_json(description),
-    }, replaces=SWEEP_FILES, anchors=SWEEP_ANCHORS)
+    })

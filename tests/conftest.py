@@ -61,3 +61,60 @@ def _private_cache(tmp_path_factory):
     import os
 
     os.environ["SMARTBEAM_CACHE_DIR"] = str(tmp_path_factory.mktemp("smartbeam-cache"))
+
+
+#: The emulated older machine of test_change_detector_passes_on_an_emulated_older_cpu:
+#: OpenBLAS's Prescott (SSE3) kernels and numpy without its AVX2/AVX-512 code paths.
+EMULATED_CPU = {"OPENBLAS_CORETYPE": "Prescott",
+                "NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}
+_EMULATED_TEST = "test_change_detector_passes_on_an_emulated_older_cpu"
+_emulated: dict = {}
+
+
+def pytest_collection_finish(session):
+    """Start the emulated-CPU reproduction as soon as its test is collected.
+
+    It takes about a minute on one core; started here it runs beside the rest of the
+    suite (which leaves the second core mostly idle) instead of after it.
+    """
+    if not any(item.name == _EMULATED_TEST for item in session.items):
+        return
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    out = Path(tempfile.mkdtemp(prefix="smartbeam-emulated-")) / "r"
+    code = ("import sys; from pathlib import Path; from tests.test_reproduce import "
+            "write_small; write_small(Path(sys.argv[1]))")
+    log = open(out.parent / "log.txt", "w")  # noqa: SIM115 - closed by the fixture
+    env = {**os.environ, **EMULATED_CPU, "PYTHONPATH": str(ROOT)}
+    _emulated.update(out=out, log=log, proc=subprocess.Popen(
+        [sys.executable, "-c", code, str(out)], cwd=ROOT, env=env, stdout=log,
+        stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
+
+
+@pytest.fixture(scope="session")
+def emulated_small():
+    """A callable that waits for the emulated-CPU reproduction and returns its folder."""
+
+    def wait() -> Path:
+        proc = _emulated["proc"]
+        code = proc.wait(timeout=900)
+        _emulated["log"].close()
+        log = (_emulated["out"].parent / "log.txt").read_text()
+        assert code == 0, f"the emulated-CPU reproduction failed:\n{log[-3000:]}"
+        return _emulated["out"]
+
+    yield wait
+    proc = _emulated.get("proc")
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+def pytest_unconfigure(config):
+    proc = _emulated.get("proc")
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait()

@@ -9,6 +9,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
+from smartbeam_cli.atomic import MANIFEST
 from smartbeam_cli.cli import app
 from smartbeam_cli.scenario import dump_scenario, load_scenario, scenario_from_dict
 from tests.conftest import SCENARIOS
@@ -36,7 +37,7 @@ def test_run_writes_the_three_files(tmp_path):
     res = invoke("run", MAIN, "--out", out)
     assert res.exit_code == 0, res.output
     folder = out / "fused_hosm"
-    assert sorted(p.name for p in folder.iterdir()) == ["metrics.csv", "metrics.json",
+    assert sorted(p.name for p in folder.iterdir()) == [MANIFEST, "metrics.csv", "metrics.json",
                                                           "timeseries.csv"]
     doc = json.loads((folder / "metrics.json").read_text())
     assert doc["observer"] == "hosm" and doc["observer_input"] == "fused"
@@ -466,7 +467,7 @@ def test_ctrl_c_during_compare_keeps_finished_results_and_leaves_no_partial_file
     def interrupted_write(path, content):
         writes.append(Path(path).name)
         # Third scenario, halfway through its folder (after metrics.json and metrics.csv).
-        if len(writes) == 3 * 3 - 1:
+        if writes.count("timeseries.csv") == 3:
             raise KeyboardInterrupt
         real_write(path, content)
 
@@ -476,8 +477,8 @@ def test_ctrl_c_during_compare_keeps_finished_results_and_leaves_no_partial_file
     assert "interrupted: 2 of 6 scenarios finished" in res.stderr
     for p in PAPER[:2]:
         folder = out / p.stem
-        assert sorted(f.name for f in folder.iterdir()) == ["metrics.csv", "metrics.json",
-                                                            "timeseries.csv"]
+        assert sorted(f.name for f in folder.iterdir()) == [MANIFEST, "metrics.csv",
+                                                            "metrics.json", "timeseries.csv"]
         json.loads((folder / "metrics.json").read_text())
     assert (out / PAPER[2].stem / "metrics.json").read_bytes() == before
     leftovers = [p.name for p in out.iterdir() if p.name.startswith(".")]

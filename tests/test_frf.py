@@ -134,8 +134,8 @@ def test_frf_command_writes_its_files(tmp_path):
     res = CliRunner().invoke(app, ["frf", str(MAIN), "--points", "40", "--out",
                                    str(tmp_path / "f")], env={"COLUMNS": "120"})
     assert res.exit_code == 0, res.output
-    assert sorted(p.name for p in (tmp_path / "f").iterdir()) == ["bode.png", "bode.svg",
-                                                                   "frf.csv", "frf.json"]
+    assert sorted(p.name for p in (tmp_path / "f").iterdir()) == [
+        ".smartbeam-manifest.json", "bode.png", "bode.svg", "frf.csv", "frf.json"]
     doc = json.loads((tmp_path / "f" / "frf.json").read_text())
     assert len(doc["modes"]) == 2 and doc["amplitude_v"] == 0.4
     import pandas as pd

@@ -20,8 +20,10 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from smartbeam_cli.atomic import STAGING_PREFIX, write_folder_atomically
+from smartbeam_cli import atomic
+from smartbeam_cli.atomic import MANIFEST, STAGE_MARK, STAGING_PREFIX, write_folder_atomically
 from smartbeam_cli.cli import app
+from smartbeam_cli.errors import SmartbeamError
 from tests.conftest import ROOT, SCENARIOS
 
 runner = CliRunner()
@@ -37,6 +39,12 @@ def snapshot(folder: Path) -> dict[str, bytes]:
     """Every file under ``folder`` but staging entries (relative path -> bytes)."""
     return {str(p.relative_to(folder)): p.read_bytes()
             for p in sorted(folder.rglob("*")) if p.is_file() and STAGING_PREFIX not in str(p)}
+
+
+def snapshot_all(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder``, staging entries included (relative path -> bytes)."""
+    return {str(p.relative_to(folder)): p.read_bytes()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def leftovers(folder: Path) -> list[str]:
@@ -131,6 +139,123 @@ def test_a_symbolic_link_is_never_replaced(tmp_path):
     res = invoke("run", MAIN, "--out", tmp_path)
     assert res.exit_code == 2 and "symbolic link" in res.stderr
     assert (real / "metrics.json").read_text() == "{}"
+
+
+# ------------------------------------------------------- only what smartbeam can prove it wrote
+
+
+def test_a_users_folder_named_like_a_result_file_is_never_removed(tmp_path):
+    """Issue 24: a folder ``metrics.csv/`` of the user's inside a run's folder was rmtree'd."""
+    assert invoke("run", MAIN, "--out", tmp_path).exit_code == 0
+    mine = tmp_path / "fused_hosm" / "metrics.csv"
+    (tmp_path / "fused_hosm" / "metrics.csv").unlink()
+    mine.mkdir()
+    (mine / "data.txt").write_text("a week of measurements")
+    before = snapshot(tmp_path)
+    res = invoke("run", MAIN, "--out", tmp_path)
+    assert res.exit_code == 2 and "'metrics.csv'" in res.stderr, res.output
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert snapshot(tmp_path) == before and leftovers(tmp_path) == []
+
+
+def test_reproduce_never_replaces_a_folder_whose_user_files_match_its_names(tmp_path):
+    """Issue 24: a user's CSV in a reproduction's --out was deleted (it matched ``*.csv``)."""
+    mine = tmp_path / "paper"
+    mine.mkdir()
+    (mine / "measurements.csv").write_text("t,y\n0,1\n")
+    (mine / "claims.json").write_text('{"realisations": 1, "claims": []}')  # smartbeam-like
+    before = snapshot(tmp_path)
+    res = invoke("reproduce", "--out", mine, "--seeds", "2", "--noise-seeds", "2")
+    assert res.exit_code == 2 and "measurements.csv" in res.stderr, res.output
+    assert "may be a user's" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("change", ["edited", "added", "unlisted"])
+def test_a_result_folder_is_replaced_only_when_its_manifest_accounts_for_everything(
+        tmp_path, change):
+    """The manifest lists each file's SHA-256: an edited file, an added one or a folder
+    from before the manifests is the user's, and the folder stays as it is."""
+    target = tmp_path / "r"
+    write_folder_atomically(target, {"a.csv": "1\n", "b.csv": "2\n"})
+    manifest = json.loads((target / MANIFEST).read_text())
+    assert set(manifest) == {"a.csv", "b.csv"}
+    if change == "edited":
+        (target / "a.csv").write_text("1\nmy own row\n")
+    elif change == "added":
+        (target / "c.csv").write_text("mine")
+    else:
+        (target / MANIFEST).unlink()
+    before = snapshot(tmp_path)
+    with pytest.raises(SmartbeamError, match="may be a user's"):
+        write_folder_atomically(target, {"a.csv": "new"})
+    assert snapshot(tmp_path) == before
+    # Unchanged, the same folder is smartbeam's to replace.
+    write_folder_atomically(tmp_path / "s", {"a.csv": "1"})
+    write_folder_atomically(tmp_path / "s", {"a.csv": "2"})
+    assert (tmp_path / "s" / "a.csv").read_text() == "2"
+
+
+@pytest.mark.parametrize("kind", ["file", "folder", "empty-marker"])
+def test_an_entry_a_user_named_like_smartbeams_staging_is_never_removed(tmp_path, kind):
+    """Issue 24: any unlocked ``.smartbeam-tmp-*`` beside an output was deleted."""
+    theirs = tmp_path / f"{STAGING_PREFIX}mine"
+    if kind == "file":
+        theirs.write_text("precious")
+    else:
+        theirs.mkdir()
+        (theirs / "data.txt").write_text("precious")
+        if kind == "empty-marker":  # a mark file with other content is not smartbeam's
+            (theirs / STAGE_MARK).write_text("")
+    before = snapshot_all(tmp_path)
+    write_folder_atomically(tmp_path / "r", {"a.csv": "1"})
+    write_folder_atomically(tmp_path / "r", {"a.csv": "2"})
+    assert {k: v for k, v in snapshot_all(tmp_path).items() if not k.startswith("r/")} == before
+
+
+@pytest.mark.parametrize("state", ["marked", "empty", "old-folder"])
+def test_a_dead_writers_staging_folder_is_recognised_and_removed(tmp_path, state):
+    """What a killed smartbeam leaves (a marked stage; an empty one, killed between
+    making and marking it; an exchanged old folder with its manifest) is removed by the
+    next write beside it, and never blocks a command."""
+    stage = tmp_path / f"{STAGING_PREFIX}r.abc123"
+    if state == "old-folder":
+        write_folder_atomically(stage, {"a.csv": "old"})
+    else:
+        stage.mkdir()
+        if state == "marked":
+            (stage / STAGE_MARK).write_text(atomic._MARK_TEXT)
+            (stage / "half-written.csv").write_text("1,2")
+    write_folder_atomically(tmp_path / "r", {"a.csv": "1"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
+
+
+def test_a_sweep_killed_as_its_journal_starts_can_be_run_again(tmp_path):
+    """Issue 24: SIGKILL as a sweep stages its journal left a staging folder in the sweep's
+    folder, and every later sweep there was refused."""
+    out = tmp_path / "sw"
+    out.mkdir()
+    stage = out / f"{STAGING_PREFIX}.journal.x1y2z3"
+    stage.mkdir()
+    (stage / STAGE_MARK).write_text(atomic._MARK_TEXT)
+    res = invoke("sweep", MAIN, "--grid", "observer.lam=10,14", "--seeds", "2", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert leftovers(out) == [] and (out / "sweep.csv").is_file()
+
+
+def test_a_failed_write_leaves_no_folder_it_made(tmp_path, monkeypatch):
+    """Issue 24: a disk-full failure left the parent folders it had created."""
+    import errno
+
+    def full(path, content):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(atomic, "_write", full)
+    with pytest.raises(SmartbeamError, match="No space left"):
+        write_folder_atomically(tmp_path / "new" / "deeper" / "r", {"a.csv": "1"})
+    with pytest.raises(SmartbeamError, match="No space left"):
+        atomic.write_owned_files(tmp_path / "made" / "here", {"t.csv": "1"})
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_compare_whose_scenarios_all_fail_keeps_the_tables(results, tmp_path):
@@ -231,8 +356,8 @@ def test_an_intact_journal_resumes(tmp_path, monkeypatch):
     res = invoke("sweep", MAIN, "--grid", "observer.lam=10,14", "--seeds", "2", "--out", out,
                  "--resume")
     assert res.exit_code == 0, res.output
-    assert sorted(p.name for p in out.iterdir()) == ["summary.csv", "sweep.csv", "sweep.json",
-                                                     "sweep.parquet"]
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST, "summary.csv", "sweep.csv",
+                                                     "sweep.json", "sweep.parquet"]
 
 
 # --------------------------------------------------------------------------- concurrency
@@ -274,7 +399,7 @@ def _look(target: Path):
 
 
 def _read_all(fd):
-    names = sorted(os.listdir(fd))
+    names = sorted(n for n in os.listdir(fd) if n != MANIFEST)
     if names != ["metrics.csv", "metrics.json", "tag", "timeseries.csv"]:
         return "incomplete", names
     tags = set()
@@ -356,7 +481,7 @@ KILLED_WRITER = textwrap.dedent("""
     elif stage == "removing-old":   # half-way through removing the old folder
         real = output._remove
         def remove(path):
-            for f in sorted(os.listdir(path))[:1]:
+            for f in [f for f in sorted(os.listdir(path)) if f != output.STAGE_MARK][:1]:
                 os.unlink(os.path.join(path, f))
             die()
         output._remove = remove
@@ -373,8 +498,8 @@ def test_a_writer_killed_during_a_swap_leaves_a_whole_folder(tmp_path, stage):
     proc = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(target), stage], env=env)
     assert proc.returncode == -signal.SIGKILL
     files = snapshot(target)
-    assert sorted(files) == ["a.csv", "b.csv", "c.csv"]
-    assert len(set(files.values())) == 1
+    assert sorted(files) == [MANIFEST, "a.csv", "b.csv", "c.csv"]
+    assert len({files[n] for n in ("a.csv", "b.csv", "c.csv")}) == 1
     expected = b"new\n" if stage in ("after-swap", "removing-old") else b"old\n"
     assert files["a.csv"] == expected
     assert leftovers(tmp_path)  # the killed writer's staging folder

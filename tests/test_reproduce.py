@@ -24,6 +24,7 @@ from smartbeam_cli.reproduce import (
     tables,
     verdict,
 )
+from smartbeam_cli.resultcheck import compare_folders, compare_frames
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_DIR, OPEN_LOOP = ROOT / "scenarios" / "paper", ROOT / "scenarios" / "open_loop.yaml"
@@ -221,6 +222,40 @@ def test_reproduce_command(tmp_path):
     assert r.exit_code == 2
 
 
+def test_reproduce_check_compares_by_the_detectors_rules_and_touches_nothing(tmp_path):
+    """``reproduce --check``: exit 0 on its own output, 1 (with a table of what moved) once
+    a number is changed beyond its tolerance, 2 when the folder was made by other options;
+    the folder is never written."""
+    runner = CliRunner()
+    out = tmp_path / "paper"
+    opts = ["--seeds", "3", "--noise-seeds", "2", "--amplitude-seeds", "0", "--no-frf",
+            "--no-beyond", "--no-hardware", "--no-physical", "--scenarios", str(PAPER_DIR),
+            "--open-loop", str(OPEN_LOOP)]
+    r = runner.invoke(app, ["reproduce", "--out", str(out), *opts, "--no-figures"])
+    assert r.exit_code == 0, r.output
+
+    def snapshot():
+        return {p.name: p.read_bytes() for p in out.iterdir()}
+
+    r = runner.invoke(app, ["reproduce", "--check", "--out", str(out), *opts],
+                      env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    assert "all 10 tables agree" in r.output
+    t3 = pd.read_csv(out / "table3.csv")
+    t3.loc[0, "mean"] *= 1 + 1e-5
+    t3.to_csv(out / "table3.csv", index=False, float_format="%.10g")
+    before = snapshot()
+    r = runner.invoke(app, ["reproduce", "--check", "--out", str(out), *opts],
+                      env={"COLUMNS": "200"})
+    assert r.exit_code == 1, r.output
+    assert "1 number in 1 of 10 tables beyond their tolerances (table3.csv)" in r.stderr
+    assert "observer_ise" in r.stdout and "rtol 1e-07" in r.stdout
+    assert snapshot() == before
+    r = runner.invoke(app, ["reproduce", "--check", "--out", str(out), *opts[2:]])
+    assert r.exit_code == 2 and "check it with the same options" in r.stderr
+    assert snapshot() == before
+
+
 def test_amplitude_study_and_frequency_responses(tmp_path):
     from smartbeam_cli.reproduce import amplitude_summary
 
@@ -341,60 +376,78 @@ def test_hardware_runs_the_six_cases_under_each_condition_paired(small_study):
     assert gated.rejected_fraction_sensor_I_mean > 0.3  # the biased sensor is left out
 
 
-def _assert_same_numbers(got, want, where):
-    """Equal structure and text; numbers equal to floating-point reordering (1e-9 rel)."""
-    if isinstance(want, dict):
-        assert isinstance(got, dict) and list(got) == list(want), where
-        for k in want:
-            _assert_same_numbers(got[k], want[k], f"{where}.{k}")
-    elif isinstance(want, list):
-        assert isinstance(got, list) and len(got) == len(want), where
-        for i, (g, w) in enumerate(zip(got, want, strict=True)):
-            _assert_same_numbers(g, w, f"{where}[{i}]")
-    elif isinstance(want, float) and not isinstance(want, bool):
-        assert got == pytest.approx(want, rel=1e-9, abs=1e-12, nan_ok=True), where
-    else:
-        assert got == want, where
-
-
 def test_change_detector_for_results_paper(small_study, tmp_path):
     """CHANGE DETECTOR, not a correctness test: it proves nothing about the numbers.
 
     The small reproduction (6 realisations, noise study at 2 scales x 3) is written as
     `smartbeam reproduce` writes results/paper/ and compared with the files committed in
-    tests/data/reproduce_small/. Any change of a number anywhere in the chain shows here;
-    whether the new number is right is for the oracles (tests/test_oracles.py,
-    tests/test_exact_values.py) to say. A commit that regenerates the files
-    (``PYTHONPATH=. python tests/test_reproduce.py``) must say why they changed.
-
-    Tolerance: 1e-9 relative (1e-12 absolute for values near 0, such as dB near 0):
-    the batch engine is bit-reproducible on one machine; another numpy, BLAS or
-    summation order moves the metrics by ~1e-13 relative, and the %.10g text by 5e-10.
+    tests/data/reproduce_small/ by the rules of smartbeam_cli.resultcheck (every file,
+    every mismatch reported; the tolerances and their reasons are there, the spread they
+    rest on in docs/testing.md). Any change of a number anywhere in the chain beyond
+    what another CPU's rounding moves shows here; whether the new number is right is for
+    the oracles (tests/test_oracles.py, tests/test_exact_values.py) to say. A commit
+    that regenerates the files (``PYTHONPATH=. python tests/test_reproduce.py``) must
+    say why they changed.
     """
     write_reproduction(small_study, tmp_path / "r", "cmd", with_figures=False)
-    for name in DETECTED:
-        got, want = tmp_path / "r" / name, CHANGE_DETECTOR / name
-        if name.endswith(".json"):
-            _assert_same_numbers(json.loads(got.read_text()), json.loads(want.read_text()),
-                                 name)
-            continue
-        a, b = pd.read_csv(got), pd.read_csv(want)
-        assert list(a.columns) == list(b.columns) and len(a) == len(b), name
-        for col in b.columns:
-            if pd.api.types.is_numeric_dtype(b[col]) and not pd.api.types.is_bool_dtype(b[col]):
-                np.testing.assert_allclose(a[col].to_numpy(float), b[col].to_numpy(float),
-                                           rtol=1e-9, atol=1e-12, err_msg=f"{name}: {col}")
-            else:
-                assert a[col].astype(str).tolist() == b[col].astype(str).tolist(), (name, col)
+    compared, mismatches = compare_folders(tmp_path / "r", CHANGE_DETECTOR)
+    assert sorted(compared) == sorted(DETECTED)
+    assert not mismatches, "\n".join(m.line() for m in mismatches)
 
 
-if __name__ == "__main__":  # regenerate the change detector's files (say why in the commit)
+def test_change_detector_passes_on_an_emulated_older_cpu(emulated_small):
+    """The small reproduction in a fresh process whose OpenBLAS runs the Prescott kernels
+    (SSE3, the most different of those measured in docs/testing.md: beyond_the_paper
+    1.7e-8, physical 3e-8, hardware means up to 84 % from the native run) and whose numpy
+    dispatches no AVX2/AVX-512 code: the detector must pass on it as on this machine.
+    The process is started when the tests are collected (conftest.py) and runs beside
+    the rest of the suite."""
+    out = emulated_small()
+    compared, mismatches = compare_folders(out, CHANGE_DETECTOR)
+    assert sorted(compared) == sorted(DETECTED)
+    assert not mismatches, "\n".join(m.line() for m in mismatches)
+
+
+def test_change_detector_still_sees_a_real_change(small_study, tmp_path):
+    """What a real change does: one case's output ISE 1e-5 larger (a deterministic loop),
+    one hardware case's every realisation shifted by 4 standard deviations of its
+    realisations, a text cell. Each is reported, and nothing else is."""
+    study = copy.deepcopy(small_study)
+    key = ("hosm", "fused")
+    study.metrics[key]["output_ise"] = study.metrics[key]["output_ise"] * (1 + 1e-5)
+    hw = study.hardware["adc_12bit"][("luenberger", "fused")]
+    hw["max_abs_control"] = hw["max_abs_control"] + 4 * np.std(hw["max_abs_control"], ddof=1)
+    write_reproduction(study, tmp_path / "r", "cmd", with_figures=False)
+    claims = json.loads((tmp_path / "r" / "claims.json").read_text())
+    claims["claims"][0]["verdict"] = "changed"
+    (tmp_path / "r" / "claims.json").write_text(json.dumps(claims))
+    _, mismatches = compare_folders(tmp_path / "r", CHANGE_DETECTOR)
+    where = {(m.file, m.column) for m in mismatches}
+    assert ("table4.csv", "mean") in where  # the HOSM/fused output ISE's mean
+    assert ("hardware.csv", "max_abs_control_mean") in where
+    assert any(m.file == "claims.json" and m.row.endswith(".verdict") for m in mismatches)
+    rows = {m.row for m in mismatches if m.file == "hardware.csv"}
+    assert rows == {"adc_12bit, conventional, fused"}
+    # A deterministic file moved by 1e-8 (a last-bit difference amplified, as measured
+    # across machines) is not reported.
+    t3 = pd.read_csv(CHANGE_DETECTOR / "table3.csv")
+    t3["mean"] *= 1 + 1e-8
+    assert compare_frames("table3.csv", t3, pd.read_csv(CHANGE_DETECTOR / "table3.csv")) == []
+
+
+def write_small(out: Path) -> None:
+    """Write the small reproduction's detected files into ``out`` (benchmarks/cpu_spread.py
+    and the emulated-CPU test run it in a fresh process)."""
     import shutil
     import tempfile
 
-    out = Path(tempfile.mkdtemp()) / "r"
-    write_reproduction(run_study(PAPER_DIR, OPEN_LOOP, **SMALL), out, "cmd", with_figures=False)
-    CHANGE_DETECTOR.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp()) / "r"
+    write_reproduction(run_study(PAPER_DIR, OPEN_LOOP, **SMALL), tmp, "cmd", with_figures=False)
+    out.mkdir(parents=True, exist_ok=True)
     for name in DETECTED:
-        shutil.copyfile(out / name, CHANGE_DETECTOR / name)
+        shutil.copyfile(tmp / name, out / name)
+
+
+if __name__ == "__main__":  # regenerate the change detector's files (say why in the commit)
+    write_small(CHANGE_DETECTOR)
     print(f"wrote {len(DETECTED)} files to {CHANGE_DETECTOR}")
