@@ -200,7 +200,7 @@ def main() -> None:
             np.full(blocks, K.LANES), *packed.loop_args(), noise,
             np.empty((blocks, _noise.STATE_ROWS, 0), dtype=np.uint64), *_NO_TABLES,
             met, seg, rej, st, *_NO_RECORD)
-    run_blocks = packed.kernel().run_blocks
+    run_blocks = packed.kernel(10**12).run_blocks  # the unrolled loop
     t_k, _ = best_of(lambda: run_blocks(*args), 3)
     rows.append((f"compiled loop only, {B:,} runs, noise drawn beforehand", B, t_k))
     # The noise alone, one thread: numpy's generator per run, and smartbeam's copy of it.

@@ -625,8 +625,13 @@ def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, Cyh, rows,
 
 
 @cache
-def kernel(n: int, m: int, no: int | None = None, nv: int = 1) -> Kernel:
+def kernel(n: int, m: int, no: int | None = None, nv: int = 1, unrolled: bool = True) -> Kernel:
     """The compiled loop for loops of ``n`` states, ``m`` sensors and observer shape.
+
+    With ``unrolled=False`` (or beyond :data:`WIDE_STATES` states) the shapes are arrays:
+    one compiled loop serves every shape, ~4x slower per sample-step at 4 states, and
+    bit for bit the same numbers (the same operations in the same order; see
+    :func:`smartbeam_cli.batch.kernel_for`, which chooses).
 
     ``no`` is the observer's number of states (default ``n``) and ``nv`` its number
     of measurement channels (1, or ``m`` for a vector measurement). They are
@@ -639,7 +644,7 @@ def kernel(n: int, m: int, no: int | None = None, nv: int = 1) -> Kernel:
     """
     no = n if no is None else no
     sizes = (n, m, n * n, m * n, no, no * no, nv, no * nv)
-    if n > WIDE_STATES:
+    if n > WIDE_STATES or not unrolled:
         # Beyond WIDE_STATES the unrolled loop's compile time grows fast (n = 12: ~100 s)
         # and numba's parallel loop refuses long tuples: the shapes are then arrays,
         # one compiled loop serves every size, and each product is a loop.

@@ -19,6 +19,7 @@ signal of a single run.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -93,7 +94,7 @@ def _shape(case: LoopCase) -> tuple[int, int, int, int, int]:
     n = max(loop.plant.n, loop.model.n)
     no = pack["Aw"].shape[0]
     # Observers with a disturbance model share one shape (n + 2): padding w with zeros
-    # changes no number, and each shape costs ~20 s of compiling on first use. The
+    # changes no number, and each unrolled shape costs ~45 s of compiling on first use. The
     # estimate x_hat is w's first n entries, so w has at least n.
     no = n if no <= n else n + 2 * ((no - n + 1) // 2)
     return n, len(loop.sensors), len(case.disturbance), no, pack["H"].shape[0]
@@ -204,8 +205,67 @@ class _Packed:
     def one(self, j: int):
         return tuple(a[j] for a in self.loop_args())
 
-    def kernel(self) -> K.Kernel:
-        return K.kernel(self.n, self.m, self.no, self.nv)
+    def kernel(self, work: int) -> K.Kernel:
+        """The compiled loop for ``work`` sample-steps of this shape (:func:`kernel_for`)."""
+        return kernel_for(self.n, self.m, self.no, self.nv, work)
+
+
+#: Sample-steps of one call above which the unrolled loop of its shape is compiled even
+#: where the looped one is compiled already: compiling it costs ~45 s once (cached by
+#: numba), and it saves ~100 ns a sample-step at 4 states (benchmarks/last_run.md, "Model
+#: size"): 2e7 sample-steps are ~2.7 s of the looped loop.
+UNROLL_WORK = 20_000_000
+
+
+def _kernel_key(n: int | None, m: int, no: int, nv: int) -> dict:
+    """What numba's cache of a loop depends on (``n`` None: the looped loop, every shape).
+
+    Its index checks _kernel.py's time stamp and size, numba's version and the CPU it
+    compiled for; a different NUMBA_CACHE_DIR is another cache.
+    """
+    src = os.stat(K.__file__)
+    return {"shape": "looped" if n is None else [n, m, no, nv], **_target(),
+            "source": [src.st_mtime_ns, src.st_size],
+            "numba_cache": os.environ.get("NUMBA_CACHE_DIR", "")}
+
+
+@functools.cache
+def _target() -> dict:
+    """The version of numba and the CPU it compiles for."""
+    import llvmlite.binding as llvm
+    import numba
+
+    return {"numba": numba.__version__, "cpu": numba.config.CPU_NAME or llvm.get_host_cpu_name(),
+            "features": numba.config.CPU_FEATURES or llvm.get_host_cpu_features().flatten()}
+
+
+def kernel_for(n: int, m: int, no: int, nv: int, work: int) -> K.Kernel:
+    """The compiled loop to run ``work`` sample-steps of a shape: the one that waits least.
+
+    Up to :data:`_kernel.WIDE_STATES` states there are two loops of the same source,
+    giving the same numbers bit for bit (tests/test_batch.py): the unrolled one,
+    compiled per shape (~45 s on a 2-core machine), and the looped one, ~4x slower per
+    sample-step and slower to compile (~65 s), but one compile serves every shape.
+    smartbeam's cache remembers which are compiled on this machine
+    (:func:`smartbeam_cli.cache.mark`). In order:
+
+    1. beyond ``WIDE_STATES`` states, the looped one (the only one);
+    2. this shape's unrolled one, if it is compiled;
+    3. the unrolled one, if the call's work pays for compiling it (:data:`UNROLL_WORK`);
+    4. the looped one, if it is compiled (a small run of a new shape waits for no compile);
+    5. else the unrolled one, the quicker to compile.
+    """
+    from smartbeam_cli import cache
+
+    looped = _kernel_key(None, m, no, nv)
+    if n > K.WIDE_STATES:
+        cache.mark("kernel", looped)
+        return K.kernel(n, m, no, nv)
+    key = _kernel_key(n, m, no, nv)
+    if cache.marked("kernel", key) or work >= UNROLL_WORK or not cache.marked("kernel", looped):
+        cache.mark("kernel", key)
+        return K.kernel(n, m, no, nv)
+    return K.kernel(n, m, no, nv, unrolled=False)
 
 
 def _draw(seeds, N: int, m: int, out: np.ndarray) -> None:
@@ -337,7 +397,7 @@ def _simulate_shape(cases, seeds, index, jobs) -> BatchResult:
     per_chunk = max(1, CHUNK // K.LANES)
     chunks = [blocks[i: i + per_chunk] for i in range(0, len(blocks), per_chunk)]
     tables = _noise.tables()
-    run_blocks = packed.kernel().run_blocks
+    run_blocks = packed.kernel(B * packed.N).run_blocks
     if tables is not None:
         state = _generator_states(sorted_seeds)
         for chunk in chunks:
@@ -441,14 +501,16 @@ def simulate_product(cases: Sequence[LoopCase], seeds: Sequence[int],
                           np.repeat(np.arange(len(cases)), len(seeds)), jobs=jobs)
 
 
-def prepare(case: LoopCase) -> None:
-    """Compile, or load from numba's cache, the compiled loop of ``case``'s loop shape.
+def prepare(case: LoopCase, work: int = 0) -> None:
+    """Compile, or load from numba's cache, the loop that ``work`` sample-steps will use.
 
-    Runs ``case`` for two samples through the batch engine. The first call after
-    installing compiles (~15 s); later ones load the cached code (~0.3 s). Call it
+    The loop of ``case``'s shape that :func:`kernel_for` chooses for that work. Runs
+    ``case`` for two samples through the batch engine. The first call after installing
+    compiles (about half a minute); later ones load the cached code (~0.3 s). Call it
     before starting worker processes, so that they load the code instead of each
     compiling it.
     """
+    kernel_for(*_shape(case)[:2], *_shape(case)[3:], work)  # marks the unrolled one's use
     short = dataclasses.replace(case, disturbance=np.asarray(case.disturbance)[:2],
                                 segment_ends=())
     simulate_batch([short], [0])
@@ -477,7 +539,7 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
     u_cmd, rej = np.zeros(N), np.zeros((1, m))
     d_hat, innovation = np.full(N, np.nan), np.zeros(N)
     one = np.zeros(1, dtype=np.int64)
-    packed.kernel().run_blocks(one, one, np.ones(1, dtype=np.int64), *packed.loop_args(),
+    packed.kernel(N).run_blocks(one, one, np.ones(1, dtype=np.int64), *packed.loop_args(),
                                noise[None], _NO_STATE[None], *_NO_TABLES, metrics, seg_ise, rej,
                                status, True, x, x_hat, z, y_meas, u, u_cmd, s, d_hat,
                                innovation)

@@ -142,3 +142,30 @@ def cached(kind: str, inputs: dict, compute: Callable[[], dict[str, np.ndarray]]
     except OutputError:
         pass  # an unwritable cache only costs time
     return result
+
+
+def marked(kind: str, inputs: dict) -> bool:
+    """Whether :func:`mark` was called with the same ``inputs`` (False with the cache off)."""
+    folder = cache_dir()
+    if folder is None:
+        return False
+    key = f"{kind}-{_key(kind, inputs)}"
+    try:
+        return (folder / f"{key}.mark").read_text(encoding="ascii") == key
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def mark(kind: str, inputs: dict) -> None:
+    """Remember that ``inputs`` were seen (a small file; an unwritable cache is ignored)."""
+    folder = cache_dir()
+    if folder is None or marked(kind, inputs):
+        return
+    from smartbeam_cli.atomic import write_files_atomically
+    from smartbeam_cli.errors import OutputError
+
+    key = f"{kind}-{_key(kind, inputs)}"
+    try:
+        write_files_atomically(folder, {f"{key}.mark": key})
+    except OutputError:
+        pass

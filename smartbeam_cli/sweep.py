@@ -321,7 +321,8 @@ def prepare(plan: SweepPlan) -> None:
                                   plan.point_overrides(plan.points[0]))
     except SmartbeamError:
         return
-    prepare_loop(case(first))
+    c = case(first)
+    prepare_loop(c, len(plan.points) * len(plan.seeds) * len(c.disturbance))
 
 
 def _point_experiment(source: str, raw: dict, text: str | None, overrides: list[str]):

@@ -1,7 +1,13 @@
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+# Rich fixes a console's width from COLUMNS when the console is made (at smartbeam_cli.cli's
+# import); pytest-xdist's workers inherit a COLUMNS of 80. Without it, each CliRunner call's
+# own COLUMNS decides, as in a single process.
+os.environ.pop("COLUMNS", None)
 
 from smartbeam_cli.plant import paper_beam
 
@@ -61,6 +67,12 @@ def _private_cache(tmp_path_factory):
     import os
 
     os.environ["SMARTBEAM_CACHE_DIR"] = str(tmp_path_factory.mktemp("smartbeam-cache"))
+    # The suite prefers the looped compiled loop for small runs of every shape
+    # (batch.kernel_for's rule 4), as a machine where it is compiled does: one compile
+    # serves the registry's dozen shapes, instead of ~45 s each.
+    from smartbeam_cli import batch, cache
+
+    cache.mark("kernel", batch._kernel_key(None, 0, 0, 0))
 
 
 #: The emulated older machine of test_change_detector_passes_on_an_emulated_older_cpu:
@@ -71,14 +83,29 @@ _EMULATED_TEST = "test_change_detector_passes_on_an_emulated_older_cpu"
 _emulated: dict = {}
 
 
-def pytest_collection_finish(session):
-    """Start the emulated-CPU reproduction as soon as its test is collected.
+def pytest_collection_modifyitems(session, config, items):
+    """Where the emulated-CPU test runs: its reproduction runs beside other tests.
 
-    It takes about a minute on one core; started here it runs beside the rest of the
-    suite (which leaves the second core mostly idle) instead of after it.
+    In one process: last, its process started once a third of the tests ran. Under
+    pytest-xdist (the default: pyproject.toml): first, so that one worker waits for it
+    while the other runs the suite.
     """
-    if not any(item.name == _EMULATED_TEST for item in session.items):
-        return
+    it = [i for i in items if i.name == _EMULATED_TEST]
+    rest = [i for i in items if i.name != _EMULATED_TEST]
+    xdist = bool(os.environ.get("PYTEST_XDIST_WORKER"))
+    items[:] = it + rest if xdist else rest + it
+    _emulated["selected"] = bool(it) and not xdist
+    _emulated["start_after"] = len(items) // 3
+    _emulated["finished"] = 0
+
+
+def _start_emulated() -> None:
+    """Start the emulated-CPU reproduction in a process of its own (about a minute).
+
+    Started once a third of the tests ran: by then the suite has compiled the loops it
+    shares with the reproduction (numba's cache), so the process loads them instead of
+    compiling them beside the suite.
+    """
     import os
     import subprocess
     import sys
@@ -94,11 +121,21 @@ def pytest_collection_finish(session):
         stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
 
 
+def pytest_runtest_logfinish(nodeid, location):
+    if not _emulated.get("selected") or "proc" in _emulated:
+        return
+    _emulated["finished"] += 1
+    if _emulated["finished"] >= _emulated["start_after"]:
+        _start_emulated()
+
+
 @pytest.fixture(scope="session")
 def emulated_small():
     """A callable that waits for the emulated-CPU reproduction and returns its folder."""
 
     def wait() -> Path:
+        if "proc" not in _emulated:
+            _start_emulated()
         proc = _emulated["proc"]
         code = proc.wait(timeout=900)
         _emulated["log"].close()

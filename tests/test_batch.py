@@ -1,5 +1,6 @@
 """The compiled batch engine against the plain reference loop (engine.simulate)."""
 
+import os
 import subprocess
 import sys
 
@@ -168,6 +169,80 @@ def test_compiled_loop_matches_reference_on_every_block(obs, inp, ctrl):
     expected = compute_metrics(ref)
     assert_metrics_agree(expected, compute_metrics(fast))
     assert_metrics_agree(expected, simulate_batch([case], [7]).as_dicts()[0])
+
+
+def _unrolled_and_looped(case, seed=7):
+    """One recorded run and a 70-run batch of ``case`` through each of the two loops."""
+    from smartbeam_cli import _kernel as K
+
+    out = []
+    for unrolled in (True, False):
+        kernel = K.kernel(*batch._shape(case)[:2], *batch._shape(case)[3:], unrolled=unrolled)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(batch, "kernel_for", lambda *a, k=kernel: k)
+            out.append((simulate_one(case, seed), simulate_batch([case], range(70)).metrics))
+    return out
+
+
+def _assert_bit_identical(case):
+    (one_u, many_u), (one_l, many_l) = _unrolled_and_looped(case)
+    for name in SIGNALS:
+        np.testing.assert_array_equal(getattr(one_u, name), getattr(one_l, name), err_msg=name)
+    np.testing.assert_array_equal(many_u, many_l)
+
+
+def test_the_unrolled_loop_gives_the_looped_loops_numbers_bit_for_bit():
+    """kernel_for chooses between the two by the work and the cache, so they must agree
+    bit for bit: the paper's loop, with a 12-bit converter (a quantiser would amplify any
+    last-bit difference) and gating. Every other shape: the extended suite."""
+    _assert_bit_identical(case_for(*HARDWARE["adc"]))
+    _assert_bit_identical(case_for(*HARDWARE["gating"]))
+
+
+@pytest.mark.extended
+@pytest.mark.parametrize(("obs", "inp", "ctrl"), COMBOS)
+def test_the_unrolled_loop_is_bit_identical_on_every_block(obs, inp, ctrl):
+    _assert_bit_identical(case_for(*OBSERVER_SETS[obs], *INPUTS[inp], *CONTROLLER_SETS[ctrl]))
+
+
+@pytest.mark.extended
+@pytest.mark.parametrize("obs", HARDWARE_OBSERVERS)
+@pytest.mark.parametrize("hw", HARDWARE)
+def test_the_unrolled_loop_is_bit_identical_with_hardware(hw, obs):
+    _assert_bit_identical(case_for(*HARDWARE_OBSERVERS[obs], *HARDWARE[hw]))
+
+
+def test_kernel_for_chooses_the_loop_that_waits_least(tmp_path, monkeypatch):
+    from smartbeam_cli import _kernel as K
+    from smartbeam_cli import cache
+
+    monkeypatch.setenv("SMARTBEAM_CACHE_DIR", str(tmp_path))
+    shape = (4, 2, 6, 2)  # a vector Kalman filter with a disturbance model
+    looped, unrolled = K.kernel(*shape, unrolled=False), K.kernel(*shape)
+    assert looped is not unrolled
+    # Nothing compiled: the unrolled loop, the quicker to compile; remembered.
+    assert batch.kernel_for(*shape, 1) is unrolled
+    assert cache.marked("kernel", batch._kernel_key(*shape))
+    # The looped loop is compiled once a beam of 12 states ran: a small run of a new shape
+    # takes it; a large one, or a shape whose unrolled loop is compiled, the unrolled.
+    assert batch.kernel_for(12, 2, 12, 1, 1) is K.kernel(12, 2, 12, 1)
+    assert cache.marked("kernel", batch._kernel_key(None, 2, 12, 1))
+    assert batch.kernel_for(4, 2, 4, 2, batch.UNROLL_WORK - 1) is K.kernel(4, 2, 4, 2,
+                                                                            unrolled=False)
+    assert not cache.marked("kernel", batch._kernel_key(4, 2, 4, 2))
+    assert batch.kernel_for(*shape, 1) is unrolled
+    assert batch.kernel_for(4, 2, 4, 2, batch.UNROLL_WORK) is K.kernel(4, 2, 4, 2)
+    assert batch.kernel_for(4, 2, 4, 2, 1) is K.kernel(4, 2, 4, 2)
+    # Another _kernel.py (numba's cache of it is then stale) forgets what was compiled.
+    src = os.stat(K.__file__)
+    real = batch._kernel_key
+    assert real(*shape)["source"] == [src.st_mtime_ns, src.st_size]
+    monkeypatch.setattr(batch, "_kernel_key", lambda *a: {**real(*a), "source": [0, 0]})
+    assert not cache.marked("kernel", batch._kernel_key(*shape))
+    monkeypatch.setattr(batch, "_kernel_key", real)
+    # With the cache off nothing is remembered: the unrolled loop.
+    monkeypatch.setenv("SMARTBEAM_NO_CACHE", "1")
+    assert batch.kernel_for(4, 2, 8, 1, 1) is K.kernel(4, 2, 8, 1)
 
 
 def test_noise_free_hosm_matches_reference_to_machine_precision():

@@ -554,6 +554,7 @@ def test_compare_killed_while_writing_keeps_every_older_result_whole(tmp_path):
     assert leftovers(tmp_path) == [] and snapshot(out) == before
 
 
+@pytest.mark.extended  # the same kill as compare's above, on a 15 s reproduction
 def test_reproduce_killed_while_writing_keeps_the_older_reproduction(tmp_path):
     args = ["reproduce", "--out", tmp_path / "paper", "--scenarios", SCENARIOS / "paper",
             "--open-loop", SCENARIOS / "open_loop.yaml", "--seeds", "4", "--noise-seeds", "2",

@@ -14,6 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from smartbeam_cli import _kernel as K
+from smartbeam_cli import batch
 from smartbeam_cli.batch import simulate_one
 from smartbeam_cli.cli import app
 from smartbeam_cli.errors import DesignError, ScenarioError
@@ -77,6 +78,7 @@ def test_compiled_meets_reference_on_a_six_mode_beam_with_three_sensors():
 
 def test_the_wide_kernel_gives_the_unrolled_kernels_numbers(monkeypatch):
     c = case(build(load_scenario(PAPER, ["excitation.0.duration=1", "excitation.1.duration=1"])))
+    monkeypatch.setattr(batch, "UNROLL_WORK", 0)
     unrolled = simulate_one(c, 3)
     K.kernel.cache_clear()
     monkeypatch.setattr(K, "WIDE_STATES", 0)
@@ -84,7 +86,7 @@ def test_the_wide_kernel_gives_the_unrolled_kernels_numbers(monkeypatch):
         wide = simulate_one(c, 3)
     finally:
         K.kernel.cache_clear()
-    assert_signals_agree(unrolled, wide, rtol=1e-12)
+    assert_signals_agree(unrolled, wide, rtol=0)
 
 
 def test_sensors_are_the_beams_patches():
