@@ -468,7 +468,7 @@ def sweep(
     # Before the bar and before any worker starts: the workers then load the
     # compiled loop from the cache instead of each compiling it.
     with err_console.status("loading the compiled loop (the first run after installing "
-                            "compiles it, ~15 s)"):
+                            "compiles it, 45-65 s on 2 cores)"):
         prepare(plan)
     if out is None:
         out = Path("results") / f"sweep-{plan.raw.get('name', scenario.stem)}"
@@ -691,6 +691,165 @@ def _report_check(study, folder: Path, command: str) -> None:
                       f"beyond their tolerances ({', '.join(files)})", highlight=False,
                       markup=False)
     raise typer.Exit(code=EXIT_FAILED_RUN)
+
+
+@app.command()
+def tune(
+    scenario: ScenarioArg,
+    param: Annotated[list[str], typer.Option(
+        "--param", help="A tuned field: KEY=LOW:HIGH[:log], KEY=int:LOW:HIGH[:log] or "
+        "KEY=V1,V2,... (repeatable).", show_default=False)],
+    objective: Annotated[list[str], typer.Option(
+        "--objective", help="METRIC[:max|:min] (default min); two or more: a Pareto front.",
+        show_default=False)],
+    statistic: Annotated[str, typer.Option(
+        "--statistic", help="Of each metric over the realisations: mean, median, q05, q95, "
+        "min, max, std.")] = "mean",
+    constraint: Annotated[list[str] | None, typer.Option(
+        "--constraint", help="STAT(METRIC) OP NUMBER or fraction(METRIC CMP NUMBER) OP "
+        "NUMBER, e.g. 'q95(max_abs_control) <= 5' (repeatable).", show_default=False)] = None,
+    seeds: Annotated[int, typer.Option("--seeds", help="Noise realisations per trial, the "
+                                       "same for every trial.")] = 16,
+    validation_seeds: Annotated[int | None, typer.Option(
+        "--validation-seeds", help="Fresh realisations the best is evaluated on (default "
+        "4 x --seeds).", show_default=False)] = None,
+    trials: Annotated[int, typer.Option("--trials", min=1, max=100_000,
+                                        help="Finished trials the study runs to.")] = 50,
+    sampler: Annotated[str, typer.Option("--sampler", help="tpe, cmaes, random, nsga2 or "
+                                         "grid.")] = "tpe",
+    batch: Annotated[int, typer.Option("--batch", min=1, max=1024, help="Candidates asked "
+                                       "of Optuna and simulated together.")] = 8,
+    storage: Annotated[str | None, typer.Option(
+        "--storage", help="Optuna storage URL (default: sqlite:///DIR/study.db).",
+        show_default=False)] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the study in the "
+                                         "storage to --trials.")] = False,
+    seed: SeedOpt = None,
+    set_: SetOpt = None,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Results folder (default: results/tune-<scenario name>).",
+        show_default=False)] = None,
+) -> None:
+    """Tune scenario fields with Optuna over noise realisations; validate the best."""
+    from smartbeam_cli.atomic import check_owned, write_owned_files
+    from smartbeam_cli.output import to_json
+    from smartbeam_cli.tune import SAMPLERS, make_sampler, plan_tune, run_study, tuned_yaml
+
+    storage_url = None
+    try:
+        if sampler not in SAMPLERS:
+            raise SmartbeamError(f"{sampler!r} is not one of {', '.join(SAMPLERS)}",
+                                 source="--sampler")
+        with err_console.status("checking the scenario and the study"):
+            plan = plan_tune(scenario, param, objective, statistic, constraint or [], set_,
+                             seeds, seed, validation_seeds)
+            make_sampler(sampler, plan, 0)  # refuses a sampler the parameters cannot take
+        name = plan.raw.get("name", scenario.stem)
+        out = Path("results") / f"tune-{name}" if out is None else out
+        check_owned(out, TUNE_FILES)
+        if storage is None:
+            if (out / "study.db").exists() and not resume:
+                raise SmartbeamError("holds a study (study.db); pass --resume to continue it, "
+                                     "or choose another --out", source=str(out))
+            if resume and not (out / "study.db").exists():
+                raise SmartbeamError("holds no study (study.db) to resume", source=str(out))
+            out.mkdir(parents=True, exist_ok=True)
+            storage_url = f"sqlite:///{(out / 'study.db').resolve()}"
+        else:
+            storage_url = storage
+        sampler_seed = int(plan.seeds[0] % 2**32)
+        command = ("smartbeam tune " + str(scenario) + "".join(f" --param {p}" for p in param)
+                   + "".join(f" --objective {o}" for o in objective)
+                   + f" --statistic {statistic}"
+                   + "".join(f" --constraint '{c}'" for c in constraint or [])
+                   + f" --seeds {seeds} --trials {trials} --sampler {sampler}"
+                   + ("" if seed is None else f" --seed {seed}"))
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+        with Progress(TextColumn("tune"), BarColumn(), MofNCompleteColumn(),
+                      TextColumn("{task.fields[best]}"), console=err_console,
+                      transient=True) as bar:
+            task = bar.add_task("tune", total=trials, best="")
+
+            def progress(done, total, best):
+                bar.update(task, completed=done,
+                           best="" if best is None else f"best {best:.6g}")
+
+            outcome = run_study(plan, storage_url, f"smartbeam-{name}", trials, sampler,
+                                sampler_seed, batch, resume, progress)
+    except SmartbeamError as exc:
+        raise _fail(exc.located(source=str(scenario))) from None
+    except KeyboardInterrupt:
+        # Every told trial is in the storage; the ones in flight are failed on --resume.
+        err_console.print("interrupted before the study started; nothing was written"
+                          if storage_url is None else f"interrupted: the finished trials are "
+                          f"in {storage_url}; the same command with --resume continues the "
+                          "study", highlight=False, markup=False)
+        raise typer.Exit(code=130) from None
+    files = {"trials.csv": outcome.trials.to_csv(index=False, float_format="%.10g")}
+    import io
+
+    buf = io.BytesIO()
+    outcome.trials.to_parquet(buf, index=False)
+    files["trials.parquet"] = buf.getvalue()
+    doc = {"command": command, "scenario": str(scenario), "statistic": statistic,
+           "objectives": [o.__dict__ for o in plan.objectives],
+           "constraints": [c.text for c in plan.constraints], "seeds": plan.seeds,
+           "validation_seeds": plan.validation_seeds, "sampler": sampler,
+           "storage": storage_url, "trials": len(outcome.trials),
+           "complete": outcome.n_complete, "seconds": outcome.seconds,
+           "optimiser_seconds": outcome.optimiser_seconds, "best": outcome.best}
+    files["best.json"] = to_json(doc)
+    if outcome.best:
+        files["tuned.yaml"] = tuned_yaml(plan, outcome.best[0], command)
+    if len(plan.objectives) > 1:
+        rows = [{"trial": b["number"], **b["params"],
+                 **{f"search_{k}": v for k, v in b["search"].items()},
+                 **{f"validated_{o.metric}": b["validation"].get(o.metric, {}).get("mean")
+                    for o in plan.objectives}} for b in outcome.best]
+        import pandas as pd
+
+        files["pareto.csv"] = pd.DataFrame(rows).to_csv(index=False, float_format="%.10g")
+    try:
+        write_owned_files(out, files)
+    except SmartbeamError as exc:
+        raise _fail(exc) from None
+    _print_tune(plan, outcome, out)
+    if not outcome.best:
+        err_console.print("no trial was feasible: every candidate failed or broke a constraint "
+                          "(trials.csv says why)", highlight=False, markup=False)
+        raise typer.Exit(code=EXIT_FAILED_RUN)
+
+
+#: What tune writes into its folder (beside Optuna's study.db).
+TUNE_FILES = ("trials.csv", "trials.parquet", "best.json", "tuned.yaml", "pareto.csv")
+
+
+def _print_tune(plan, outcome, out: Path) -> None:
+    table = Table(title=f"tune: {outcome.n_complete} complete of {len(outcome.trials)} trials "
+                        f"in {outcome.seconds:.1f} s ({outcome.optimiser_seconds:.1f} s in "
+                        "Optuna)")
+    table.add_column("trial", justify="right")
+    for p in plan.params:
+        table.add_column(escape(p.key), justify="right")
+    for o in plan.objectives:
+        table.add_column(escape(f"{o.metric} ({o.direction[:3]}): search"), justify="right")
+        table.add_column("validated, 95 % interval", justify="right")
+    for b in outcome.best[:20]:
+        cells = [str(b["number"]), *(f"{b['params'][p.key]:.6g}"
+                                     if isinstance(b["params"][p.key], float)
+                                     else escape(str(b["params"][p.key])) for p in plan.params)]
+        for o in plan.objectives:
+            v = b["validation"].get(o.metric)
+            cells.append(f"{b['search'][o.metric]:.6g}")
+            cells.append("failed" if v is None else
+                         f"{v['mean']:.6g} [{v['ci_low']:.6g}, {v['ci_high']:.6g}]")
+        table.add_row(*cells)
+    console.print(table)
+    console.print(f"wrote {out}/ (trials.csv, best.json"
+                  + (", tuned.yaml" if outcome.best else "")
+                  + (", pareto.csv" if len(plan.objectives) > 1 else "") + ")",
+                  highlight=False, markup=False)
 
 
 @app.command()

@@ -1,0 +1,662 @@
+"""Tuning a scenario's parameters over noise realisations with Optuna (``smartbeam tune``).
+
+A study asks Optuna for a batch of candidates (ask-and-tell), simulates every candidate
+over the same N noise realisations in one compiled batch (common random numbers, the
+seeds of ``sweep``), reduces each metric over the realisations by a statistic, checks
+the constraints and tells Optuna the objective(s). A candidate whose design fails (an
+existence condition, an unstable design) or one of whose runs fails (a diverging loop)
+is a failed trial with its reason, never a crash. The best trial, or every point of a
+multi-objective front, is then evaluated again on fresh realisations that the search
+never saw, and that value, with its 95 % interval, is what is reported.
+
+It may read the scenario file and Optuna's storage; it writes only through Optuna's
+storage. The CLI (:func:`smartbeam_cli.cli.tune`) writes the result files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import operator
+import re
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from smartbeam_cli.errors import ScenarioError, SmartbeamError
+
+#: Statistics of a metric over the realisations.
+STATISTICS: dict[str, Callable[[np.ndarray], float]] = {
+    "mean": lambda v: float(np.mean(v)),
+    "median": lambda v: float(np.median(v)),
+    "q05": lambda v: float(np.quantile(v, 0.05)),
+    "q95": lambda v: float(np.quantile(v, 0.95)),
+    "min": lambda v: float(np.min(v)),
+    "max": lambda v: float(np.max(v)),
+    "std": lambda v: float(np.std(v, ddof=1)) if len(v) > 1 else 0.0,
+}
+SAMPLERS = ("tpe", "cmaes", "random", "nsga2", "grid")
+_COMPARE = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt}
+
+
+@dataclass(frozen=True)
+class Param:
+    """A tuned scenario field: ``key`` (dotted path) and its range or choices."""
+
+    key: str
+    kind: str  # "float", "int" or "categorical"
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    choices: tuple = ()
+
+    def distribution(self):
+        """The Optuna distribution of this parameter."""
+        from optuna.distributions import (
+            CategoricalDistribution,
+            FloatDistribution,
+            IntDistribution,
+        )
+
+        if self.kind == "float":
+            return FloatDistribution(self.low, self.high, log=self.log)
+        if self.kind == "int":
+            return IntDistribution(int(self.low), int(self.high), log=self.log)
+        return CategoricalDistribution(self.choices)
+
+
+def _number(text: str, what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise ScenarioError(f"{what} {text!r} is not a number", source="--param") from None
+    if not math.isfinite(value):
+        raise ScenarioError(f"{what} {text!r} is not finite", source="--param")
+    return value
+
+
+def parse_param(item: str) -> Param:
+    """``KEY=LOW:HIGH[:log]``, ``KEY=int:LOW:HIGH[:log]`` or ``KEY=V1,V2,...``.
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``--param`` and what is wrong.
+    """
+    key, sep, spec = item.partition("=")
+    key, spec = key.strip(), spec.strip()
+    if not sep or not key or not spec:
+        raise ScenarioError(f"{item!r} is not KEY=LOW:HIGH[:log], KEY=int:LOW:HIGH or "
+                            "KEY=V1,V2,...", source="--param")
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*(\.([A-Za-z_][A-Za-z0-9_]*|[0-9]+))*", key):
+        raise ScenarioError(f"{key!r} is not a dotted scenario key (observer.lam, "
+                            "sensors.0.variance)", source="--param")
+    if "," in spec or (":" not in spec):
+        import yaml
+
+        choices = []
+        for text in spec.split(","):
+            try:
+                value = yaml.safe_load(text.strip())
+            except yaml.YAMLError:
+                raise ScenarioError(f"{key}: choice {text!r} is not a YAML value",
+                                    source="--param") from None
+            if not isinstance(value, (str, int, float, bool)) or value is None:
+                raise ScenarioError(f"{key}: choice {text!r} is not a number, text or "
+                                    "boolean", source="--param")
+            choices.append(value)
+        if len(set(map(repr, choices))) < 2:
+            raise ScenarioError(f"{key}: give at least two different choices (or a range "
+                                "LOW:HIGH)", source="--param")
+        return Param(key, "categorical", choices=tuple(choices))
+    parts = spec.split(":")
+    kind = "float"
+    if parts[0] == "int":
+        kind, parts = "int", parts[1:]
+    log = parts[-1] == "log"
+    if log:
+        parts = parts[:-1]
+    if len(parts) != 2:
+        raise ScenarioError(f"{key}: {spec!r} is not LOW:HIGH[:log] or int:LOW:HIGH[:log]",
+                            source="--param")
+    low, high = (_number(p, f"{key}: bound") for p in parts)
+    if kind == "int" and (low != int(low) or high != int(high)):
+        raise ScenarioError(f"{key}: integer bounds {spec!r} must be whole numbers",
+                            source="--param")
+    if not low < high:
+        raise ScenarioError(f"{key}: LOW must be below HIGH, got {spec!r}", source="--param")
+    if log and low <= 0:
+        raise ScenarioError(f"{key}: a log range needs LOW > 0, got {spec!r}", source="--param")
+    return Param(key, kind, low, high, log)
+
+
+@dataclass(frozen=True)
+class Objective:
+    """A metric's statistic over the realisations, maximised or minimised."""
+
+    metric: str
+    direction: str  # "maximize" or "minimize"
+
+    @property
+    def label(self) -> str:
+        """Column name of the objective: ``<metric>``."""
+        return self.metric
+
+
+def parse_objective(item: str) -> Objective:
+    """``METRIC[:max|:min]`` (default: min)."""
+    metric, _, way = item.strip().partition(":")
+    if not re.fullmatch(r"[a-z_][a-z0-9_]*", metric):
+        raise ScenarioError(f"{item!r} is not METRIC[:max|:min]", source="--objective")
+    if way not in ("", "max", "min"):
+        raise ScenarioError(f"{item!r}: the direction is max or min, not {way!r}",
+                            source="--objective")
+    return Objective(metric, "maximize" if way == "max" else "minimize")
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """``STAT(METRIC) OP BOUND`` or ``fraction(METRIC CMP VALUE) OP BOUND``.
+
+    Its Optuna value is ``lhs - bound`` for ``<=``/``<`` and ``bound - lhs`` for
+    ``>=``/``>``: feasible when <= 0 (the strict and the non-strict forms differ only
+    on the boundary).
+    """
+
+    text: str
+    statistic: str  # a key of STATISTICS, or "fraction"
+    metric: str
+    op: str
+    bound: float
+    inner_op: str = ""
+    inner_value: float = 0.0
+
+    def lhs(self, values: np.ndarray) -> float:
+        """The left-hand side over the realisations' values of the metric."""
+        if self.statistic == "fraction":
+            return float(np.mean(_COMPARE[self.inner_op](values, self.inner_value)))
+        return STATISTICS[self.statistic](values)
+
+    def violation(self, values: np.ndarray) -> float:
+        """<= 0 when the constraint holds."""
+        lhs = self.lhs(values)
+        return lhs - self.bound if self.op in ("<=", "<") else self.bound - lhs
+
+
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_CONSTRAINT = re.compile(
+    rf"^\s*(?P<stat>[a-z0-9]+)\s*\(\s*(?P<metric>[a-z_][a-z0-9_]*)\s*"
+    rf"(?:(?P<iop><=|>=|<|>)\s*(?P<ival>{_NUM})\s*)?\)\s*(?P<op><=|>=|<|>)\s*"
+    rf"(?P<bound>{_NUM})\s*$")
+
+
+def parse_constraint(text: str) -> Constraint:
+    """Parse one ``--constraint`` (see :class:`Constraint`)."""
+    m = _CONSTRAINT.match(text)
+    if m is None:
+        raise ScenarioError(f"{text!r} is not STAT(METRIC) OP NUMBER or fraction(METRIC CMP "
+                            "NUMBER) OP NUMBER (e.g. 'q95(max_abs_control) <= 5', "
+                            "'fraction(attenuation_db > 0) >= 0.95')", source="--constraint")
+    stat = m["stat"]
+    if stat == "fraction":
+        if m["iop"] is None:
+            raise ScenarioError(f"{text!r}: fraction takes a comparison, e.g. "
+                                "fraction(attenuation_db > 0)", source="--constraint")
+        return Constraint(text.strip(), stat, m["metric"], m["op"], float(m["bound"]),
+                          m["iop"], float(m["ival"]))
+    if stat not in STATISTICS:
+        raise ScenarioError(f"{text!r}: {stat!r} is not one of fraction, "
+                            f"{', '.join(STATISTICS)}", source="--constraint")
+    if m["iop"] is not None:
+        raise ScenarioError(f"{text!r}: only fraction(...) takes a comparison inside",
+                            source="--constraint")
+    return Constraint(text.strip(), stat, m["metric"], m["op"], float(m["bound"]))
+
+
+@dataclass
+class TunePlan:
+    """A validated study: the scenario, what is tuned, how it is judged, the seeds."""
+
+    source: str
+    raw: dict
+    text: str | None
+    overrides: list[str]
+    params: list[Param]
+    objectives: list[Objective]
+    statistic: str
+    constraints: list[Constraint]
+    seeds: list[int]
+    validation_seeds: list[int]
+    metrics: tuple[str, ...] = ()
+
+    def point_overrides(self, values: dict) -> list[str]:
+        """The ``--set`` items, then the candidate's values, as ``KEY=JSON`` overrides."""
+        return self.overrides + [f"{k}={json.dumps(v)}" for k, v in values.items()]
+
+    @property
+    def directions(self) -> list[str]:
+        """Optuna's directions, one per objective."""
+        return [o.direction for o in self.objectives]
+
+
+def plan_tune(path, params: Sequence[str], objectives: Sequence[str], statistic: str = "mean",
+              constraints: Sequence[str] = (), overrides: Sequence[str] | None = None,
+              n_seeds: int = 16, seed: int | None = None,
+              validation_seeds: int | None = None) -> TunePlan:
+    """Parse and check everything before any trial runs.
+
+    The scenario with every parameter at its low end (first choice) must be a valid
+    scenario, and the objectives and constraints must name metrics of its runs.
+
+    Raises
+    ------
+    ScenarioError
+        One line naming the option (``--param``, ``--objective``, ...) or the scenario key.
+    """
+    from smartbeam_cli.scenario import read_scenario_file, scenario_from_dict
+    from smartbeam_cli.sweep import realisation_seeds, simulate_points
+
+    parsed = [parse_param(p) for p in params]
+    if not parsed:
+        raise ScenarioError("give at least one --param KEY=LOW:HIGH", source="tune")
+    keys = [p.key for p in parsed]
+    for k in keys:
+        if keys.count(k) > 1:
+            raise ScenarioError("tuned twice", source="--param", key=k)
+    objs = [parse_objective(o) for o in objectives]
+    if not objs:
+        raise ScenarioError("give at least one --objective METRIC[:max|:min]", source="tune")
+    if len({o.metric for o in objs}) < len(objs):
+        raise ScenarioError("the same metric twice", source="--objective")
+    if statistic not in STATISTICS:
+        raise ScenarioError(f"{statistic!r} is not one of {', '.join(STATISTICS)}",
+                            source="--statistic")
+    cons = [parse_constraint(c) for c in constraints]
+    if not 2 <= n_seeds <= 100_000:
+        raise ScenarioError(f"must be from 2 to 100000, got {n_seeds}", source="--seeds")
+    n_val = 4 * n_seeds if validation_seeds is None else validation_seeds
+    if not 2 <= n_val <= 100_000:
+        raise ScenarioError(f"must be from 2 to 100000, got {n_val}",
+                            source="--validation-seeds")
+    raw, text = read_scenario_file(path)
+    source = str(path)
+    base = scenario_from_dict(raw, source=source, overrides=list(overrides or []), text=text)
+    all_seeds = realisation_seeds(base.seed if seed is None else seed, n_seeds + n_val)
+    plan = TunePlan(source, raw, text, list(overrides or []), parsed, objs, statistic, cons,
+                    all_seeds[:n_seeds], all_seeds[n_seeds:])
+    # A range may reach values the scenario refuses (those candidates are failed trials),
+    # but each key must take some value of its range: else it is a typo, or out of reach.
+    valid = None
+    for p in parsed:
+        first_error = None
+        for corner in ("low", "high"):
+            try:
+                scenario_from_dict(raw, source=source, overrides=plan.point_overrides(
+                    {p.key: _corner(p, corner)}), text=text, origins={p.key: "--param"})
+                break
+            except ScenarioError as exc:
+                first_error = first_error or exc
+        else:
+            raise first_error.located(source=source)
+    for corner in ("low", "high"):
+        values = {p.key: _corner(p, corner) for p in parsed}
+        try:
+            scenario_from_dict(raw, source=source, overrides=plan.point_overrides(values),
+                               text=text)
+            valid = values
+            break
+        except ScenarioError:
+            continue
+    if valid is None:
+        valid = _scenario_values(plan)
+    if valid is None:
+        raise ScenarioError("neither the low nor the high ends of the ranges, nor the "
+                            "scenario's own values, make a valid scenario", source="--param")
+    # One run of a valid candidate names the metrics a run of this scenario has.
+    table = simulate_points(source, raw, text, [plan.point_overrides(valid)], [0],
+                            plan.seeds[:1])
+    plan.metrics = tuple(c for c in table.columns
+                         if c not in ("point", "realisation", "seed", "status", "message"))
+    for what, names in (("--objective", [o.metric for o in objs]),
+                        ("--constraint", [c.metric for c in cons])):
+        for name in names:
+            if name not in plan.metrics:
+                raise ScenarioError(f"{name!r} is not a metric of this scenario's runs (one of "
+                                    f"{', '.join(plan.metrics)})", source=what)
+    return plan
+
+
+def _corner(p: Param, which: str):
+    if p.kind == "categorical":
+        return p.choices[0] if which == "low" else p.choices[-1]
+    value = p.low if which == "low" else p.high
+    return int(value) if p.kind == "int" else value
+
+
+@dataclass
+class Evaluation:
+    """One candidate over the realisations: its objectives, constraints, or why it failed."""
+
+    values: list[float] | None
+    violations: list[float]
+    reason: str | None
+    statistics: dict[str, float] = field(default_factory=dict)
+
+
+def evaluate(plan: TunePlan, candidates: list[dict], seeds: list[int]) -> list[Evaluation]:
+    """Simulate every candidate on ``seeds`` in one batch and judge it by the plan."""
+    from smartbeam_cli.sweep import simulate_points
+
+    table = simulate_points(plan.source, plan.raw, plan.text,
+                            [plan.point_overrides(c) for c in candidates],
+                            list(range(len(candidates))), list(seeds))
+    out = []
+    for j in range(len(candidates)):
+        rows = table[table.point == j]
+        bad = rows[rows.status != "ok"]
+        if len(bad):
+            reason = str(bad.message.iloc[0])
+            out.append(Evaluation(None, [], f"{len(bad)} of {len(rows)} runs failed: {reason}"))
+            continue
+        values, stats = [], {}
+        for o in plan.objectives:
+            v = rows[o.metric].to_numpy(float)
+            if not np.all(np.isfinite(v)):
+                values = None
+                break
+            stats[o.metric] = STATISTICS[plan.statistic](v)
+            values.append(stats[o.metric])
+        if values is None:
+            out.append(Evaluation(None, [], "an objective's metric is not finite (NaN) in "
+                                  "these runs"))
+            continue
+        violations = [c.violation(rows[c.metric].to_numpy(float)) for c in plan.constraints]
+        out.append(Evaluation(values, violations, None, stats))
+    return out
+
+
+def make_sampler(name: str, plan: TunePlan, seed: int):
+    """The Optuna sampler ``name`` (TPE by default), seeded."""
+    import optuna
+
+    # Constraints reach the samplers through each trial (Trial.set_constraint, Optuna 5).
+    if name == "tpe":
+        return optuna.samplers.TPESampler(seed=seed, multivariate=True, constant_liar=True)
+    if name == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    if name == "nsga2":
+        return optuna.samplers.NSGAIISampler(seed=seed)
+    if name == "cmaes":
+        if len(plan.objectives) > 1 or any(p.kind == "categorical" for p in plan.params):
+            raise ScenarioError("CMA-ES takes one objective and numeric parameters only "
+                                "(use tpe or nsga2)", source="--sampler")
+        try:
+            import cmaes  # noqa: F401 - Optuna's CMA-ES needs it
+        except ImportError:
+            raise ScenarioError("CMA-ES needs the package cmaes (pip install cmaes)",
+                                source="--sampler") from None
+        return optuna.samplers.CmaEsSampler(seed=seed)
+    if name == "grid":
+        space = {}
+        for p in plan.params:
+            if p.kind == "float":
+                raise ScenarioError(f"{p.key}: the grid sampler takes choices (V1,V2,...) or "
+                                    "integer ranges, not a continuous range", source="--sampler")
+            space[p.key] = (list(p.choices) if p.kind == "categorical"
+                            else list(range(int(p.low), int(p.high) + 1)))
+        return optuna.samplers.GridSampler(space, seed=seed)
+    raise ScenarioError(f"{name!r} is not one of {', '.join(SAMPLERS)}", source="--sampler")
+
+
+@dataclass
+class TuneOutcome:
+    """What a study found: every trial, the best (or the front), validated."""
+
+    trials: pd.DataFrame
+    best: list[dict]
+    n_complete: int
+    seconds: float
+    optimiser_seconds: float
+
+
+def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
+              sampler: str = "tpe", seed: int = 0, batch: int = 8, resume: bool = False,
+              progress: Callable[[int, int, float | None], None] | None = None) -> TuneOutcome:
+    """Run (or, with ``resume``, continue) the study to ``n_trials`` finished trials.
+
+    Each round asks Optuna for up to ``batch`` candidates, evaluates them in one batch
+    and tells every result. Trials left running by a killed process are marked failed
+    on resume. ``progress(done, total, best)`` is called after each round.
+
+    Raises
+    ------
+    ScenarioError
+        The storage holds a study of this name and ``resume`` is off, or a different
+        study (another scenario, parameters or objectives) and ``resume`` is on.
+    """
+    import optuna
+    from optuna.trial import TrialState
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    fingerprint = _fingerprint(plan, sampler, seed)
+    existing = [s.study_name for s in optuna.study.get_all_study_summaries(storage)]
+    if study_name in existing and not resume:
+        raise ScenarioError(f"holds a study {study_name!r} already; pass --resume to continue "
+                            "it, or choose another --out or --storage", source=storage)
+    if resume and study_name not in existing:
+        raise ScenarioError(f"holds no study {study_name!r} to resume", source=storage)
+    study = optuna.create_study(storage=storage, study_name=study_name,
+                                sampler=make_sampler(sampler, plan, seed),
+                                directions=plan.directions, load_if_exists=resume)
+    if resume:
+        if study.user_attrs.get("fingerprint") != fingerprint:
+            raise ScenarioError("holds a study of another scenario, parameters, objectives, "
+                                "seeds or sampler; --resume needs the same command",
+                                source=storage)
+        for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+            study.tell(t.number, state=TrialState.FAIL)  # in flight when a process died
+    else:
+        study.set_user_attr("fingerprint", fingerprint)
+        study.set_user_attr("plan", _plan_doc(plan))
+        default = _scenario_values(plan)
+        if default is not None:
+            study.enqueue_trial(default, user_attrs={"enqueued": "the scenario's own values"})
+    distributions = {p.key: p.distribution() for p in plan.params}
+    started = time.perf_counter()
+    optimiser = 0.0
+
+    def finished() -> int:
+        return len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,
+                                                           TrialState.FAIL)))
+
+    done = finished()
+    while done < n_trials:
+        t0 = time.perf_counter()
+        asked = [study.ask(distributions) for _ in range(min(batch, n_trials - done))]
+        optimiser += time.perf_counter() - t0
+        candidates = [dict(t.params) for t in asked]
+        t1 = time.perf_counter()
+        results = evaluate(plan, candidates, plan.seeds)
+        seconds = (time.perf_counter() - t1) / len(asked)
+        t0 = time.perf_counter()
+        for trial, res in zip(asked, results, strict=True):
+            trial.set_user_attr("seconds", seconds)
+            if res.values is None:
+                trial.set_user_attr("reason", res.reason)
+                study.tell(trial, state=TrialState.FAIL)
+            else:
+                trial.set_user_attr("constraints", res.violations)
+                for i, v in enumerate(res.violations):
+                    trial.set_constraint(str(i), v)
+                study.tell(trial, res.values)
+        optimiser += time.perf_counter() - t0
+        done = finished()
+        if progress is not None:
+            progress(done, n_trials, _best_value(study, plan))
+    table = trials_table(study, plan)
+    best = _best_trials(study, plan)
+    for b in best:
+        b["validation"] = validate(plan, b["params"])
+    return TuneOutcome(table, best, int((table.state == "COMPLETE").sum()),
+                       time.perf_counter() - started, optimiser)
+
+
+def _fingerprint(plan: TunePlan, sampler: str, seed: int) -> str:
+    import hashlib
+
+    from smartbeam_cli import __version__
+
+    spec = {"raw": plan.raw, "plan": _plan_doc(plan), "sampler": sampler, "seed": seed,
+            "version": __version__}
+    return hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _plan_doc(plan: TunePlan) -> dict:
+    return {"scenario": plan.source, "overrides": plan.overrides,
+            "params": [p.__dict__ | {"choices": list(p.choices)} for p in plan.params],
+            "objectives": [o.__dict__ for o in plan.objectives], "statistic": plan.statistic,
+            "constraints": [c.text for c in plan.constraints], "seeds": plan.seeds,
+            "validation_seeds": plan.validation_seeds}
+
+
+def _scenario_values(plan: TunePlan) -> dict | None:
+    """The scenario's own values of the tuned keys, if every one is inside its range."""
+    from smartbeam_cli.scenario import scenario_from_dict
+
+    sc = scenario_from_dict(plan.raw, source=plan.source, overrides=plan.overrides,
+                            text=plan.text).model_dump(mode="json")
+    values = {}
+    for p in plan.params:
+        node = sc
+        for part in p.key.split("."):
+            if isinstance(node, list) and part.isdigit() and int(part) < len(node):
+                node = node[int(part)]
+            elif isinstance(node, dict) and part in node:
+                node = node[part]
+            else:
+                return None
+        if p.kind == "categorical":
+            if node not in p.choices:
+                return None
+        elif not (isinstance(node, (int, float)) and not isinstance(node, bool)
+                  and p.low <= node <= p.high) or (p.kind == "int" and node != int(node)):
+            return None
+        values[p.key] = int(node) if p.kind == "int" else node
+    return values
+
+
+def _feasible(trial) -> bool:
+    return all(v <= 0 for v in trial.user_attrs.get("constraints", []))
+
+
+def _best_value(study, plan: TunePlan) -> float | None:
+    if len(plan.objectives) > 1:
+        return None
+    from optuna.trial import TrialState
+
+    done = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+            if _feasible(t)]
+    if not done:
+        return None
+    pick = max if plan.objectives[0].direction == "maximize" else min
+    return pick(t.values[0] for t in done)
+
+
+def _best_trials(study, plan: TunePlan) -> list[dict]:
+    """The best feasible trial (one objective) or the feasible Pareto front."""
+    from optuna.trial import TrialState
+
+    done = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+            if _feasible(t)]
+    if not done:
+        return []
+    signs = np.array([-1.0 if o.direction == "maximize" else 1.0 for o in plan.objectives])
+    costs = np.array([t.values for t in done]) * signs
+    if len(plan.objectives) == 1:
+        keep = [int(np.argmin(costs[:, 0]))]
+    else:
+        keep = [i for i in range(len(done)) if not np.any(
+            np.all(costs <= costs[i], axis=1) & np.any(costs < costs[i], axis=1))]
+    return [{"number": done[i].number, "params": dict(done[i].params),
+             "search": dict(zip((o.metric for o in plan.objectives), done[i].values,
+                                strict=True))} for i in keep]
+
+
+def validate(plan: TunePlan, params: dict) -> dict:
+    """The candidate on the validation seeds, which the search never saw.
+
+    Each objective's statistic and the mean with its 95 % Student-t interval, each
+    constraint's left-hand side; or why the candidate failed there.
+    """
+    from smartbeam_cli.stats import mean_ci
+    from smartbeam_cli.sweep import simulate_points
+
+    table = simulate_points(plan.source, plan.raw, plan.text, [plan.point_overrides(params)],
+                            [0], plan.validation_seeds)
+    bad = table[table.status != "ok"]
+    if len(bad):
+        return {"realisations": len(table),
+                "failed": f"{len(bad)} of {len(table)} runs failed: {bad.message.iloc[0]}"}
+    out: dict = {"realisations": len(table)}
+    for o in plan.objectives:
+        v = table[o.metric].to_numpy(float)
+        ci = mean_ci(v)
+        out[o.metric] = {plan.statistic: STATISTICS[plan.statistic](v), "mean": ci.mean,
+                         "ci_low": ci.low, "ci_high": ci.high}
+    for c in plan.constraints:
+        out.setdefault("constraints", {})[c.text] = c.lhs(table[c.metric].to_numpy(float))
+    return out
+
+
+def trials_table(study, plan: TunePlan) -> pd.DataFrame:
+    """One row per trial: number, state, parameters, objectives, constraints, reason, s."""
+    rows = []
+    for t in study.get_trials(deepcopy=False):
+        row = {"trial": t.number, "state": t.state.name}
+        for p in plan.params:
+            row[p.key] = t.params.get(p.key)
+        for j, o in enumerate(plan.objectives):
+            row[f"{plan.statistic}_{o.metric}"] = t.values[j] if t.values else np.nan
+        for c, v in zip(plan.constraints, t.user_attrs.get("constraints", [np.nan] * len(
+                plan.constraints)), strict=True):
+            row[f"constraint: {c.text}"] = c.bound + v if c.op in ("<=", "<") else c.bound - v
+        row["feasible"] = t.state.name == "COMPLETE" and _feasible(t)
+        row["reason"] = t.user_attrs.get("reason", "")
+        row["seconds"] = t.user_attrs.get("seconds", np.nan)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def tuned_yaml(plan: TunePlan, best: dict, command: str) -> str:
+    """The scenario with the best parameters written in, and a comment on what was tuned."""
+    import copy
+
+    import yaml
+
+    from smartbeam_cli.scenario import apply_override
+
+    raw = copy.deepcopy(plan.raw)
+    for item in plan.point_overrides(best["params"]):
+        apply_override(raw, item, plan.source)
+    raw["name"] = f"{raw.get('name', 'scenario')}_tuned"[:100]
+    lines = [f"# Tuned by smartbeam: {command}",
+             f"# from {plan.source}; trial {best['number']} of the study."]
+    for k, v in best["params"].items():
+        lines.append(f"#   {k} = {v}")
+    val = best.get("validation", {})
+    for o in plan.objectives:
+        if o.metric in val:
+            v = val[o.metric]
+            lines.append(f"# {o.metric}: {plan.statistic} {v[plan.statistic]:.6g} over "
+                         f"{val['realisations']} fresh realisations (mean {v['mean']:.6g}, "
+                         f"95 % interval {v['ci_low']:.6g} to {v['ci_high']:.6g}); search "
+                         f"{best['search'][o.metric]:.6g} over {len(plan.seeds)}.")
+    return "\n".join(lines) + "\n" + yaml.safe_dump(raw, sort_keys=False)
+
+
+__all__ = ["Constraint", "Objective", "Param", "SmartbeamError", "TuneOutcome", "TunePlan",
+           "evaluate", "parse_constraint", "parse_objective", "parse_param", "plan_tune",
+           "run_study", "trials_table", "tuned_yaml", "validate"]

@@ -1,0 +1,236 @@
+"""smartbeam tune: the study against a dense sweep, reruns of its result, failures, input."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from smartbeam_cli.batch import simulate_batch
+from smartbeam_cli.cli import app
+from smartbeam_cli.errors import ScenarioError
+from smartbeam_cli.experiment import build, case
+from smartbeam_cli.scenario import load_scenario
+from smartbeam_cli.sweep import realisation_seeds
+from smartbeam_cli.tune import parse_constraint, parse_param, plan_tune, run_study
+
+from .conftest import SCENARIOS
+
+MAIN = SCENARIOS / "fused_hosm.yaml"
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(app, ["tune", *map(str, args)], env={"COLUMNS": "200"})
+
+
+def mean_output_ise(lam: float, seeds) -> float:
+    """The objective computed without tune: the batch engine on the overridden scenario."""
+    c = case(build(load_scenario(MAIN, [f"observer.lam={lam!r}"])))
+    result = simulate_batch([c], seeds)
+    return float(np.mean(result.metrics[:, result.names.index("output_ise")]))
+
+
+def test_tune_finds_the_dense_sweeps_optimum_in_far_fewer_evaluations(tmp_path):
+    """One parameter, the HOSM's lam over 2-200 (log): a 60-point sweep on the same 8
+    realisations, computed here through the batch engine, against a 20-trial study."""
+    plan = plan_tune(MAIN, ["observer.lam=2:200:log"], ["output_ise:min"], n_seeds=8, seed=3)
+    assert plan.seeds == realisation_seeds(3, 40)[:8]  # seeds as sweep derives them
+    assert set(plan.validation_seeds).isdisjoint(plan.seeds)
+    grid = np.geomspace(2, 200, 60)
+    sweep_best = min(mean_output_ise(float(v), plan.seeds) for v in grid)
+    out = run_study(plan, f"sqlite:///{tmp_path / 's.db'}", "s", 20, seed=1)
+    best = out.best[0]
+    assert out.n_complete == 20 and len(out.trials) == 20
+    assert best["search"]["output_ise"] <= 1.10 * sweep_best
+    # The reported search value is the objective recomputed independently, bit for bit.
+    assert best["search"]["output_ise"] == mean_output_ise(best["params"]["observer.lam"],
+                                                           plan.seeds)
+    # Validated on 32 fresh realisations: the mean and its interval, from those runs.
+    val = best["validation"]
+    assert val["realisations"] == 32
+    fresh = mean_output_ise(best["params"]["observer.lam"], plan.validation_seeds)
+    assert val["output_ise"]["mean"] == pytest.approx(fresh, rel=1e-12)
+    assert val["output_ise"]["ci_low"] < fresh < val["output_ise"]["ci_high"]
+
+
+def test_the_cli_writes_a_tuned_scenario_that_reruns_to_the_trials_objective(tmp_path):
+    out = tmp_path / "t"
+    res = invoke(MAIN, "--param", "observer.lam=5:40", "--param", "controller.q_tau=0.005:0.05",
+                 "--objective", "output_ise:min", "--seeds", "4", "--trials", "10",
+                 "--constraint", "max(max_abs_control) <= 6", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert {p.name for p in out.iterdir()} >= {"trials.csv", "trials.parquet", "best.json",
+                                               "tuned.yaml", "study.db"}
+    trials = pd.read_csv(out / "trials.csv")
+    assert len(trials) == 10 and set(trials.state) == {"COMPLETE"}
+    parquet = pd.read_parquet(out / "trials.parquet")
+    assert list(parquet.columns) == list(trials.columns) and len(parquet) == len(trials)
+    np.testing.assert_allclose(parquet.mean_output_ise, trials.mean_output_ise, rtol=1e-9)
+    # Trial 0 is the scenario's own values, when they lie in the ranges.
+    assert trials.loc[0, "observer.lam"] == 14 and trials.loc[0, "controller.q_tau"] == 0.01
+    doc = json.loads((out / "best.json").read_text())
+    best = doc["best"][0]
+    assert doc["seeds"] == realisation_seeds(1, 4 + 16)[:4]  # the scenario's seed: 1
+    row = trials[trials.trial == best["number"]].iloc[0]
+    feasible = trials[trials.feasible]
+    assert row.mean_output_ise == feasible.mean_output_ise.min()
+    assert row["constraint: max(max_abs_control) <= 6"] <= 6
+    # tuned.yaml runs as it is; swept on the search seeds (the batch engine, as tune) it
+    # gives the trial's value bit for bit, and `run` each seed to its engines' 1e-12.
+    lam = best["params"]["observer.lam"]
+    r = runner.invoke(app, ["sweep", str(out / "tuned.yaml"), "--grid", f"observer.lam={lam!r}",
+                            "--seeds", "4", "--out", str(tmp_path / "sw")])
+    assert r.exit_code == 0, r.output
+    swept = pd.read_parquet(tmp_path / "sw" / "sweep.parquet")  # exact floats
+    assert list(swept.seed) == doc["seeds"]
+    assert np.mean(swept.output_ise.to_numpy()) == best["search"]["output_ise"]
+    values = []
+    for s in doc["seeds"]:
+        r = runner.invoke(app, ["run", str(out / "tuned.yaml"), "--seed", str(s), "--out",
+                                str(tmp_path / "runs"), "--json"])
+        assert r.exit_code == 0, r.output
+        values.append(json.loads(r.stdout)["metrics"]["output_ise"])
+    assert np.mean(values) == pytest.approx(best["search"]["output_ise"], rel=1e-12)
+    exact = parquet[parquet.trial == best["number"]].mean_output_ise.iloc[0]
+    assert best["search"]["output_ise"] == exact
+    text = (out / "tuned.yaml").read_text()
+    assert text.startswith("# Tuned by smartbeam: smartbeam tune ")
+    assert load_scenario(out / "tuned.yaml").observer.lam == best["params"]["observer.lam"]
+
+
+def test_failed_candidates_are_failed_trials_with_their_reason(tmp_path):
+    """A22s must lie inside the unit circle: candidates above 1 fail, and say why."""
+    plan = plan_tune(MAIN, ["observer.A22s=0.5:1.5"], ["output_ise:min"], n_seeds=2)
+    out = run_study(plan, f"sqlite:///{tmp_path / 's.db'}", "s", 12, sampler="random", seed=4)
+    t = out.trials
+    failed = t[t.state == "FAIL"]
+    assert len(failed) and (failed["observer.A22s"] >= 1).all()
+    assert failed.reason.str.contains("inside the unit circle").all()
+    assert (t[t.state == "COMPLETE"]["observer.A22s"] < 1).all()
+    assert out.best[0]["params"]["observer.A22s"] < 1
+
+
+def test_two_objectives_give_a_pareto_front_of_non_dominated_trials(tmp_path):
+    out = tmp_path / "p"
+    res = invoke(MAIN, "--param", "observer.lam=5:40", "--param", "controller.q_tau=0.005:0.05",
+                 "--objective", "attenuation_db:max", "--objective", "max_abs_control:min",
+                 "--seeds", "3", "--trials", "16", "--sampler", "nsga2", "--out", out)
+    assert res.exit_code == 0, res.output
+    trials = pd.read_csv(out / "trials.csv")
+    front = pd.read_csv(out / "pareto.csv")
+    done = trials[trials.feasible]
+    att, ctrl = done.mean_attenuation_db.to_numpy(), done.mean_max_abs_control.to_numpy()
+    for _, p in front.iterrows():
+        a, c = p.search_attenuation_db, p.search_max_abs_control
+        dominated = (att >= a) & (ctrl <= c) & ((att > a) | (ctrl < c))
+        assert not dominated.any()
+    # Every non-dominated trial is on the front.
+    on_front = [i for i in range(len(done)) if not np.any(
+        (att >= att[i]) & (ctrl <= ctrl[i]) & ((att > att[i]) | (ctrl < ctrl[i])))]
+    assert sorted(front.trial) == sorted(done.trial.iloc[on_front])
+
+
+def test_resume_continues_the_study_and_a_second_study_is_refused(tmp_path):
+    out = tmp_path / "r"
+    args = [MAIN, "--param", "observer.lam=5:40", "--objective", "output_ise:min",
+            "--seeds", "2", "--out", out]
+    assert invoke(*args, "--trials", "4").exit_code == 0
+    again = invoke(*args, "--trials", "6")
+    assert again.exit_code == 2 and "pass --resume" in again.stderr
+    resumed = invoke(*args, "--trials", "6", "--resume")
+    assert resumed.exit_code == 0, resumed.output
+    trials = pd.read_csv(out / "trials.csv")
+    assert list(trials.trial) == list(range(6))
+    other = invoke(MAIN, "--param", "observer.lam=5:50", "--objective", "output_ise:min",
+                   "--seeds", "2", "--out", out, "--trials", "8", "--resume")
+    assert other.exit_code == 2 and "--resume needs the same command" in other.stderr
+
+
+def test_the_same_seed_gives_the_same_study(tmp_path):
+    plan = plan_tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], n_seeds=2)
+    a, b = (run_study(plan, f"sqlite:///{tmp_path / f'{n}.db'}", "s", 9, seed=7).trials
+            for n in "ab")
+    pd.testing.assert_frame_equal(a.drop(columns="seconds"), b.drop(columns="seconds"))
+
+
+@pytest.mark.parametrize(("option", "value", "words"), [
+    ("--param", "observer.lam=40:5", "LOW must be below HIGH"),
+    ("--param", "observer.lam=1:nan", "not finite"),
+    ("--param", "observer.lam=-1:5:log", "LOW > 0"),
+    ("--param", "observer..lam=1:5", "not a dotted scenario key"),
+    ("--param", "observer.lamda=1:5", "lamda"),
+    ("--param", "observer.lam=int:1.5:4", "whole numbers"),
+    ("--param", "observer.kind=hosm", "at least two different choices"),
+    ("--objective", "output_ise:maximum", "max or min"),
+    ("--objective", "no_such_metric", "is not a metric of this scenario's runs"),
+    ("--constraint", "max_abs_control <= 5", "STAT(METRIC) OP NUMBER"),
+    ("--constraint", "p99(max_abs_control) <= 5", "is not one of fraction"),
+    ("--constraint", "fraction(attenuation_db) >= 0.9", "takes a comparison"),
+    ("--constraint", "mean(nope) <= 1", "is not a metric"),
+    ("--sampler", "bayes", "is not one of tpe"),
+    ("--statistic", "mode", "is not one of mean"),
+])
+def test_bad_input_is_one_line_exit_2_and_nothing_written(tmp_path, option, value, words):
+    args = {"--param": ["--param", "observer.lam=5:40"], "--objective": ["--objective",
+                                                                         "output_ise:min"]}
+    args[option] = [option, value]
+    out = tmp_path / "o"
+    res = invoke(MAIN, *sum(args.values(), []), "--seeds", "2", "--trials", "2", "--out", out)
+    assert res.exit_code == 2, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], lines
+    assert "Traceback" not in res.output and not out.exists()
+
+
+def test_the_grid_sampler_refuses_a_continuous_range():
+    plan = plan_tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], n_seeds=2)
+    from smartbeam_cli.tune import make_sampler
+
+    with pytest.raises(ScenarioError, match="grid sampler takes choices"):
+        make_sampler("grid", plan, 0)
+
+
+def test_the_constraint_language():
+    c = parse_constraint("fraction(attenuation_db > 0) >= 0.95")
+    v = np.array([1.0, -1.0, 2.0, 3.0])
+    assert c.lhs(v) == 0.75 and c.violation(v) == pytest.approx(0.2)
+    q = parse_constraint("q95(max_abs_control) <= 5")
+    assert q.lhs(v) == pytest.approx(np.quantile(v, 0.95)) and q.violation(v) < 0
+    assert parse_constraint("std(output_ise) < 1e-3").bound == 1e-3
+    p = parse_param("observer.poles=0.1,0.2")
+    assert p.kind == "categorical" and p.choices == (0.1, 0.2)
+    assert parse_param("loop.delay=int:0:3").kind == "int"
+
+
+def test_ctrl_c_ends_tune_with_130_and_the_study_resumes(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "c"
+    args = ["tune", str(MAIN), "--param", "observer.lam=5:40", "--objective", "output_ise:min",
+            "--seeds", "2", "--batch", "2", "--out", str(out)]
+    code = "import sys; from smartbeam_cli.cli import main; sys.argv[0] = 'smartbeam'; main()"
+    proc = subprocess.Popen([sys.executable, "-c", code, *args, "--trials", "100000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "COLUMNS": "200"})
+    deadline = time.monotonic() + 120
+    while not (out / "study.db").exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(3)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err
+    assert "--resume continues the study" in err.strip().splitlines()[-1]
+    import optuna
+
+    done = len(optuna.load_study(study_name="smartbeam-fused_hosm",
+                                 storage=f"sqlite:///{out / 'study.db'}").trials)
+    res = invoke(MAIN, *args[2:], "--trials", str(done + 2), "--resume")
+    assert res.exit_code == 0, res.output
+    assert len(pd.read_csv(out / "trials.csv")) >= done + 2
