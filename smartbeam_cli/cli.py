@@ -163,6 +163,15 @@ def _load_rerun(path: Path, overrides: list[str] | None, force: bool = False):
         raise ScenarioError("provenance.scenario does not match its scenario_sha256 (the file "
                             "was edited); pass --force to rerun it anyway", source=source)
     files = recorded.get("drive_files") or {}
+    if not isinstance(files, dict) or not all(isinstance(k, str) and (v is None or isinstance(
+            v, str)) for k, v in files.items()):
+        raise ScenarioError("provenance.drive_files must map each drive file to its SHA-256",
+                            source=source)
+    if "run_sha256" not in recorded and not force:
+        # Removing the field must not be a way past the check of the seed and the engine.
+        raise ScenarioError("provenance has no run_sha256 to check its seed, engine and drive "
+                            "files against (it was removed); pass --force to rerun it anyway",
+                            source=source)
     expected = run_sha256(recorded.get("scenario_sha256", ""), seed, engine, files)
     if "run_sha256" in recorded and recorded["run_sha256"] != expected and not force:
         raise ScenarioError("provenance.seed, engine or drive_files do not match its run_sha256 "

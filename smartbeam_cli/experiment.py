@@ -691,6 +691,7 @@ def warnings(experiment: Experiment, metrics: dict | None = None) -> list[str]:
             else:
                 out.append(f"{check['block']}: {check['name']} not met (value "
                            f"{check['value']:.4g}); sufficient condition only")
+    out += _timing_warnings(experiment)
     if metrics is not None and not experiment.loop.actuation.limited:
         from smartbeam_cli.actuator import max_abs_warning
 
@@ -698,6 +699,24 @@ def warnings(experiment: Experiment, metrics: dict | None = None) -> list[str]:
         text = max_abs_warning(float("nan") if peak is None else peak)
         if text:
             out.append(f"controller: {text}")
+    return out
+
+
+def _timing_warnings(experiment: Experiment) -> list[str]:
+    """Faults and a delay that the run is too short to see: they change nothing."""
+    sc = experiment.scenario
+    N = len(experiment.disturbance)
+    end = N * sc.plant.tau
+    out = []
+    for i, sensor in enumerate(sc.sensors):
+        for j, fault in enumerate(sensor.faults or []):
+            if fault.start >= end:
+                out.append(f"sensors.{i}.faults.{j}: starts at {fault.start:g} s, at or after "
+                           f"the run's end ({end:g} s): it changes nothing")
+    delay = sc.loop.delay if sc.loop is not None else 0
+    if delay >= N > 0:
+        out.append(f"loop.delay: {delay} samples is as long as the run ({N} samples) or "
+                   "longer: the control never reaches the plant")
     return out
 
 

@@ -622,14 +622,21 @@ class _StrictLoader(yaml.SafeLoader):
     """PyYAML's safe loader, refusing a key given twice in one mapping (the last would win)."""
 
 
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
 def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode):
     seen: dict = {}
     for key_node, _ in node.value:
+        if key_node.tag == _MERGE_TAG:
+            continue  # a merge key (<<: *base), YAML 1.1: flatten_mapping below merges it
         key = loader.construct_object(key_node, deep=True)
         try:
             first = seen.get(key)
-        except TypeError:  # an unhashable key: the base constructor reports it
-            first = None
+        except TypeError:
+            raise yaml.constructor.ConstructorError(
+                None, None, "a list or a mapping cannot be a key (keys are names)",
+                key_node.start_mark) from None
         if first is not None:
             raise yaml.constructor.ConstructorError(
                 None, None, f"duplicate key {key!r} (first given at line {first + 1})",
@@ -643,6 +650,17 @@ def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode):
 
 
 _StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def _refuse_set(loader: _StrictLoader, node: yaml.Node):
+    # A set has no order, and PyYAML would hand it on as one: an initial state or a list of
+    # poles would be silently reordered.
+    raise yaml.constructor.ConstructorError(
+        None, None, "a YAML set (!!set) has no order and is no scenario value; write a list",
+        node.start_mark)
+
+
+_StrictLoader.add_constructor("tag:yaml.org,2002:set", _refuse_set)
 
 
 def parse_yaml(text: str, source: str):

@@ -174,6 +174,9 @@ class SweepPlan:
     axes: list[Axis]
     seeds: list[int]
     points: list[dict] = field(default_factory=list)
+    #: SHA-256 of every drive file a point reads (path -> digest): part of the fingerprint,
+    #: so that a journal of runs on an older file is never merged with runs on the new one.
+    drives: dict = field(default_factory=dict)
 
     @property
     def n_runs(self) -> int:
@@ -188,7 +191,7 @@ class SweepPlan:
         """Hash of what determines the numbers, to refuse resuming a different sweep."""
         spec = {"raw": self.raw, "overrides": self.overrides,
                 "axes": [[a.key, list(a.values)] for a in self.axes], "seeds": self.seeds,
-                "version": __version__}
+                "version": __version__, **({"drives": self.drives} if self.drives else {})}
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
 
 
@@ -235,11 +238,16 @@ def plan_sweep(path: str | Path, grid: Sequence[str], overrides: Sequence[str] |
     for values in np.ndindex(*(len(a.values) for a in axes)):
         point = {a.key: a.values[i] for a, i in zip(axes, values, strict=True)}
         try:
-            scenario_from_dict(raw, source=source, overrides=plan.point_overrides(point),
-                               text=text, origins=dict.fromkeys(point, "--grid"))
+            sc = scenario_from_dict(raw, source=source, overrides=plan.point_overrides(point),
+                                    text=text, origins=dict.fromkeys(point, "--grid"))
         except ScenarioError as exc:
             where = ", ".join(f"{k}={v}" for k, v in point.items())
             raise ScenarioError(f"at grid point {where}: {exc.reason}", source=source) from None
+        for seg in sc.excitation:
+            if seg.kind == "file" and seg.path not in plan.drives:
+                from smartbeam_cli.experiment import drive_file_digests
+
+                plan.drives.update(drive_file_digests(sc))
         plan.points.append(point)
     return plan
 
@@ -526,8 +534,9 @@ def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
                             "continue it, or choose another --out", source=str(out))
     if resume and previous is not None:
         if previous.get("fingerprint") != journal.fingerprint:
-            raise ScenarioError("holds an unfinished sweep of another scenario, grid or seeds; "
-                                "--resume needs the same command", source=str(out))
+            raise ScenarioError("holds an unfinished sweep of another scenario, grid, seeds or "
+                                "drive-file content; --resume needs the same command and "
+                                "files", source=str(out))
         finished = journal.done()
     else:
         journal.start()

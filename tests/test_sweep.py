@@ -183,7 +183,7 @@ def test_interrupted_sweep_resumes_without_recomputing_or_losing(tmp_path, monke
     r, _ = sweep_cli(tmp_path / "cut", *args)  # without --resume: refused, nothing lost
     assert r.exit_code == 2 and "unfinished sweep (1 of 3 tasks done)" in r.output
     r, _ = sweep_cli(tmp_path / "cut", "--grid", "observer.lam=1,2", "--resume")
-    assert r.exit_code == 2 and "another scenario, grid or seeds" in r.output
+    assert r.exit_code == 2 and "another scenario, grid, seeds or drive-file content" in r.output
 
     calls.clear()
     monkeypatch.setattr(sweep_mod, "simulate_points", lambda *a: calls.append(a[4]) or real(*a))

@@ -1,0 +1,100 @@
+"""Issue 24's silent wrong results: each is now refused or said (one line each)."""
+
+import json
+
+import yaml
+from typer.testing import CliRunner
+
+from smartbeam_cli.cli import app
+
+from .conftest import SCENARIOS
+
+MAIN = SCENARIOS / "fused_hosm.yaml"
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args], env={"COLUMNS": "200"})
+
+
+def drive_scenario(tmp_path, values):
+    (tmp_path / "drive.csv").write_text("t,v\n" + "".join(f"{i * 0.5},{v}\n"
+                                                           for i, v in enumerate(values)))
+    raw = yaml.safe_load(MAIN.read_text())
+    raw["excitation"] = [{"kind": "file", "path": "drive.csv", "column": "v",
+                          "time_column": "t"}]
+    (tmp_path / "case.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    return tmp_path / "case.yaml"
+
+
+def test_sweep_resume_refuses_a_journal_made_with_another_drive_file(tmp_path, monkeypatch):
+    import smartbeam_cli.sweep as sweep
+
+    case = drive_scenario(tmp_path, [0, 0.1, -0.1, 0.05, 0])
+    out = tmp_path / "sw"
+    args = ["sweep", case, "--grid", "observer.lam=10,14,18", "--seeds", "2", "--out", out]
+    real, calls = sweep._Journal.save, []
+
+    def save_then_stop(self, task, frame):
+        real(self, task, frame)
+        calls.append(task)
+        raise KeyboardInterrupt  # the first task is journaled, then Ctrl-C
+
+    monkeypatch.setattr(sweep, "_tasks", lambda plan: [[i] for i in range(len(plan.points))])
+    monkeypatch.setattr(sweep._Journal, "save", save_then_stop)
+    assert invoke(*args).exit_code == 130
+    monkeypatch.setattr(sweep._Journal, "save", real)
+    drive_scenario(tmp_path, [0, 0.2, -0.2, 0.05, 0])  # the drive file changed
+    res = invoke(*args, "--resume")
+    assert res.exit_code == 2 and "drive-file content" in res.stderr, res.output
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert not (out / "sweep.csv").exists()
+    drive_scenario(tmp_path, [0, 0.1, -0.1, 0.05, 0])  # back as it was: resumes
+    assert invoke(*args, "--resume").exit_code == 0
+
+
+def test_run_from_refuses_a_provenance_whose_run_sha256_was_removed(tmp_path):
+    assert invoke("run", MAIN, "--out", tmp_path).exit_code == 0
+    doc_path = tmp_path / "fused_hosm" / "metrics.json"
+    doc = json.loads(doc_path.read_text())
+    del doc["provenance"]["run_sha256"]
+    doc["provenance"]["seed"] = 12345
+    edited = tmp_path / "edited.json"
+    edited.write_text(json.dumps(doc))
+    res = invoke("run", "--from", edited, "--out", tmp_path / "again")
+    assert res.exit_code == 2 and "no run_sha256" in res.stderr, res.output
+    assert not (tmp_path / "again").exists()
+    forced = invoke("run", "--from", edited, "--out", tmp_path / "again", "--force")
+    assert forced.exit_code == 0, forced.output
+
+
+def test_a_fault_after_the_end_and_a_delay_longer_than_the_run_are_said(tmp_path):
+    res = invoke("run", MAIN, "--out", tmp_path, "--set",
+                 "sensors.0.faults=[{kind: bias, start: 1000, duration: 1, value: 0.1}]")
+    assert res.exit_code == 0, res.output
+    assert "sensors.0.faults.0: starts at 1000 s, at or after the run's end" in res.stderr
+    res = invoke("run", MAIN, "--out", tmp_path, "--set", "excitation.0.duration=1",
+                 "--set", "excitation.1.duration=1", "--set", "loop.delay=500")
+    assert res.exit_code == 0, res.output
+    assert "loop.delay: 500 samples is as long as the run" in res.stderr
+    quiet = invoke("run", MAIN, "--out", tmp_path, "--set", "loop.delay=1")
+    assert "loop.delay" not in quiet.stderr
+
+
+def test_yaml_merge_keys_are_read_and_sets_and_list_keys_refused(tmp_path):
+    text = MAIN.read_text()
+    merged = text.replace("sensors:", "x-common: &noise {variance: 0.001}\nsensors:", 1)
+    (tmp_path / "m.yaml").write_text(merged)
+    raw = yaml.safe_load(merged)
+    assert "x-common" in raw  # an unknown key: validate says so, not "malformed YAML"
+    res = invoke("validate", tmp_path / "m.yaml")
+    assert "malformed YAML" not in res.output
+    from smartbeam_cli.scenario import parse_yaml
+
+    assert parse_yaml("a: &b {x: 1, y: 2}\nc: {<<: *b, y: 3}\n", "t")["c"] == {"x": 1, "y": 3}
+    for bad, words in (("plant:\n  x0: !!set {1, 2}\n", "a YAML set (!!set) has no order"),
+                       ("? [1, 2]\n: 3\n", "a list or a mapping cannot be a key")):
+        (tmp_path / "b.yaml").write_text(bad)
+        res = invoke("validate", tmp_path / "b.yaml")
+        assert res.exit_code == 2 and words in res.stderr, res.output
+        assert "Traceback" not in res.output and len(res.stderr.strip().splitlines()) == 1
