@@ -302,15 +302,22 @@ class FileSignal:
 
 
     def _span(self, t: np.ndarray, tau: float) -> int:
-        span = t[-1] - t[0]
-        return int(math.floor(span / tau + 1e-9)) + 1
+        span = (t[-1] - t[0]) / tau
+        if not math.isfinite(span) or span > 2**62:
+            return 2**62  # a time span too long to count: longer than any run (MAX_SAMPLES)
+        return int(math.floor(span + 1e-9)) + 1
 
     def samples(self, tau: float) -> int:
         """Number of samples at ``tau`` (reads the file when no duration is given)."""
         if self.duration is not None:
             return _whole_samples(self.duration, tau)
         t, _ = self._read()
-        return self._span(t, tau)
+        n = self._span(t, tau)
+        if n > MAX_SAMPLES:
+            raise DesignError(f"the time column spans {t[-1] - t[0]:.3g} s: more than the "
+                              f"limit of {MAX_SAMPLES:,} samples at tau = {tau:g} s (give the "
+                              "segment a duration to use its start)")
+        return n
 
     def signal(self, tau: float) -> np.ndarray:
         """The samples, V."""

@@ -424,7 +424,8 @@ def measure(case: LoopCase, method: str = "stepped-sine", fmin: float = 1.0,
     if method == "stepped-sine":
         longest = max(settle.values()) + _window(fmin, tau)
         if longest > MAX_RUN_SAMPLES:
-            raise DesignError(f"{fmin:g} Hz needs runs of {longest:,} samples (settling and "
+            shown = f"{longest:,}" if longest < 1e15 else f"{float(longest):.3g}"
+            raise DesignError(f"{fmin:g} Hz needs runs of {shown} samples (settling and "
                               f"{MIN_PERIODS} periods), more than {MAX_RUN_SAMPLES:,}: raise "
                               "--fmin", key="--fmin")
     freqs = np.geomspace(fmin, fmax, points) if method == "stepped-sine" else None

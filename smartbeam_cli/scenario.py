@@ -11,6 +11,7 @@ import copy
 import difflib
 import math
 import os
+import re
 import stat
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -801,7 +802,7 @@ def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
         last = depth == len(parts) - 1
         where = ".".join(parts[: depth + 1])
         if isinstance(node, list):
-            if not part.lstrip("-").isdigit():
+            if not re.fullmatch(r"-?[0-9]+", part):  # ASCII digits: str.isdigit takes "²"
                 raise ScenarioError("expected a list index here", source="--set", key=where)
             i = int(part)
             if not -len(node) <= i < len(node):

@@ -27,7 +27,7 @@ import yaml
 from smartbeam_cli import __version__
 from smartbeam_cli.batch import METRICS
 from smartbeam_cli.errors import ScenarioError, SmartbeamError
-from smartbeam_cli.scenario import read_scenario_file, scenario_from_dict
+from smartbeam_cli.scenario import check_depth, read_scenario_file, scenario_from_dict
 
 #: Runs per task: big enough to fill the batch engine, small enough that an
 #: interruption loses little and ``--jobs`` has tasks to share out.
@@ -82,9 +82,12 @@ def parse_grid(item: str) -> Axis:
         # one YAML flow sequence, so commas inside brackets do not split values.
         try:
             values = yaml.safe_load(f"[{spec}]")
-        except yaml.YAMLError:
-            raise ScenarioError(f"{spec!r} is not a comma-separated list of YAML values",
-                                source="--grid", key=key) from None
+            check_depth(values, "--grid")  # deep nesting, and aliases expanding without end
+        except (yaml.YAMLError, RecursionError):
+            raise ScenarioError(f"{spec[:60]!r} is not a comma-separated list of YAML values "
+                                "(or is nested too deep)", source="--grid", key=key) from None
+        except ScenarioError as exc:
+            raise ScenarioError(exc.reason, source="--grid", key=key) from None
         if any(v is None for v in values):
             raise ScenarioError(f"empty value in {spec!r}", source="--grid", key=key)
         return Axis(key, tuple(_scalar(v) if isinstance(v, str) else v for v in values))
@@ -94,9 +97,12 @@ def parse_grid(item: str) -> Axis:
             raise ScenarioError(f"empty value in {spec!r}", source="--grid", key=key)
         try:
             values.append(_scalar(text))
-        except yaml.YAMLError:
-            raise ScenarioError(f"value {text!r} is not valid YAML", source="--grid",
-                                key=key) from None
+            check_depth(values[-1], "--grid")
+        except (yaml.YAMLError, RecursionError):
+            raise ScenarioError(f"value {text[:60]!r} is not valid YAML (or is nested too "
+                                "deep)", source="--grid", key=key) from None
+        except ScenarioError as exc:
+            raise ScenarioError(exc.reason, source="--grid", key=key) from None
     return Axis(key, tuple(values))
 
 
@@ -124,7 +130,7 @@ def _parse_range(key: str, spec: str) -> tuple:
     if not (math.isfinite(start) and math.isfinite(stop)):
         raise ScenarioError(f"START and STOP of {spec!r} must be finite", source="--grid",
                             key=key)
-    if not parts[2].isdigit() or int(parts[2]) < 1:
+    if not re.fullmatch(r"[0-9]+", parts[2]) or int(parts[2]) < 1:
         raise ScenarioError(f"NUM of {spec!r} must be a whole number >= 1", source="--grid",
                             key=key)
     num = int(parts[2])

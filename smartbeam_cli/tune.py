@@ -532,7 +532,8 @@ def _scenario_values(plan: TunePlan) -> dict | None:
     for p in plan.params:
         node = sc
         for part in p.key.split("."):
-            if isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            if isinstance(node, list) and re.fullmatch(r"[0-9]+", part) and int(part) < len(
+                    node):
                 node = node[int(part)]
             elif isinstance(node, dict) and part in node:
                 node = node[part]

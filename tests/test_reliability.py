@@ -98,3 +98,42 @@ def test_yaml_merge_keys_are_read_and_sets_and_list_keys_refused(tmp_path):
         res = invoke("validate", tmp_path / "b.yaml")
         assert res.exit_code == 2 and words in res.stderr, res.output
         assert "Traceback" not in res.output and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_unicode_digits_deep_nesting_and_alias_bombs_in_set_and_grid_are_one_line(tmp_path):
+    bomb = "&a [1,1,1,1,1,1,1,1,1]" + "".join(
+        f", &{chr(98 + i)} [*{chr(97 + i)},*{chr(97 + i)},*{chr(97 + i)},*{chr(97 + i)}]"
+        for i in range(12))
+    cases = [
+        ("run", "--set", "sensors.0²=1", "list index"),
+        ("run", "--set", "sensors.٣.variance=1", "list index"),
+        ("sweep", "--grid", "observer.lam=1:2:³", "whole number"),
+        ("sweep", "--grid", "observer.lam=" + "[" * 200 + "1" + "]" * 200, "nested"),
+        ("sweep", "--grid", f"observer.poles=[{bomb}]", "values"),
+    ]
+    for command, option, value, words in cases:
+        extra = ["--seeds", "2"] if command == "sweep" else []
+        res = invoke(command, MAIN, option, value, "--out", tmp_path / "o", *extra)
+        assert res.exit_code == 2, (value[:40], res.output[-500:])
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and words in lines[0], (value[:40], lines)
+        assert "Traceback" not in res.output and not (tmp_path / "o").exists()
+
+
+def test_a_drive_file_spanning_1e308_s_and_a_tiny_fmin_are_one_line(tmp_path):
+    (tmp_path / "drive.csv").write_text("t,v\n0,0\n1e308,1\n")
+    raw = yaml.safe_load(MAIN.read_text())
+    raw["excitation"] = [{"kind": "file", "path": "drive.csv", "column": "v",
+                          "time_column": "t"}]
+    (tmp_path / "case.yaml").write_text(yaml.safe_dump(raw))
+    res = invoke("run", tmp_path / "case.yaml", "--out", tmp_path / "o")
+    assert res.exit_code == 2 and "spans 1e+308 s" in res.stderr, res.output
+    assert len(res.stderr.strip().splitlines()) == 1
+    # With a duration, the file's start is used: a long recording is not an error.
+    raw["excitation"][0]["duration"] = 2.0
+    (tmp_path / "drive.csv").write_text("t,v\n0,0\n3,1\n1e308,1\n")
+    (tmp_path / "case.yaml").write_text(yaml.safe_dump(raw))
+    assert invoke("validate", tmp_path / "case.yaml").exit_code == 0
+    res = invoke("frf", MAIN, "--fmin", "1e-300", "--out", tmp_path / "f")
+    assert res.exit_code == 2 and "needs runs of 1e+303 samples" in res.stderr, res.output
+    assert len(res.stderr) < 300
