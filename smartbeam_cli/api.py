@@ -33,6 +33,47 @@ from smartbeam_cli.scenario import load_scenario, parse_yaml, scenario_from_dict
 
 ScenarioLike = str | Path | Mapping | Experiment
 
+#: Most noise seeds of one run_many call, as ``smartbeam sweep --seeds``.
+MAX_SEEDS = 10**6
+
+
+def _seed(value, what: str = "seed") -> int:
+    """``value`` as a noise seed: an integer in [0, 2**64), never a bool, float or text."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ScenarioError(f"must be an integer in [0, 2^64), got {value!r} "
+                            f"({type(value).__name__})", source=what)
+    if not 0 <= int(value) < 2**64:
+        raise ScenarioError(f"must be an integer in [0, 2^64), got {int(value)}", source=what)
+    return int(value)
+
+
+def _overrides(value) -> list[str]:
+    """``value`` as a list of ``KEY.PATH=VALUE`` strings (None: none)."""
+    if value is None:
+        return []
+    if isinstance(value, str):
+        raise ScenarioError(f"must be a list of KEY.PATH=VALUE strings, not one string "
+                            f"({value[:40]!r}): write [{value[:40]!r}]", source="overrides")
+    try:
+        items = list(value)
+    except TypeError:
+        raise ScenarioError(f"must be a list of KEY.PATH=VALUE strings, got "
+                            f"{type(value).__name__}", source="overrides") from None
+    for item in items:
+        if not isinstance(item, str):
+            raise ScenarioError(f"each item must be a KEY.PATH=VALUE string, got {item!r}",
+                                source="overrides")
+    return items
+
+
+def _plain(value):
+    """Python values for numpy scalars and arrays (a notebook's np.linspace as grid values)."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
+
 
 def load(scenario: ScenarioLike, overrides: Sequence[str] = ()) -> Experiment:
     """The scenario's blocks, designed and ready to run.
@@ -49,16 +90,26 @@ def load(scenario: ScenarioLike, overrides: Sequence[str] = ()) -> Experiment:
     SmartbeamError
         Bad input or a failing design, in one line.
     """
+    overrides = _overrides(overrides)
     if isinstance(scenario, Experiment):
         if overrides:
             return load(scenario.scenario.model_dump(mode="json"), overrides)
         return scenario
     if isinstance(scenario, Mapping):
-        sc = scenario_from_dict(dict(scenario), overrides=list(overrides))
+        from smartbeam_cli.scenario import check_depth
+
+        check_depth(scenario, "<mapping>")
+        sc = scenario_from_dict(dict(scenario), overrides=overrides)
         return build(sc, source="<mapping>")
-    if isinstance(scenario, Path) or (isinstance(scenario, str) and "\n" not in scenario
-                                      and Path(scenario).is_file()):
-        return build(load_scenario(scenario, list(overrides)), source=str(scenario))
+    if not isinstance(scenario, str | Path):
+        raise ScenarioError(f"must be a path, a mapping, YAML text or an Experiment, got "
+                            f"{type(scenario).__name__}", source="scenario")
+    if isinstance(scenario, Path) or ("\n" not in scenario and Path(scenario).is_file()):
+        return build(load_scenario(scenario, overrides), source=str(scenario))
+    if "\n" not in scenario and (scenario.endswith((".yaml", ".yml"))
+                                 or "/" in scenario or "\\" in scenario):
+        # One line that names a file: a missing file, not YAML text missing every key.
+        return build(load_scenario(scenario, overrides), source=str(scenario))
     raw = parse_yaml(str(scenario), "<text>")
     sc = scenario_from_dict(raw if isinstance(raw, dict) else {}, source="<text>",
                             overrides=list(overrides), text=str(scenario))
@@ -123,10 +174,13 @@ def run(scenario: ScenarioLike, seed: int | None = None, engine: str = "auto",
     ``engine`` as ``smartbeam run --engine``: ``auto``, ``compiled`` or ``reference``;
     the numbers are those of ``smartbeam run`` with the same scenario, seed and engine.
     """
+    from smartbeam_cli.errors import check_memory
+    from smartbeam_cli.experiment import run_memory
+
     experiment = load(scenario, overrides)
-    seed = experiment.scenario.seed if seed is None else int(seed)
-    if not 0 <= seed < 2**64:
-        raise ScenarioError(f"must be an integer in [0, 2^64), got {seed}", source="seed")
+    seed = experiment.scenario.seed if seed is None else _seed(seed)
+    check_memory(run_memory(experiment), f"a run of {len(experiment.disturbance):,} samples",
+                 source="run")
     engine = resolve_engine(experiment, engine)
     result, metrics = _run(experiment, seed, engine=engine)
     return Run(experiment, seed, engine, result, metrics, warnings(experiment, metrics))
@@ -156,16 +210,45 @@ def run_many(scenario: ScenarioLike, seeds: int | Sequence[int] = 100,
     import pandas as pd
     import yaml
 
+    from smartbeam_cli.errors import check_memory
     from smartbeam_cli.experiment import draw_columns, simulate_experiments
-    from smartbeam_cli.sweep import realisation_seeds
+    from smartbeam_cli.sweep import MAX_POINTS, MAX_RUNS, realisation_seeds
 
+    overrides = _overrides(overrides)
     base = load(scenario, overrides)
     raw = base.scenario.model_dump(mode="json")
-    if isinstance(seeds, int | np.integer):
+    if isinstance(seeds, int | np.integer) and not isinstance(seeds, bool):
+        if not 1 <= int(seeds) <= MAX_SEEDS:
+            raise ScenarioError(f"must be from 1 to {MAX_SEEDS:,} realisations, got "
+                                f"{int(seeds)}", source="seeds")
         seeds = realisation_seeds(base.scenario.seed, int(seeds))
-    seeds = [int(s) for s in seeds]
+    elif isinstance(seeds, str | bytes | Mapping) or not isinstance(seeds, Sequence | np.ndarray):
+        raise ScenarioError(f"must be a count or a list of integer seeds, got {seeds!r}",
+                            source="seeds")
+    seeds = [_seed(s, "seeds") for s in seeds]
+    if not 1 <= len(seeds) <= MAX_SEEDS:
+        raise ScenarioError(f"must hold from 1 to {MAX_SEEDS:,} seeds, got {len(seeds)}",
+                            source="seeds")
+    if grid is not None and not isinstance(grid, Mapping):
+        raise ScenarioError(f"must map KEY.PATH to a list of values, got "
+                            f"{type(grid).__name__}", source="grid")
     keys = list(grid or {})
-    points = list(itertools.product(*(list(grid[k]) for k in keys))) if keys else [()]
+    axes = []
+    for k in keys:
+        values = _plain(grid[k])
+        if isinstance(values, str | bytes | Mapping) or not isinstance(values, Sequence):
+            raise ScenarioError(f"must be a list of values, got {values!r} (write [{values!r}] "
+                                "for one)", source="grid", key=str(k))
+        if not values:
+            raise ScenarioError("has no values", source="grid", key=str(k))
+        axes.append([_plain(v) for v in values])
+    n_points = int(np.prod([len(a) for a in axes])) if axes else 1
+    if n_points > MAX_POINTS or n_points * len(seeds) > MAX_RUNS:
+        raise ScenarioError(f"{n_points:,} points x {len(seeds):,} seeds exceed the limits of "
+                            f"{MAX_POINTS:,} points and {MAX_RUNS:.0e} runs", source="grid")
+    check_memory(n_points * len(seeds) * 3 * 300 + 400 * 2**20,
+                 f"{n_points:,} points x {len(seeds):,} seeds", source="run_many")
+    points = list(itertools.product(*axes)) if keys else [()]
     experiments = []
     for values in points:
         items = [*overrides, *(f"{k}={yaml.safe_dump(v, default_flow_style=True).strip()}"

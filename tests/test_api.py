@@ -63,3 +63,57 @@ def test_errors_are_the_clis():
     failed = sb.run_many(MAIN, seeds=[1], grid={"plant.state_bound": [1e9, 1e-3]})
     assert failed.failed[0] == "" and "exceeds the bound" in failed.failed[1]
     assert np.isnan(failed.output_ise[1])
+
+
+# --------------------------------------------------------------------- fails like a library
+
+@pytest.mark.parametrize(("call", "words"), [
+    (lambda sb, m: sb.run(m, seed="abc"), "seed: must be an integer"),
+    (lambda sb, m: sb.run(m, seed=float("nan")), "seed: must be an integer"),
+    (lambda sb, m: sb.run(m, seed=1.7), "got 1.7 (float)"),  # never silently 1
+    (lambda sb, m: sb.run(m, seed=True), "got True (bool)"),
+    (lambda sb, m: sb.run_many(m, seeds=[-1]), "seeds: must be an integer in [0, 2^64)"),
+    (lambda sb, m: sb.run_many(m, seeds=[2**64]), "seeds: must be an integer in [0, 2^64)"),
+    (lambda sb, m: sb.run_many(m, seeds=1.5), "a count or a list of integer seeds"),
+    (lambda sb, m: sb.run_many(m, seeds=10**9), "from 1 to 1,000,000 realisations"),
+    (lambda sb, m: sb.load(m, overrides=5), "overrides: must be a list"),
+    (lambda sb, m: sb.load(m, overrides="observer.lam=3"), "not one string"),
+    (lambda sb, m: sb.load("missing.yaml"), "missing.yaml: no such file"),
+    (lambda sb, m: sb.load(42), "must be a path, a mapping"),
+    (lambda sb, m: sb.run_many(m, seeds=2, grid={"observer.lam": 10}), "write [10] for one"),
+    (lambda sb, m: sb.run_many(m, seeds=2, grid={"observer.lam": []}), "has no values"),
+    (lambda sb, m: sb.run_many(m, seeds=2, grid={"observer.lam": list(range(1000)),
+                                                 "observer.W": list(range(1000))}),
+     "exceed the limits"),
+    (lambda sb, m: sb.load(_nested(200)), "nested deeper than the limit"),
+])
+def test_the_api_raises_smartbeam_errors_never_raw_ones(call, words):
+    import smartbeam_cli.api as sb
+    from smartbeam_cli.errors import SmartbeamError
+
+    with pytest.raises(SmartbeamError) as err:
+        call(sb, str(MAIN))
+    assert words in err.value.one_line()
+
+
+def _nested(depth):
+    node = {"leaf": 1}
+    for _ in range(depth):
+        node = {"a": node}
+    return node
+
+
+def test_the_api_takes_none_overrides_and_numpy_grid_values(monkeypatch):
+    import numpy as np
+
+    import smartbeam_cli.api as sb
+    from smartbeam_cli.errors import SmartbeamError
+
+    main = MAIN
+    assert sb.load(main, overrides=None).scenario.observer.lam == 14
+    table = sb.run_many(main, seeds=np.int64(2), grid={"observer.lam": np.linspace(10, 14, 2)})
+    assert list(table["observer.lam"].unique()) == [10.0, 14.0] and len(table) == 4
+    # A run the memory estimate refuses is refused before it runs, as the CLI does.
+    monkeypatch.setenv("SMARTBEAM_MAX_MEMORY_GB", "0.1")
+    with pytest.raises(SmartbeamError, match="would need about"):
+        sb.run(main, overrides=["excitation.0.duration=2000"])
