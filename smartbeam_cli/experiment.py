@@ -418,9 +418,14 @@ def process_variance(spec, disturbance: np.ndarray) -> float:
 def _kalman(spec, plant, observer_input, disturbance) -> KalmanObserver:
     n = plant.n
     if spec.Q is not None:
+        lengths = sorted({len(r) for r in spec.Q})
+        if len(spec.Q) != n or lengths != [n]:
+            # Named as given: a ragged Q would otherwise fail in numpy ("setting an array
+            # element with a sequence") and be reported as a numerical failure.
+            shape = (f"{len(spec.Q)} x {lengths[0]}" if len(lengths) == 1 else
+                     f"{len(spec.Q)} rows of {', '.join(map(str, lengths))} entries")
+            raise DesignError(f"Q must be {n} x {n}, got {shape}", key="observer.Q")
         Q = np.asarray(spec.Q, dtype=float)
-        if Q.shape != (n, n):
-            raise DesignError(f"Q must be {n} x {n}, got {len(spec.Q)} rows", key="observer.Q")
     else:
         E = plant.E_d[:, 0]
         Q = process_variance(spec, disturbance) * np.outer(E, E) + spec.state_variance * np.eye(n)

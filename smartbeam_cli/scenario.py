@@ -822,6 +822,15 @@ def apply_override(raw: dict, item: str, source: str = "<scenario>") -> None:
             elif last:
                 node[part] = value
             else:
+                if (part not in node or node[part] is None) and re.fullmatch(
+                        r"-?[0-9]+", parts[depth + 1]):
+                    # An index into a list the file does not give (its default applies):
+                    # there is no list to index, and a mapping {"0": ...} would be refused
+                    # as "Input should be a valid list".
+                    raise ScenarioError(f"is not given in the scenario (its default applies), "
+                                        f"so {'.'.join(parts[: depth + 2])} has no list to "
+                                        f"index: set the whole list, --set '{where}=[...]'",
+                                        source="--set", key=where)
                 if part not in node or node[part] is None:
                     node[part] = {}
                 node = node[part]

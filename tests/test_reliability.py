@@ -137,3 +137,18 @@ def test_a_drive_file_spanning_1e308_s_and_a_tiny_fmin_are_one_line(tmp_path):
     res = invoke("frf", MAIN, "--fmin", "1e-300", "--out", tmp_path / "f")
     assert res.exit_code == 2 and "needs runs of 1e+303 samples" in res.stderr, res.output
     assert len(res.stderr) < 300
+
+
+def test_clear_messages_for_a_defaulted_list_and_a_misshapen_q(tmp_path):
+    cases = [
+        (["--set", "plant.damping.1=0.1"], "plant.damping: is not given in the scenario (its "
+         "default applies), so plant.damping.1 has no list to index"),
+        (["--set", "observer={kind: kalman, Q: [[1,0,0],[0,1,0],[0,0,1],[0,0,0]]}"],
+         "Q must be 4 x 4, got 4 x 3"),
+        (["--set", "observer={kind: kalman, Q: [[1,0,0,0],[0,1],[0,0,1,0],[0,0,0,1]]}"],
+         "Q must be 4 x 4, got 4 rows of 2, 4 entries"),
+    ]
+    for args, words in cases:
+        res = invoke("run", MAIN, *args, "--out", tmp_path / "o")
+        assert res.exit_code == 2 and words in res.stderr, res.output
+        assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
