@@ -7,6 +7,7 @@ one-line message.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -24,6 +25,15 @@ from smartbeam_cli.errors import SmartbeamError
 
 # Typer 0.2x ships its own copy of click: its exceptions are found through a public one.
 _CLICK = sys.modules[typer.BadParameter.__module__]
+
+
+#: Set by a command that said itself what its interruption kept (compare, sweep, tune).
+_INTERRUPT_SAID = False
+
+
+def _said_interrupted() -> None:
+    global _INTERRUPT_SAID
+    _INTERRUPT_SAID = True
 
 
 class _OneLineErrors(TyperGroup):
@@ -45,12 +55,19 @@ class _OneLineErrors(TyperGroup):
             err_console.print(f"error: {text}", markup=False, highlight=False, soft_wrap=True)
             code = 2
         except typer.Abort:
+            # Ctrl-C where no command said more: results are written whole or not at all.
             code = 130
         except MemoryError:
             err_console.print("error: not enough memory for this run (README, Limits: fewer "
                               "samples, seeds or grid points)", markup=False, highlight=False,
                               soft_wrap=True)
             code = 2
+        if code == 130 and not _INTERRUPT_SAID:
+            # Typer turns Ctrl-C into a silent exit 130 (typer.core): say it in one line,
+            # unless the command said what its interruption kept.
+            with contextlib.suppress(OSError):
+                sys.stderr.write("interrupted (no result was left half-written)\n")
+                sys.stderr.flush()
         if not standalone_mode:
             return code
         sys.exit(code if isinstance(code, int) else 0)
@@ -367,6 +384,7 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         except KeyboardInterrupt:
             # Each result folder is renamed into place whole, so the finished ones are
             # complete and the interrupted one left nothing; tables need every scenario.
+            _said_interrupted()
             err_console.print(f"interrupted: {len(docs)} of {len(scenarios)} scenarios "
                               f"finished (their folders in {out}/ are complete); no tables "
                               "written", highlight=False, markup=False)
@@ -514,6 +532,7 @@ def sweep(
     if failure is not None:
         raise _fail(failure)
     if interrupted:
+        _said_interrupted()
         err_console.print(f"interrupted: finished points are kept in {out}/.journal; "
                           "rerun the same command with --resume", highlight=False, markup=False)
         raise typer.Exit(code=130)
@@ -790,6 +809,7 @@ def tune(
         raise _fail(exc.located(source=str(scenario))) from None
     except KeyboardInterrupt:
         # Every told trial is in the storage; the ones in flight are failed on --resume.
+        _said_interrupted()
         err_console.print("interrupted before the study started; nothing was written"
                           if storage_url is None else f"interrupted: the finished trials are "
                           f"in {storage_url}; the same command with --resume continues the "

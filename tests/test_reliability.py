@@ -152,3 +152,32 @@ def test_clear_messages_for_a_defaulted_list_and_a_misshapen_q(tmp_path):
         res = invoke("run", MAIN, *args, "--out", tmp_path / "o")
         assert res.exit_code == 2 and words in res.stderr, res.output
         assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def test_one_sigint_at_any_moment_of_run_is_exit_130_and_one_line(tmp_path):
+    """From the interpreter's first imports to the written result: 130 and one line, or 0
+    where the run had finished; never a traceback, never a lost interrupt."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = "from smartbeam_cli._entry import main; import sys; sys.argv[0] = 'smartbeam'; main()"
+    seen = set()
+    for delay in (0.05, 0.4, 1.2):
+        proc = subprocess.Popen([sys.executable, "-c", code, "run", str(MAIN), "--out",
+                                 str(tmp_path / "o"), "--set", "excitation.0.duration=300"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env={**os.environ, "COLUMNS": "200"})
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=30)
+        assert time.monotonic() - t0 < 2.0  # one SIGINT ends it within 2 s
+        assert proc.returncode in (0, 130) and "Traceback" not in err, (delay, err[-500:])
+        if proc.returncode == 130:
+            assert err.strip().splitlines() == ["interrupted (no result was left "
+                                                "half-written)"], (delay, err)
+        seen.add(proc.returncode)
+    assert 130 in seen
