@@ -1159,8 +1159,10 @@ def main() -> None:
         if exc.errno == errno.EPIPE:
             sys.exit(1)
         try:
-            sys.stderr.write(f"error: cannot write to standard output: "
-                             f"{exc.strerror or exc}\n")
+            # Not bad input (exit 2: nothing written): the command ran; only its report to
+            # standard output failed.
+            sys.stderr.write(f"error: the command ran (its files, if any, are written), but "
+                             f"standard output cannot be written: {exc.strerror or exc}\n")
         except OSError:
             pass
-        sys.exit(2)
+        sys.exit(1)

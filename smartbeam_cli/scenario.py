@@ -942,9 +942,13 @@ def _mark(node, loc):
 
 
 def _field_names() -> list[str]:
-    names = set()
-    for model in _Spec.__subclasses__():
+    # Every spec's fields, the grandchildren's too (a drift fault's rate is a field of
+    # DriftFaultSpec, a subclass of _FaultSpec): else "rate" was "did you mean 'range'?".
+    names, stack = set(), list(_Spec.__subclasses__())
+    while stack:
+        model = stack.pop()
         names.update(model.model_fields)
+        stack.extend(model.__subclasses__())
     return sorted(names)
 
 
