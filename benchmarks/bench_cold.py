@@ -1,0 +1,61 @@
+"""Benchmark first use: a fresh install's first sweep and first small reproduce, then warm.
+
+    python benchmarks/bench_cold.py     # prints the table, writes its section of last_run.md
+
+Each command runs in a fresh process twice in a row: first with empty numba and
+smartbeam caches (NUMBA_CACHE_DIR and SMARTBEAM_CACHE_DIR pointing at new folders: what a
+fresh install meets), then again with the caches the first run filled. Wall-clock
+seconds on this machine; the difference is the first use's cost (compiling the loops).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _last_run import write_section  # benchmarks/, first on sys.path when run
+
+ROOT = Path(__file__).resolve().parents[1]
+HEADING = "## First use"
+COMMANDS = {
+    "sweep, 3 points x 10 seeds": ["sweep", "scenarios/fused_hosm.yaml", "--grid",
+                                   "observer.lam=10,14,20", "--seeds", "10"],
+    "reproduce, small (20 seeds, 2 noise and amplitude seeds, 4 hardware)": [
+        "reproduce", "--seeds", "20", "--noise-seeds", "2", "--amplitude-seeds", "2",
+        "--hardware-seeds", "4", "--no-figures"],
+}
+
+
+def timed(args: list[str], env: dict, out: Path) -> float:
+    code = "from smartbeam_cli._entry import main; import sys; sys.argv[0] = 'smartbeam'; main()"
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code, *args, "--out", str(out)], cwd=ROOT, env=env,
+                   check=True, capture_output=True)
+    return time.perf_counter() - t
+
+
+def main() -> None:
+    rows = []
+    for name, args in COMMANDS.items():
+        with tempfile.TemporaryDirectory() as tmp:
+            env = {**os.environ, "NUMBA_CACHE_DIR": f"{tmp}/numba",
+                   "SMARTBEAM_CACHE_DIR": f"{tmp}/smartbeam", "PYTHONPATH": str(ROOT)}
+            cold = timed(args, env, Path(tmp) / "a")
+            warm = timed(args, env, Path(tmp) / "b")
+        rows.append((name, cold, warm))
+    lines = [HEADING, "",
+             "Fresh process each; cold: empty numba and smartbeam caches (a fresh install), "
+             "warm: the same command again (benchmarks/bench_cold.py).", "",
+             "| command | cold s | warm s | cold - warm s |", "|---|---:|---:|---:|"]
+    lines += [f"| {n} | {c:.1f} | {w:.1f} | {c - w:.1f} |" for n, c, w in rows]
+    section = "\n".join(lines) + "\n"
+    print(section)
+    write_section(HEADING, section)
+
+
+if __name__ == "__main__":
+    main()
