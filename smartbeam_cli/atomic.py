@@ -630,3 +630,35 @@ def _replace_text(stage: Path, folder: Path, name: str, text: str) -> None:
     """Write one small file through ``stage`` into ``folder`` (the caller holds the lock)."""
     _write(stage / name, text)
     os.replace(stage / name, folder / name)
+
+
+def remove_owned_files(folder: Path, names: Iterable[str], manifest: str = MANIFEST) -> None:
+    """Remove those of ``names`` in ``folder`` that smartbeam wrote, and unlist them.
+
+    A file that is not smartbeam's (:func:`check_owned`) is refused and nothing is
+    removed: a command that writes fewer files than last time (a study with no best)
+    must not leave the last time's beside its new ones, nor remove a user's.
+    """
+    folder = Path(folder)
+    present = [n for n in names if (folder / n).exists() or (folder / n).is_symlink()]
+    if not present:
+        return
+    check_owned(folder, present, manifest)
+    stage, held = None, None
+    try:
+        stage, held = _stage_file(folder, "remove")
+        with _locked(folder):
+            check_owned(folder, present, manifest)  # again, under the lock
+            known = _manifest(folder, manifest)
+            for name in present:
+                os.unlink(folder / name)
+            rest = {n: d for n, d in known.items() if n not in present}
+            _replace_text(stage, folder, manifest, json.dumps(rest, indent=1, sort_keys=True)
+                          + "\n")
+            _fsync_dir(folder)
+    except OSError as exc:
+        raise _output_error(exc, folder) from None
+    finally:
+        _release(held)
+        if stage is not None:
+            _remove(stage)

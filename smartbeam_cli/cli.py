@@ -759,7 +759,7 @@ def tune(
         show_default=False)] = None,
 ) -> None:
     """Tune scenario fields with Optuna over noise realisations; validate the best."""
-    from smartbeam_cli.atomic import check_owned, write_owned_files
+    from smartbeam_cli.atomic import check_owned, remove_owned_files, write_owned_files
     from smartbeam_cli.output import to_json
     from smartbeam_cli.tune import SAMPLERS, make_sampler, plan_tune, run_study, tuned_yaml
 
@@ -774,14 +774,25 @@ def tune(
             make_sampler(sampler, plan, 0)  # refuses a sampler the parameters cannot take
         name = plan.raw.get("name", scenario.stem)
         out = Path("results") / f"tune-{name}" if out is None else out
+        for p in (out, *out.parents):
+            if p.exists() or p.is_symlink():
+                if not p.is_dir():
+                    raise SmartbeamError("exists and is not a folder", source=str(p))
+                break
         check_owned(out, TUNE_FILES)
+        made_db = False
         if storage is None:
             if (out / "study.db").exists() and not resume:
                 raise SmartbeamError("holds a study (study.db); pass --resume to continue it, "
                                      "or choose another --out", source=str(out))
             if resume and not (out / "study.db").exists():
                 raise SmartbeamError("holds no study (study.db) to resume", source=str(out))
-            out.mkdir(parents=True, exist_ok=True)
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise SmartbeamError(f"cannot make the folder: {exc.strerror or exc}",
+                                     source=str(out)) from None
+            made_db = not (out / "study.db").exists()
             storage_url = f"sqlite:///{(out / 'study.db').resolve()}"
         else:
             storage_url = storage
@@ -791,7 +802,12 @@ def tune(
                    + f" --statistic {statistic}"
                    + "".join(f" --constraint '{c}'" for c in constraint or [])
                    + f" --seeds {seeds} --trials {trials} --sampler {sampler}"
-                   + ("" if seed is None else f" --seed {seed}"))
+                   + f" --batch {batch}"
+                   + ("" if validation_seeds is None else
+                      f" --validation-seeds {validation_seeds}")
+                   + "".join(f" --set '{o}'" for o in set_ or [])
+                   + ("" if seed is None else f" --seed {seed}")
+                   + ("" if storage is None else f" --storage '{storage}'"))
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
         with Progress(TextColumn("tune"), BarColumn(), MofNCompleteColumn(),
@@ -809,6 +825,12 @@ def tune(
         raise _fail(exc.located(source=str(scenario))) from None
     except KeyboardInterrupt:
         # Every told trial is in the storage; the ones in flight are failed on --resume.
+        # A study.db this command made and stopped before any trial finished is removed:
+        # it holds nothing, and half-made it could not be continued.
+        if made_db and storage_url is not None and _no_finished_trial(storage_url):
+            with contextlib.suppress(OSError):
+                (out / "study.db").unlink()
+            storage_url = None
         _said_interrupted()
         err_console.print("interrupted before the study started; nothing was written"
                           if storage_url is None else f"interrupted: the finished trials are "
@@ -821,7 +843,8 @@ def tune(
     buf = io.BytesIO()
     outcome.trials.to_parquet(buf, index=False)
     files["trials.parquet"] = buf.getvalue()
-    doc = {"command": command, "scenario": str(scenario), "statistic": statistic,
+    doc = {"command": command, "scenario": str(scenario), "overrides": list(set_ or []),
+           "batch": batch, "statistic": statistic,
            "objectives": [o.__dict__ for o in plan.objectives],
            "constraints": [c.text for c in plan.constraints], "seeds": plan.seeds,
            "validation_seeds": plan.validation_seeds, "sampler": sampler,
@@ -840,6 +863,8 @@ def tune(
 
         files["pareto.csv"] = pd.DataFrame(rows).to_csv(index=False, float_format="%.10g")
     try:
+        # The last study's best or front must not stay beside this study's results.
+        remove_owned_files(out, [n for n in ("tuned.yaml", "pareto.csv") if n not in files])
         write_owned_files(out, files)
     except SmartbeamError as exc:
         raise _fail(exc) from None
@@ -848,6 +873,22 @@ def tune(
         err_console.print("no trial was feasible: every candidate failed or broke a constraint "
                           "(trials.csv says why)", highlight=False, markup=False)
         raise typer.Exit(code=EXIT_FAILED_RUN)
+
+
+def _no_finished_trial(storage_url: str) -> bool:
+    """The study in ``storage_url`` has no finished trial (or is not even made yet)."""
+    try:
+        import optuna
+        from optuna.trial import TrialState
+
+        for summary in optuna.study.get_all_study_summaries(storage_url):
+            study = optuna.load_study(study_name=summary.study_name, storage=storage_url)
+            if study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,
+                                                        TrialState.FAIL)):
+                return False
+    except Exception:  # noqa: BLE001 - a half-made SQLite file: nothing finished in it
+        return True
+    return True
 
 
 #: What tune writes into its folder (beside Optuna's study.db).

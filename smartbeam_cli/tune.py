@@ -22,6 +22,7 @@ import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -69,6 +70,10 @@ class Param:
 
 
 def _number(text: str, what: str) -> float:
+    # ASCII only: float() takes "١٢" and "1_0" as numbers.
+    if not re.fullmatch(r"\s*[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?\s*|"
+                        r"\s*[-+]?(?:nan|inf|infinity)\s*", text, flags=re.IGNORECASE):
+        raise ScenarioError(f"{what} {text!r} is not a number", source="--param")
     try:
         value = float(text)
     except ValueError:
@@ -107,6 +112,8 @@ def parse_param(item: str) -> Param:
             if not isinstance(value, (str, int, float, bool)) or value is None:
                 raise ScenarioError(f"{key}: choice {text!r} is not a number, text or "
                                     "boolean", source="--param")
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ScenarioError(f"{key}: choice {text!r} is not finite", source="--param")
             choices.append(value)
         if len(set(map(repr, choices))) < 2:
             raise ScenarioError(f"{key}: give at least two different choices (or a range "
@@ -126,6 +133,8 @@ def parse_param(item: str) -> Param:
     if kind == "int" and (low != int(low) or high != int(high)):
         raise ScenarioError(f"{key}: integer bounds {spec!r} must be whole numbers",
                             source="--param")
+    if kind == "int" and max(abs(low), abs(high)) > 2**53:
+        raise ScenarioError(f"{key}: integer bounds {spec!r} beyond +-2^53", source="--param")
     if not low < high:
         raise ScenarioError(f"{key}: LOW must be below HIGH, got {spec!r}", source="--param")
     if log and low <= 0:
@@ -277,7 +286,7 @@ def plan_tune(path, params: Sequence[str], objectives: Sequence[str], statistic:
     cons = [parse_constraint(c) for c in constraints]
     if not 2 <= n_seeds <= 100_000:
         raise ScenarioError(f"must be from 2 to 100000, got {n_seeds}", source="--seeds")
-    n_val = 4 * n_seeds if validation_seeds is None else validation_seeds
+    n_val = min(4 * n_seeds, 100_000) if validation_seeds is None else validation_seeds
     if not 2 <= n_val <= 100_000:
         raise ScenarioError(f"must be from 2 to 100000, got {n_val}",
                             source="--validation-seeds")
@@ -401,10 +410,14 @@ def make_sampler(name: str, plan: TunePlan, seed: int):
         return optuna.samplers.CmaEsSampler(seed=seed)
     if name == "grid":
         space = {}
+        if any(p.kind == "float" for p in plan.params):
+            key = next(p.key for p in plan.params if p.kind == "float")
+            raise ScenarioError(f"{key}: the grid sampler takes choices (V1,V2,...) or "
+                                "integer ranges, not a continuous range", source="--sampler")
+        if grid_size(plan) > 100_000:
+            raise ScenarioError(f"the grid has {grid_size(plan):,} points, more than 100,000 "
+                                "(use tpe or random)", source="--sampler")
         for p in plan.params:
-            if p.kind == "float":
-                raise ScenarioError(f"{p.key}: the grid sampler takes choices (V1,V2,...) or "
-                                    "integer ranges, not a continuous range", source="--sampler")
             space[p.key] = (list(p.choices) if p.kind == "categorical"
                             else list(range(int(p.low), int(p.high) + 1)))
         return optuna.samplers.GridSampler(space, seed=seed)
@@ -442,14 +455,28 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     fingerprint = _fingerprint(plan, sampler, seed)
-    existing = [s.study_name for s in optuna.study.get_all_study_summaries(storage)]
+    existing = _study_names(storage)
+    if study_name in existing and resume and _unstarted(storage, study_name):
+        # Made by a process stopped before it wrote its first trial (or its fingerprint):
+        # nothing to keep, and nothing else could continue it.
+        optuna.delete_study(study_name=study_name, storage=storage)
+        existing.remove(study_name)
+        resume = False
     if study_name in existing and not resume:
         raise ScenarioError(f"holds a study {study_name!r} already; pass --resume to continue "
                             "it, or choose another --out or --storage", source=storage)
     if resume and study_name not in existing:
         raise ScenarioError(f"holds no study {study_name!r} to resume", source=storage)
+    # A resumed sampler gets another seed (the trials so far): with the same one, a
+    # random or TPE sampler drew the first resumed candidates again.
+    told = 0
+    if resume:
+        told = len(optuna.load_study(study_name=study_name, storage=storage).trials)
+    grid = sampler == "grid"
+    if grid:
+        n_trials = min(n_trials, grid_size(plan))
     study = optuna.create_study(storage=storage, study_name=study_name,
-                                sampler=make_sampler(sampler, plan, seed),
+                                sampler=make_sampler(sampler, plan, seed + told),
                                 directions=plan.directions, load_if_exists=resume)
     if resume:
         if study.user_attrs.get("fingerprint") != fingerprint:
@@ -457,11 +484,13 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
                                 "seeds or sampler; --resume needs the same command",
                                 source=storage)
         for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-            study.tell(t.number, state=TrialState.FAIL)  # in flight when a process died
+            # In flight when a process died.
+            study._storage.set_trial_user_attr(t._trial_id, "reason", "interrupted")
+            study.tell(t.number, state=TrialState.FAIL)
     else:
         study.set_user_attr("fingerprint", fingerprint)
         study.set_user_attr("plan", _plan_doc(plan))
-        default = _scenario_values(plan)
+        default = None if grid else _scenario_values(plan)  # a grid runs its own points
         if default is not None:
             study.enqueue_trial(default, user_attrs={"enqueued": "the scenario's own values"})
     distributions = {p.key: p.distribution() for p in plan.params}
@@ -486,12 +515,12 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
             trial.set_user_attr("seconds", seconds)
             if res.values is None:
                 trial.set_user_attr("reason", res.reason)
-                study.tell(trial, state=TrialState.FAIL)
+                _tell(study, trial, None, grid)
             else:
                 trial.set_user_attr("constraints", res.violations)
                 for i, v in enumerate(res.violations):
                     trial.set_constraint(str(i), v)
-                study.tell(trial, res.values)
+                _tell(study, trial, res.values, grid)
         optimiser += time.perf_counter() - t0
         done = finished()
         if progress is not None:
@@ -502,6 +531,76 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
         b["validation"] = validate(plan, b["params"])
     return TuneOutcome(table, best, int((table.state == "COMPLETE").sum()),
                        time.perf_counter() - started, optimiser)
+
+
+def _tell(study, trial, values, grid: bool) -> None:
+    from optuna.trial import TrialState
+
+    try:
+        if values is None:
+            study.tell(trial, state=TrialState.FAIL)
+        else:
+            study.tell(trial, values)
+    except RuntimeError:
+        # The grid sampler stops the study when its last point is told, and Study.stop
+        # raises outside optimize(); the trial was stored first (Optuna's tell).
+        if not grid:
+            raise
+
+
+def grid_size(plan: TunePlan) -> int:
+    """Points of the grid sampler's grid (every choice x every integer)."""
+    n = 1
+    for p in plan.params:
+        n *= len(p.choices) if p.kind == "categorical" else int(p.high) - int(p.low) + 1
+    return n
+
+
+def _study_names(storage: str) -> list[str]:
+    """The studies in ``storage``; a one-line error where it cannot be opened as one.
+
+    A SQLite file that is not an Optuna study is refused before Optuna opens it, since
+    opening it would add Optuna's tables to a file that is not smartbeam's.
+    """
+    import optuna
+
+    if storage.startswith("sqlite:///"):
+        path = Path(storage.removeprefix("sqlite:///"))
+        if path.exists() and not _is_optuna_sqlite(path):
+            raise ScenarioError(f"{path} is not an Optuna study (another SQLite file, or "
+                                "not SQLite at all); refusing to open it (choose another --out "
+                                "or --storage)", source="--storage")
+        if not path.parent.is_dir():
+            raise ScenarioError(f"the folder of {path} does not exist", source="--storage")
+    try:
+        return [s.study_name for s in optuna.study.get_all_study_summaries(storage)]
+    except Exception as exc:  # noqa: BLE001 - SQLAlchemy, drivers and Optuna raise many types
+        text = " ".join(str(exc).split())[:200]
+        raise ScenarioError(f"cannot open {storage!r} as an Optuna storage: "
+                            f"{type(exc).__name__}: {text}", source="--storage") from None
+
+
+def _is_optuna_sqlite(path: Path) -> bool:
+    import sqlite3
+
+    try:
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        try:
+            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE "
+                                                "type='table'")}
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return False
+    return {"studies", "trials"} <= tables
+
+
+def _unstarted(storage: str, study_name: str) -> bool:
+    """The study has no trial and no fingerprint: its process stopped while making it."""
+    import optuna
+
+    study = optuna.load_study(study_name=study_name, storage=storage)
+    return not study.trials and "fingerprint" not in study.user_attrs
 
 
 def _fingerprint(plan: TunePlan, sampler: str, seed: int) -> str:

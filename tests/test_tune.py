@@ -234,3 +234,95 @@ def test_ctrl_c_ends_tune_with_130_and_the_study_resumes(tmp_path):
     res = invoke(MAIN, *args[2:], "--trials", str(done + 2), "--resume")
     assert res.exit_code == 0, res.output
     assert len(pd.read_csv(out / "trials.csv")) >= done + 2
+
+
+# ---------------------------------------------------------- an independent audit's findings
+
+
+def test_the_grid_sampler_runs_every_point_once_and_stops(tmp_path):
+    out = tmp_path / "g"
+    res = invoke(MAIN, "--param", "controller.feedforward=none,estimated,measured",
+                 "--param", "loop.delay=int:0:1", "--objective", "output_ise:min",
+                 "--sampler", "grid", "--seeds", "2", "--batch", "4", "--out", out)  # 50 asked
+    assert res.exit_code == 0, res.output
+    t = pd.read_csv(out / "trials.csv", keep_default_na=False)
+    assert len(t) == 6
+    assert sorted(zip(t["controller.feedforward"], t["loop.delay"], strict=True)) == sorted(
+        (f, d) for f in ("none", "estimated", "measured") for d in (0, 1))
+
+
+def test_a_users_sqlite_or_text_file_named_study_db_is_never_opened(tmp_path):
+    import hashlib
+    import sqlite3
+
+    for kind in ("sqlite", "text"):
+        out = tmp_path / kind
+        out.mkdir()
+        db = out / "study.db"
+        if kind == "sqlite":
+            con = sqlite3.connect(db)
+            con.execute("CREATE TABLE mydata (x REAL)")
+            con.commit()
+            con.close()
+        else:
+            db.write_text("my notes")
+        before = hashlib.sha256(db.read_bytes()).hexdigest()
+        res = invoke(MAIN, "--param", "observer.lam=5:30", "--objective", "output_ise",
+                     "--seeds", "2", "--trials", "2", "--resume", "--out", out)
+        assert res.exit_code == 2 and "is not an Optuna study" in res.stderr, res.output
+        assert hashlib.sha256(db.read_bytes()).hexdigest() == before
+
+
+@pytest.mark.parametrize("url", ["garbage", "sqlite:////nonexistent/dir/x.db",
+                                 "redis://localhost"])
+def test_a_bad_storage_url_is_one_line(tmp_path, url):
+    res = invoke(MAIN, "--param", "observer.lam=5:30", "--objective", "output_ise",
+                 "--seeds", "2", "--trials", "2", "--storage", url, "--out", tmp_path / "s")
+    assert res.exit_code == 2 and "--storage" in res.stderr, res.output
+    assert "Traceback" not in res.output and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_resume_draws_new_candidates_and_the_command_is_recorded(tmp_path):
+    out = tmp_path / "r"
+    args = [MAIN, "--param", "observer.lam=5:40", "--objective", "output_ise:min", "--seeds",
+            "2", "--sampler", "random", "--set", "observer.W=4", "--batch", "3", "--out", out]
+    assert invoke(*args, "--trials", "4").exit_code == 0
+    assert invoke(*args, "--trials", "8", "--resume").exit_code == 0
+    lam = pd.read_csv(out / "trials.csv")["observer.lam"]
+    assert lam.nunique() == len(lam) == 8
+    doc = json.loads((out / "best.json").read_text())
+    assert doc["overrides"] == ["observer.W=4"] and doc["batch"] == 3
+    assert "--set 'observer.W=4'" in doc["command"] and "--batch 3" in doc["command"]
+
+
+@pytest.mark.parametrize(("value", "words"), [("observer.lam=١:٢٠", "is not a number"),
+                                              ("observer.lam=1_0:2_0", "is not a number"),
+                                              ("loop.delay=int:0:1e30", "beyond +-2^53"),
+                                              ("observer.lam=.nan,14", "not finite")])
+def test_bounds_are_ascii_numbers_of_a_size_that_can_be_stored(tmp_path, value, words):
+    res = invoke(MAIN, "--param", value, "--objective", "output_ise", "--seeds", "2",
+                 "--trials", "2", "--out", tmp_path / "o")
+    assert res.exit_code == 2 and words in res.stderr, res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_an_out_that_is_a_file_is_named_and_a_stale_tuned_yaml_removed(tmp_path):
+    (tmp_path / "f").write_text("mine")
+    res = invoke(MAIN, "--param", "observer.lam=5:30", "--objective", "output_ise",
+                 "--seeds", "2", "--trials", "2", "--out", tmp_path / "f")
+    assert res.exit_code == 2 and "exists and is not a folder" in res.stderr, res.output
+    assert (tmp_path / "f").read_text() == "mine"
+    out = tmp_path / "h"
+    base = [MAIN, "--param", "observer.lam=5:30", "--objective", "output_ise", "--seeds", "2",
+            "--trials", "2", "--out", out]
+    assert invoke(*base).exit_code == 0 and (out / "tuned.yaml").exists()
+    res = invoke(*base, "--storage", f"sqlite:///{tmp_path / 'other.db'}", "--constraint",
+                 "max(max_abs_control) <= 0")  # no trial can meet it
+    assert res.exit_code == 1 and "no trial was feasible" in res.stderr
+    assert not (out / "tuned.yaml").exists()  # the old study's best is not left beside
+    assert json.loads((out / "best.json").read_text())["best"] == []
+
+
+def test_default_validation_seeds_stay_within_their_limit():
+    plan = plan_tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], n_seeds=30_000)
+    assert len(plan.validation_seeds) == 100_000
