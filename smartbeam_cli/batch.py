@@ -268,6 +268,19 @@ def kernel_for(n: int, m: int, no: int, nv: int, work: int) -> K.Kernel:
     return K.kernel(n, m, no, nv, unrolled=False)
 
 
+def expect_looped() -> None:
+    """Say that this process will compile the looped loop anyway.
+
+    Called where a beam beyond :data:`_kernel.WIDE_STATES` states is to run (reproduce's
+    physical beams): small runs of every other shape then take the looped loop too
+    (:func:`kernel_for`'s rule 4), one compile instead of one per shape
+    (benchmarks/last_run.md, "First use").
+    """
+    from smartbeam_cli import cache
+
+    cache.mark("kernel", _kernel_key(None, 0, 0, 0))
+
+
 def _draw(seeds, N: int, m: int, out: np.ndarray) -> None:
     """Standard-normal noise of each seed's run, as ``SensorArray.draw_noise`` draws it.
 

@@ -293,6 +293,10 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
         done += 1
 
     stage()
+    if physical is not None:
+        from smartbeam_cli.batch import expect_looped
+
+        expect_looped()
     scenarios = _load_cases(folder, open_loop)
     keys = [(o, i) for o in OBSERVERS for i in INPUTS] + ["open_loop"]
     base = scenarios[("hosm", "sensor_I")].seed if seed is None else seed
