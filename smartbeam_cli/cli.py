@@ -486,12 +486,15 @@ def sweep(
         TimeRemainingColumn,
     )
 
-    from smartbeam_cli.sweep import plan_sweep, prepare, run_sweep
+    from smartbeam_cli.sweep import effective_jobs, plan_sweep, prepare, run_sweep
 
     try:
         plan = plan_sweep(scenario, grid, set_, seeds, seed)
     except SmartbeamError as exc:
         raise _fail(exc) from None
+    workers, note = effective_jobs(jobs) if scheduler is None else (jobs, None)
+    if note:
+        err_console.print(f"note: {note}", highlight=False, markup=False, soft_wrap=True)
     # Before the bar and before any worker starts: the workers then load the
     # compiled loop from the cache instead of each compiling it.
     with err_console.status("loading the compiled loop (the first run after installing "
@@ -522,7 +525,7 @@ def sweep(
             bar.update(task, rate=f"{done / elapsed:,.0f}")
 
         try:
-            outcome = run_sweep(plan, out, jobs=jobs, resume=resume, scheduler=scheduler,
+            outcome = run_sweep(plan, out, jobs=workers, resume=resume, scheduler=scheduler,
                                 progress=advance)
         except SmartbeamError as exc:
             failure = exc

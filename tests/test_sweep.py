@@ -1,6 +1,7 @@
 """smartbeam sweep: grid parsing, batching per structure, resume, parallel workers."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -260,3 +261,45 @@ def test_points_of_different_shapes_are_batched_apart_and_match_single_runs(tmp_
         metrics = json.loads((out / "spillover_lqg" / "metrics.json").read_text())["metrics"]
         assert row.output_ise == pytest.approx(metrics["output_ise"], rel=ENGINE_REL)
         assert row.n_samples == metrics["n_samples"]
+
+
+def test_jobs_on_two_cores_run_in_one_process_and_say_so():
+    from smartbeam_cli.sweep import effective_jobs
+
+    assert effective_jobs(1, cores=2) == (1, None)
+    workers, note = effective_jobs(2, cores=2)
+    assert workers == 1 and "--jobs 2 on 2 cores" in note
+    assert effective_jobs(4, cores=8) == (4, None)
+
+
+_MAIN_YAML = Path(__file__).resolve().parent.parent / "scenarios" / "fused_hosm.yaml"
+
+
+def test_one_sigint_stops_a_sweep_with_worker_processes_at_once(tmp_path):
+    """Ctrl-C reaches the whole process group: the workers ignore it, the parent stops them
+    (no worker traceback, no hang in a pipe) and keeps the journal."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = ("import sys\nfrom smartbeam_cli.sweep import plan_sweep, run_sweep\n"
+            f"plan = plan_sweep({str(_MAIN_YAML)!r}, "
+            "['observer.lam=8:20:200'], n_seeds=50)\n"
+            "try:\n"
+            f"    run_sweep(plan, {str(tmp_path / 'sw')!r}, jobs=2)\n"
+            "except KeyboardInterrupt:\n"
+            "    print('interrupted', file=sys.stderr)\n"
+            "    sys.exit(130)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 60
+    while not (tmp_path / "sw" / ".journal").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    t0 = time.monotonic()
+    _, err = proc.communicate(timeout=30)
+    assert time.monotonic() - t0 < 2.0
+    assert proc.returncode == 130 and err.strip().splitlines() == ["interrupted"], err[-800:]
