@@ -16,7 +16,7 @@ from pathlib import Path
 
 from _last_run import write_section  # benchmarks/, first on sys.path when run
 
-from smartbeam_cli.tune import plan_tune, run_study
+from smartbeam_cli.tuning import plan_tune, run_study
 
 ROOT = Path(__file__).resolve().parents[1]
 HEADING = "## tune"

@@ -3,7 +3,7 @@
 The Python API (:mod:`smartbeam_cli.api`): ``load`` a scenario (a path, a mapping or
 YAML text, with ``--set``-style overrides), ``run`` it (a :class:`~.api.Run` with
 ``.metrics``, ``.to_pandas()``, ``.plot()``, ``.design``), ``run_many`` seeds and grid
-points as one batch (a pandas DataFrame).
+points as one batch (a pandas DataFrame), ``tune`` scenario fields with Optuna.
 
 The library is organised one module per block of the loop: :mod:`.plant`,
 :mod:`.sensors`, :mod:`.fusion`, :mod:`.observers`, :mod:`.controllers`,
@@ -15,12 +15,12 @@ composed by :mod:`.engine` (and its compiled twin :mod:`.batch`). The scenario l
 
 __version__ = "0.1.0"
 
-__all__ = ["Run", "__version__", "load", "run", "run_many"]
+__all__ = ["Run", "Tuned", "__version__", "load", "run", "run_many", "tune"]
 
 
 def __getattr__(name):
     # Imported on first use: `smartbeam --help` must not pay for numpy and scipy.
-    if name in ("Run", "load", "run", "run_many"):
+    if name in ("Run", "Tuned", "load", "run", "run_many", "tune"):
         from smartbeam_cli import api
 
         return getattr(api, name)

@@ -267,4 +267,56 @@ def run_many(scenario: ScenarioLike, seeds: int | Sequence[int] = 100,
     return pd.DataFrame(rows)
 
 
-__all__ = ["Run", "load", "run", "run_many"]
+@dataclass
+class Tuned:
+    """A finished ``tune`` study (see :func:`tune`).
+
+    Attributes
+    ----------
+    trials : pandas.DataFrame
+        One row per trial, as ``trials.csv``.
+    best : list of dict
+        The best trial (one objective) or the Pareto front: its number, parameters,
+        search values and validated values with their 95 % intervals.
+    experiment : Experiment or None
+        The scenario with the (first) best parameters, ready to :func:`run`.
+    """
+
+    trials: object
+    best: list
+    experiment: Experiment | None
+
+
+def tune(scenario: str | Path, params: Sequence[str], objectives: Sequence[str],
+         statistic: str = "mean", constraints: Sequence[str] = (),
+         overrides: Sequence[str] = (), seeds: int = 16, trials: int = 50,
+         sampler: str = "tpe", batch: int = 8, storage=None, seed: int | None = None,
+         validation_seeds: int | None = None, resume: bool = False) -> Tuned:
+    """``smartbeam tune`` as a function: the same options, an in-memory study by default.
+
+    ``params``, ``objectives`` and ``constraints`` are the CLI's strings
+    (``"observer.lam=2:200:log"``, ``"attenuation_db:max"``,
+    ``"q95(max_abs_control) <= 5"``); ``storage`` any Optuna storage or URL (default:
+    in memory, gone with the process). Raises SmartbeamError on bad input.
+    """
+    import optuna
+
+    from smartbeam_cli.tuning import make_sampler, plan_tune, run_study
+
+    if not isinstance(scenario, str | Path):
+        raise ScenarioError("must be a scenario file's path", source="scenario")
+    plan = plan_tune(scenario, list(params), list(objectives), statistic, list(constraints),
+                     _overrides(overrides), seeds, None if seed is None else _seed(seed),
+                     validation_seeds)
+    make_sampler(sampler, plan, 0)
+    if isinstance(trials, bool) or not isinstance(trials, int) or not 1 <= trials <= 100_000:
+        raise ScenarioError(f"must be from 1 to 100000, got {trials!r}", source="trials")
+    store = optuna.storages.InMemoryStorage() if storage is None else storage
+    outcome = run_study(plan, store, "smartbeam", trials, sampler, int(plan.seeds[0] % 2**32),
+                        batch, resume)
+    best = outcome.best[0]["params"] if outcome.best else None
+    experiment = None if best is None else load(scenario, plan.point_overrides(best))
+    return Tuned(outcome.trials, outcome.best, experiment)
+
+
+__all__ = ["Run", "Tuned", "load", "run", "run_many", "tune"]

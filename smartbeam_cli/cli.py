@@ -764,7 +764,7 @@ def tune(
     """Tune scenario fields with Optuna over noise realisations; validate the best."""
     from smartbeam_cli.atomic import check_owned, remove_owned_files, write_owned_files
     from smartbeam_cli.output import to_json
-    from smartbeam_cli.tune import SAMPLERS, make_sampler, plan_tune, run_study, tuned_yaml
+    from smartbeam_cli.tuning import SAMPLERS, make_sampler, plan_tune, run_study, tuned_yaml
 
     storage_url = None
     try:

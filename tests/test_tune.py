@@ -13,7 +13,7 @@ from smartbeam_cli.errors import ScenarioError
 from smartbeam_cli.experiment import build, case
 from smartbeam_cli.scenario import load_scenario
 from smartbeam_cli.sweep import realisation_seeds
-from smartbeam_cli.tune import parse_constraint, parse_param, plan_tune, run_study
+from smartbeam_cli.tuning import parse_constraint, parse_param, plan_tune, run_study
 
 from .conftest import SCENARIOS
 
@@ -186,7 +186,7 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(tmp_path, option, valu
 
 def test_the_grid_sampler_refuses_a_continuous_range():
     plan = plan_tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], n_seeds=2)
-    from smartbeam_cli.tune import make_sampler
+    from smartbeam_cli.tuning import make_sampler
 
     with pytest.raises(ScenarioError, match="grid sampler takes choices"):
         make_sampler("grid", plan, 0)
@@ -326,3 +326,19 @@ def test_an_out_that_is_a_file_is_named_and_a_stale_tuned_yaml_removed(tmp_path)
 def test_default_validation_seeds_stay_within_their_limit():
     plan = plan_tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], n_seeds=30_000)
     assert len(plan.validation_seeds) == 100_000
+
+
+def test_the_python_api_tunes_in_memory_and_returns_the_best_scenario():
+    import smartbeam_cli as sb
+
+    assert "tune" in sb.__all__
+    out = sb.tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], seeds=2, trials=6, seed=5)
+    assert len(out.trials) == 6 and out.best
+    assert out.experiment.scenario.observer.lam == out.best[0]["params"]["observer.lam"]
+    again = sb.tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], seeds=2, trials=6, seed=5)
+    pd.testing.assert_frame_equal(out.trials.drop(columns="seconds"),
+                                  again.trials.drop(columns="seconds"))
+    from smartbeam_cli.errors import SmartbeamError
+
+    with pytest.raises(SmartbeamError, match="trials"):
+        sb.tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], seeds=2, trials=0)

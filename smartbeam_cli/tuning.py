@@ -564,7 +564,7 @@ def _study_names(storage: str) -> list[str]:
     """
     import optuna
 
-    if storage.startswith("sqlite:///"):
+    if isinstance(storage, str) and storage.startswith("sqlite:///"):
         path = Path(storage.removeprefix("sqlite:///"))
         if path.exists() and not _is_optuna_sqlite(path):
             raise ScenarioError(f"{path} is not an Optuna study (another SQLite file, or "
