@@ -1085,7 +1085,8 @@ def model(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False,
                                          f"{sc.name}: mode shapes of the beam"))
             write_folder_atomically(out / sc.name, files)
     except SmartbeamError as exc:
-        raise _fail(exc) from None
+        # A design error (the beam's model) names no file of its own: this scenario's.
+        raise _fail(exc.located(source=str(scenario))) from None
     if json_:
         print(json.dumps(report, indent=2))
         return

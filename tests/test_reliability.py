@@ -198,3 +198,10 @@ def test_a_full_stdout_says_the_command_ran_and_a_misplaced_key_of_a_fault_is_na
     res = invoke("run", MAIN, "--out", tmp_path / "o", "--set",
                  "sensors.0.faults=[{kind: bias, start: 1, duration: 1, value: 0.1, rate: 2}]")
     assert res.exit_code == 2 and "'rate' belongs to other kinds" in res.stderr, res.output
+
+
+def test_models_design_errors_name_the_file():
+    spill = SCENARIOS / "physical" / "spillover_lqg.yaml"
+    res = invoke("model", spill, "--set", "plant.beam={length: 0.01}")
+    assert res.exit_code == 2, res.output
+    assert res.stderr.startswith(f"error: {spill}: plant.patches.0.position: must lie on")
