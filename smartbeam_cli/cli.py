@@ -766,7 +766,7 @@ def tune(
     from smartbeam_cli.output import to_json
     from smartbeam_cli.tuning import SAMPLERS, make_sampler, plan_tune, run_study, tuned_yaml
 
-    storage_url = None
+    storage_url, made_db = None, False
     try:
         if sampler not in SAMPLERS:
             raise SmartbeamError(f"{sampler!r} is not one of {', '.join(SAMPLERS)}",

@@ -2,6 +2,7 @@
 
 import json
 
+import pytest
 import yaml
 from typer.testing import CliRunner
 
@@ -205,3 +206,42 @@ def test_models_design_errors_name_the_file():
     res = invoke("model", spill, "--set", "plant.beam={length: 0.01}")
     assert res.exit_code == 2, res.output
     assert res.stderr.startswith(f"error: {spill}: plant.patches.0.position: must lie on")
+
+
+COMMANDS = {
+    "compare": ["compare", *map(str, sorted((SCENARIOS / "paper").glob("*.yaml")))],
+    "sweep": ["sweep", str(MAIN), "--grid", "observer.lam=8:20:40", "--seeds", "20"],
+    "frf": ["frf", str(MAIN), "--points", "30"],
+    "reproduce": ["reproduce", "--seeds", "4", "--noise-seeds", "2", "--amplitude-seeds", "0",
+                  "--no-frf", "--no-figures"],
+    "tune": ["tune", str(MAIN), "--param", "observer.lam=5:40", "--objective", "output_ise",
+             "--seeds", "2", "--trials", "200", "--batch", "2"],
+    "design": ["design", str(MAIN)],
+    "model": ["model", str(SCENARIOS / "physical" / "spillover_lqg.yaml")],
+}
+
+
+@pytest.mark.extended
+@pytest.mark.parametrize("name", COMMANDS)
+@pytest.mark.parametrize("delay", [0.4, 1.5])
+def test_one_sigint_ends_every_command_with_130_and_one_line(tmp_path, name, delay):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = "from smartbeam_cli._entry import main; import sys; sys.argv[0] = 'smartbeam'; main()"
+    out = [] if name in ("design", "model") else ["--out", str(tmp_path / "o")]
+    proc = subprocess.Popen([sys.executable, "-c", code, *COMMANDS[name], *out],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=SCENARIOS.parent, env={**os.environ, "COLUMNS": "200"})
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    t0 = time.monotonic()
+    _, err = proc.communicate(timeout=60)
+    assert time.monotonic() - t0 < 2.0, name
+    assert proc.returncode in (0, 130) and "Traceback" not in err, (name, err[-600:])
+    if proc.returncode == 130:
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("interrupted"), (name, lines)
