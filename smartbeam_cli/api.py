@@ -234,7 +234,15 @@ def run_many(scenario: ScenarioLike, seeds: int | Sequence[int] = 100,
                             f"{type(grid).__name__}", source="grid")
     keys = list(grid or {})
     axes = []
+    from smartbeam_cli.sweep import RESERVED_COLUMNS
+
     for k in keys:
+        if not isinstance(k, str) or k in RESERVED_COLUMNS or k in ("failed",):
+            # A grid key named like a column (seed: the scenario's) would overwrite the
+            # column of the noise seeds actually used.
+            raise ScenarioError(f"{k!r} is a column of run_many's table already (the noise "
+                                "seeds are the seeds argument, not a grid axis)",
+                                source="grid", key=str(k))
         values = _plain(grid[k])
         if isinstance(values, str | bytes | Mapping) or not isinstance(values, Sequence):
             raise ScenarioError(f"must be a list of values, got {values!r} (write [{values!r}] "

@@ -86,6 +86,7 @@ def test_errors_are_the_clis():
                                                  "observer.W": list(range(1000))}),
      "exceed the limits"),
     (lambda sb, m: sb.load(_nested(200)), "nested deeper than the limit"),
+    (lambda sb, m: sb.run_many(m, seeds=2, grid={"seed": [1, 2]}), "a column of run_many"),
 ])
 def test_the_api_raises_smartbeam_errors_never_raw_ones(call, words):
     import smartbeam_cli.api as sb
