@@ -227,3 +227,47 @@ def test_overrides_and_option_values_never_crash(tmp_path, items, seed):
         assert res.exit_code in (0, 2) and "Traceback" not in res.output, res.output
         if res.exit_code == 2:
             assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()
+
+
+# The API and the --set/--grid value parsers (issue 24): Unicode digits, nesting, aliases.
+odd_text = st.one_of(
+    st.text(alphabet=st.sampled_from("0123456789.-+e:,[]{}&*!²³٣١_ \n"), max_size=24),
+    st.text(max_size=16))
+
+
+@settings(max_examples=int(60 * SCALE), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(key=st.sampled_from(["observer.lam", "sensors.0.variance", "plant.x0.1",
+                            "excitation.0.amplitude", "observer.poles"]), text=odd_text)
+def test_set_and_grid_values_never_raise_a_raw_exception(key, text):
+    import smartbeam_cli.api as sb
+    from smartbeam_cli.errors import SmartbeamError
+    from smartbeam_cli.sweep import parse_grid
+
+    try:
+        sb.load(SCENARIOS / "fused_hosm.yaml", overrides=[f"{key}={text}"])
+    except SmartbeamError as exc:
+        assert "\n" not in exc.one_line()
+    try:
+        parse_grid(f"{key}={text}")
+    except SmartbeamError as exc:
+        assert "\n" not in exc.one_line()
+
+
+@settings(max_examples=int(60 * SCALE), deadline=None)
+@given(seed=st.one_of(st.integers(-2**70, 2**70), st.floats(), st.text(max_size=5),
+                      st.booleans(), st.none(), st.lists(st.integers(), max_size=2)),
+       overrides=st.one_of(st.none(), st.text(max_size=8), st.integers(),
+                           st.lists(st.one_of(st.text(max_size=8), st.integers()), max_size=2)))
+def test_api_arguments_never_raise_a_raw_exception(seed, overrides):
+    import smartbeam_cli.api as sb
+    from smartbeam_cli.errors import SmartbeamError
+
+    try:
+        sb._seed(seed)
+    except SmartbeamError:
+        pass
+    try:
+        sb.load(SCENARIOS / "fused_hosm.yaml", overrides=overrides)
+    except SmartbeamError as exc:
+        assert "\n" not in exc.one_line()
