@@ -760,6 +760,8 @@ def tune(
     out: Annotated[Path | None, typer.Option(
         "--out", help="Results folder (default: results/tune-<scenario name>).",
         show_default=False)] = None,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the "
+                                          "optimisation history and the tuned loop.")] = True,
 ) -> None:
     """Tune scenario fields with Optuna over noise realisations; validate the best."""
     from smartbeam_cli.atomic import check_owned, remove_owned_files, write_owned_files
@@ -857,6 +859,11 @@ def tune(
     files["best.json"] = to_json(doc)
     if outcome.best:
         files["tuned.yaml"] = tuned_yaml(plan, outcome.best[0], command)
+    if figures:
+        try:
+            files.update(_tune_figures(plan, outcome, name, scenario, set_))
+        except SmartbeamError as exc:  # a figure's run failed: the tables still stand
+            _print_error(exc)
     if len(plan.objectives) > 1:
         rows = [{"trial": b["number"], **b["params"],
                  **{f"search_{k}": v for k, v in b["search"].items()},
@@ -867,11 +874,11 @@ def tune(
         files["pareto.csv"] = pd.DataFrame(rows).to_csv(index=False, float_format="%.10g")
     try:
         # The last study's best or front must not stay beside this study's results.
-        remove_owned_files(out, [n for n in ("tuned.yaml", "pareto.csv") if n not in files])
+        remove_owned_files(out, [n for n in TUNE_FILES if n not in files])
         write_owned_files(out, files)
     except SmartbeamError as exc:
         raise _fail(exc) from None
-    _print_tune(plan, outcome, out)
+    _print_tune(plan, outcome, out, sorted(files))
     if not outcome.best:
         err_console.print("no trial was feasible: every candidate failed or broke a constraint "
                           "(trials.csv says why)", highlight=False, markup=False)
@@ -894,11 +901,35 @@ def _no_finished_trial(storage_url: str) -> bool:
     return True
 
 
+def _tune_figures(plan, outcome, name: str, scenario: Path, set_) -> dict[str, bytes]:
+    """The optimisation history, and the scenario's own loop against the tuned one."""
+    from smartbeam_cli.experiment import build, run
+    from smartbeam_cli.figures import tune_history, tuned_vs_default
+    from smartbeam_cli.scenario import scenario_from_dict
+
+    cols = [f"{plan.statistic}_{o.metric}" for o in plan.objectives]
+    files = tune_history(outcome.trials, cols, [o.direction == "maximize"
+                                                for o in plan.objectives],
+                         f"{name}: {plan.statistic} over {len(plan.seeds)} realisations")
+    if outcome.best:
+        seed = plan.seeds[0]
+        loops = []
+        for overrides in (list(set_ or []), plan.point_overrides(outcome.best[0]["params"])):
+            sc = scenario_from_dict(plan.raw, source=str(scenario), overrides=overrides,
+                                    text=plan.text)
+            loops.append(run(build(sc, source=str(scenario)), seed, engine="compiled")[0])
+        files.update(tuned_vs_default(*loops, f"{name}: the scenario's values and the "
+                                      f"tuned ones (trial {outcome.best[0]['number']}), "
+                                      f"seed {seed}"))
+    return files
+
+
 #: What tune writes into its folder (beside Optuna's study.db).
-TUNE_FILES = ("trials.csv", "trials.parquet", "best.json", "tuned.yaml", "pareto.csv")
+TUNE_FILES = ("trials.csv", "trials.parquet", "best.json", "tuned.yaml", "pareto.csv",
+              "history.png", "history.svg", "tuned.png", "tuned.svg")
 
 
-def _print_tune(plan, outcome, out: Path) -> None:
+def _print_tune(plan, outcome, out: Path, names: list[str]) -> None:
     table = Table(title=f"tune: {outcome.n_complete} complete of {len(outcome.trials)} trials "
                         f"in {outcome.seconds:.1f} s ({outcome.optimiser_seconds:.1f} s in "
                         "Optuna)")
@@ -919,10 +950,7 @@ def _print_tune(plan, outcome, out: Path) -> None:
                          f"{v['mean']:.6g} [{v['ci_low']:.6g}, {v['ci_high']:.6g}]")
         table.add_row(*cells)
     console.print(table)
-    console.print(f"wrote {out}/ (trials.csv, best.json"
-                  + (", tuned.yaml" if outcome.best else "")
-                  + (", pareto.csv" if len(plan.objectives) > 1 else "") + ")",
-                  highlight=False, markup=False)
+    console.print(f"wrote {', '.join(names)} to {out}/", highlight=False, markup=False)
 
 
 @app.command()

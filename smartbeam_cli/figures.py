@@ -326,3 +326,53 @@ def bode(study, title: str) -> dict[str, bytes]:
     handles, labels = ax_m.get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncols=4, fontsize=8, frameon=False)
     return _save(fig, "bode")
+
+
+def tune_history(trials, columns: list[str], maximise: list[bool], title: str
+                 ) -> dict[str, bytes]:
+    """``history.png``/``.svg``: each trial's objective(s) by trial number.
+
+    Feasible trials as dots, infeasible ones (a constraint broken) as crosses, and, for
+    one objective, the best feasible value so far as a step line; failed trials (design
+    refused, a run failed) have no value and are left out.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(columns), 1, sharex=True, figsize=(8, 2.6 * len(columns)),
+                             squeeze=False)
+    done = trials[trials.state == "COMPLETE"]
+    for ax, col, up in zip(axes[:, 0], columns, maximise, strict=True):
+        ok = done[done.feasible]
+        ax.plot(ok.trial, ok[col], "o", ms=3, label="feasible")
+        bad = done[~done.feasible]
+        if len(bad):
+            ax.plot(bad.trial, bad[col], "x", ms=4, color="tab:red", label="infeasible")
+        if len(columns) == 1 and len(ok):
+            best = ok[col].cummax() if up else ok[col].cummin()
+            ax.step(ok.trial, best, where="post", color="k", lw=1, label="best so far")
+        ax.set_ylabel(col)
+        ax.legend(loc="best", fontsize=7)
+    axes[-1, 0].set_xlabel("trial")
+    axes[0, 0].set_title(title)
+    fig.tight_layout()
+    return _save(fig, "history")
+
+
+def tuned_vs_default(default, tuned, title: str) -> dict[str, bytes]:
+    """``tuned.png``/``.svg``: the scenario's own loop against the tuned one, same seed.
+
+    The output over time (open loop in grey) and the applied control.
+    """
+    plt = _pyplot()
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    ax_y.plot(default.t, default.y_open_loop, color="0.75", lw=0.8, label="open loop")
+    ax_y.plot(default.t, default.y, lw=0.8, label="scenario's values")
+    ax_y.plot(tuned.t, tuned.y, lw=0.8, label="tuned")
+    ax_y.set_ylabel("y (V)")
+    ax_y.legend(loc="upper right", fontsize=7)
+    ax_u.plot(default.t, default.u, lw=0.8)
+    ax_u.plot(tuned.t, tuned.u, lw=0.8)
+    ax_u.set_ylabel("u (V)")
+    ax_u.set_xlabel("t (s)")
+    ax_y.set_title(title)
+    fig.tight_layout()
+    return _save(fig, "tuned")

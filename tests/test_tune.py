@@ -342,3 +342,18 @@ def test_the_python_api_tunes_in_memory_and_returns_the_best_scenario():
 
     with pytest.raises(SmartbeamError, match="trials"):
         sb.tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], seeds=2, trials=0)
+
+
+def test_the_history_and_the_tuned_loop_are_drawn_and_left_out_with_no_figures(tmp_path):
+    out = tmp_path / "f"
+    args = [MAIN, "--param", "observer.lam=5:40", "--objective", "output_ise", "--seeds", "2",
+            "--trials", "4", "--out", out]
+    res = invoke(*args)
+    assert res.exit_code == 0, res.output
+    for name in ("history", "tuned"):
+        assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert b"<svg" in (out / f"{name}.svg").read_bytes()[:400]
+    assert "history.png" in res.stdout and "trials.parquet" in res.stdout
+    res = invoke(*args[:-4], "--trials", "6", "--resume", "--no-figures", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert not (out / "history.png").exists() and not (out / "tuned.svg").exists()
