@@ -217,16 +217,45 @@ class _Packed:
 UNROLL_WORK = 20_000_000
 
 
-def _kernel_key(n: int | None, m: int, no: int, nv: int) -> dict:
-    """What numba's cache of a loop depends on (``n`` None: the looped loop, every shape).
+def _kernel_key(shape: tuple[int, int, int, int] | None) -> dict:
+    """What numba's cache of a loop depends on (``shape`` None: the looped loop, every shape).
 
     Its index checks _kernel.py's time stamp and size, numba's version and the CPU it
     compiled for; a different NUMBA_CACHE_DIR is another cache.
     """
     src = os.stat(K.__file__)
-    return {"shape": "looped" if n is None else [n, m, no, nv], **_target(),
+    return {"shape": "looped" if shape is None else list(shape), **_target(),
             "source": [src.st_mtime_ns, src.st_size],
             "numba_cache": os.environ.get("NUMBA_CACHE_DIR", "")}
+
+
+#: (cache folder, shape or None) of the loops known compiled, in this process: each
+#: look-up in smartbeam's cache costs ~0.2 ms (a stat, a file, a SHA-256), and
+#: kernel_for runs for every batch and every recorded run (a stepped-sine FRF: one a
+#: frequency). A loop once compiled stays so for the process.
+_KNOWN: set = set()
+
+
+def _compiled(shape: tuple[int, int, int, int] | None) -> bool:
+    """Whether smartbeam's cache says the loop of ``shape`` (None: looped) is compiled."""
+    from smartbeam_cli import cache
+
+    where = (cache.cache_dir(), shape)
+    if where[0] is None:  # the cache off: nothing is remembered
+        return False
+    if where not in _KNOWN and cache.marked("kernel", _kernel_key(shape)):
+        _KNOWN.add(where)
+    return where in _KNOWN
+
+
+def _remember(shape: tuple[int, int, int, int] | None) -> None:
+    """Mark the loop of ``shape`` (None: looped) compiled, in smartbeam's cache."""
+    from smartbeam_cli import cache
+
+    where = (cache.cache_dir(), shape)
+    if where[0] is not None and where not in _KNOWN:
+        cache.mark("kernel", _kernel_key(shape))
+        _KNOWN.add(where)
 
 
 @functools.cache
@@ -255,15 +284,12 @@ def kernel_for(n: int, m: int, no: int, nv: int, work: int) -> K.Kernel:
     4. the looped one, if it is compiled (a small run of a new shape waits for no compile);
     5. else the unrolled one, the quicker to compile.
     """
-    from smartbeam_cli import cache
-
-    looped = _kernel_key(None, m, no, nv)
     if n > K.WIDE_STATES:
-        cache.mark("kernel", looped)
+        _remember(None)
         return K.kernel(n, m, no, nv)
-    key = _kernel_key(n, m, no, nv)
-    if cache.marked("kernel", key) or work >= UNROLL_WORK or not cache.marked("kernel", looped):
-        cache.mark("kernel", key)
+    shape = (n, m, no, nv)
+    if _compiled(shape) or work >= UNROLL_WORK or not _compiled(None):
+        _remember(shape)
         return K.kernel(n, m, no, nv)
     return K.kernel(n, m, no, nv, unrolled=False)
 
@@ -276,9 +302,7 @@ def expect_looped() -> None:
     (:func:`kernel_for`'s rule 4), one compile instead of one per shape
     (benchmarks/last_run.md, "First use").
     """
-    from smartbeam_cli import cache
-
-    cache.mark("kernel", _kernel_key(None, 0, 0, 0))
+    _remember(None)
 
 
 def _draw(seeds, N: int, m: int, out: np.ndarray) -> None:

@@ -29,11 +29,20 @@ import numpy as np
 
 def cache_dir() -> Path | None:
     """The cache folder, or None when caching is off."""
-    if os.environ.get("SMARTBEAM_NO_CACHE"):
+    env = os.environ
+    return _cache_dir(env.get("SMARTBEAM_NO_CACHE"), env.get("SMARTBEAM_CACHE_DIR"),
+                      env.get("XDG_CACHE_HOME"), env.get("HOME"))
+
+
+@functools.lru_cache(maxsize=8)
+def _cache_dir(off, explicit, xdg, home) -> Path | None:
+    # Keyed by the variables it reads: Path.home() and the joins cost ~25 us, and the
+    # compiled loop's choice (batch.kernel_for) asks for every recorded run.
+    if off:
         return None
-    if os.environ.get("SMARTBEAM_CACHE_DIR"):
-        return Path(os.environ["SMARTBEAM_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    if explicit:
+        return Path(explicit)
+    base = xdg or Path.home() / ".cache"
     return Path(base) / "smartbeam"
 
 

@@ -72,7 +72,7 @@ def _private_cache(tmp_path_factory):
     # serves the registry's dozen shapes, instead of ~45 s each.
     from smartbeam_cli import batch, cache
 
-    cache.mark("kernel", batch._kernel_key(None, 0, 0, 0))
+    cache.mark("kernel", batch._kernel_key(None))
 
 
 #: The emulated older machine of test_change_detector_passes_on_an_emulated_older_cpu:

@@ -222,23 +222,23 @@ def test_kernel_for_chooses_the_loop_that_waits_least(tmp_path, monkeypatch):
     assert looped is not unrolled
     # Nothing compiled: the unrolled loop, the quicker to compile; remembered.
     assert batch.kernel_for(*shape, 1) is unrolled
-    assert cache.marked("kernel", batch._kernel_key(*shape))
+    assert cache.marked("kernel", batch._kernel_key(shape))
     # The looped loop is compiled once a beam of 12 states ran: a small run of a new shape
     # takes it; a large one, or a shape whose unrolled loop is compiled, the unrolled.
     assert batch.kernel_for(12, 2, 12, 1, 1) is K.kernel(12, 2, 12, 1)
-    assert cache.marked("kernel", batch._kernel_key(None, 2, 12, 1))
+    assert cache.marked("kernel", batch._kernel_key(None))
     assert batch.kernel_for(4, 2, 4, 2, batch.UNROLL_WORK - 1) is K.kernel(4, 2, 4, 2,
                                                                             unrolled=False)
-    assert not cache.marked("kernel", batch._kernel_key(4, 2, 4, 2))
+    assert not cache.marked("kernel", batch._kernel_key((4, 2, 4, 2)))
     assert batch.kernel_for(*shape, 1) is unrolled
     assert batch.kernel_for(4, 2, 4, 2, batch.UNROLL_WORK) is K.kernel(4, 2, 4, 2)
     assert batch.kernel_for(4, 2, 4, 2, 1) is K.kernel(4, 2, 4, 2)
     # Another _kernel.py (numba's cache of it is then stale) forgets what was compiled.
     src = os.stat(K.__file__)
     real = batch._kernel_key
-    assert real(*shape)["source"] == [src.st_mtime_ns, src.st_size]
+    assert real(shape)["source"] == [src.st_mtime_ns, src.st_size]
     monkeypatch.setattr(batch, "_kernel_key", lambda *a: {**real(*a), "source": [0, 0]})
-    assert not cache.marked("kernel", batch._kernel_key(*shape))
+    assert not cache.marked("kernel", batch._kernel_key(shape))
     monkeypatch.setattr(batch, "_kernel_key", real)
     # With the cache off nothing is remembered: the unrolled loop.
     monkeypatch.setenv("SMARTBEAM_NO_CACHE", "1")
