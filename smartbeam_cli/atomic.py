@@ -394,9 +394,13 @@ def _new_stage(folder: Path, name: str) -> Path:
     return stage
 
 
+def _manifest_json(doc: dict[str, list[str]]) -> str:
+    """A manifest's text: file name -> its accepted SHA-256s."""
+    return json.dumps(doc, indent=1, sort_keys=True) + "\n"
+
+
 def _manifest_text(files: dict[str, bytes]) -> str:
-    return json.dumps({n: [_digest(c)] for n, c in files.items()}, indent=1,
-                      sort_keys=True) + "\n"
+    return _manifest_json({n: [_digest(c)] for n, c in files.items()})
 
 
 def _as_bytes(files: dict[str, str | bytes]) -> dict[str, bytes]:
@@ -432,7 +436,7 @@ def write_folder_atomically(target: Path, files: dict[str, str | bytes]) -> None
     target = _resolved(target)
     check_replaceable(shown)
     parent = target.parent
-    _check_ancestors(shown.parent)
+    check_ancestors(shown.parent)
     data = _as_bytes(files)
     groups: dict[str, dict[str, bytes]] = {}
     for name, content in data.items():
@@ -481,7 +485,7 @@ def write_folder_atomically(target: Path, files: dict[str, str | bytes]) -> None
         _remove_made(made)
 
 
-def _check_ancestors(folder: Path) -> None:
+def check_ancestors(folder: Path) -> None:
     """Refuse a folder path one of whose existing ancestors is a file."""
     try:
         for p in (folder, *folder.parents):
@@ -513,7 +517,7 @@ def write_files_atomically(folder: Path, files: dict[str, str | bytes]) -> None:
     whose a replaced file was (see :func:`write_owned_files`).
     """
     folder = Path(folder)
-    _check_ancestors(folder)
+    check_ancestors(folder)
     made = _missing_ancestors(folder)
     for name, content in files.items():
         stage, held = None, None
@@ -584,17 +588,24 @@ def check_owned(folder: Path, names: Iterable[str], manifest: str = MANIFEST) ->
 
 
 def write_owned_files(folder: Path, files: dict[str, str | bytes],
-                      manifest: str = MANIFEST) -> None:
+                      manifest: str = MANIFEST, remove: Iterable[str] = ()) -> None:
     """Replace a set of files in ``folder`` that smartbeam owns (see :func:`check_owned`).
 
     Every file is staged first; then, under the folder's lock, the manifest is widened
     to accept the old and the new content, the files are renamed into place, and the
     manifest is narrowed to the new content. A crash at any point leaves each file
     whole (old or new) and every one of them still recognised as smartbeam's.
+
+    ``remove`` names files of an earlier write that this one does not replace (a study
+    with no best writes no tuned.yaml): those present are removed and unlisted in the
+    same step, so the last write's are not left beside this one's. Like the files
+    written, each must be smartbeam's, or nothing is done.
     """
     folder = Path(folder)
-    _check_ancestors(folder)
-    check_owned(folder, files, manifest)
+    check_ancestors(folder)
+    gone = [n for n in remove if n not in files and (
+        (folder / n).exists() or (folder / n).is_symlink())]
+    check_owned(folder, [*files, *gone], manifest)
     data = _as_bytes(files)
     stage, held, made = None, None, _missing_ancestors(folder)
     try:
@@ -604,17 +615,19 @@ def write_owned_files(folder: Path, files: dict[str, str | bytes],
             _write(stage / name, content)
         with _locked(folder):
             _clean_stale(folder)
-            check_owned(folder, files, manifest)  # again, under the lock
+            check_owned(folder, [*files, *gone], manifest)  # again, under the lock
             known = _manifest(folder, manifest)
             wide = {n: sorted(set(known.get(n, [])) | ({_digest(data[n])} if n in data
                                                        else set())) for n in {*known, *data}}
-            _replace_text(stage, folder, manifest, json.dumps(wide, indent=1, sort_keys=True)
-                          + "\n")
+            _replace_text(stage, folder, manifest, _manifest_json(wide))
             for name in data:
                 os.replace(stage / name, folder / name)
-            narrow = {**known, **{n: [_digest(c)] for n, c in data.items()}}
-            _replace_text(stage, folder, manifest, json.dumps(narrow, indent=1,
-                                                              sort_keys=True) + "\n")
+            for name in gone:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(folder / name)
+            narrow = {n: d for n, d in {**known, **{n: [_digest(c)] for n, c in data.items()}}
+                      .items() if n not in gone}
+            _replace_text(stage, folder, manifest, _manifest_json(narrow))
             _fsync_dir(folder)
             made = []
     except OSError as exc:
@@ -631,34 +644,3 @@ def _replace_text(stage: Path, folder: Path, name: str, text: str) -> None:
     _write(stage / name, text)
     os.replace(stage / name, folder / name)
 
-
-def remove_owned_files(folder: Path, names: Iterable[str], manifest: str = MANIFEST) -> None:
-    """Remove those of ``names`` in ``folder`` that smartbeam wrote, and unlist them.
-
-    A file that is not smartbeam's (:func:`check_owned`) is refused and nothing is
-    removed: a command that writes fewer files than last time (a study with no best)
-    must not leave the last time's beside its new ones, nor remove a user's.
-    """
-    folder = Path(folder)
-    present = [n for n in names if (folder / n).exists() or (folder / n).is_symlink()]
-    if not present:
-        return
-    check_owned(folder, present, manifest)
-    stage, held = None, None
-    try:
-        stage, held = _stage_file(folder, "remove")
-        with _locked(folder):
-            check_owned(folder, present, manifest)  # again, under the lock
-            known = _manifest(folder, manifest)
-            for name in present:
-                os.unlink(folder / name)
-            rest = {n: d for n, d in known.items() if n not in present}
-            _replace_text(stage, folder, manifest, json.dumps(rest, indent=1, sort_keys=True)
-                          + "\n")
-            _fsync_dir(folder)
-    except OSError as exc:
-        raise _output_error(exc, folder) from None
-    finally:
-        _release(held)
-        if stage is not None:
-            _remove(stage)

@@ -55,7 +55,6 @@ class _OneLineErrors(TyperGroup):
             err_console.print(f"error: {text}", markup=False, highlight=False, soft_wrap=True)
             code = 2
         except typer.Abort:
-            # Ctrl-C where no command said more: results are written whole or not at all.
             code = 130
         except MemoryError:
             err_console.print("error: not enough memory for this run (README, Limits: fewer "
@@ -764,7 +763,7 @@ def tune(
                                           "optimisation history and the tuned loop.")] = True,
 ) -> None:
     """Tune scenario fields with Optuna over noise realisations; validate the best."""
-    from smartbeam_cli.atomic import check_owned, remove_owned_files, write_owned_files
+    from smartbeam_cli.atomic import check_ancestors, check_owned, write_owned_files
     from smartbeam_cli.output import to_json
     from smartbeam_cli.tuning import SAMPLERS, make_sampler, plan_tune, run_study, tuned_yaml
 
@@ -779,13 +778,8 @@ def tune(
             make_sampler(sampler, plan, 0)  # refuses a sampler the parameters cannot take
         name = plan.raw.get("name", scenario.stem)
         out = Path("results") / f"tune-{name}" if out is None else out
-        for p in (out, *out.parents):
-            if p.exists() or p.is_symlink():
-                if not p.is_dir():
-                    raise SmartbeamError("exists and is not a folder", source=str(p))
-                break
+        check_ancestors(out)
         check_owned(out, TUNE_FILES)
-        made_db = False
         if storage is None:
             if (out / "study.db").exists() and not resume:
                 raise SmartbeamError("holds a study (study.db); pass --resume to continue it, "
@@ -873,9 +867,8 @@ def tune(
 
         files["pareto.csv"] = pd.DataFrame(rows).to_csv(index=False, float_format="%.10g")
     try:
-        # The last study's best or front must not stay beside this study's results.
-        remove_owned_files(out, [n for n in TUNE_FILES if n not in files])
-        write_owned_files(out, files)
+        # The last study's best, front or figures must not stay beside this study's.
+        write_owned_files(out, files, remove=TUNE_FILES)
     except SmartbeamError as exc:
         raise _fail(exc) from None
     _print_tune(plan, outcome, out, sorted(files))
