@@ -626,7 +626,7 @@ def hardware_table(study: Study) -> pd.DataFrame:
         for (o, i), m in by_case.items():
             row = {"condition": name, "observer": OBSERVER_NAMES[o], "observer_input": i}
             change = m["attenuation_db"] - plain[(o, i)]["attenuation_db"]
-            series = {**{f"{mt}": m[mt] for mt in HARDWARE_METRICS},
+            series = {**{mt: m[mt] for mt in HARDWARE_METRICS},
                       **{mt: m[mt] for mt in sorted(k for k in m
                                                     if k.startswith("rejected_fraction_"))}}
             for mt in HARDWARE_METRICS:

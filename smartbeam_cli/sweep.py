@@ -249,11 +249,10 @@ def plan_sweep(path: str | Path, grid: Sequence[str], overrides: Sequence[str] |
         except ScenarioError as exc:
             where = ", ".join(f"{k}={v}" for k, v in point.items())
             raise ScenarioError(f"at grid point {where}: {exc.reason}", source=source) from None
-        for seg in sc.excitation:
-            if seg.kind == "file" and seg.path not in plan.drives:
-                from smartbeam_cli.experiment import drive_file_digests
+        if any(seg.kind == "file" and seg.path not in plan.drives for seg in sc.excitation):
+            from smartbeam_cli.experiment import drive_file_digests
 
-                plan.drives.update(drive_file_digests(sc))
+            plan.drives.update(drive_file_digests(sc))
         plan.points.append(point)
     return plan
 
@@ -630,7 +629,7 @@ def effective_jobs(jobs: int, cores: int | None = None) -> tuple[int, str | None
     """
     import os
 
-    cores = os.cpu_count() or 1 if cores is None else cores
+    cores = (os.cpu_count() or 1) if cores is None else cores
     if jobs > 1 and cores <= 2:
         return 1, (f"--jobs {jobs} on {cores} cores: one process already runs on every "
                    "core, and was measured faster than several here; running in one")

@@ -21,13 +21,13 @@ import operator
 import re
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from smartbeam_cli.errors import ScenarioError, SmartbeamError
+from smartbeam_cli.errors import ScenarioError
 
 #: Statistics of a metric over the realisations.
 STATISTICS: dict[str, Callable[[np.ndarray], float]] = {
@@ -148,11 +148,6 @@ class Objective:
 
     metric: str
     direction: str  # "maximize" or "minimize"
-
-    @property
-    def label(self) -> str:
-        """Column name of the objective: ``<metric>``."""
-        return self.metric
 
 
 def parse_objective(item: str) -> Objective:
@@ -352,7 +347,6 @@ class Evaluation:
     values: list[float] | None
     violations: list[float]
     reason: str | None
-    statistics: dict[str, float] = field(default_factory=dict)
 
 
 def evaluate(plan: TunePlan, candidates: list[dict], seeds: list[int]) -> list[Evaluation]:
@@ -370,20 +364,19 @@ def evaluate(plan: TunePlan, candidates: list[dict], seeds: list[int]) -> list[E
             reason = str(bad.message.iloc[0])
             out.append(Evaluation(None, [], f"{len(bad)} of {len(rows)} runs failed: {reason}"))
             continue
-        values, stats = [], {}
+        values = []
         for o in plan.objectives:
             v = rows[o.metric].to_numpy(float)
             if not np.all(np.isfinite(v)):
                 values = None
                 break
-            stats[o.metric] = STATISTICS[plan.statistic](v)
-            values.append(stats[o.metric])
+            values.append(STATISTICS[plan.statistic](v))
         if values is None:
             out.append(Evaluation(None, [], "an objective's metric is not finite (NaN) in "
                                   "these runs"))
             continue
         violations = [c.violation(rows[c.metric].to_numpy(float)) for c in plan.constraints]
-        out.append(Evaluation(values, violations, None, stats))
+        out.append(Evaluation(values, violations, None))
     return out
 
 
@@ -757,6 +750,6 @@ def tuned_yaml(plan: TunePlan, best: dict, command: str) -> str:
     return "\n".join(lines) + "\n" + yaml.safe_dump(raw, sort_keys=False)
 
 
-__all__ = ["Constraint", "Objective", "Param", "SmartbeamError", "TuneOutcome", "TunePlan",
+__all__ = ["Constraint", "Objective", "Param", "TuneOutcome", "TunePlan",
            "evaluate", "parse_constraint", "parse_objective", "parse_param", "plan_tune",
            "run_study", "trials_table", "tuned_yaml", "validate"]
