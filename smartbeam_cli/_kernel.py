@@ -4,7 +4,7 @@ The same per-sample sequence as the reference loop
 :func:`smartbeam_cli.engine.simulate` (measure, fuse, correct, control,
 predict, advance the plant), compiled for each loop shape by :func:`kernel`:
 ``run_lanes`` (a block of runs of one loop side by side; also records every
-signal of a single run) and ``run_blocks`` (blocks in parallel). Up to
+signal of a single run) and ``run_blocks`` (blocks of runs on threads). Up to
 :data:`WIDE_STATES` states the shape is a compile-time constant and the products are
 unrolled over tuples; beyond, the same source runs over arrays (one compile serves every
 size: the unrolled loop took ~100 s to compile at 12 states). The plant is read through
@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from functools import cache, wraps
 from typing import NamedTuple
 
@@ -61,11 +62,6 @@ from smartbeam_cli.observers.base import (
     STEP_PREDICTION,
     STEP_SUPER_TWISTING,
 )
-
-# The shape tuples (n * n and m * n zeros) enter run_blocks' parallel loop, which numba
-# unpacks into separate arguments only up to this size (default 100: n = 10 states);
-# beyond it the compile fails. MAX_STATES and MAX_SENSOR_STATES bound what is needed.
-nb.config.PARFOR_MAX_TUPLE_SIZE = max(nb.config.PARFOR_MAX_TUPLE_SIZE, 1024)
 
 #: Largest number of states compiled with unrolled products (tuples); beyond it, loops.
 WIDE_STATES = 8
@@ -291,14 +287,22 @@ def _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, o
 
 
 @_jit
-def run_lanes(Phi, Gam, Ed, Cy, Cyh, rows, obs_rows, std, weights, obs_row, obs_step, vector,
-              has_dh, H, Aw, Bw, M, G, Dprev, Dff, st, ctrl_step, sliding, ff, c, F, gamma,
-              d_gain, x0, wh0, bound, d, seg_end, adc_step, adc_range, faulty, f_offset, f_scale,
-              f_stuck, f_present, gated, gate_thr, gate_var, delay, du_max, u_max, noise, rng,
-              zig_w, zig_k, zig_f, metrics, seg_ise, rej, status, record, rec_x, rec_xh, rec_z,
+def run_lanes(blocks, block_loop, block_start, block_size, Phi_, Gam_, Ed_, Cy_, Cyh_, rows_,
+              obs_rows_, std_, weights_, obs_row_, obs_step_, vector_, has_dh_, H_, Aw_, Bw_, M_,
+              G_, Dprev_, Dff_, st_, ctrl_step_, sliding_, ff_, c_, F_, gamma_, d_gain_, x0_, wh0_,
+              bound_, d_, seg_end_, adc_step_, adc_range_, faulty_, f_offset_, f_scale_, f_stuck_,
+              f_present_, gated_, gate_thr_, gate_var_, delay_, du_max_, u_max_, noise_, rng_,
+              zig_w, zig_k, zig_f, metrics_, seg_ise_, rej_, status_, record, rec_x, rec_xh, rec_z,
               rec_ym, rec_u, rec_ucmd, rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like,
               o_like, oo_like, v_like, ov_like):
-    """Simulate L <= LANES runs of one loop together, as the reference loop does one.
+    """Simulate blocks of L <= LANES runs of one loop each, as the reference loop does one.
+
+    Block ``i`` (one entry of ``blocks``, in turn) is runs ``block_start[i] :
+    block_start[i] + block_size[i]`` of ``metrics_``, ``seg_ise_``, ``rej_`` and
+    ``status_``, all of loop ``block_loop[i]``: each argument ``<name>_`` of
+    :data:`LOOP_ARGS` has a leading loop axis, of which the block reads ``<name>``, and
+    the block's noise is ``noise_[i]``, its generators ``rng_[i]``. The rest of this
+    describes one block.
 
     The plant (``Phi``, ``Gam``, ``Ed``, output row ``Cy``) is read through the sensors'
     ``rows``; the observer's model has output row ``Cyh`` and sensor rows ``obs_rows``
@@ -333,247 +337,255 @@ def run_lanes(Phi, Gam, Ed, Cy, Cyh, rows, obs_rows, std, weights, obs_row, obs_
     NO * NO, NV and NO * NV: part of their types, they make the shape a
     compile-time constant (see :func:`kernel`).
     """
-    NS, NM, NO, NV = len(n_like), len(m_like), len(o_like), len(v_like)
-    N = d.shape[0]
-    L = metrics.shape[0]
-    if L > LANES:
-        raise ValueError("run_lanes simulates at most LANES runs")
-    tau, lam, Wst, rho, CE = st[0], st[1], st[2], st[3], st[4]
-    twist = obs_step == STEP_SUPER_TWISTING
-    current = obs_step == STEP_LINEAR_CURRENT
-    linear_dh = has_dh and not twist
-    feedback = ctrl_step == STEP_FEEDBACK
-    masked = faulty or gated  # a sample may lack a measurement
-    actuated = delay > 0 or du_max < np.inf or u_max < np.inf
-    lim = min(bound, _BIG)
-    Phi_t, rows_t = _fixed(Phi.ravel(), nn_like), _fixed(rows.ravel(), mn_like)
-    orows_t = _fixed(obs_rows.ravel(), mn_like)
-    Gam_t, Ed_t, Cy_t = _fixed(Gam, n_like), _fixed(Ed, n_like), _fixed(Cy, n_like)
-    Cyh_t = _fixed(Cyh, n_like)
-    c_t, F_t = _fixed(c, n_like), _fixed(F, n_like)
-    obs_t, Bw_t = _fixed(obs_row, o_like), _fixed(Bw, o_like)
-    Dp_t, Df_t = _fixed(Dprev, o_like), _fixed(Dff, o_like)
-    Aw_t = _fixed(Aw.ravel(), oo_like)
-    H_t, M_t, G_t = (_fixed(H.ravel(), ov_like), _fixed(M.ravel(), ov_like),
-                     _fixed(G.ravel(), ov_like))
-    std_t, w_t = _fixed(std, m_like), _fixed(weights, m_like)
-    # Every per-run value is a row of one array S (row, lane), at a row that is a
-    # compile-time constant: LLVM then proves that no pass over the lanes writes a
-    # row it also reads at another lane, and vectorises without run-time alias
-    # checks. With an array per signal the fused pass needed 512-1024 checks, over
-    # LLVM's limit of 128: it stayed scalar unless that limit was raised.
-    X, OW = 0, NS  # plant state (n rows), observer state w (NO rows)
-    X_NEXT, W_NEXT, XH = NS + NO, 2 * NS + NO, 2 * NS + 2 * NO  # XH: corrected w
-    EPS = 2 * NS + 3 * NO  # m rows each: noise draws, readings, held readings, used,
-    Z, HELD, USE, REJ = EPS + NM, EPS + 2 * NM, EPS + 3 * NM, EPS + 4 * NM  # rejections
-    V, RES = EPS + 5 * NM, EPS + 5 * NM + NV  # NV rows each: injection, residual
-    Y_MEAS = RES + NV
-    INN, U, S_VAL, R_TMP = Y_MEAS + 1, Y_MEAS + 2, Y_MEAS + 3, Y_MEAS + 4
-    Z_INT, D_EST, D_FF, BAD = Y_MEAS + 5, Y_MEAS + 6, Y_MEAS + 7, Y_MEAS + 8
-    ISE, IAE, INN_ISE, INN_IAE = Y_MEAS + 9, Y_MEAS + 10, Y_MEAS + 11, Y_MEAS + 12
-    EX2, OUT_ISE, OUT_IAE = Y_MEAS + 13, Y_MEAS + 14, Y_MEAS + 15
-    MAX_Y, MAX_U, DH2, SEG = Y_MEAS + 16, Y_MEAS + 17, Y_MEAS + 18, Y_MEAS + 19
-    U_CMD, HAS, Z_SAVE, SAT = Y_MEAS + 20, Y_MEAS + 21, Y_MEAS + 22, Y_MEAS + 23
-    S = np.zeros((Y_MEAS + 24, LANES))  # V stays 0 in prediction form
-    ubuf = np.zeros((max(delay, 1), LANES))  # queued commands of the delay
-    for ln in range(L):
-        for i in range(NS):
-            S[X + i, ln] = x0[i]
-        for i in range(NO):
-            S[OW + i, ln] = wh0[i]
-        S[HAS, ln] = 1.0
-    x_hat = np.empty(NS)
-    ok = np.ones(L, dtype=np.bool_)
-    scratch = np.empty(L, np.uint64)
-    fast = np.empty(L, np.bool_)
-    draw = rng.shape[1] > 0
-    for ln in range(L):
-        status[ln, 0] = -1
-    alive = L
-    seg = 0  # the excitation segment sample k is in
-    MASK = USE if vector else HAS  # which channels of the observer's measurement exist
-    for k in range(N):
-        dk = d[k]
-        for i in range(NM):
-            _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw,
-                         S[EPS + i, :L], scratch, fast)
-        _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, orows_t,
-                 std_t, w_t, obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck,
-                 f_present, gated, gate_thr, gate_var, True)
-        # The observer's correction: XH = w + M V.
-        if twist:
-            _twist_lanes(S, L, INN, Z_INT, V, R_TMP, Z_SAVE, HAS, tau, lam, Wst, rho, masked)
-            if k > 0:
-                _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[k - 1])
-                if record:
-                    rec_dh[k - 1] = S[D_EST, 0]
-            for ln in range(L):
-                S[D_FF, ln] = S[D_EST, ln]  # 0 before the first estimate
-        elif current:
-            _innovation_lanes(S, L, OW, V, Z, Y_MEAS, MASK, H_t, NO, NV, vector)
-        if obs_step == STEP_PREDICTION:
-            for i in range(NO):
-                for ln in range(L):
-                    S[XH + i, ln] = S[OW + i, ln]
-        else:
-            _injection_lanes(S, L, OW, XH, V, M_t, NO, NV)
-        if linear_dh:
-            _row_lanes(S, L, XH, D_FF, Df_t, NO)
-            if k > 0:
-                _estimate_lanes(S, L, XH, D_EST, DH2, Dp_t, NO, d[k - 1])
-                if record:
-                    rec_dh[k - 1] = S[D_EST, 0]
-        # The residual after correction, which the prediction feeds back (0 where the
-        # channel has no reading).
-        for j in range(NV):
-            for ln in range(L):
-                p = H_t[j * NO] * S[XH, ln]
-                for i in range(1, NO):
-                    p += H_t[j * NO + i] * S[XH + i, ln]
-                r = p - (S[Z + j, ln] if vector else S[Y_MEAS, ln])
-                if masked:
-                    r = r if S[MASK + (j if vector else 0), ln] > 0 else 0.0
-                S[RES + j, ln] = r
-        if record:
-            for i in range(NS):
-                rec_x[k, i] = S[X + i, 0]
-        # The controller's command, then the actuation path, then one pass over the runs
-        # for the plant, the observer's prediction and the metrics. Each pass reads rows
-        # that it does not write, so that the runs are independent and LLVM vectorises it.
+    for blk in range(blocks.shape[0]):
+        i = blocks[blk]
+        j, first = block_loop[i], block_start[i]
+        last = first + block_size[i]
+        Phi, Gam, Ed, Cy = Phi_[j], Gam_[j], Ed_[j], Cy_[j]
+        Cyh, rows, obs_rows, std = Cyh_[j], rows_[j], obs_rows_[j], std_[j]
+        weights, obs_row, obs_step, vector = weights_[j], obs_row_[j], obs_step_[j], vector_[j]
+        has_dh, H, Aw, Bw = has_dh_[j], H_[j], Aw_[j], Bw_[j]
+        M, G, Dprev, Dff = M_[j], G_[j], Dprev_[j], Dff_[j]
+        st, ctrl_step, sliding, ff = st_[j], ctrl_step_[j], sliding_[j], ff_[j]
+        c, F, gamma, d_gain = c_[j], F_[j], gamma_[j], d_gain_[j]
+        x0, wh0, bound, d = x0_[j], wh0_[j], bound_[j], d_[j]
+        seg_end, adc_step, adc_range = seg_end_[j], adc_step_[j], adc_range_[j]
+        faulty, f_offset, f_scale = faulty_[j], f_offset_[j], f_scale_[j]
+        f_stuck, f_present = f_stuck_[j], f_present_[j]
+        gated, gate_thr, gate_var, delay = gated_[j], gate_thr_[j], gate_var_[j], delay_[j]
+        du_max, u_max = du_max_[j], u_max_[j]
+        noise, rng = noise_[i], rng_[i]
+        metrics, seg_ise = metrics_[first:last], seg_ise_[first:last]
+        rej, status = rej_[first:last], status_[first:last]
+        NS, NM, NO, NV = len(n_like), len(m_like), len(o_like), len(v_like)
+        N = d.shape[0]
+        L = metrics.shape[0]
+        if L > LANES:
+            raise ValueError("run_lanes simulates at most LANES runs")
+        tau, lam, Wst, rho, CE = st[0], st[1], st[2], st[3], st[4]
+        twist = obs_step == STEP_SUPER_TWISTING
+        current = obs_step == STEP_LINEAR_CURRENT
+        linear_dh = has_dh and not twist
+        feedback = ctrl_step == STEP_FEEDBACK
+        masked = faulty or gated  # a sample may lack a measurement
+        actuated = delay > 0 or du_max < np.inf or u_max < np.inf
+        lim = min(bound, _BIG)
+        Phi_t, rows_t = _fixed(Phi.ravel(), nn_like), _fixed(rows.ravel(), mn_like)
+        orows_t = _fixed(obs_rows.ravel(), mn_like)
+        Gam_t, Ed_t, Cy_t = _fixed(Gam, n_like), _fixed(Ed, n_like), _fixed(Cy, n_like)
+        Cyh_t = _fixed(Cyh, n_like)
+        c_t, F_t = _fixed(c, n_like), _fixed(F, n_like)
+        obs_t, Bw_t = _fixed(obs_row, o_like), _fixed(Bw, o_like)
+        Dp_t, Df_t = _fixed(Dprev, o_like), _fixed(Dff, o_like)
+        Aw_t = _fixed(Aw.ravel(), oo_like)
+        H_t, M_t, G_t = (_fixed(H.ravel(), ov_like), _fixed(M.ravel(), ov_like),
+                         _fixed(G.ravel(), ov_like))
+        std_t, w_t = _fixed(std, m_like), _fixed(weights, m_like)
+        # Every per-run value is a row of one array S (row, lane), at a row that is a
+        # compile-time constant: LLVM then proves that no pass over the lanes writes a
+        # row it also reads at another lane, and vectorises without run-time alias
+        # checks. With an array per signal the fused pass needed 512-1024 checks, over
+        # LLVM's limit of 128: it stayed scalar unless that limit was raised.
+        X, OW = 0, NS  # plant state (n rows), observer state w (NO rows)
+        X_NEXT, W_NEXT, XH = NS + NO, 2 * NS + NO, 2 * NS + 2 * NO  # XH: corrected w
+        EPS = 2 * NS + 3 * NO  # m rows each: noise draws, readings, held readings, used,
+        Z, HELD, USE, REJ = EPS + NM, EPS + 2 * NM, EPS + 3 * NM, EPS + 4 * NM  # rejections
+        V, RES = EPS + 5 * NM, EPS + 5 * NM + NV  # NV rows each: injection, residual
+        Y_MEAS = RES + NV
+        INN, U, S_VAL, R_TMP = Y_MEAS + 1, Y_MEAS + 2, Y_MEAS + 3, Y_MEAS + 4
+        Z_INT, D_EST, D_FF, BAD = Y_MEAS + 5, Y_MEAS + 6, Y_MEAS + 7, Y_MEAS + 8
+        ISE, IAE, INN_ISE, INN_IAE = Y_MEAS + 9, Y_MEAS + 10, Y_MEAS + 11, Y_MEAS + 12
+        EX2, OUT_ISE, OUT_IAE = Y_MEAS + 13, Y_MEAS + 14, Y_MEAS + 15
+        MAX_Y, MAX_U, DH2, SEG = Y_MEAS + 16, Y_MEAS + 17, Y_MEAS + 18, Y_MEAS + 19
+        U_CMD, HAS, Z_SAVE, SAT = Y_MEAS + 20, Y_MEAS + 21, Y_MEAS + 22, Y_MEAS + 23
+        S = np.zeros((Y_MEAS + 24, LANES))  # V stays 0 in prediction form
+        ubuf = np.zeros((max(delay, 1), LANES))  # queued commands of the delay
         for ln in range(L):
-            s = c_t[0] * S[XH, ln]
-            ux = F_t[0] * S[XH, ln]
-            for j in range(1, NS):
-                s += c_t[j] * S[XH + j, ln]
-                ux += F_t[j] * S[XH + j, ln]
-            sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
-            feed = (d_gain * dk if ff == FF_MEASURED
-                    else (d_gain * S[D_FF, ln] if ff == FF_ESTIMATED else 0.0))
-            S[U_CMD, ln] = ux + gamma * sgn + feed if feedback else 0.0
-            S[S_VAL, ln] = s
-        if actuated:
-            _actuation_lanes(S, L, U_CMD, U, SAT, ubuf, k, delay, du_max, u_max)
-        else:
-            for ln in range(L):
-                S[U, ln] = S[U_CMD, ln]
-        for ln in range(L):
-            uk = S[U, ln]
-            y = Cy_t[0] * S[X, ln]
-            yh = Cyh_t[0] * S[XH, ln]
-            for j in range(1, NS):
-                y += Cy_t[j] * S[X + j, ln]
-                yh += Cyh_t[j] * S[XH + j, ln]
-            err = yh - y
-            S[ISE, ln] += err * err
-            S[IAE, ln] += abs(err)
-            e_in = S[INN, ln]
-            if masked:
-                e_in = e_in if S[HAS, ln] > 0 else 0.0
-            S[INN_ISE, ln] += e_in * e_in
-            S[INN_IAE, ln] += abs(e_in)
-            S[OUT_ISE, ln] += y * y
-            S[SEG, ln] += y * y
-            S[OUT_IAE, ln] += abs(y)
-            S[MAX_Y, ln] = max(S[MAX_Y, ln], abs(y))
-            S[MAX_U, ln] = max(S[MAX_U, ln], abs(uk))
-            # NaN fails every comparison; the rare failing run is examined below.
-            flag = not abs(S[U_CMD, ln]) <= _BIG
-            e2 = S[EX2, ln]
             for i in range(NS):
-                xh_i = S[XH + i, ln]
-                e2 += (xh_i - S[X + i, ln]) ** 2
-                b = Phi_t[i * NS] * S[X, ln]
-                for j in range(1, NS):
-                    b += Phi_t[i * NS + j] * S[X + j, ln]
-                xn = b + uk * Gam_t[i] + dk * Ed_t[i]
-                S[X_NEXT + i, ln] = xn
-                flag = flag | (not abs(xh_i) <= lim) | (not abs(xn) <= lim)
+                S[X + i, ln] = x0[i]
             for i in range(NO):
-                a = Aw_t[i * NO] * S[XH, ln]
-                for j in range(1, NO):
-                    a += Aw_t[i * NO + j] * S[XH + j, ln]
-                a = a + uk * Bw_t[i]
-                for j in range(NV):
-                    a = a - S[RES + j, ln] * G_t[i * NV + j]
-                S[W_NEXT + i, ln] = a
-            S[EX2, ln] = e2
-            S[BAD, ln] = 1.0 if flag else 0.0
-        if record:
-            for i in range(NS):
-                rec_xh[k, i] = S[XH + i, 0]
+                S[OW + i, ln] = wh0[i]
+            S[HAS, ln] = 1.0
+        x_hat = np.empty(NS)
+        ok = np.ones(L, dtype=np.bool_)
+        scratch = np.empty(L, np.uint64)
+        fast = np.empty(L, np.bool_)
+        draw = rng.shape[1] > 0
+        for ln in range(L):
+            status[ln, 0] = -1
+        alive = L
+        seg = 0  # the excitation segment sample k is in
+        MASK = USE if vector else HAS  # which channels of the observer's measurement exist
+        # Sample N only measures and corrects: the estimate of the last d (one copy of
+        # the measurement and correction, not two: each inlined copy costs compile time).
+        for k in range(N + 1):
+            if k == N and not has_dh:
+                break
             for i in range(NM):
-                rec_z[k, i] = S[Z + i, 0]
-            rec_ym[k] = S[Y_MEAS, 0]
-            rec_u[k] = S[U, 0]
-            rec_ucmd[k] = S[U_CMD, 0]
-            rec_inn[k] = S[INN, 0]
-            if sliding:
-                rec_s[k] = S[S_VAL, 0]
-        if seg < seg_end.shape[0] and k + 1 == seg_end[seg]:
-            # The segment's last sample: its sum is complete (rare, outside the fused pass).
-            for ln in range(L):
-                seg_ise[ln, seg] = S[SEG, ln]
-                S[SEG, ln] = 0.0
-            seg += 1
-        any_bad = False
-        for ln in range(L):
-            any_bad = any_bad | ((S[BAD, ln] != 0.0) & ok[ln])
-        if any_bad:
-            for ln in range(L):
-                if S[BAD, ln] != 0.0 and ok[ln]:
-                    for i in range(NS):
-                        x_hat[i] = S[XH + i, ln]
-                    block, reason = _fail(x_hat, S[U_CMD, ln], S[X_NEXT:X_NEXT + NS, ln],
-                                          bound)
-                    ok[ln] = False
-                    status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
-                    alive -= 1
-        if alive == 0:
-            break
-        for ln in range(L):
-            for i in range(NS):
-                S[X + i, ln] = S[X_NEXT + i, ln]
-            for i in range(NO):
-                S[OW + i, ln] = S[W_NEXT + i, ln]
-    if has_dh and alive > 0:
-        # One more measurement and correction give the estimate of the last d.
-        for i in range(NM):
-            _noise_lanes(noise, N, i, rng, zig_w, zig_k, zig_f, draw,
-                         S[EPS + i, :L], scratch, fast)
-        _measure(S, L, N, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, orows_t,
-                 std_t, w_t, obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck,
-                 f_present, gated, gate_thr, gate_var, False)
-        if twist:
-            _twist_lanes(S, L, INN, Z_INT, V, R_TMP, Z_SAVE, HAS, tau, lam, Wst, rho, masked)
-            _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[N - 1])
-        else:
-            if current:
+                _noise_lanes(noise, k, i, rng, zig_w, zig_k, zig_f, draw,
+                             S[EPS + i, :L], scratch, fast)
+            _measure(S, L, k, X, OW, EPS, Z, HELD, USE, HAS, Y_MEAS, INN, REJ, rows_t, orows_t,
+                     std_t, w_t, obs_t, adc_step, adc_range, faulty, f_offset, f_scale, f_stuck,
+                     f_present, gated, gate_thr, gate_var, k < N)
+            # The observer's correction: XH = w + M V.
+            if twist:
+                _twist_lanes(S, L, INN, Z_INT, V, R_TMP, Z_SAVE, HAS, tau, lam, Wst, rho, masked)
+                if k > 0:
+                    _dhat_lanes(S, L, Z_INT, D_EST, DH2, tau, CE, d[k - 1])
+                    if record:
+                        rec_dh[k - 1] = S[D_EST, 0]
+                for ln in range(L):
+                    S[D_FF, ln] = S[D_EST, ln]  # 0 before the first estimate
+            elif current:
                 _innovation_lanes(S, L, OW, V, Z, Y_MEAS, MASK, H_t, NO, NV, vector)
-            _injection_lanes(S, L, OW, XH, V, M_t, NO, NV)  # V = 0 in prediction form
-            _estimate_lanes(S, L, XH, D_EST, DH2, Dp_t, NO, d[N - 1])
-        if record:
-            rec_dh[N - 1] = S[D_EST, 0]
-    for ln in range(L):
-        for i in range(NM):
-            rej[ln, i] = S[REJ + i, ln] / N if ok[ln] else np.nan
-        if not ok[ln]:
-            metrics[ln, :] = np.nan
-            for i in range(seg_end.shape[0]):
-                if seg_end[i] >= 0:
-                    seg_ise[ln, i] = np.nan
-            continue
-        metrics[ln, 0] = S[ISE, ln]
-        metrics[ln, 1] = S[IAE, ln]
-        metrics[ln, 2] = S[INN_ISE, ln]
-        metrics[ln, 3] = S[INN_IAE, ln]
-        metrics[ln, 4] = math.sqrt(S[EX2, ln] / N)
-        metrics[ln, 5] = S[OUT_ISE, ln]
-        metrics[ln, 6] = S[OUT_IAE, ln]
-        metrics[ln, 7] = S[MAX_Y, ln]
-        metrics[ln, 8] = S[MAX_U, ln]
-        metrics[ln, 9] = math.sqrt(S[DH2, ln] / N) if has_dh else np.nan
-        metrics[ln, 10] = N
-        metrics[ln, 11] = S[SAT, ln] / N
+            if obs_step == STEP_PREDICTION:
+                for i in range(NO):
+                    for ln in range(L):
+                        S[XH + i, ln] = S[OW + i, ln]
+            else:
+                _injection_lanes(S, L, OW, XH, V, M_t, NO, NV)
+            if linear_dh:
+                _row_lanes(S, L, XH, D_FF, Df_t, NO)
+                if k > 0:
+                    _estimate_lanes(S, L, XH, D_EST, DH2, Dp_t, NO, d[k - 1])
+                    if record:
+                        rec_dh[k - 1] = S[D_EST, 0]
+            if k == N:
+                break
+            dk = d[k]
+            # The residual after correction, which the prediction feeds back (0 where the
+            # channel has no reading).
+            for j in range(NV):
+                for ln in range(L):
+                    p = H_t[j * NO] * S[XH, ln]
+                    for i in range(1, NO):
+                        p += H_t[j * NO + i] * S[XH + i, ln]
+                    r = p - (S[Z + j, ln] if vector else S[Y_MEAS, ln])
+                    if masked:
+                        r = r if S[MASK + (j if vector else 0), ln] > 0 else 0.0
+                    S[RES + j, ln] = r
+            if record:
+                for i in range(NS):
+                    rec_x[k, i] = S[X + i, 0]
+            # The controller's command, then the actuation path, then one pass over the runs
+            # for the plant, the observer's prediction and the metrics. Each pass reads rows
+            # that it does not write, so that the runs are independent and LLVM vectorises it.
+            for ln in range(L):
+                s = c_t[0] * S[XH, ln]
+                ux = F_t[0] * S[XH, ln]
+                for j in range(1, NS):
+                    s += c_t[j] * S[XH + j, ln]
+                    ux += F_t[j] * S[XH + j, ln]
+                sgn = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
+                feed = (d_gain * dk if ff == FF_MEASURED
+                        else (d_gain * S[D_FF, ln] if ff == FF_ESTIMATED else 0.0))
+                S[U_CMD, ln] = ux + gamma * sgn + feed if feedback else 0.0
+                S[S_VAL, ln] = s
+            if actuated:
+                _actuation_lanes(S, L, U_CMD, U, SAT, ubuf, k, delay, du_max, u_max)
+            else:
+                for ln in range(L):
+                    S[U, ln] = S[U_CMD, ln]
+            for ln in range(L):
+                uk = S[U, ln]
+                y = Cy_t[0] * S[X, ln]
+                yh = Cyh_t[0] * S[XH, ln]
+                for j in range(1, NS):
+                    y += Cy_t[j] * S[X + j, ln]
+                    yh += Cyh_t[j] * S[XH + j, ln]
+                err = yh - y
+                S[ISE, ln] += err * err
+                S[IAE, ln] += abs(err)
+                e_in = S[INN, ln]
+                if masked:
+                    e_in = e_in if S[HAS, ln] > 0 else 0.0
+                S[INN_ISE, ln] += e_in * e_in
+                S[INN_IAE, ln] += abs(e_in)
+                S[OUT_ISE, ln] += y * y
+                S[SEG, ln] += y * y
+                S[OUT_IAE, ln] += abs(y)
+                S[MAX_Y, ln] = max(S[MAX_Y, ln], abs(y))
+                S[MAX_U, ln] = max(S[MAX_U, ln], abs(uk))
+                # NaN fails every comparison; the rare failing run is examined below.
+                flag = not abs(S[U_CMD, ln]) <= _BIG
+                e2 = S[EX2, ln]
+                for i in range(NS):
+                    xh_i = S[XH + i, ln]
+                    e2 += (xh_i - S[X + i, ln]) ** 2
+                    b = Phi_t[i * NS] * S[X, ln]
+                    for j in range(1, NS):
+                        b += Phi_t[i * NS + j] * S[X + j, ln]
+                    xn = b + uk * Gam_t[i] + dk * Ed_t[i]
+                    S[X_NEXT + i, ln] = xn
+                    flag = flag | (not abs(xh_i) <= lim) | (not abs(xn) <= lim)
+                for i in range(NO):
+                    a = Aw_t[i * NO] * S[XH, ln]
+                    for j in range(1, NO):
+                        a += Aw_t[i * NO + j] * S[XH + j, ln]
+                    a = a + uk * Bw_t[i]
+                    for j in range(NV):
+                        a = a - S[RES + j, ln] * G_t[i * NV + j]
+                    S[W_NEXT + i, ln] = a
+                S[EX2, ln] = e2
+                S[BAD, ln] = 1.0 if flag else 0.0
+            if record:
+                for i in range(NS):
+                    rec_xh[k, i] = S[XH + i, 0]
+                for i in range(NM):
+                    rec_z[k, i] = S[Z + i, 0]
+                rec_ym[k] = S[Y_MEAS, 0]
+                rec_u[k] = S[U, 0]
+                rec_ucmd[k] = S[U_CMD, 0]
+                rec_inn[k] = S[INN, 0]
+                if sliding:
+                    rec_s[k] = S[S_VAL, 0]
+            if seg < seg_end.shape[0] and k + 1 == seg_end[seg]:
+                # The segment's last sample: its sum is complete (rare, outside the fused pass).
+                for ln in range(L):
+                    seg_ise[ln, seg] = S[SEG, ln]
+                    S[SEG, ln] = 0.0
+                seg += 1
+            any_bad = False
+            for ln in range(L):
+                any_bad = any_bad | ((S[BAD, ln] != 0.0) & ok[ln])
+            if any_bad:
+                for ln in range(L):
+                    if S[BAD, ln] != 0.0 and ok[ln]:
+                        for i in range(NS):
+                            x_hat[i] = S[XH + i, ln]
+                        block, reason = _fail(x_hat, S[U_CMD, ln], S[X_NEXT:X_NEXT + NS, ln],
+                                              bound)
+                        ok[ln] = False
+                        status[ln, 0], status[ln, 1], status[ln, 2] = k, block, reason
+                        alive -= 1
+            if alive == 0:
+                break
+            for ln in range(L):
+                for i in range(NS):
+                    S[X + i, ln] = S[X_NEXT + i, ln]
+                for i in range(NO):
+                    S[OW + i, ln] = S[W_NEXT + i, ln]
+        for ln in range(L):
+            for i in range(NM):
+                rej[ln, i] = S[REJ + i, ln] / N if ok[ln] else np.nan
+            if not ok[ln]:
+                metrics[ln, :] = np.nan
+                for i in range(seg_end.shape[0]):
+                    if seg_end[i] >= 0:
+                        seg_ise[ln, i] = np.nan
+                continue
+            metrics[ln, 0] = S[ISE, ln]
+            metrics[ln, 1] = S[IAE, ln]
+            metrics[ln, 2] = S[INN_ISE, ln]
+            metrics[ln, 3] = S[INN_IAE, ln]
+            metrics[ln, 4] = math.sqrt(S[EX2, ln] / N)
+            metrics[ln, 5] = S[OUT_ISE, ln]
+            metrics[ln, 6] = S[OUT_IAE, ln]
+            metrics[ln, 7] = S[MAX_Y, ln]
+            metrics[ln, 8] = S[MAX_U, ln]
+            metrics[ln, 9] = math.sqrt(S[DH2, ln] / N) if has_dh else np.nan
+            metrics[ln, 10] = N
+            metrics[ln, 11] = S[SAT, ln] / N
 
 
 #: The loop-level arguments of run_lanes, in order (those that batch packs per loop).
@@ -584,44 +596,34 @@ LOOP_ARGS = ("Phi", "Gam", "Ed", "Cy", "Cyh", "rows", "obs_rows", "std", "weight
              "f_present", "gated", "gate_thr", "gate_var", "delay", "du_max", "u_max")
 
 
-@nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy")
-def run_blocks(block_loop, block_start, block_size, Phi, Gam, Ed, Cy, Cyh, rows, obs_rows, std,
-               weights,
-               obs_row, obs_step, vector, has_dh, H, Aw, Bw, M, G, Dprev, Dff, st, ctrl_step,
-               sliding, ff, c, F, gamma, d_gain, x0, wh0, bound, d, seg_end, adc_step,
-               adc_range, faulty, f_offset, f_scale, f_stuck, f_present, gated, gate_thr,
-               gate_var, delay, du_max, u_max, noise, rng, zig_w, zig_k, zig_f, metrics,
-               seg_ise, rej, status, record, rec_x, rec_xh, rec_z, rec_ym, rec_u, rec_ucmd,
-               rec_s, rec_dh, rec_inn, n_like, m_like, nn_like, mn_like, o_like, oo_like, v_like,
-               ov_like):
-    """Run blocks of runs in parallel.
+def run_blocks(block_loop, block_start, block_size, *args):
+    """Run blocks of runs, on :func:`numba.get_num_threads` threads.
 
-    Block ``i`` is runs ``block_start[i] : block_start[i] + block_size[i]`` of
-    ``metrics``, ``rej`` and ``status``, all of loop ``block_loop[i]`` (the loop
-    arguments have a leading loop axis), with noise ``noise[i]`` of shape (LANES, N + 1,
-    m) or, if ``rng`` (blocks, STATE_ROWS, LANES) has columns, drawn from the
-    generators ``rng[i]`` (see run_lanes, also for the ``*_like`` shape tuples).
-    Each block's generators are contiguous: a strided slice of one array for all
-    runs made the loop 1.45x slower. With ``record`` (one block of one run: a single
-    recorded run, :func:`smartbeam_cli.batch.simulate_one`) the ``rec_*`` arrays receive
-    its signals; calling run_lanes only from here compiles it once per loop shape, not
-    twice (~13 s of ~36 s per shape).
+    The arguments are :func:`run_lanes`' after ``blocks``. The blocks are dealt in
+    turn to the threads, each one call of the compiled run_lanes (which releases the
+    GIL). With ``record`` (one block of one run: a single recorded run,
+    :func:`smartbeam_cli.batch.simulate_one`) the ``rec_*`` arrays receive its signals.
+    Each block's generators are contiguous: a strided slice of one array for all runs
+    made the loop 1.45x slower. A compiled parallel loop over the blocks (numba's
+    ``prange``) compiled run_lanes a second time inside it: a cold first use of the
+    paper's loop took 41 s instead of 19.
     """
-    for i in nb.prange(block_loop.shape[0]):
-        j = block_loop[i]
-        s = block_start[i]
-        e = s + block_size[i]
-        run_lanes(Phi[j], Gam[j], Ed[j], Cy[j], Cyh[j], rows[j], obs_rows[j], std[j], weights[j],
-                  obs_row[j],
-                  obs_step[j], vector[j], has_dh[j], H[j], Aw[j], Bw[j], M[j], G[j], Dprev[j],
-                  Dff[j], st[j], ctrl_step[j], sliding[j], ff[j], c[j], F[j], gamma[j],
-                  d_gain[j], x0[j], wh0[j], bound[j], d[j], seg_end[j], adc_step[j],
-                  adc_range[j], faulty[j], f_offset[j], f_scale[j], f_stuck[j], f_present[j],
-                  gated[j], gate_thr[j], gate_var[j], delay[j], du_max[j], u_max[j], noise[i],
-                  rng[i], zig_w, zig_k, zig_f, metrics[s:e], seg_ise[s:e], rej[s:e],
-                  status[s:e], record, rec_x, rec_xh, rec_z, rec_ym, rec_u, rec_ucmd, rec_s,
-                  rec_dh, rec_inn, n_like, m_like, nn_like, mn_like, o_like, oo_like, v_like,
-                  ov_like)
+    count = len(block_loop)
+    threads = min(count, nb.get_num_threads())
+    if threads <= 1:
+        run_lanes(np.arange(count), block_loop, block_start, block_size, *args)
+        return
+    futures = [_pool().submit(run_lanes, np.arange(t, count, threads), block_loop, block_start,
+                              block_size, *args) for t in range(threads)]
+    for f in futures:
+        f.result()
+
+
+@cache
+def _pool() -> ThreadPoolExecutor:
+    """The threads that run blocks (as many as numba may use; created on first use)."""
+    return ThreadPoolExecutor(max_workers=nb.config.NUMBA_NUM_THREADS,
+                              thread_name_prefix="smartbeam-blocks")
 
 
 @cache
@@ -645,17 +647,17 @@ def kernel(n: int, m: int, no: int | None = None, nv: int = 1, unrolled: bool = 
     no = n if no is None else no
     sizes = (n, m, n * n, m * n, no, no * no, nv, no * nv)
     if n > WIDE_STATES or not unrolled:
-        # Beyond WIDE_STATES the unrolled loop's compile time grows fast (n = 12: ~100 s)
-        # and numba's parallel loop refuses long tuples: the shapes are then arrays,
-        # one compiled loop serves every size, and each product is a loop.
+        # Beyond WIDE_STATES the unrolled loop's compile time grows fast (n = 12: ~100 s
+        # with the former parallel loop): the shapes are then arrays, one compiled loop
+        # serves every size, and each product is a loop.
         like = tuple(np.zeros(k) for k in sizes)
     else:
         like = tuple((0.0,) * k for k in sizes)
 
-    def with_shape(dispatcher):
-        @wraps(dispatcher.py_func)
+    def with_shape(function):
+        @wraps(getattr(function, "py_func", function))
         def call(*args):
-            return dispatcher(*args, *like)
+            return function(*args, *like)
 
         return call
 

@@ -4,7 +4,7 @@ A *run* is one loop (its blocks and disturbance) with one noise seed. Runs of
 loops that share the number of states, sensors and samples are packed into
 arrays and simulated together by the compiled loop of their shape
 (:func:`smartbeam_cli._kernel.kernel`):
-runs of one loop side by side in blocks of ``LANES``, blocks in parallel over
+runs of one loop side by side in blocks of ``LANES``, blocks on threads over
 the cores. Each run's noise is the stream of
 ``numpy.random.default_rng(seed).standard_normal`` exactly, as the reference
 loop (:func:`smartbeam_cli.engine.simulate`) draws it, so any run of a batch
@@ -94,7 +94,7 @@ def _shape(case: LoopCase) -> tuple[int, int, int, int, int]:
     n = max(loop.plant.n, loop.model.n)
     no = pack["Aw"].shape[0]
     # Observers with a disturbance model share one shape (n + 2): padding w with zeros
-    # changes no number, and each unrolled shape costs ~45 s of compiling on first use. The
+    # changes no number, and each unrolled shape costs ~15 s of compiling on first use. The
     # estimate x_hat is w's first n entries, so w has at least n.
     no = n if no <= n else n + 2 * ((no - n + 1) // 2)
     return n, len(loop.sensors), len(case.disturbance), no, pack["H"].shape[0]
@@ -211,7 +211,7 @@ class _Packed:
 
 
 #: Sample-steps of one call above which the unrolled loop of its shape is compiled even
-#: where the looped one is compiled already: compiling it costs ~45 s once (cached by
+#: where the looped one is compiled already: compiling it costs ~15 s once (cached by
 #: numba), and it saves ~100 ns a sample-step at 4 states (benchmarks/last_run.md, "Model
 #: size"): 2e7 sample-steps are ~2.7 s of the looped loop.
 UNROLL_WORK = 20_000_000
@@ -273,8 +273,8 @@ def kernel_for(n: int, m: int, no: int, nv: int, work: int) -> K.Kernel:
 
     Up to :data:`_kernel.WIDE_STATES` states there are two loops of the same source,
     giving the same numbers bit for bit (tests/test_batch.py): the unrolled one,
-    compiled per shape (~45 s on a 2-core machine), and the looped one, ~4x slower per
-    sample-step and slower to compile (~65 s), but one compile serves every shape.
+    compiled per shape (~15 s on a 2-core machine), and the looped one, ~4x slower per
+    sample-step and slower to compile (~19 s), but one compile serves every shape.
     smartbeam's cache remembers which are compiled on this machine
     (:func:`smartbeam_cli.cache.mark`). In order:
 
@@ -543,7 +543,7 @@ def prepare(case: LoopCase, work: int = 0) -> None:
 
     The loop of ``case``'s shape that :func:`kernel_for` chooses for that work. Runs
     ``case`` for two samples through the batch engine. The first call after installing
-    compiles (about half a minute); later ones load the cached code (~0.3 s). Call it
+    compiles (15-25 s on 2 cores); later ones load the cached code (~0.3 s). Call it
     before starting worker processes, so that they load the code instead of each
     compiling it.
     """

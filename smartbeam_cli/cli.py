@@ -497,7 +497,7 @@ def sweep(
     # Before the bar and before any worker starts: the workers then load the
     # compiled loop from the cache instead of each compiling it.
     with err_console.status("loading the compiled loop (the first run after installing "
-                            "compiles it, 45-65 s on 2 cores)"):
+                            "compiles it, 15-25 s on 2 cores)"):
         prepare(plan)
     if out is None:
         out = Path("results") / f"sweep-{plan.raw.get('name', scenario.stem)}"

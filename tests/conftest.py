@@ -69,7 +69,7 @@ def _private_cache(tmp_path_factory):
     os.environ["SMARTBEAM_CACHE_DIR"] = str(tmp_path_factory.mktemp("smartbeam-cache"))
     # The suite prefers the looped compiled loop for small runs of every shape
     # (batch.kernel_for's rule 4), as a machine where it is compiled does: one compile
-    # serves the registry's dozen shapes, instead of ~45 s each.
+    # serves the registry's dozen shapes, instead of ~15 s each.
     from smartbeam_cli import batch, cache
 
     cache.mark("kernel", batch._kernel_key(None))

@@ -354,7 +354,7 @@ def test_compiled_loop_is_loaded_from_numbas_cache_in_a_new_process():
         "from smartbeam_cli.scenario import load_scenario\n"
         f"c = case(build(load_scenario({str(SCENARIOS / 'fused_hosm.yaml')!r})))\n"
         "def stats():\n"
-        "    s = _kernel.run_blocks.stats\n"
+        "    s = _kernel.run_lanes.stats\n"
         "    print(sum(s.cache_misses.values()), sum(s.cache_hits.values()))\n"
         "prepare(c)\n"
         "stats()\n"
