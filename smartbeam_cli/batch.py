@@ -143,18 +143,20 @@ class _Packed:
         self.seg_end = np.full((L, self.n_segments), -1, dtype=np.int64)
         self.adc_step, self.adc_range = z((L, m)), np.full((L, m), np.inf)
         # Fault tables over the N + 1 readings where any loop has a fault, else one row.
-        tables = [fault_table(c.loop.sensors.faults, c.loop.plant.tau, N + 1) for c in cases]
-        F = N + 1 if any(t.any for t in tables) else 1
-        self.faulty = np.array([t.any for t in tables], dtype=np.bool_)
+        # (A loop without faults builds no table: a run's packing is on its path.)
+        tables = [fault_table(c.loop.sensors.faults, c.loop.plant.tau, N + 1)
+                  if any(c.loop.sensors.faults) else None for c in cases]
+        self.faulty = np.array([t is not None and t.any for t in tables], dtype=np.bool_)
+        F = N + 1 if self.faulty.any() else 1
         self.f_offset, self.f_scale = z((L, F, m)), np.ones((L, F, m))
         self.f_stuck, self.f_present = z((L, F, m)), np.ones((L, F, m))
         self.gated, self.gate_thr, self.gate_var = z(L, dtype=np.bool_), z(L), z((L, m))
         self.delay = z(L, dtype=np.int64)
         self.du_max, self.u_max = np.full(L, np.inf), np.full(L, np.inf)
-        for j, table in enumerate(tables):
-            if table.any:
-                self.f_offset[j], self.f_scale[j] = table.offset, table.noise_scale
-                self.f_stuck[j], self.f_present[j] = table.stuck, table.present
+        for j in np.flatnonzero(self.faulty):
+            table = tables[j]
+            self.f_offset[j], self.f_scale[j] = table.offset, table.noise_scale
+            self.f_stuck[j], self.f_present[j] = table.stuck, table.present
         for j, case in enumerate(cases):
             self._fill(j, case)
 
