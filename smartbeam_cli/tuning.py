@@ -434,8 +434,11 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
     """Run (or, with ``resume``, continue) the study to ``n_trials`` finished trials.
 
     Each round asks Optuna for up to ``batch`` candidates, evaluates them in one batch
-    and tells every result. Trials left running by a killed process are marked failed
-    on resume. ``progress(done, total, best)`` is called after each round.
+    and tells every result. Each candidate is drawn by a sampler seeded from ``seed`` and
+    the trial's number (:func:`_trial_seed`), so a study killed at any moment (SIGKILL
+    included) and resumed ends with the same trials, the same values, as one never
+    interrupted: the resumed process first asks the rest of the killed round and
+    evaluates its trials. ``progress(done, total, best)`` is called after each round.
 
     Raises
     ------
@@ -460,26 +463,17 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
                             "it, or choose another --out or --storage", source=storage)
     if resume and study_name not in existing:
         raise ScenarioError(f"holds no study {study_name!r} to resume", source=storage)
-    # A resumed sampler gets another seed (the trials so far): with the same one, a
-    # random or TPE sampler drew the first resumed candidates again.
-    told = 0
-    if resume:
-        told = len(optuna.load_study(study_name=study_name, storage=storage).trials)
     grid = sampler == "grid"
     if grid:
         n_trials = min(n_trials, grid_size(plan))
     study = optuna.create_study(storage=storage, study_name=study_name,
-                                sampler=make_sampler(sampler, plan, seed + told),
+                                sampler=make_sampler(sampler, plan, seed),
                                 directions=plan.directions, load_if_exists=resume)
     if resume:
         if study.user_attrs.get("fingerprint") != fingerprint:
             raise ScenarioError("holds a study of another scenario, parameters, objectives, "
                                 "seeds or sampler; --resume needs the same command",
                                 source=storage)
-        for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-            # In flight when a process died.
-            study._storage.set_trial_user_attr(t._trial_id, "reason", "interrupted")
-            study.tell(t.number, state=TrialState.FAIL)
     else:
         study.set_user_attr("fingerprint", fingerprint)
         study.set_user_attr("plan", _plan_doc(plan))
@@ -494,10 +488,41 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
         return len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,
                                                            TrialState.FAIL)))
 
+    def made() -> int:
+        return len(study.get_trials(deepcopy=False))
+
+    def ask(count: int) -> list:
+        asked = []
+        for _ in range(count):
+            # Each trial's candidate is drawn by a sampler seeded for its number, so that
+            # it depends on the trials before it, not on the process: a resumed study
+            # draws what the uninterrupted one would have. (The grid sampler's order is
+            # fixed by its seed alone.)
+            if not grid:
+                study.sampler = make_sampler(sampler, plan, _trial_seed(seed, made()))
+            asked.append(study.ask(distributions))
+        return asked
+
+    pending = []
+    if resume:
+        # A killed process left its round's trials running, and perhaps not all asked:
+        # ask the rest of the round, then evaluate and tell it as the process would have.
+        ask(max(0, study.user_attrs.get("round_end", 0) - made()))
+        for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+            if set(t.params) == set(distributions):
+                pending.append(optuna.trial.Trial(study, t._trial_id))
+            else:  # killed within study.ask, while it wrote the parameters
+                study._storage.set_trial_user_attr(t._trial_id, "reason", "interrupted")
+                study.tell(t.number, state=TrialState.FAIL)
     done = finished()
-    while done < n_trials:
+    while pending or done < n_trials:
         t0 = time.perf_counter()
-        asked = [study.ask(distributions) for _ in range(min(batch, n_trials - done))]
+        if pending:
+            asked, pending = pending, []
+        else:
+            count = min(batch, n_trials - done)
+            study.set_user_attr("round_end", made() + count)
+            asked = ask(count)
         optimiser += time.perf_counter() - t0
         candidates = [dict(t.params) for t in asked]
         t1 = time.perf_counter()
@@ -524,6 +549,11 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
         b["validation"] = validate(plan, b["params"])
     return TuneOutcome(table, best, int((table.state == "COMPLETE").sum()),
                        time.perf_counter() - started, optimiser)
+
+
+def _trial_seed(seed: int, number: int) -> int:
+    """The seed of the sampler that draws trial ``number`` of a study seeded ``seed``."""
+    return int(np.random.SeedSequence([seed, number]).generate_state(1)[0])
 
 
 def _tell(study, trial, values, grid: bool) -> None:

@@ -155,6 +155,86 @@ def test_the_same_seed_gives_the_same_study(tmp_path):
     pd.testing.assert_frame_equal(a.drop(columns="seconds"), b.drop(columns="seconds"))
 
 
+class _Killed(BaseException):
+    """Stands for SIGKILL: nothing after it runs, and the storage keeps what it had."""
+
+
+def _kill_at(monkeypatch, where: str, call: int):
+    """Make the ``call``-th Study.ask, evaluate or tell of this process raise _Killed."""
+    import optuna
+
+    from smartbeam_cli import tuning
+
+    target = {"ask": (optuna.study.Study, "ask"), "tell": (optuna.study.Study, "tell"),
+              "evaluate": (tuning, "evaluate")}[where]
+    real, calls = getattr(*target), []
+
+    def dying(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == call:
+            raise _Killed
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(*target, dying)
+
+
+@pytest.mark.parametrize("sampler", ["tpe", "random", "nsga2"])
+@pytest.mark.parametrize(("where", "call"), [("ask", 5), ("evaluate", 2), ("tell", 8)])
+def test_a_study_killed_at_any_moment_and_resumed_ends_as_if_never_interrupted(
+        tmp_path, monkeypatch, sampler, where, call):
+    """Killed while asking a round's candidates (the 5th ask: the middle of round 2 of
+    3-trial rounds), while evaluating one (round 2) or while telling (the 8th tell), then
+    resumed: the same trials, parameters and values, bit for bit, as an uninterrupted
+    study with the same seed (seconds aside)."""
+    plan = plan_tune(MAIN, ["observer.lam=5:40:log", "observer.W=1:10"], ["output_ise:min"],
+                     n_seeds=2)
+    whole = run_study(plan, f"sqlite:///{tmp_path / 'a.db'}", "s", 13, sampler, seed=5,
+                      batch=3).trials
+    storage = f"sqlite:///{tmp_path / 'b.db'}"
+    with monkeypatch.context() as m:
+        _kill_at(m, where, call)
+        with pytest.raises(_Killed):
+            run_study(plan, storage, "s", 13, sampler, seed=5, batch=3)
+    resumed = run_study(plan, storage, "s", 13, sampler, seed=5, batch=3, resume=True).trials
+    assert len(whole) == 13 and set(whole.state) == {"COMPLETE"}
+    pd.testing.assert_frame_equal(whole.drop(columns="seconds"),
+                                  resumed.drop(columns="seconds"))
+
+
+def test_a_real_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path):
+    import os
+    import signal
+    import sqlite3
+    import subprocess
+    import sys
+    import time
+
+    args = ["tune", str(MAIN), "--param", "observer.lam=5:40:log", "--objective",
+            "output_ise:min", "--seeds", "2", "--batch", "2", "--trials", "40",
+            "--no-figures"]
+    code = "import sys; from smartbeam_cli.cli import main; sys.argv[0] = 'smartbeam'; main()"
+    proc = subprocess.Popen([sys.executable, "-c", code, *args, "--out", str(tmp_path / "k")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "COLUMNS": "200"})
+    db, told, deadline = tmp_path / "k" / "study.db", 0, time.monotonic() + 120
+    while told < 5 and time.monotonic() < deadline:  # killed in the middle of the study
+        time.sleep(0.02)
+        try:
+            with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
+                told = con.execute("SELECT count(*) FROM trials WHERE state = 'COMPLETE'"
+                                   ).fetchone()[0]
+        except sqlite3.Error:  # not made yet, or made but without its tables
+            pass
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert 5 <= told < 40
+    assert invoke(*args[1:], "--out", tmp_path / "k", "--resume").exit_code == 0
+    assert invoke(*args[1:], "--out", tmp_path / "w").exit_code == 0
+    killed, whole = (pd.read_csv(tmp_path / d / "trials.csv") for d in ("k", "w"))
+    pd.testing.assert_frame_equal(whole.drop(columns="seconds"),
+                                  killed.drop(columns="seconds"))
+
+
 @pytest.mark.parametrize(("option", "value", "words"), [
     ("--param", "observer.lam=40:5", "LOW must be below HIGH"),
     ("--param", "observer.lam=1:nan", "not finite"),
