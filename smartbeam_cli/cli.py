@@ -849,7 +849,8 @@ def tune(
            "validation_seeds": plan.validation_seeds, "sampler": sampler,
            "storage": storage_url, "trials": len(outcome.trials),
            "complete": outcome.n_complete, "seconds": outcome.seconds,
-           "optimiser_seconds": outcome.optimiser_seconds, "best": outcome.best}
+           "optimiser_seconds": outcome.optimiser_seconds, "best": outcome.best,
+           "importances": outcome.importances}
     files["best.json"] = to_json(doc)
     if outcome.best:
         files["tuned.yaml"] = tuned_yaml(plan, outcome.best[0], command)
@@ -897,13 +898,19 @@ def _no_finished_trial(storage_url: str) -> bool:
 def _tune_figures(plan, outcome, name: str, scenario: Path, set_) -> dict[str, bytes]:
     """The optimisation history, and the scenario's own loop against the tuned one."""
     from smartbeam_cli.experiment import build, run
-    from smartbeam_cli.figures import tune_history, tuned_vs_default
+    from smartbeam_cli.figures import tune_front, tune_history, tune_importances, tuned_vs_default
     from smartbeam_cli.scenario import scenario_from_dict
 
     cols = [f"{plan.statistic}_{o.metric}" for o in plan.objectives]
+    over = f"{plan.statistic} over {len(plan.seeds)} realisations"
     files = tune_history(outcome.trials, cols, [o.direction == "maximize"
-                                                for o in plan.objectives],
-                         f"{name}: {plan.statistic} over {len(plan.seeds)} realisations")
+                                                for o in plan.objectives], f"{name}: {over}")
+    if outcome.importances:
+        files.update(tune_importances(outcome.importances, f"{name}: parameter importances "
+                                      f"(Optuna's PED-ANOVA, {outcome.n_complete} trials)"))
+    if len(cols) > 1 and outcome.best:
+        files.update(tune_front(outcome.trials, cols, [b["number"] for b in outcome.best],
+                                f"{name}: {over}, the search's Pareto front"))
     if outcome.best:
         seed = plan.seeds[0]
         loops = []
@@ -919,7 +926,8 @@ def _tune_figures(plan, outcome, name: str, scenario: Path, set_) -> dict[str, b
 
 #: What tune writes into its folder (beside Optuna's study.db).
 TUNE_FILES = ("trials.csv", "trials.parquet", "best.json", "tuned.yaml", "pareto.csv",
-              "history.png", "history.svg", "tuned.png", "tuned.svg")
+              "history.png", "history.svg", "tuned.png", "tuned.svg", "importance.png",
+              "importance.svg", "pareto.png", "pareto.svg")
 
 
 def _print_tune(plan, outcome, out: Path, names: list[str]) -> None:

@@ -357,6 +357,46 @@ def tune_history(trials, columns: list[str], maximise: list[bool], title: str
     return _save(fig, "history")
 
 
+def tune_importances(found: dict[str, dict[str, float]], title: str) -> dict[str, bytes]:
+    """``importance.png``/``.svg``: each parameter's importance, a panel per objective.
+
+    ``found`` maps an objective's column to {parameter: importance} (Optuna's PED-ANOVA,
+    :func:`smartbeam_cli.tuning.importances`).
+    """
+    plt = _pyplot()
+    n_params = max(len(v) for v in found.values())
+    fig, axes = plt.subplots(1, len(found), figsize=(4.5 * len(found), 0.5 * n_params + 1.5),
+                             squeeze=False)
+    for ax, (col, values) in zip(axes[0], found.items(), strict=True):
+        names = list(values)[::-1]  # the most important on top
+        ax.barh(names, [values[k] for k in names])
+        ax.set_xlim(0, 1)
+        ax.set_xlabel(f"importance for {col}")
+    axes[0, 0].set_title(title, loc="left", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, "importance")
+
+
+def tune_front(trials, columns: list[str], front: list[int], title: str) -> dict[str, bytes]:
+    """``pareto.png``/``.svg``: the first two objectives of every feasible trial.
+
+    The Pareto front (trial numbers ``front``) is marked and joined.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    done = trials[(trials.state == "COMPLETE") & trials.feasible]
+    x, y = columns[:2]
+    ax.plot(done[x], done[y], "o", ms=3, color="0.6", label="feasible trials")
+    best = done[done.trial.isin(front)].sort_values(x)
+    ax.plot(best[x], best[y], "o-", ms=5, color="tab:red", lw=1, label="Pareto front")
+    ax.set_xlabel(x)
+    ax.set_ylabel(y)
+    ax.legend(loc="best", fontsize=7)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, "pareto")
+
+
 def tuned_vs_default(default, tuned, title: str) -> dict[str, bytes]:
     """``tuned.png``/``.svg``: the scenario's own loop against the tuned one, same seed.
 

@@ -20,8 +20,9 @@ import math
 import operator
 import re
 import time
+import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -426,6 +427,8 @@ class TuneOutcome:
     n_complete: int
     seconds: float
     optimiser_seconds: float
+    #: Per objective column, each parameter's share of its variation (:func:`importances`).
+    importances: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
 def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
@@ -548,7 +551,39 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
     for b in best:
         b["validation"] = validate(plan, b["params"])
     return TuneOutcome(table, best, int((table.state == "COMPLETE").sum()),
-                       time.perf_counter() - started, optimiser)
+                       time.perf_counter() - started, optimiser, importances(study, plan))
+
+
+#: Complete trials below which no importances are estimated (PED-ANOVA compares the best
+#: 10 % of the trials with all of them: with fewer, that is one or two trials).
+MIN_IMPORTANCE_TRIALS = 20
+
+
+def importances(study, plan: TunePlan) -> dict[str, dict[str, float]]:
+    """Each parameter's importance for each objective: Optuna's PED-ANOVA, summing to 1.
+
+    Keyed by the objective's column in trials.csv (``<statistic>_<metric>``), parameters
+    in order of importance; empty with one parameter (it has all of it) or fewer than
+    :data:`MIN_IMPORTANCE_TRIALS` complete trials.
+    """
+    import optuna
+    from optuna.trial import TrialState
+
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    if len(plan.params) < 2 or len(complete) < MIN_IMPORTANCE_TRIALS:
+        return {}
+    out = {}
+    for j, o in enumerate(plan.objectives):
+        # PED-ANOVA measures what it takes to reach *low* values: a maximised objective
+        # is negated (and its warning saying so is not for the user).
+        sign = -1.0 if o.direction == "maximize" else 1.0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            found = optuna.importance.get_param_importances(
+                study, evaluator=optuna.importance.PedAnovaImportanceEvaluator(),
+                target=lambda t, j=j, sign=sign: sign * t.values[j])
+        out[f"{plan.statistic}_{o.metric}"] = {k: float(v) for k, v in found.items()}
+    return out
 
 
 def _trial_seed(seed: int, number: int) -> int:

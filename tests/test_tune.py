@@ -437,3 +437,63 @@ def test_the_history_and_the_tuned_loop_are_drawn_and_left_out_with_no_figures(t
     res = invoke(*args[:-4], "--trials", "6", "--resume", "--no-figures", "--out", out)
     assert res.exit_code == 0, res.output
     assert not (out / "history.png").exists() and not (out / "tuned.svg").exists()
+
+
+def test_importances_find_the_parameter_that_matters(tmp_path):
+    """plant.state_bound (the divergence bound, far above any state here) cannot change a
+    number: it must get little importance beside lam. Minimising the output ISE and
+    maximising the attenuation (10 log10 of the open loop's ISE over it) rank the trials
+    alike, so the two objectives' importances agree (the direction's own test is the
+    next one)."""
+    plan = plan_tune(MAIN, ["observer.lam=2:200:log", "plant.state_bound=1e3:1e6:log"],
+                     ["output_ise:min", "attenuation_db:max"], n_seeds=2)
+    out = run_study(plan, f"sqlite:///{tmp_path / 's.db'}", "s", 40, "random", seed=1)
+    ise, att = out.importances["mean_output_ise"], out.importances["mean_attenuation_db"]
+    assert sum(ise.values()) == pytest.approx(1) and sum(att.values()) == pytest.approx(1)
+    assert ise["observer.lam"] > 0.9 and ise["plant.state_bound"] < 0.1
+    assert att == pytest.approx(ise, abs=0.02)
+    one = plan_tune(MAIN, ["observer.lam=2:200:log"], ["output_ise:min"], n_seeds=2)
+    assert run_study(one, f"sqlite:///{tmp_path / 'o.db'}", "s", 25, "random",
+                     seed=1).importances == {}  # one parameter has all of it
+
+
+def test_the_cli_draws_the_importances_and_the_front(tmp_path):
+    out = tmp_path / "f"
+    res = invoke(MAIN, "--param", "observer.lam=5:40:log", "--param", "observer.W=1:10",
+                 "--objective", "output_ise:min", "--objective", "max_abs_control:min",
+                 "--sampler", "random", "--seeds", "2", "--trials", "24", "--out", out)
+    assert res.exit_code == 0, res.output
+    names = {p.name for p in out.iterdir()}
+    assert {"importance.png", "importance.svg", "pareto.png", "pareto.svg"} <= names
+    doc = json.loads((out / "best.json").read_text())
+    assert set(doc["importances"]) == {"mean_output_ise", "mean_max_abs_control"}
+    # Fewer trials than MIN_IMPORTANCE_TRIALS: no importances, and no stale figure left.
+    res = invoke(MAIN, "--param", "observer.lam=5:40:log", "--param", "observer.W=1:10",
+                 "--objective", "output_ise:min", "--seeds", "2", "--trials", "4",
+                 "--out", out, "--storage", f"sqlite:///{tmp_path / 'other.db'}")
+    assert res.exit_code == 0, res.output
+    assert not (out / "importance.png").exists() and not (out / "pareto.png").exists()
+
+
+def test_importances_of_a_maximised_objective_are_those_of_its_high_values():
+    """A made-up study: the value is high where x > 0.9 and low where y > 0.9. Maximised,
+    the parameter that matters is x (it alone reaches the high values); PED-ANOVA, which
+    looks for low values, would name y if the objective were not negated."""
+    from types import SimpleNamespace
+
+    import optuna
+
+    from smartbeam_cli.tuning import importances
+
+    rng = np.random.default_rng(0)
+    dist = {k: optuna.distributions.FloatDistribution(0, 1) for k in ("x", "y")}
+    study = optuna.create_study(directions=["maximize"])
+    for x, y in rng.uniform(size=(200, 2)):
+        study.add_trial(optuna.trial.create_trial(params={"x": x, "y": y}, distributions=dist,
+                                                  values=[10.0 * (x > 0.9) - 10.0 * (y > 0.9)
+                                                          + 0.01 * rng.standard_normal()]))
+    plan = SimpleNamespace(params=[SimpleNamespace(key="x"), SimpleNamespace(key="y")],
+                           objectives=[SimpleNamespace(metric="v", direction="maximize")],
+                           statistic="mean")
+    found = importances(study, plan)["mean_v"]
+    assert found["x"] > 0.8 > 0.2 > found["y"]
