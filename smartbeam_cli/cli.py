@@ -590,6 +590,13 @@ def reproduce(
     hardware_seeds: Annotated[int, typer.Option(
         "--hardware-seeds", min=2, max=100_000, help="Realisations per case and hardware "
         "condition, and per physical-beam scenario.")] = 200,
+    tune_trials: Annotated[int, typer.Option(
+        "--tune-trials", min=0, max=10_000, help="'Tuned': trials of each loop's study "
+        "(HOSM + DSMC, conventional + DSMC, LQG at both noise levels); 0 leaves it "
+        "out.")] = 64,
+    tune_seeds: Annotated[int, typer.Option(
+        "--tune-seeds", min=2, max=10_000, help="'Tuned': search realisations per trial "
+        "(the validation takes 4x as many, fresh).")] = 16,
     check: Annotated[bool, typer.Option(
         "--check", help="Regenerate into a temporary folder and compare with --out (default "
         "results/paper/, left untouched) by the change detector's rules: exit 0 if every "
@@ -609,7 +616,9 @@ def reproduce(
                f"--amplitude-seeds {amplitude_seeds}" + ("" if frf else " --no-frf")
                + ("" if beyond else " --no-beyond")
                + (f" --hardware-seeds {hardware_seeds}" if hardware else " --no-hardware")
-               + ("" if physical else " --no-physical"))
+               + ("" if physical else " --no-physical")
+               + (f" --tune-trials {tune_trials} --tune-seeds {tune_seeds}" if tune_trials
+                  else " --tune-trials 0"))
     try:
         # Before minutes of work: is --out a folder reproduce may replace (or, with --check,
         # one made by this command), is there memory?
@@ -651,7 +660,9 @@ def reproduce(
                               hardware_seeds=min(hardware_seeds, seeds),
                               physical=(physical_scenarios or scenarios.parent / "physical")
                               if physical else None,
-                              physical_seeds=min(hardware_seeds, seeds), progress=progress)
+                              physical_seeds=min(hardware_seeds, seeds),
+                              tune_trials=tune_trials, tune_seeds=tune_seeds,
+                              progress=progress)
         if check:
             _report_check(study, out, command)
             return

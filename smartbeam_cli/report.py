@@ -36,6 +36,7 @@ from smartbeam_cli.reproduce import (
     shipped_scale,
     tables,
 )
+from smartbeam_cli.reproduce_tuned import CASES, CONSTRAINT, NONE, PEAK_CONTROL
 from smartbeam_cli.stats import mean_ci
 
 #: What smartbeam assumes where the paper is silent (docs/paper-notes.md has the reasoning).
@@ -159,6 +160,8 @@ def _summary(study: Study, claims: list[dict], summary: pd.DataFrame, amp) -> li
             f"the best estimate the {obs_w.observer} filter's ({obs_w.factor:.3g}x lower "
             f"observer ISE than the HOSM observer's); with the DSMC, the HOSM observer beats "
             f"the Kalman filter on output ISE in {_pct(vs_kalman)} of the realisations.")
+    if study.tuned is not None:
+        lines.append(_tuned_summary(study))
     if study.hardware:
         hw = hardware_table(study)
         ours = hw[(hw.observer == "HOSM") & (hw.observer_input == "fused")
@@ -256,6 +259,7 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
         "",
         *_attenuation_section(study),
         *(_beyond_section(study) if study.beyond else []),
+        *(_tuned_section(study) if study.tuned is not None else []),
         *(_hardware_section(study) if study.hardware else []),
         *(_physical_section(study) if study.physical else []),
         *(_amplitude_section(study, amp) if amp is not None else []),
@@ -334,6 +338,71 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
             name = k if isinstance(k, str) else f"{OBSERVER_NAMES[k[0]]}/{k[1]}"
             out.append(f"- {name}: {len(msgs)} runs, e.g. {msgs[0]}")
     return "\n".join(out) + "\n"
+
+
+def _interval(row, prefix: str) -> str:
+    return (f"{_db(row[f'{prefix}_mean'])} [{row[f'{prefix}_ci_low']:+.1f}, "
+            f"{row[f'{prefix}_ci_high']:+.1f}]")
+
+
+def _tuned_summary(study: Study) -> str:
+    """The summary's line: does any tuning of the paper's method help, how far from LQG."""
+    t = study.tuned.set_index(["loop", "noise"])
+    parts = []
+    for noise in ("shipped", "stated"):
+        hosm, lqg = t.loc[("HOSM + DSMC", noise)], t.loc[("LQG", noise)]
+        if hosm.tuned_values != NONE:
+            parts.append(f"at the {noise} noise the best HOSM + DSMC found attenuates "
+                         f"{_db(hosm.tuned_mean)} (helps in {_pct(hosm.tuned_helps)} of the "
+                         f"realisations), {hosm.below_lqg_db:.1f} dB short of the tuned LQG's "
+                         f"{_db(lqg.tuned_mean)}")
+        else:
+            reach = ("and none of them helps, bound or not" if hosm.unbounded_search_mean <= 0
+                     else "though some help beyond it")
+            parts.append(f"at the {noise} noise no HOSM + DSMC tried keeps the peak control "
+                         f"within {PEAK_CONTROL:g} V, {reach} (best "
+                         f"{_db(hosm.unbounded_search_mean)}; the tuned LQG: "
+                         f"{_db(lqg.tuned_mean)})")
+    return (f"- **Tuned** ({study.tune_trials} trials a loop, {study.tune_seeds} "
+            "realisations, validated on fresh ones): " + "; ".join(parts) + ".")
+
+
+def _tuned_section(study: Study) -> list[str]:
+    t = study.tuned
+    out = ["## Tuned (not in the paper)", "",
+           f"Each loop tuned by `smartbeam tune` (Optuna's TPE, {study.tune_trials} trials, "
+           f"{study.tune_seeds} realisations, the same for every loop; a modest budget, to "
+           f"keep `reproduce` short) to the largest mean attenuation subject to "
+           f"`{CONSTRAINT}` V, the peak control a piezo amplifier can be asked for (stated "
+           "here, not the paper's). The ranges searched:", ""]
+    for name, (kind, file, params) in CASES.items():
+        out.append(f"- {name} (`{kind}/{file}`): "
+                   + ", ".join(f"`{p}`" for p in params))
+    out += ["", "The tuned and the scenario's own values are then run on "
+            f"{4 * study.tune_seeds} fresh realisations (the search never saw them): the "
+            "attenuation's mean [95 % CI], the share of realisations in which the control "
+            "helps, and the 95th percentile of the peak control (tuned.csv has every "
+            "number and the tuned values).", "",
+            "| loop | noise | feasible trials | own values: attenuation | helps | tuned: "
+            "attenuation | helps | q95 peak control, V | below the tuned LQG, dB |",
+            "|---|---|---:|---|---:|---|---:|---:|---:|"]
+    for _, r in t.iterrows():
+        tuned = (("-", "-", "-", "-") if r.tuned_values == NONE else
+                 (_interval(r, "tuned"), _pct(r.tuned_helps), f"{r.tuned_q95_peak:.3g}",
+                  f"{r.below_lqg_db:.1f}"))
+        out.append(f"| {r.loop} | {r.noise} | {r.feasible} of {r.trials} | "
+                   f"{_interval(r, 'own')} | {_pct(r.own_helps)} | " + " | ".join(tuned) + " |")
+    none = t[t.tuned_values == NONE]
+    if len(none):
+        out += ["", "No trial of " + ", ".join(f"{r.loop} at the {r.noise} noise"
+                                              for _, r in none.iterrows())
+                + f" kept the peak control within {PEAK_CONTROL:g} V. The search's "
+                "reach there, bound or not (search realisations): "
+                + "; ".join(f"{r.loop} at the {r.noise} noise: least q95 peak control "
+                            f"{r.least_q95_peak:.3g} V, best attenuation "
+                            f"{_db(r.unbounded_search_mean)}" for _, r in none.iterrows())
+                + "."]
+    return out + [""]
 
 
 def _attenuation_section(study: Study) -> list[str]:
@@ -620,6 +689,8 @@ def write_reproduction(study: Study, out: Path, command: str,
                                                                     float_format="%.10g")
         files["beyond_the_paper_wins.csv"] = beyond_wins(study).to_csv(index=False,
                                                                         float_format="%.10g")
+    if study.tuned is not None:
+        files["tuned.csv"] = study.tuned.to_csv(index=False, float_format="%.10g")
     if study.hardware:
         files["hardware.csv"] = hardware_table(study).to_csv(index=False, float_format="%.10g")
     if study.physical:

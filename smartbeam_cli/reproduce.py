@@ -111,6 +111,11 @@ class Study:
     physical_seeds: list = field(default_factory=list)
     physical_scenarios: dict = field(default_factory=dict)
     physical_failed: dict = field(default_factory=dict)
+    #: "Tuned": :func:`smartbeam_cli.reproduce_tuned.tuned_study`'s table (None: not run),
+    #: its trials per study and search realisations.
+    tuned: pd.DataFrame | None = None
+    tune_trials: int = 0
+    tune_seeds: int = 0
 
 
 def _baseline_key(sc: Scenario) -> tuple:
@@ -243,7 +248,8 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
               amplitudes=AMPLITUDES, with_frf: bool = False, frf_points: int = 80,
               baselines: Path | None = None, hardware: Path | None = None,
               hardware_seeds: int = 200, physical: Path | None = None,
-              physical_seeds: int = 200, progress=None) -> Study:
+              physical_seeds: int = 200, tune_trials: int = 0, tune_seeds: int = 16,
+              progress=None) -> Study:
     """Simulate everything a reproduction reports.
 
     Parameters
@@ -277,13 +283,18 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
         The physical-beam scenarios (``scenarios/physical``), each over the tables' first
         ``physical_seeds`` realisations, an uncertain plant drawn anew for each ("The
         physical beam").
+    tune_trials, tune_seeds : int
+        "Tuned": each loop of :data:`smartbeam_cli.reproduce_tuned.CASES` tuned at both
+        noise levels with ``tune_trials`` trials on ``tune_seeds`` realisations each (0
+        trials leaves it out).
     progress : callable, optional
         Called as ``progress(label, done, total)`` when each stage starts (``done``
         stages of ``total`` finished), and once more with ``done == total`` at the end.
     """
     labels = _stages(n_seeds, noise_seeds, len(noise_scales), amplitude_seeds, len(amplitudes),
                      baselines is not None, hardware is not None, min(hardware_seeds, n_seeds),
-                     with_frf, frf_points, physical is not None, min(physical_seeds, n_seeds))
+                     with_frf, frf_points, physical is not None, min(physical_seeds, n_seeds),
+                     tune_trials, tune_seeds)
     stages, n_stages, done = iter(labels), len(labels), 0
 
     def stage():
@@ -382,6 +393,13 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     if physical is not None:
         stage()
         _physical_study(study, _load_physical(physical), seeds[:physical_seeds])
+    if tune_trials:
+        stage()
+        from smartbeam_cli.reproduce_tuned import tuned_study
+
+        study.tuned = tuned_study(folder, baselines or folder.parent / "baselines",
+                                  tune_trials, tune_seeds, base)
+        study.tune_trials, study.tune_seeds = tune_trials, tune_seeds
     if with_frf:
         stage()
         from smartbeam_cli.frf import measure
@@ -410,7 +428,7 @@ def _physical_study(study: Study, scenarios: dict, seeds: list) -> None:
 
 def _stages(n_seeds, noise_seeds, n_scales, amplitude_seeds, n_amplitudes, beyond, hardware,
             hardware_seeds, with_frf, frf_points, physical=False,
-            physical_seeds=0) -> list[str]:
+            physical_seeds=0, tune_trials=0, tune_seeds=0) -> list[str]:
     """The labels of :func:`run_study`'s stages, in order, each with its size."""
     out = [f"Tables 3-5: 7 cases x {n_seeds:,} realisations",
            f"noise study: 6 cases x {n_scales} noise levels x {noise_seeds:,} realisations"]
@@ -424,6 +442,9 @@ def _stages(n_seeds, noise_seeds, n_scales, amplitude_seeds, n_amplitudes, beyon
         out.append(f"real hardware: 6 cases x each condition x {hardware_seeds:,} realisations")
     if physical:
         out.append(f"physical beam: each scenario x {physical_seeds:,} realisations")
+    if tune_trials:
+        out.append(f"tuned: 3 loops x 2 noise levels x {tune_trials} trials x {tune_seeds} "
+                   "realisations")
     if with_frf:
         out.append(f"frequency responses: 6 cases x {frf_points} frequencies (stepped sine)")
     return out

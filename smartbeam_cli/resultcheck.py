@@ -75,6 +75,9 @@ RULES = {
                                               "6e-9 relative"),
     "physical.csv": Rule(1e-5, reason="the beam's eigenvectors (LAPACK) and a diverging "
                                       "loop: measured spread 1e-7 relative"),
+    "tuned.csv": Rule(1e-6, reason="Monte-Carlo means at the points Optuna's TPE chose, "
+                                   "which reads the values only through their order; "
+                                   "Riccati designs: measured spread 6e-9 relative"),
     "hardware.csv": Rule(1e-6, statistical=True,
                          reason="quantisers, limits and gates switch on the state: "
                                 "Monte-Carlo means, compared by their standard errors"),

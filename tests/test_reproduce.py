@@ -36,12 +36,13 @@ PAPER_DIR, OPEN_LOOP = ROOT / "scenarios" / "paper", ROOT / "scenarios" / "open_
 SMALL = {"n_seeds": 6, "noise_seeds": 3, "noise_scales": (1e-4, 1.0),
          "baselines": ROOT / "scenarios" / "baselines",
          "hardware": ROOT / "scenarios" / "hardware", "hardware_seeds": 4,
-         "physical": ROOT / "scenarios" / "physical", "physical_seeds": 2}
+         "physical": ROOT / "scenarios" / "physical", "physical_seeds": 2,
+         "tune_trials": 12, "tune_seeds": 2}
 CHANGE_DETECTOR = ROOT / "tests" / "data" / "reproduce_small"
 #: The files of results/paper/ the small study writes and the change detector reads.
 DETECTED = ("table3.csv", "table4.csv", "table5.csv", "attenuation.csv", "noise_study.csv",
             "claims.json", "beyond_the_paper.csv", "beyond_the_paper_wins.csv",
-            "hardware.csv", "physical.csv")
+            "hardware.csv", "physical.csv", "tuned.csv")
 
 
 @pytest.fixture(scope="module")
@@ -229,8 +230,8 @@ def test_reproduce_check_compares_by_the_detectors_rules_and_touches_nothing(tmp
     runner = CliRunner()
     out = tmp_path / "paper"
     opts = ["--seeds", "3", "--noise-seeds", "2", "--amplitude-seeds", "0", "--no-frf",
-            "--no-beyond", "--no-hardware", "--no-physical", "--scenarios", str(PAPER_DIR),
-            "--open-loop", str(OPEN_LOOP)]
+            "--no-beyond", "--no-hardware", "--no-physical", "--tune-trials", "3",
+            "--tune-seeds", "2", "--scenarios", str(PAPER_DIR), "--open-loop", str(OPEN_LOOP)]
     r = runner.invoke(app, ["reproduce", "--out", str(out), *opts, "--no-figures"])
     assert r.exit_code == 0, r.output
 
@@ -240,7 +241,7 @@ def test_reproduce_check_compares_by_the_detectors_rules_and_touches_nothing(tmp
     r = runner.invoke(app, ["reproduce", "--check", "--out", str(out), *opts],
                       env={"COLUMNS": "200"})
     assert r.exit_code == 0, r.output
-    assert "all 10 tables agree" in r.output
+    assert "all 11 tables agree" in r.output
     t3 = pd.read_csv(out / "table3.csv")
     t3.loc[0, "mean"] *= 1 + 1e-5
     t3.to_csv(out / "table3.csv", index=False, float_format="%.10g")
@@ -248,7 +249,7 @@ def test_reproduce_check_compares_by_the_detectors_rules_and_touches_nothing(tmp
     r = runner.invoke(app, ["reproduce", "--check", "--out", str(out), *opts],
                       env={"COLUMNS": "200"})
     assert r.exit_code == 1, r.output
-    assert "1 number in 1 of 10 tables beyond their tolerances (table3.csv)" in r.stderr
+    assert "1 number in 1 of 11 tables beyond their tolerances (table3.csv)" in r.stderr
     assert "observer_ise" in r.stdout and "rtol 1e-07" in r.stdout
     assert snapshot() == before
     r = runner.invoke(app, ["reproduce", "--check", "--out", str(out), *opts[2:]])
@@ -451,3 +452,55 @@ def write_small(out: Path) -> None:
 if __name__ == "__main__":  # regenerate the change detector's files (say why in the commit)
     write_small(CHANGE_DETECTOR)
     print(f"wrote {len(DETECTED)} files to {CHANGE_DETECTOR}")
+
+
+def test_the_tuned_study_reports_what_its_values_give_on_fresh_realisations(small_study,
+                                                                            tmp_path):
+    """Every validated number of tuned.csv recomputed here: the tuned (and the scenario's
+    own) values run through the batch engine on the 4 x tune_seeds realisations that
+    follow the search's in the SeedSequence list, the attenuation's mean and Student-t
+    interval by scipy, the share above 0 dB, the 95th percentile of the peak control."""
+    import json
+
+    from scipy import stats
+
+    from smartbeam_cli.batch import simulate_batch
+    from smartbeam_cli.experiment import build, case
+    from smartbeam_cli.reproduce_tuned import CASES, NOISES, NONE, PEAK_CONTROL
+    from smartbeam_cli.scenario import load_scenario
+    from smartbeam_cli.sweep import realisation_seeds
+
+    t = small_study.tuned
+    assert len(t) == len(CASES) * len(NOISES) and (t.trials == SMALL["tune_trials"]).all()
+    k = SMALL["tune_seeds"]
+    assert small_study.seeds == realisation_seeds(1, SMALL["n_seeds"])  # base seed 1
+    seeds = realisation_seeds(1, 5 * k)[k:]
+    folders = {"paper": PAPER_DIR, "baselines": ROOT / "scenarios" / "baselines"}
+    for _, r in t.iterrows():
+        kind, file, _ = CASES[r.loop]
+        for which, values in (("own", {}), ("tuned", None if r.tuned_values == NONE
+                                            else json.loads(r.tuned_values))):
+            if values is None:
+                continue
+            sc = load_scenario(folders[kind] / file, [*NOISES[r.noise],
+                                                      *(f"{a}={b!r}" for a, b in values.items())])
+            res = simulate_batch([case(build(sc))], seeds)
+            att = res.metrics[:, res.names.index("attenuation_db")]
+            peak = res.metrics[:, res.names.index("max_abs_control")]
+            low, high = stats.t.interval(0.95, len(att) - 1, loc=att.mean(),
+                                         scale=stats.sem(att))
+            assert r[f"{which}_mean"] == pytest.approx(att.mean(), rel=1e-12)
+            assert r[f"{which}_ci_low"] == pytest.approx(low, rel=1e-9)
+            assert r[f"{which}_ci_high"] == pytest.approx(high, rel=1e-9)
+            assert r[f"{which}_helps"] == np.mean(att > 0)
+            assert r[f"{which}_q95_peak"] == pytest.approx(np.quantile(peak, 0.95), rel=1e-12)
+            if which == "tuned":
+                assert r.feasible >= 1 and r.least_q95_peak <= PEAK_CONTROL
+    for noise in NOISES:
+        rows = t[t.noise == noise].set_index("loop")
+        assert rows.below_lqg_db.loc["LQG"] == 0
+        np.testing.assert_allclose(rows.below_lqg_db, rows.tuned_mean.loc["LQG"]
+                                   - rows.tuned_mean)
+    write_reproduction(small_study, tmp_path / "r", "cmd", with_figures=False)
+    text = (tmp_path / "r" / "REPORT.md").read_text()
+    assert "## Tuned (not in the paper)" in text and "- **Tuned** (12 trials a loop" in text
