@@ -2,10 +2,22 @@
 
 The command-line module imports Typer, Rich and numpy (a few tenths of a second): an
 interrupt during those imports would print a traceback. This module imports nothing
-but ``sys`` before it can catch one. It may import only :mod:`smartbeam_cli.cli`.
+but ``sys`` and ``signal`` before it can catch one. An interrupt that lands inside an
+extension module's import comes out as that module's ImportError (numba's did), so the
+handler also notes that one arrived: whatever the error it caused, it is an interrupt.
+It may import only :mod:`smartbeam_cli.cli`.
 """
 
+import signal
 import sys
+
+_hit = False
+
+
+def _on_sigint(signum, frame) -> None:
+    global _hit
+    _hit = True
+    raise KeyboardInterrupt
 
 
 def _interrupted() -> None:
@@ -18,17 +30,20 @@ def _interrupted() -> None:
 
 def main() -> None:
     """Run the CLI; an interrupt before or after it has its own handling is exit 130."""
+    signal.signal(signal.SIGINT, _on_sigint)
     try:
         from smartbeam_cli.cli import main as cli_main
-    except KeyboardInterrupt:
-        _interrupted()
-    try:
+
         cli_main()
     except KeyboardInterrupt:
         _interrupted()
+    except SystemExit:
+        raise  # the command's own exit code (a 130 has said its line)
+    except BaseException:
+        if _hit:  # an error an interrupt caused
+            _interrupted()
+        raise
     finally:
         # The command has finished (its exit code is set): an interrupt while the
         # interpreter joins its threads and exits would only print a traceback.
-        import signal
-
         signal.signal(signal.SIGINT, signal.SIG_IGN)

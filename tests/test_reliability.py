@@ -155,6 +155,36 @@ def test_clear_messages_for_a_defaulted_list_and_a_misshapen_q(tmp_path):
         assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
 
 
+def test_an_interrupt_that_an_import_turns_into_importerror_is_still_an_interrupt():
+    """CI caught it: Ctrl-C landing inside numba's import came out as "ImportError:
+    numba._devicearray failed to import", a traceback and exit 1. Here the command gets the
+    SIGINT and raises that ImportError; the entry point must still say one line, exit 130.
+    An ImportError with no interrupt behind it stays an error (traceback, exit 1)."""
+    import subprocess
+    import sys
+
+    code = ("import os, signal, time\n"
+            "import smartbeam_cli.cli as cli\n"
+            "def command():\n"
+            "    try:\n"
+            "        if {kill}:\n"
+            "            os.kill(os.getpid(), signal.SIGINT)\n"
+            "        time.sleep(0.5)\n"
+            "    except KeyboardInterrupt:\n"
+            "        pass\n"
+            "    raise ImportError('numba._devicearray failed to import')\n"
+            "cli.main = command\n"
+            "from smartbeam_cli._entry import main\n"
+            "main()\n")
+    hit = subprocess.run([sys.executable, "-c", code.format(kill=True)], capture_output=True,
+                         text=True, timeout=60)
+    assert hit.returncode == 130, hit.stderr
+    assert hit.stderr == "interrupted (no result was left half-written)\n"
+    plain = subprocess.run([sys.executable, "-c", code.format(kill=False)],
+                           capture_output=True, text=True, timeout=60)
+    assert plain.returncode == 1 and "ImportError" in plain.stderr
+
+
 def test_one_sigint_at_any_moment_of_run_is_exit_130_and_one_line(tmp_path):
     """From the CLI's imports to the written result: 130 and one line, or 0 where the run
     had finished; never a traceback, never a lost interrupt. (Before any code of ours
