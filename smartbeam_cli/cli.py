@@ -760,6 +760,9 @@ def tune(
                                          "grid.")] = "tpe",
     batch: Annotated[int, typer.Option("--batch", min=1, max=1024, help="Candidates asked "
                                        "of Optuna and simulated together.")] = 8,
+    jobs: Annotated[int, typer.Option("--jobs", min=1, max=256, help="Worker processes on "
+                                      "the study's storage (only 1 repeats a study "
+                                      "exactly).")] = 1,
     storage: Annotated[str | None, typer.Option(
         "--storage", help="Optuna storage URL (default: sqlite:///DIR/study.db).",
         show_default=False)] = None,
@@ -812,7 +815,7 @@ def tune(
                    + f" --statistic {statistic}"
                    + "".join(f" --constraint '{c}'" for c in constraint or [])
                    + f" --seeds {seeds} --trials {trials} --sampler {sampler}"
-                   + f" --batch {batch}"
+                   + f" --batch {batch}" + ("" if jobs == 1 else f" --jobs {jobs}")
                    + ("" if validation_seeds is None else
                       f" --validation-seeds {validation_seeds}")
                    + "".join(f" --set '{o}'" for o in set_ or [])
@@ -830,7 +833,7 @@ def tune(
                            best="" if best is None else f"best {best:.6g}")
 
             outcome = run_study(plan, storage_url, f"smartbeam-{name}", trials, sampler,
-                                sampler_seed, batch, resume, progress)
+                                sampler_seed, batch, resume, progress, jobs)
     except SmartbeamError as exc:
         raise _fail(exc.located(source=str(scenario))) from None
     except KeyboardInterrupt:

@@ -433,7 +433,8 @@ class TuneOutcome:
 
 def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
               sampler: str = "tpe", seed: int = 0, batch: int = 8, resume: bool = False,
-              progress: Callable[[int, int, float | None], None] | None = None) -> TuneOutcome:
+              progress: Callable[[int, int, float | None], None] | None = None,
+              jobs: int = 1) -> TuneOutcome:
     """Run (or, with ``resume``, continue) the study to ``n_trials`` finished trials.
 
     Each round asks Optuna for up to ``batch`` candidates, evaluates them in one batch
@@ -442,6 +443,11 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
     included) and resumed ends with the same trials, the same values, as one never
     interrupted: the resumed process first asks the rest of the killed round and
     evaluates its trials. ``progress(done, total, best)`` is called after each round.
+    With ``jobs`` > 1 the rounds run in that many worker processes on the storage (a URL:
+    they open it themselves), each drawing its candidates from the trials every process
+    has made so far: faster where Optuna's own time dominates, but which trial gets which
+    candidate then depends on the processes' timing, so only ``jobs`` = 1 repeats a study
+    (or a resumed one) exactly.
 
     Raises
     ------
@@ -485,67 +491,33 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
             study.enqueue_trial(default, user_attrs={"enqueued": "the scenario's own values"})
     distributions = {p.key: p.distribution() for p in plan.params}
     started = time.perf_counter()
-    optimiser = 0.0
-
-    def finished() -> int:
-        return len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,
-                                                           TrialState.FAIL)))
-
-    def made() -> int:
-        return len(study.get_trials(deepcopy=False))
-
-    def ask(count: int) -> list:
-        asked = []
-        for _ in range(count):
-            # Each trial's candidate is drawn by a sampler seeded for its number, so that
-            # it depends on the trials before it, not on the process: a resumed study
-            # draws what the uninterrupted one would have. (The grid sampler's order is
-            # fixed by its seed alone.)
-            if not grid:
-                study.sampler = make_sampler(sampler, plan, _trial_seed(seed, made()))
-            asked.append(study.ask(distributions))
-        return asked
-
+    rounds = _Rounds(study, plan, sampler, seed, distributions)
     pending = []
     if resume:
         # A killed process left its round's trials running, and perhaps not all asked:
         # ask the rest of the round, then evaluate and tell it as the process would have.
-        ask(max(0, study.user_attrs.get("round_end", 0) - made()))
+        rounds.ask(max(0, study.user_attrs.get("round_end", 0) - rounds.made()))
         for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
             if set(t.params) == set(distributions):
                 pending.append(optuna.trial.Trial(study, t._trial_id))
             else:  # killed within study.ask, while it wrote the parameters
                 study._storage.set_trial_user_attr(t._trial_id, "reason", "interrupted")
                 study.tell(t.number, state=TrialState.FAIL)
-    done = finished()
-    while pending or done < n_trials:
-        t0 = time.perf_counter()
-        if pending:
-            asked, pending = pending, []
-        else:
-            count = min(batch, n_trials - done)
-            study.set_user_attr("round_end", made() + count)
-            asked = ask(count)
-        optimiser += time.perf_counter() - t0
-        candidates = [dict(t.params) for t in asked]
-        t1 = time.perf_counter()
-        results = evaluate(plan, candidates, plan.seeds)
-        seconds = (time.perf_counter() - t1) / len(asked)
-        t0 = time.perf_counter()
-        for trial, res in zip(asked, results, strict=True):
-            trial.set_user_attr("seconds", seconds)
-            if res.values is None:
-                trial.set_user_attr("reason", res.reason)
-                _tell(study, trial, None, grid)
-            else:
-                trial.set_user_attr("constraints", res.violations)
-                for i, v in enumerate(res.violations):
-                    trial.set_constraint(str(i), v)
-                _tell(study, trial, res.values, grid)
-        optimiser += time.perf_counter() - t0
-        done = finished()
+    if pending:
+        rounds.run(pending)
+    if jobs > 1:
+        _run_workers(plan, storage, study_name, n_trials, sampler, seed, batch, jobs,
+                     lambda: progress(rounds.finished(), n_trials, _best_value(study, plan))
+                     if progress is not None else None, rounds)
+    done = rounds.finished()
+    while done < n_trials:
+        count = min(batch, n_trials - done)
+        study.set_user_attr("round_end", rounds.made() + count)
+        rounds.run(rounds.ask(count))
+        done = rounds.finished()
         if progress is not None:
             progress(done, n_trials, _best_value(study, plan))
+    optimiser = rounds.optimiser
     table = trials_table(study, plan)
     best = _best_trials(study, plan)
     for b in best:
@@ -586,9 +558,171 @@ def importances(study, plan: TunePlan) -> dict[str, dict[str, float]]:
     return out
 
 
-def _trial_seed(seed: int, number: int) -> int:
-    """The seed of the sampler that draws trial ``number`` of a study seeded ``seed``."""
-    return int(np.random.SeedSequence([seed, number]).generate_state(1)[0])
+class _Rounds:
+    """Ask, evaluate and tell rounds of one study, in this process (a worker's, too)."""
+
+    def __init__(self, study, plan: TunePlan, sampler: str, seed: int, distributions: dict,
+                 worker: int | None = None):
+        self.study, self.plan, self.sampler, self.seed = study, plan, sampler, seed
+        # Workers asking at once see the same trial count: each seeds its own stream.
+        self.worker = worker
+        self.grid = sampler == "grid"
+        self.distributions = distributions
+        self.optimiser = 0.0  # s in Optuna's ask and tell
+
+    def finished(self) -> int:
+        from optuna.trial import TrialState
+
+        return len(self.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,
+                                                                TrialState.FAIL)))
+
+    def made(self) -> int:
+        return len(self.study.get_trials(deepcopy=False))
+
+    def ask(self, count: int) -> list:
+        t0 = time.perf_counter()
+        asked = []
+        for _ in range(count):
+            # Each trial's candidate is drawn by a sampler seeded for its number, so that
+            # it depends on the trials before it, not on the process: a resumed study
+            # draws what the uninterrupted one would have. (The grid sampler's order is
+            # fixed by its seed alone.)
+            if not self.grid:
+                self.study.sampler = make_sampler(
+                    self.sampler, self.plan, _trial_seed(self.seed, self.made(), self.worker))
+            asked.append(self.study.ask(self.distributions))
+        self.optimiser += time.perf_counter() - t0
+        return asked
+
+    def run(self, asked: list) -> None:
+        """Evaluate the asked trials in one batch and tell every result."""
+        candidates = [dict(t.params) for t in asked]
+        t1 = time.perf_counter()
+        results = evaluate(self.plan, candidates, self.plan.seeds)
+        seconds = (time.perf_counter() - t1) / len(asked)
+        t0 = time.perf_counter()
+        for trial, res in zip(asked, results, strict=True):
+            trial.set_user_attr("seconds", seconds)
+            if res.values is None:
+                trial.set_user_attr("reason", res.reason)
+                _tell(self.study, trial, None, self.grid)
+            else:
+                trial.set_user_attr("constraints", res.violations)
+                for i, v in enumerate(res.violations):
+                    trial.set_constraint(str(i), v)
+                _tell(self.study, trial, res.values, self.grid)
+        self.optimiser += time.perf_counter() - t0
+
+
+def _shared(storage):
+    """The storage for several processes: SQLite waits for its lock instead of failing."""
+    import optuna
+
+    if isinstance(storage, str) and storage.startswith("sqlite"):
+        return optuna.storages.RDBStorage(storage,
+                                          engine_kwargs={"connect_args": {"timeout": 120}})
+    return storage
+
+
+def _work(plan: TunePlan, storage: str, study_name: str, n_trials: int, sampler: str,
+          seed: int, batch: int, worker: int) -> float:
+    """A worker process's part of a study: rounds until ``n_trials`` trials are made.
+
+    Returns its seconds in Optuna's ask and tell.
+    """
+    import optuna
+    from optuna.trial import TrialState
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.load_study(study_name=study_name, storage=_shared(storage),
+                              sampler=make_sampler(sampler, plan, seed))
+    rounds = _Rounds(study, plan, sampler, seed, {p.key: p.distribution() for p in plan.params},
+                     worker)
+    while True:
+        taken = len(study.get_trials(deepcopy=False, states=(
+            TrialState.COMPLETE, TrialState.FAIL, TrialState.RUNNING)))
+        count = min(batch, n_trials - taken)
+        if count <= 0:
+            return rounds.optimiser
+        rounds.run(rounds.ask(count))
+
+
+def _work_in_process(queue, *args) -> None:
+    """A worker process's entry: :func:`_work`, its result or its error put on ``queue``."""
+    from smartbeam_cli.sweep import _worker_init
+
+    _worker_init()
+    try:
+        queue.put(("done", _work(*args)))
+    except BaseException as exc:  # noqa: BLE001 - the parent raises it
+        queue.put(("error", exc))
+
+
+def _run_workers(plan: TunePlan, storage, study_name: str, n_trials: int, sampler: str,
+                 seed: int, batch: int, jobs: int, tick, rounds: _Rounds) -> None:
+    """Run the study's rounds in ``jobs`` worker processes on one storage, until done.
+
+    ``tick()`` is called twice a second. Ctrl-C (or a worker's failure) stops every worker
+    at once; their trials in flight stay running, for ``--resume`` to finish.
+    """
+    import multiprocessing
+    import queue as queues
+    import signal
+    import threading
+
+    if not isinstance(storage, str):
+        raise ScenarioError("several processes need a storage URL they can share "
+                            "(sqlite:///FILE, or a database's URL)", source="--jobs")
+    # spawn, not fork: numba's thread pool does not survive a fork. Started with SIGINT
+    # ignored, a worker keeps it ignored (the parent alone answers Ctrl-C). Plain
+    # processes, not a pool: stopped, they are gone at once (a pool's manager thread held
+    # the exit for ~2 s).
+    ctx = multiprocessing.get_context("spawn")
+    results = ctx.Queue()
+    procs = [ctx.Process(target=_work_in_process, args=(results, plan, storage, study_name,
+                                                        n_trials, sampler, seed, batch, w),
+                         daemon=True) for w in range(jobs)]
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        for proc in procs:
+            proc.start()
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
+    try:
+        done = 0
+        while done < jobs:
+            try:
+                kind, value = results.get(timeout=0.5)
+            except queues.Empty:
+                tick()
+                dead = [p for p in procs if p.exitcode not in (None, 0)]
+                if dead:
+                    raise RuntimeError(f"a tune worker process died (exit code "
+                                       f"{dead[0].exitcode})") from None
+                continue
+            if kind == "error":
+                raise value
+            rounds.optimiser += value
+            done += 1
+        tick()
+    except BaseException:
+        for proc in procs:
+            proc.terminate()
+        raise
+    finally:
+        for proc in procs:
+            proc.join(timeout=5)
+
+
+def _trial_seed(seed: int, number: int, worker: int | None = None) -> int:
+    """The seed of the sampler that draws trial ``number`` of a study seeded ``seed``.
+
+    With several worker processes, each (``worker``) has its own.
+    """
+    key = [seed, number] if worker is None else [seed, number, worker]
+    return int(np.random.SeedSequence(key).generate_state(1)[0])
 
 
 def _tell(study, trial, values, grid: bool) -> None:

@@ -497,3 +497,27 @@ def test_importances_of_a_maximised_objective_are_those_of_its_high_values():
                            statistic="mean")
     found = importances(study, plan)["mean_v"]
     assert found["x"] > 0.8 > 0.2 > found["y"]
+
+
+def test_worker_processes_share_one_study_and_each_trial_is_its_candidates_value(tmp_path):
+    """--jobs 2: two processes on one SQLite study reach the trials asked for (a round in
+    flight may add a few), and every trial's value is its own candidate's, recomputed here
+    through the batch engine."""
+    plan = plan_tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], n_seeds=2)
+    out = run_study(plan, f"sqlite:///{tmp_path / 's.db'}", "s", 12, "random", seed=3,
+                    batch=2, jobs=2)
+    t = out.trials
+    assert 12 <= len(t) <= 12 + 2 * 2 and set(t.state) == {"COMPLETE"}
+    assert t["observer.lam"].nunique() == len(t)
+    for lam, value in zip(t["observer.lam"], t["mean_output_ise"], strict=True):
+        assert value == mean_output_ise(lam, plan.seeds)
+    with pytest.raises(ScenarioError, match="storage URL"):
+        import optuna
+
+        run_study(plan, optuna.storages.InMemoryStorage(), "m", 4, jobs=2)
+    res = invoke(MAIN, "--param", "observer.lam=5:40", "--objective", "output_ise:min",
+                 "--seeds", "2", "--trials", "6", "--batch", "2", "--jobs", "2",
+                 "--no-figures", "--out", tmp_path / "cli")
+    assert res.exit_code == 0, res.output
+    assert len(pd.read_csv(tmp_path / "cli" / "trials.csv")) >= 6
+    assert "--jobs 2" in json.loads((tmp_path / "cli" / "best.json").read_text())["command"]
