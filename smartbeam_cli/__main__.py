@@ -1,5 +1,5 @@
-"""``python -m smartbeam_cli``: the same as the ``smartbeam`` command."""
+"""``python -m smartbeam_cli``: the same as the ``smartbeam`` command (its entry point)."""
 
-from smartbeam_cli.cli import main
+from smartbeam_cli._entry import main
 
 main()

@@ -5,9 +5,15 @@ interrupt during those imports would print a traceback. This module imports noth
 but ``sys`` and ``signal`` before it can catch one. An interrupt that lands inside an
 extension module's import comes out as that module's ImportError (numba's did), so the
 handler also notes that one arrived: whatever the error it caused, it is an interrupt.
-It may import only :mod:`smartbeam_cli.cli`.
+When the command has finished, the process ends at once (``os._exit``), its output
+flushed: the interpreter's own teardown (numba's compiled code, SQLAlchemy, thread pools)
+took 0.5-1 s after the last result was written, in every command, and past an interrupt.
+Nothing is left to it: every file is written and closed (atomically) before a command
+returns, and SQLite has committed each write. It may import only
+:mod:`smartbeam_cli.cli`.
 """
 
+import os
 import signal
 import sys
 
@@ -28,22 +34,51 @@ def _interrupted() -> None:
     sys.exit(130)
 
 
+def _end(code) -> None:
+    """End the process now with ``code`` (SystemExit's: None, a number or a message)."""
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):
+        with _quiet():
+            sys.stderr.write(f"{code}\n")
+        code = 1
+    for stream in (sys.stdout, sys.stderr):
+        with _quiet():
+            stream.flush()
+    os._exit(code)
+
+
+class _quiet:
+    """Suppress OSError (a closed pipe, a full disk): the exit code still stands."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, value, tb):
+        return kind is not None and issubclass(kind, OSError)
+
+
 def main() -> None:
     """Run the CLI; an interrupt before or after it has its own handling is exit 130."""
     signal.signal(signal.SIGINT, _on_sigint)
+    code = 0
     try:
-        from smartbeam_cli.cli import main as cli_main
+        try:
+            from smartbeam_cli.cli import main as cli_main
 
-        cli_main()
-    except KeyboardInterrupt:
-        _interrupted()
-    except SystemExit:
-        raise  # the command's own exit code (a 130 has said its line)
-    except BaseException:
-        if _hit:  # an error an interrupt caused
+            cli_main()
+        except KeyboardInterrupt:
             _interrupted()
-        raise
+        except SystemExit:
+            raise  # the command's own exit code (a 130 has said its line)
+        except BaseException:
+            if _hit:  # an error an interrupt caused
+                _interrupted()
+            raise
+    except SystemExit as exc:
+        code = exc.code
     finally:
-        # The command has finished (its exit code is set): an interrupt while the
-        # interpreter joins its threads and exits would only print a traceback.
+        # The command has finished (its exit code is set): an interrupt now would only
+        # print a traceback.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _end(code)
