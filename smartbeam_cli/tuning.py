@@ -15,6 +15,7 @@ storage. The CLI (:func:`smartbeam_cli.cli.tune`) writes the result files.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import operator
@@ -455,6 +456,13 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
         The storage holds a study of this name and ``resume`` is off, or a different
         study (another scenario, parameters or objectives) and ``resume`` is on.
     """
+    with _INTERRUPTS.installed():
+        return _run_study(plan, storage, study_name, n_trials, sampler, seed, batch, resume,
+                          progress, jobs)
+
+
+def _run_study(plan, storage, study_name, n_trials, sampler, seed, batch, resume, progress,
+               jobs) -> TuneOutcome:
     import optuna
     from optuna.trial import TrialState
 
@@ -521,7 +529,8 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
     table = trials_table(study, plan)
     best = _best_trials(study, plan)
     for b in best:
-        b["validation"] = validate(plan, b["params"])
+        with _INTERRUPTS.allowed():
+            b["validation"] = validate(plan, b["params"])
     return TuneOutcome(table, best, int((table.state == "COMPLETE").sum()),
                        time.perf_counter() - started, optimiser, importances(study, plan))
 
@@ -556,6 +565,62 @@ def importances(study, plan: TunePlan) -> dict[str, dict[str, float]]:
                 target=lambda t, j=j, sign=sign: sign * t.values[j])
         out[f"{plan.statistic}_{o.metric}"] = {k: float(v) for k, v in found.items()}
     return out
+
+
+class _Interrupts:
+    """Ctrl-C held while Optuna works on its storage, raised at the next safe point.
+
+    An interrupt that landed inside SQLAlchemy's connection handling printed its
+    traceback ("Exception during reset or similar") before smartbeam could say one line.
+    The simulation (:meth:`allowed`) is interrupted at once; the storage's reads and
+    writes finish first (milliseconds).
+    """
+
+    def __init__(self):
+        self.held = False
+        self.deferring = True
+
+    def __call__(self, signum, frame) -> None:
+        if self.deferring:
+            self.held = True
+        else:
+            raise KeyboardInterrupt
+
+    def check(self) -> None:
+        if self.held:
+            self.held = False
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def allowed(self):
+        self.check()
+        self.deferring = False
+        try:
+            yield
+        finally:
+            self.deferring = True
+        self.check()
+
+    @contextlib.contextmanager
+    def installed(self):
+        """Install the handler for SIGINT (in the main thread only: elsewhere, nothing)."""
+        import signal
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        self.held, self.deferring = False, True
+        previous = signal.signal(signal.SIGINT, self)
+        try:
+            yield
+            self.check()
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+
+#: The one of the study running in this process (its rounds check it).
+_INTERRUPTS = _Interrupts()
 
 
 class _Rounds:
@@ -598,7 +663,8 @@ class _Rounds:
         """Evaluate the asked trials in one batch and tell every result."""
         candidates = [dict(t.params) for t in asked]
         t1 = time.perf_counter()
-        results = evaluate(self.plan, candidates, self.plan.seeds)
+        with _INTERRUPTS.allowed():
+            results = evaluate(self.plan, candidates, self.plan.seeds)
         seconds = (time.perf_counter() - t1) / len(asked)
         t0 = time.perf_counter()
         for trial, res in zip(asked, results, strict=True):
@@ -694,7 +760,8 @@ def _run_workers(plan: TunePlan, storage, study_name: str, n_trials: int, sample
         done = 0
         while done < jobs:
             try:
-                kind, value = results.get(timeout=0.5)
+                with _INTERRUPTS.allowed():
+                    kind, value = results.get(timeout=0.5)
             except queues.Empty:
                 tick()
                 dead = [p for p in procs if p.exitcode not in (None, 0)]

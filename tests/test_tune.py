@@ -521,3 +521,34 @@ def test_worker_processes_share_one_study_and_each_trial_is_its_candidates_value
     assert res.exit_code == 0, res.output
     assert len(pd.read_csv(tmp_path / "cli" / "trials.csv")) >= 6
     assert "--jobs 2" in json.loads((tmp_path / "cli" / "best.json").read_text())["command"]
+
+
+@pytest.mark.extended
+@pytest.mark.parametrize("delay", [0.05, 0.3, 0.7, 1.3, 2.1, 3.4])
+def test_ctrl_c_at_any_moment_of_a_study_is_one_line(tmp_path, delay):
+    """CI caught a Ctrl-C landing inside SQLAlchemy's connection handling: its own
+    traceback ("Exception during reset or similar") before smartbeam's line. The
+    interrupt is now held while Optuna works on the storage; wherever it lands, one line
+    and exit 130."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "c"
+    code = "import sys; from smartbeam_cli.cli import main; sys.argv[0] = 'smartbeam'; main()"
+    proc = subprocess.Popen([sys.executable, "-c", code, "tune", str(MAIN), "--param",
+                             "observer.lam=5:40", "--objective", "output_ise:min", "--seeds",
+                             "2", "--batch", "1", "--trials", "100000", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "COLUMNS": "200"})
+    deadline = time.monotonic() + 120
+    while not (out / "study.db").exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "Exception" not in err, err
+    assert len(err.strip().splitlines()) <= 2, err  # one line, wrapped at 200 columns
