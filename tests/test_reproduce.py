@@ -212,7 +212,7 @@ def test_reproduce_command(tmp_path):
     out = tmp_path / "paper"
     r = runner.invoke(app, ["reproduce", "--out", str(out), "--seeds", "4", "--noise-seeds",
                             "2", "--scenarios", str(PAPER_DIR), "--open-loop", str(OPEN_LOOP),
-                            "--no-figures"])
+                            "--tune-trials", "2", "--tune-seeds", "2", "--no-figures"])
     assert r.exit_code == 0, r.output
     claims = json.loads((out / "claims.json").read_text())
     assert claims["realisations"] == 4 and len(claims["claims"]) == len(CLAIMS)

@@ -178,7 +178,8 @@ def _kill_at(monkeypatch, where: str, call: int):
     monkeypatch.setattr(*target, dying)
 
 
-@pytest.mark.parametrize("sampler", ["tpe", "random", "nsga2"])
+@pytest.mark.parametrize("sampler", ["tpe", pytest.param("random", marks=pytest.mark.extended),
+                                     pytest.param("nsga2", marks=pytest.mark.extended)])
 @pytest.mark.parametrize(("where", "call"), [("ask", 5), ("evaluate", 2), ("tell", 8)])
 def test_a_study_killed_at_any_moment_and_resumed_ends_as_if_never_interrupted(
         tmp_path, monkeypatch, sampler, where, call):
@@ -201,6 +202,7 @@ def test_a_study_killed_at_any_moment_and_resumed_ends_as_if_never_interrupted(
                                   resumed.drop(columns="seconds"))
 
 
+@pytest.mark.extended
 def test_a_real_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path):
     import os
     import signal
