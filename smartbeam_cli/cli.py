@@ -926,15 +926,27 @@ def _tune_figures(plan, outcome, name: str, scenario: Path, set_) -> dict[str, b
         files.update(tune_front(outcome.trials, cols, [b["number"] for b in outcome.best],
                                 f"{name}: {over}, the search's Pareto front"))
     if outcome.best:
+        from smartbeam_cli import frf
+        from smartbeam_cli.experiment import case
+
         seed = plan.seeds[0]
-        loops = []
+        loops, responses = [], []
         for overrides in (list(set_ or []), plan.point_overrides(outcome.best[0]["params"])):
             sc = scenario_from_dict(plan.raw, source=str(scenario), overrides=overrides,
                                     text=plan.text)
-            loops.append(run(build(sc, source=str(scenario)), seed, engine="compiled")[0])
-        files.update(tuned_vs_default(*loops, f"{name}: the scenario's values and the "
-                                      f"tuned ones (trial {outcome.best[0]['number']}), "
-                                      f"seed {seed}"))
+            experiment = build(sc, source=str(scenario))
+            loops.append(run(experiment, seed, engine="compiled")[0])
+            # Stepped sine with the sensor noise the objective was measured with: noise-
+            # free, the observer's gains would not show; H1 of a random drive was the
+            # noise's own ratio nearly everywhere.
+            responses.append(frf.measure(case(experiment), points=40, noise=True,
+                                         seed=seed))
+        files.update(tuned_vs_default(
+            *loops, f"{name}: the scenario's values and the tuned ones (trial "
+            f"{outcome.best[0]['number']}), seed {seed}",
+            (responses[0].open_loop, responses[0].closed_loop, responses[1].closed_loop),
+            f"FRF y/d, stepped sine of {responses[0].amplitude:g} V with the sensor noise "
+            f"(seed {seed})"))
     return files
 
 

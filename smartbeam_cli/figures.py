@@ -397,13 +397,19 @@ def tune_front(trials, columns: list[str], front: list[int], title: str) -> dict
     return _save(fig, "pareto")
 
 
-def tuned_vs_default(default, tuned, title: str) -> dict[str, bytes]:
+def tuned_vs_default(default, tuned, title: str, responses=None, frf_title: str = ""
+                     ) -> dict[str, bytes]:
     """``tuned.png``/``.svg``: the scenario's own loop against the tuned one, same seed.
 
-    The output over time (open loop in grey) and the applied control.
+    The output over time (open loop in grey), the applied control and, with
+    ``responses`` (open loop, own closed loop, tuned closed loop: FRFs), the magnitude
+    of each over frequency, titled ``frf_title``.
     """
     plt = _pyplot()
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    rows = 3 if responses is not None else 2
+    fig, axes = plt.subplots(rows, 1, figsize=(8, 2.5 * rows + 0.5))
+    ax_y, ax_u = axes[0], axes[1]
+    ax_u.sharex(ax_y)
     ax_y.plot(default.t, default.y_open_loop, color="0.75", lw=0.8, label="open loop")
     ax_y.plot(default.t, default.y, lw=0.8, label="scenario's values")
     ax_y.plot(tuned.t, tuned.y, lw=0.8, label="tuned")
@@ -414,5 +420,12 @@ def tuned_vs_default(default, tuned, title: str) -> dict[str, bytes]:
     ax_u.set_ylabel("u (V)")
     ax_u.set_xlabel("t (s)")
     ax_y.set_title(title)
+    if responses is not None:
+        ax_f = axes[2]
+        for frf_, style in zip(responses, ({"color": "0.75"}, {}, {}), strict=True):
+            ax_f.semilogx(frf_.frequency, frf_.magnitude_db, lw=0.8, **style)
+        ax_f.set_xlabel("frequency (Hz)")
+        ax_f.set_ylabel("|y/d| (dB)")
+        ax_f.set_title(frf_title, fontsize=9)
     fig.tight_layout()
     return _save(fig, "tuned")
