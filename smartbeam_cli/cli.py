@@ -821,10 +821,19 @@ def tune(
                    + "".join(f" --set '{o}'" for o in set_ or [])
                    + ("" if seed is None else f" --seed {seed}")
                    + ("" if storage is None else f" --storage '{storage}'"))
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
+        # The remaining time is Rich's estimate from the trials' pace so far.
         with Progress(TextColumn("tune"), BarColumn(), MofNCompleteColumn(),
-                      TextColumn("{task.fields[best]}"), console=err_console,
+                      TextColumn("{task.fields[best]}"), TimeElapsedColumn(),
+                      TextColumn("eta"), TimeRemainingColumn(), console=err_console,
                       transient=True) as bar:
             task = bar.add_task("tune", total=trials, best="")
 

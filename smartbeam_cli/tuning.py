@@ -520,7 +520,10 @@ def _run_study(plan, storage, study_name, n_trials, sampler, seed, batch, resume
     done = rounds.finished()
     while done < n_trials:
         count = min(batch, n_trials - done)
-        study.set_user_attr("round_end", rounds.made() + count)
+        # The trials there will be when the round is asked (an enqueued one is popped,
+        # not made): a resumed process asks the rest.
+        waiting = len(study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))
+        study.set_user_attr("round_end", rounds.made() + max(0, count - waiting))
         rounds.run(rounds.ask(count))
         done = rounds.finished()
         if progress is not None:
@@ -647,6 +650,9 @@ class _Rounds:
     def ask(self, count: int) -> list:
         t0 = time.perf_counter()
         asked = []
+        # The number the next new trial gets (reading it from the storage reads every
+        # trial: once a round); popping an enqueued trial makes none.
+        number = self.made() if count else 0
         for _ in range(count):
             # Each trial's candidate is drawn by a sampler seeded for its number, so that
             # it depends on the trials before it, not on the process: a resumed study
@@ -654,8 +660,9 @@ class _Rounds:
             # fixed by its seed alone.)
             if not self.grid:
                 self.study.sampler = make_sampler(
-                    self.sampler, self.plan, _trial_seed(self.seed, self.made(), self.worker))
+                    self.sampler, self.plan, _trial_seed(self.seed, number, self.worker))
             asked.append(self.study.ask(self.distributions))
+            number = max(number, asked[-1].number + 1)
         self.optimiser += time.perf_counter() - t0
         return asked
 

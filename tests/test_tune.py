@@ -180,11 +180,13 @@ def _kill_at(monkeypatch, where: str, call: int):
 
 @pytest.mark.parametrize("sampler", ["tpe", pytest.param("random", marks=pytest.mark.extended),
                                      pytest.param("nsga2", marks=pytest.mark.extended)])
-@pytest.mark.parametrize(("where", "call"), [("ask", 5), ("evaluate", 2), ("tell", 8)])
+@pytest.mark.parametrize(("where", "call"), [("ask", 2), ("ask", 5), ("evaluate", 2),
+                                            ("tell", 8)])
 def test_a_study_killed_at_any_moment_and_resumed_ends_as_if_never_interrupted(
         tmp_path, monkeypatch, sampler, where, call):
-    """Killed while asking a round's candidates (the 5th ask: the middle of round 2 of
-    3-trial rounds), while evaluating one (round 2) or while telling (the 8th tell), then
+    """Killed while asking a round's candidates (the 2nd ask: just after the enqueued
+    scenario's own values; the 5th: the middle of round 2 of 3-trial rounds), while
+    evaluating one (round 2) or while telling (the 8th tell), then
     resumed: the same trials, parameters and values, bit for bit, as an uninterrupted
     study with the same seed (seconds aside)."""
     plan = plan_tune(MAIN, ["observer.lam=5:40:log", "observer.W=1:10"], ["output_ise:min"],
