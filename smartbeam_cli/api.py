@@ -299,13 +299,15 @@ def tune(scenario: str | Path, params: Sequence[str], objectives: Sequence[str],
          statistic: str = "mean", constraints: Sequence[str] = (),
          overrides: Sequence[str] = (), seeds: int = 16, trials: int = 50,
          sampler: str = "tpe", batch: int = 8, storage=None, seed: int | None = None,
-         validation_seeds: int | None = None, resume: bool = False) -> Tuned:
+         validation_seeds: int | None = None, resume: bool = False, jobs: int = 1,
+         scheduler: str | None = None) -> Tuned:
     """``smartbeam tune`` as a function: the same options, an in-memory study by default.
 
     ``params``, ``objectives`` and ``constraints`` are the CLI's strings
     (``"observer.lam=2:200:log"``, ``"attenuation_db:max"``,
     ``"q95(max_abs_control) <= 5"``); ``storage`` any Optuna storage or URL (default:
-    in memory, gone with the process). Raises SmartbeamError on bad input.
+    in memory, gone with the process; ``jobs`` > 1 worker processes or a Dask
+    ``scheduler`` need a URL they can open). Raises SmartbeamError on bad input.
     """
     import optuna
 
@@ -319,9 +321,11 @@ def tune(scenario: str | Path, params: Sequence[str], objectives: Sequence[str],
     make_sampler(sampler, plan, 0)
     if isinstance(trials, bool) or not isinstance(trials, int) or not 1 <= trials <= 100_000:
         raise ScenarioError(f"must be from 1 to 100000, got {trials!r}", source="trials")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or not 1 <= jobs <= 256:
+        raise ScenarioError(f"must be from 1 to 256, got {jobs!r}", source="jobs")
     store = optuna.storages.InMemoryStorage() if storage is None else storage
     outcome = run_study(plan, store, "smartbeam", trials, sampler, int(plan.seeds[0] % 2**32),
-                        batch, resume)
+                        batch, resume, jobs=jobs, scheduler=scheduler)
     best = outcome.best[0]["params"] if outcome.best else None
     experiment = None if best is None else load(scenario, plan.point_overrides(best))
     return Tuned(outcome.trials, outcome.best, experiment)

@@ -763,6 +763,10 @@ def tune(
     jobs: Annotated[int, typer.Option("--jobs", min=1, max=256, help="Worker processes on "
                                       "the study's storage (only 1 repeats a study "
                                       "exactly).")] = 1,
+    scheduler: Annotated[str | None, typer.Option(
+        "--scheduler", help="Run the rounds on the Dask cluster at this address (--jobs "
+        "tasks; 1: one per worker thread), on a --storage its workers reach.",
+        show_default=False)] = None,
     storage: Annotated[str | None, typer.Option(
         "--storage", help="Optuna storage URL (default: sqlite:///DIR/study.db).",
         show_default=False)] = None,
@@ -790,6 +794,10 @@ def tune(
             plan = plan_tune(scenario, param, objective, statistic, constraint or [], set_,
                              seeds, seed, validation_seeds)
             make_sampler(sampler, plan, 0)  # refuses a sampler the parameters cannot take
+            if scheduler is not None:  # unreachable: one line, before anything is made
+                from smartbeam_cli.sweep import _connect
+
+                _connect(scheduler).close()
         name = plan.raw.get("name", scenario.stem)
         out = Path("results") / f"tune-{name}" if out is None else out
         check_ancestors(out)
@@ -816,6 +824,7 @@ def tune(
                    + "".join(f" --constraint '{c}'" for c in constraint or [])
                    + f" --seeds {seeds} --trials {trials} --sampler {sampler}"
                    + f" --batch {batch}" + ("" if jobs == 1 else f" --jobs {jobs}")
+                   + ("" if scheduler is None else f" --scheduler {scheduler}")
                    + ("" if validation_seeds is None else
                       f" --validation-seeds {validation_seeds}")
                    + "".join(f" --set '{o}'" for o in set_ or [])
@@ -842,11 +851,11 @@ def tune(
                            best="" if best is None else f"best {best:.6g}")
 
             outcome = run_study(plan, storage_url, f"smartbeam-{name}", trials, sampler,
-                                sampler_seed, batch, resume, progress, jobs)
+                                sampler_seed, batch, resume, progress, jobs, scheduler)
     except SmartbeamError as exc:
         raise _fail(exc.located(source=str(scenario))) from None
     except KeyboardInterrupt:
-        # Every told trial is in the storage; the ones in flight are failed on --resume.
+        # Every told trial is in the storage; --resume evaluates the ones in flight.
         # A study.db this command made and stopped before any trial finished is removed:
         # it holds nothing, and half-made it could not be continued.
         if made_db and storage_url is not None and _no_finished_trial(storage_url):

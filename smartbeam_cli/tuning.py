@@ -435,7 +435,7 @@ class TuneOutcome:
 def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
               sampler: str = "tpe", seed: int = 0, batch: int = 8, resume: bool = False,
               progress: Callable[[int, int, float | None], None] | None = None,
-              jobs: int = 1) -> TuneOutcome:
+              jobs: int = 1, scheduler: str | None = None) -> TuneOutcome:
     """Run (or, with ``resume``, continue) the study to ``n_trials`` finished trials.
 
     Each round asks Optuna for up to ``batch`` candidates, evaluates them in one batch
@@ -448,7 +448,9 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
     they open it themselves), each drawing its candidates from the trials every process
     has made so far: faster where Optuna's own time dominates, but which trial gets which
     candidate then depends on the processes' timing, so only ``jobs`` = 1 repeats a study
-    (or a resumed one) exactly.
+    (or a resumed one) exactly. With ``scheduler`` (a Dask scheduler's address) the
+    rounds run as tasks on that cluster instead (``jobs`` of them; 1: one per worker
+    thread), on a storage every worker reaches.
 
     Raises
     ------
@@ -458,11 +460,11 @@ def run_study(plan: TunePlan, storage: str, study_name: str, n_trials: int,
     """
     with _INTERRUPTS.installed():
         return _run_study(plan, storage, study_name, n_trials, sampler, seed, batch, resume,
-                          progress, jobs)
+                          progress, jobs, scheduler)
 
 
 def _run_study(plan, storage, study_name, n_trials, sampler, seed, batch, resume, progress,
-               jobs) -> TuneOutcome:
+               jobs, scheduler) -> TuneOutcome:
     import optuna
     from optuna.trial import TrialState
 
@@ -513,10 +515,16 @@ def _run_study(plan, storage, study_name, n_trials, sampler, seed, batch, resume
                 study.tell(t.number, state=TrialState.FAIL)
     if pending:
         rounds.run(pending)
-    if jobs > 1:
-        _run_workers(plan, storage, study_name, n_trials, sampler, seed, batch, jobs,
-                     lambda: progress(rounds.finished(), n_trials, _best_value(study, plan))
-                     if progress is not None else None, rounds)
+    def tick():
+        if progress is not None:
+            progress(rounds.finished(), n_trials, _best_value(study, plan))
+
+    if scheduler is not None:
+        _run_on_dask(plan, storage, study_name, n_trials, sampler, seed, batch, jobs, tick,
+                     rounds, scheduler)
+    elif jobs > 1:
+        _run_workers(plan, storage, study_name, n_trials, sampler, seed, batch, jobs, tick,
+                     rounds)
     done = rounds.finished()
     while done < n_trials:
         count = min(batch, n_trials - done)
@@ -676,6 +684,8 @@ class _Rounds:
         t0 = time.perf_counter()
         for trial, res in zip(asked, results, strict=True):
             trial.set_user_attr("seconds", seconds)
+            if self.worker is not None:  # which of several workers made it
+                trial.set_user_attr("worker", self.worker)
             if res.values is None:
                 trial.set_user_attr("reason", res.reason)
                 _tell(self.study, trial, None, self.grid)
@@ -698,10 +708,11 @@ def _shared(storage):
 
 
 def _work(plan: TunePlan, storage: str, study_name: str, n_trials: int, sampler: str,
-          seed: int, batch: int, worker: int) -> float:
-    """A worker process's part of a study: rounds until ``n_trials`` trials are made.
+          seed: int, batch: int, worker: int, stop: str | None = None) -> float:
+    """A worker's part of a study: rounds until ``n_trials`` trials are made.
 
-    Returns its seconds in Optuna's ask and tell.
+    ``stop`` names a Dask Event that ends it between rounds (a Dask task cannot be
+    stopped from outside). Returns its seconds in Optuna's ask and tell.
     """
     import optuna
     from optuna.trial import TrialState
@@ -715,9 +726,58 @@ def _work(plan: TunePlan, storage: str, study_name: str, n_trials: int, sampler:
         taken = len(study.get_trials(deepcopy=False, states=(
             TrialState.COMPLETE, TrialState.FAIL, TrialState.RUNNING)))
         count = min(batch, n_trials - taken)
-        if count <= 0:
+        if count <= 0 or (stop is not None and _stopped(stop)):
             return rounds.optimiser
         rounds.run(rounds.ask(count))
+
+
+def _stopped(name: str) -> bool:
+    from distributed import Event
+
+    return Event(name).is_set()
+
+
+def _run_on_dask(plan: TunePlan, storage, study_name: str, n_trials: int, sampler: str,
+                 seed: int, batch: int, jobs: int, tick, rounds: _Rounds,
+                 scheduler: str) -> None:
+    """Run the study's rounds as tasks on the Dask cluster at ``scheduler``.
+
+    ``jobs`` tasks (1: one per worker thread of the cluster), each :func:`_work` on the
+    storage, which every worker must reach (a database's URL, or SQLite on a shared
+    file system). Ctrl-C sets the tasks' stop event: each ends after its round.
+    """
+    import uuid
+
+    from distributed import Event
+
+    from smartbeam_cli.sweep import _connect
+
+    if not isinstance(storage, str):
+        raise ScenarioError("a Dask cluster needs a storage URL its workers can reach "
+                            "(a database's URL, or sqlite:/// on a shared file system)",
+                            source="--scheduler")
+    client = _connect(scheduler)
+    with client:
+        if jobs <= 1:
+            jobs = max(1, sum(client.nthreads().values()))
+        name = f"smartbeam-tune-stop-{uuid.uuid4().hex}"
+        stop = Event(name, client=client)
+        futures = [client.submit(_work, plan, storage, study_name, n_trials, sampler, seed,
+                                 batch, w, name, pure=False) for w in range(jobs)]
+        try:
+            while not all(f.done() for f in futures):
+                with _INTERRUPTS.allowed():
+                    time.sleep(0.5)
+                tick()
+                for f in futures:
+                    if f.status == "error":
+                        f.result()  # raises the task's error
+            rounds.optimiser += sum(f.result() for f in futures)
+            tick()
+        except BaseException:
+            stop.set()
+            client.cancel(futures)
+            raise
 
 
 def _work_in_process(queue, *args) -> None:

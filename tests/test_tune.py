@@ -510,6 +510,11 @@ def test_worker_processes_share_one_study_and_each_trial_is_its_candidates_value
     plan = plan_tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], n_seeds=2)
     out = run_study(plan, f"sqlite:///{tmp_path / 's.db'}", "s", 12, "random", seed=3,
                     batch=2, jobs=2)
+    import optuna
+
+    made = optuna.load_study(study_name="s", storage=f"sqlite:///{tmp_path / 's.db'}").trials
+    assert {t.user_attrs.get("worker") for t in made} <= {0, 1, None}
+    assert {t.user_attrs.get("worker") for t in made} & {0, 1}  # the workers made trials
     t = out.trials
     assert 12 <= len(t) <= 12 + 2 * 2 and set(t.state) == {"COMPLETE"}
     assert t["observer.lam"].nunique() == len(t)
@@ -556,3 +561,26 @@ def test_ctrl_c_at_any_moment_of_a_study_is_one_line(tmp_path, delay):
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "Exception" not in err, err
     assert len(err.strip().splitlines()) <= 2, err  # one line, wrapped at 200 columns
+
+
+def test_a_dask_cluster_runs_the_rounds_and_each_trial_is_its_candidates_value(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    plan = plan_tune(MAIN, ["observer.lam=5:40"], ["output_ise:min"], n_seeds=2)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        out = run_study(plan, f"sqlite:///{tmp_path / 's.db'}", "s", 10, "random", seed=3,
+                        batch=2, scheduler=cluster.scheduler_address)  # 2 tasks: 2 threads
+    import optuna
+
+    made = optuna.load_study(study_name="s", storage=f"sqlite:///{tmp_path / 's.db'}").trials
+    assert {t.user_attrs.get("worker") for t in made} == {0, 1}  # both tasks, no one else
+    t = out.trials
+    assert 10 <= len(t) <= 10 + 2 * 2 and set(t.state) == {"COMPLETE"}
+    assert t["observer.lam"].nunique() == len(t)
+    for lam, value in zip(t["observer.lam"], t["mean_output_ise"], strict=True):
+        assert value == mean_output_ise(lam, plan.seeds)
+    res = invoke(MAIN, "--param", "observer.lam=5:40", "--objective", "output_ise", "--seeds",
+                 "2", "--trials", "2", "--scheduler", "tcp://127.0.0.1:1", "--out",
+                 tmp_path / "x")
+    assert res.exit_code == 2 and "cannot reach the Dask scheduler" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "x").exists()
