@@ -26,6 +26,22 @@ def _on_sigint(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def _unraisable(args) -> None:
+    """Deliver again an interrupt that a callback from C swallowed.
+
+    Raised inside such a callback (llvmlite's, while numba loads compiled code), it was
+    printed as "Exception ignored ..." and the command went on. Delivered again a moment
+    later, from a thread (at once, it was raised inside this hook), it lands outside.
+    Anything else is reported as Python does.
+    """
+    if isinstance(args.exc_value, KeyboardInterrupt):
+        import threading
+
+        threading.Timer(0.02, os.kill, (os.getpid(), signal.SIGINT)).start()
+        return
+    sys.__unraisablehook__(args)
+
+
 def _interrupted() -> None:
     try:
         sys.stderr.write("interrupted (no result was left half-written)\n")
@@ -61,6 +77,7 @@ class _quiet:
 def main() -> None:
     """Run the CLI; an interrupt before or after it has its own handling is exit 130."""
     signal.signal(signal.SIGINT, _on_sigint)
+    sys.unraisablehook = _unraisable
     code = 0
     try:
         try:

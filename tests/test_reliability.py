@@ -155,6 +155,36 @@ def test_clear_messages_for_a_defaulted_list_and_a_misshapen_q(tmp_path):
         assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
 
 
+def test_an_interrupt_inside_a_callback_from_c_is_not_lost():
+    """CI caught it: Ctrl-C landing in llvmlite's ctypes callback while numba loaded its
+    code printed "Exception ignored on calling ctypes callback function" with a traceback,
+    and the run went on to exit 0. Here a command's ctypes callback gets the SIGINT; the
+    entry point must deliver it again: one line, exit 130, within the command's next
+    steps."""
+    import subprocess
+    import sys
+
+    code = ("import ctypes, os, signal, time\n"
+            "import smartbeam_cli.cli as cli\n"
+            "CALLBACK = ctypes.CFUNCTYPE(None)\n"
+            "def inside():\n"
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "    time.sleep(0.2)\n"
+            "def command():\n"
+            "    CALLBACK(inside)()\n"
+            "    for _ in range(100):\n"
+            "        time.sleep(0.05)\n"
+            "    print('went on')\n"
+            "cli.main = command\n"
+            "from smartbeam_cli._entry import main\n"
+            "main()\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 130, (res.stdout, res.stderr)
+    assert res.stderr == "interrupted (no result was left half-written)\n"
+    assert "went on" not in res.stdout
+
+
 def test_an_interrupt_that_an_import_turns_into_importerror_is_still_an_interrupt():
     """CI caught it: Ctrl-C landing inside numba's import came out as "ImportError:
     numba._devicearray failed to import", a traceback and exit 1. Here the command gets the
