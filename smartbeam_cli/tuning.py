@@ -519,6 +519,11 @@ def _run_study(plan, storage, study_name, n_trials, sampler, seed, batch, resume
         if progress is not None:
             progress(rounds.finished(), n_trials, _best_value(study, plan))
 
+    parallel = scheduler is not None or jobs > 1
+    if parallel and study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+        # The enqueued trial (the scenario's own values) is this process's first round:
+        # two workers could both pop it, and the second one's tell fails.
+        rounds.run(rounds.ask(min(batch, max(1, n_trials - rounds.finished()))))
     if scheduler is not None:
         _run_on_dask(plan, storage, study_name, n_trials, sampler, seed, batch, jobs, tick,
                      rounds, scheduler)

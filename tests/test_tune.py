@@ -573,7 +573,9 @@ def test_a_dask_cluster_runs_the_rounds_and_each_trial_is_its_candidates_value(t
     import optuna
 
     made = optuna.load_study(study_name="s", storage=f"sqlite:///{tmp_path / 's.db'}").trials
-    assert {t.user_attrs.get("worker") for t in made} == {0, 1}  # both tasks, no one else
+    # Both tasks made trials; this process only the first round (the enqueued trial's).
+    assert {t.user_attrs.get("worker") for t in made} == {0, 1, None}
+    assert sum(t.user_attrs.get("worker") is None for t in made) == 2
     t = out.trials
     assert 10 <= len(t) <= 10 + 2 * 2 and set(t.state) == {"COMPLETE"}
     assert t["observer.lam"].nunique() == len(t)
