@@ -1,10 +1,11 @@
 """The ``smartbeam`` console script: one Ctrl-C is one line and exit 130, from the first instant.
 
 The command-line module imports Typer, Rich and numpy (a few tenths of a second): an
-interrupt during those imports would print a traceback. This module imports nothing
-but ``sys`` and ``signal`` before it can catch one. An interrupt that lands inside an
-extension module's import comes out as that module's ImportError (numba's did), so the
-handler also notes that one arrived: whatever the error it caused, it is an interrupt.
+interrupt during those imports would print a traceback. This module imports only the
+standard library's ``sys``, ``signal``, ``os`` and ``contextlib`` before it can catch
+one. An interrupt that lands inside an extension module's import comes out as that
+module's ImportError (numba's did), so the handler also notes that one arrived: whatever
+the error it caused, it is an interrupt.
 When the command has finished, the process ends at once (``os._exit``), its output
 flushed: the interpreter's own teardown (numba's compiled code, SQLAlchemy, thread pools)
 took 0.5-1 s after the last result was written, in every command, and past an interrupt.
@@ -13,6 +14,7 @@ returns, and SQLite has committed each write. It may import only
 :mod:`smartbeam_cli.cli`.
 """
 
+import contextlib
 import os
 import signal
 import sys
@@ -55,23 +57,13 @@ def _end(code) -> None:
     if code is None:
         code = 0
     elif not isinstance(code, int):
-        with _quiet():
+        with contextlib.suppress(OSError):  # a closed pipe, a full disk
             sys.stderr.write(f"{code}\n")
         code = 1
     for stream in (sys.stdout, sys.stderr):
-        with _quiet():
+        with contextlib.suppress(OSError):  # a closed pipe, a full disk
             stream.flush()
     os._exit(code)
-
-
-class _quiet:
-    """Suppress OSError (a closed pipe, a full disk): the exit code still stands."""
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, kind, value, tb):
-        return kind is not None and issubclass(kind, OSError)
 
 
 def main() -> None:
