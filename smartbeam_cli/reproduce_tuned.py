@@ -57,10 +57,9 @@ def _validated(plan, params: dict) -> dict:
     positive, and the 95th percentile of the peak control.
     """
     from smartbeam_cli.stats import mean_ci
-    from smartbeam_cli.sweep import simulate_points
+    from smartbeam_cli.tuning import validation_runs
 
-    table = simulate_points(plan.source, plan.raw, plan.text, [plan.point_overrides(params)],
-                            [0], plan.validation_seeds)
+    table = validation_runs(plan, params)
     if (table.status != "ok").any():
         return {"mean": np.nan, "ci_low": np.nan, "ci_high": np.nan, "helps": np.nan,
                 "q95_peak": np.nan}

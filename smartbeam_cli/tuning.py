@@ -1016,6 +1016,14 @@ def _best_trials(study, plan: TunePlan) -> list[dict]:
                                 strict=True))} for i in keep]
 
 
+def validation_runs(plan: TunePlan, params: dict) -> pd.DataFrame:
+    """Every metric of the candidate ``params`` on each validation realisation."""
+    from smartbeam_cli.sweep import simulate_points
+
+    return simulate_points(plan.source, plan.raw, plan.text, [plan.point_overrides(params)],
+                           [0], plan.validation_seeds)
+
+
 def validate(plan: TunePlan, params: dict) -> dict:
     """The candidate on the validation seeds, which the search never saw.
 
@@ -1023,10 +1031,8 @@ def validate(plan: TunePlan, params: dict) -> dict:
     constraint's left-hand side; or why the candidate failed there.
     """
     from smartbeam_cli.stats import mean_ci
-    from smartbeam_cli.sweep import simulate_points
 
-    table = simulate_points(plan.source, plan.raw, plan.text, [plan.point_overrides(params)],
-                            [0], plan.validation_seeds)
+    table = validation_runs(plan, params)
     bad = table[table.status != "ok"]
     if len(bad):
         return {"realisations": len(table),
