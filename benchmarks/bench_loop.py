@@ -4,14 +4,22 @@ The loop is HOSM + fusion + DSMC; all three run side by side in one process.
 
     pip install -e . -r benchmarks/requirements.txt
     python benchmarks/bench_loop.py            # prints the table, writes benchmarks/last_run.md
+    python benchmarks/bench_loop.py --against b90d7f9   # and this tree against that commit
 
 All three are fed the same noise sequences and must agree on the metrics before
-anything is timed. Figures are wall-clock seconds on this machine; compare
-ratios within one run, not across machines.
+anything is timed. ``--against REV`` (default b90d7f9, the last commit before the
+hardware blocks; ``none`` skips it) also times one recorded run and a 1e5-run batch
+with REV's code against this tree's, alternating fresh processes
+(benchmarks/_one_run.py); REV is extracted once with ``git archive`` into
+``$TMPDIR/smartbeam-bench-REV``, where numba caches its compiled code.
+Figures are wall-clock seconds on this machine; compare ratios within one run, not
+across machines.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import platform
 import subprocess
@@ -129,7 +137,42 @@ def dgemm_flops() -> float:
     return 2 * 2000**3 / t
 
 
+def against(rev: str, rounds: int = 3, runs: int = 100_000) -> list[str]:
+    """Markdown lines: one recorded run and a batch, REV's code against this tree's."""
+    tree = Path(tempfile.gettempdir()) / f"smartbeam-bench-{rev}"
+    if not (tree / "smartbeam_cli").is_dir():
+        tree.mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True,
+                                 capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    script = Path(__file__).parent / "_one_run.py"
+    best = {"old": {}, "new": {}}
+    for _ in range(rounds):  # alternating, so that a slow spell of the machine hits both
+        for side, path in (("old", tree), ("new", ROOT)):
+            env = {**os.environ, "PYTHONPATH": str(path)}
+            out = subprocess.run([sys.executable, str(script), str(SCENARIO), str(runs)],
+                                 env=env, check=True, capture_output=True, text=True).stdout
+            got = json.loads(out.splitlines()[-1])
+            if not got["package"].startswith(str(path)):
+                sys.exit(f"--against: the {side} run imported {got['package']}")
+            b = best[side]
+            b["one"] = min(b.get("one", np.inf), got["one_run_s"])
+            b["rate"] = max(b.get("rate", 0.0), got["batch_steps_per_s"])
+    old, new = best["old"], best["new"]
+    return ["", f"This tree against {rev}, {rounds} alternating pairs of fresh processes "
+            "(benchmarks/_one_run.py; best of each):", "",
+            f"| | {rev} | this tree | this tree / {rev} |", "|---|---:|---:|---:|",
+            f"| one compiled run, all signals recorded (ms) | {old['one'] * 1e3:.3f} | "
+            f"{new['one'] * 1e3:.3f} | {new['one'] / old['one']:.2f} |",
+            f"| batch of {runs:,} runs (sample-steps/s) | {old['rate']:.3g} | "
+            f"{new['rate']:.3g} | {new['rate'] / old['rate']:.2f} |"]
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--against", default="b90d7f9",
+                        help="an older commit to time beside this tree ('none': skip)")
+    opts = parser.parse_args()
     exp = build(load_scenario(SCENARIO))
     c = case(exp)
     N, n, m = len(c.disturbance), c.loop.plant.n, len(c.loop.sensors)
@@ -259,6 +302,8 @@ def main() -> None:
               f"{t_frf:.2f} s (best of 3), {t_frf / t_cmd:.1f}x the run above.",
               "", "Operations counted per sample-step:", ""]
     lines += [f"- {k}: {v}" for k, v in flops.items()]
+    if opts.against != "none":
+        lines += against(opts.against)
     text = "\n".join(lines) + "\n"
     print(text)
     last_run = Path(__file__).parent / "last_run.md"

@@ -613,8 +613,10 @@ def run_blocks(block_loop, block_start, block_size, *args):
     if threads <= 1:
         run_lanes(np.arange(count), block_loop, block_start, block_size, *args)
         return
-    futures = [_pool().submit(run_lanes, np.arange(t, count, threads), block_loop, block_start,
-                              block_size, *args) for t in range(threads)]
+    futures = [_pool().submit(run_lanes, np.arange(t * count // threads,
+                                                   (t + 1) * count // threads),
+                              block_loop, block_start, block_size, *args)
+               for t in range(threads)]
     for f in futures:
         f.result()
 

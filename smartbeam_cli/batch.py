@@ -101,10 +101,79 @@ def _shape(case: LoopCase) -> tuple[int, int, int, int, int]:
 
 
 def _padded(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """``a`` in the top-left corner of zeros of ``shape``."""
+    """``a`` in the top-left corner of zeros of ``shape`` (``a`` itself if it has the shape)."""
+    a = np.asarray(a)
+    if a.shape == shape:
+        return a  # the common case; the caller copies it into its packed array
     out = np.zeros(shape)
     out[tuple(slice(0, k) for k in a.shape)] = a
     return out
+
+
+#: The kernel arguments that depend on the loop alone (:func:`_loop_row`).
+_LOOP_ROW = tuple(name for name in K.LOOP_ARGS if name not in ("x0", "wh0", "bound", "d",
+                                                               "seg_end"))
+_FAULT_TABLES = ("f_offset", "f_scale", "f_stuck", "f_present")
+#: (id of the loop, shape) -> (loop, row) of the loops packed lately (the loop kept so
+#: that its id is not reused while the entry lives).
+_ROWS: dict = {}
+
+
+def _loop_row(case: LoopCase, shape: tuple[int, int, int, int, int]) -> dict:
+    """The loop-level kernel arguments of ``case``'s loop, each with a leading axis of 1."""
+    loop = case.loop
+    key = (id(loop), shape)
+    hit = _ROWS.get(key)
+    if hit is not None and hit[0] is loop:
+        return hit[1]
+    n, m, N, no, nv = shape
+    p = loop.plant
+    row = {
+        "Phi": _padded(p.Phi, (n, n)), "Cy": _padded(p.C[0], (n,)),
+        "Gam": _padded(p.Gamma[:, 0], (n,)), "Ed": _padded(p.E_d[:, 0], (n,)),
+        "rows": _padded(loop.sensors.rows, (m, n)), "Cyh": _padded(loop.model.C[0], (n,)),
+        "obs_rows": _padded(loop.model_rows, (m, n)),
+        "std": np.sqrt(loop.sensors.variances), "weights": loop.observer_input.weights,
+        "obs_row": _padded(np.asarray(loop.observer_input.row), (no,)),
+    }
+    obs = loop.observer.packing()
+    row.update(obs_step=np.int64(obs["step"]), vector=np.bool_(obs["vector"]),
+               has_dh=np.bool_(obs["has_estimate"]), H=_padded(obs["H"], (nv, no)),
+               Aw=_padded(obs["Aw"], (no, no)), Bw=_padded(obs["Bw"], (no,)),
+               M=_padded(obs["M"], (no, nv)), G=_padded(obs["G"], (no, nv)),
+               Dprev=_padded(obs["Dprev"], (no,)), Dff=_padded(obs["Dff"], (no,)),
+               st=obs["st"])
+    ctrl = loop.controller.packing(loop.model.n)
+    row.update(ctrl_step=np.int64(ctrl["step"]), sliding=np.bool_(ctrl["sliding"]),
+               c=_padded(ctrl["c"], (n,)), F=_padded(ctrl["F"], (n,)),
+               gamma=float(ctrl["gamma"]), d_gain=float(ctrl["d_gain"]),
+               ff=np.int64(_FF[loop.controller.feedforward]),
+               adc_step=loop.sensors.adc_step, adc_range=loop.sensors.adc_range)
+    # A loop without faults builds no table (one row of "no fault"): a run's packing is
+    # on its path.
+    table = (fault_table(loop.sensors.faults, p.tau, N + 1) if any(loop.sensors.faults)
+             else None)
+    faulty = table is not None and table.any
+    row.update(faulty=np.bool_(faulty),
+               f_offset=table.offset if faulty else np.zeros((1, m)),
+               f_scale=table.noise_scale if faulty else np.ones((1, m)),
+               f_stuck=table.stuck if faulty else np.zeros((1, m)),
+               f_present=table.present if faulty else np.ones((1, m)))
+    gating = loop.gating
+    row.update(gated=np.bool_(gating is not None),
+               gate_thr=0.0 if gating is None else float(gating.threshold),
+               gate_var=np.zeros(m) if gating is None else gating.variances)
+    act = loop.actuation
+    row.update(delay=np.int64(act.delay), du_max=float(act.step_bound),
+               u_max=float(act.u_max))
+    dtypes = {"obs_step": np.int64, "ctrl_step": np.int64, "ff": np.int64, "delay": np.int64,
+              "vector": np.bool_, "has_dh": np.bool_, "sliding": np.bool_, "faulty": np.bool_,
+              "gated": np.bool_}
+    row = {name: np.array(row[name], dtype=dtypes.get(name, float))[None] for name in _LOOP_ROW}
+    if len(_ROWS) >= 64:
+        _ROWS.pop(next(iter(_ROWS)))
+    _ROWS[key] = (loop, row)
+    return row
 
 
 class _Packed:
@@ -112,7 +181,9 @@ class _Packed:
 
     Each block describes its compiled step (``packing()`` of the observer and the
     controller); this class only lays the steps out as the kernel's arguments
-    (:data:`smartbeam_cli._kernel.LOOP_ARGS`).
+    (:data:`smartbeam_cli._kernel.LOOP_ARGS`). What depends on the loop alone is
+    packed once per loop (:func:`_loop_row`, remembered: a stepped-sine FRF runs one
+    loop at every frequency); the run's start, bound, disturbance and segments per case.
     """
 
     def __init__(self, cases: Sequence[LoopCase]):
@@ -122,84 +193,35 @@ class _Packed:
         if len(shapes) != 1:
             raise DesignError("loops packed together must share the number of states, "
                               f"sensors, samples and the observer's shape; got {sorted(shapes)}")
-        (n, m, N, no, nv), = shapes
+        shape, = shapes
+        n, m, N, no, nv = shape
         L = len(cases)
         self.n, self.m, self.N, self.no, self.nv = n, m, N, no, nv
-        z = np.zeros
-        self.Phi, self.Gam, self.Ed, self.Cy = z((L, n, n)), z((L, n)), z((L, n)), z((L, n))
-        self.Cyh, self.obs_rows = z((L, n)), z((L, m, n))
-        self.rows, self.std, self.weights = z((L, m, n)), z((L, m)), z((L, m))
-        self.obs_row, self.obs_step = z((L, no)), z(L, dtype=np.int64)
-        self.vector, self.has_dh = z(L, dtype=np.bool_), z(L, dtype=np.bool_)
-        self.H, self.Aw, self.Bw = z((L, nv, no)), z((L, no, no)), z((L, no))
-        self.M, self.G, self.Dprev, self.Dff = z((L, no, nv)), z((L, no, nv)), z((L, no)), z(
-            (L, no))
-        self.st = z((L, 5))
-        self.ctrl_step, self.sliding, self.ff = (z(L, dtype=np.int64), z(L, dtype=np.bool_),
-                                                 z(L, dtype=np.int64))
-        self.c, self.F, self.gamma, self.d_gain = z((L, n)), z((L, n)), z(L), z(L)
-        self.x0, self.wh0, self.bound, self.d = z((L, n)), z((L, no)), z(L), z((L, N))
+        rows = [_loop_row(c, shape) for c in cases]
+        # Fault tables over the N + 1 readings where any loop has a fault, else one row.
+        F = max(row["f_offset"].shape[1] for row in rows)
+        for name in _LOOP_ROW:
+            if L == 1:
+                value = rows[0][name]  # read only: the kernel writes none of its inputs
+            else:
+                parts = [row[name] for row in rows]
+                if name in _FAULT_TABLES:
+                    parts = [np.broadcast_to(a, (1, F, m)) for a in parts]
+                value = np.concatenate(parts)
+            setattr(self, name, value)
         self.n_segments = max(len(c.segments) for c in cases)
         self.seg_end = np.full((L, self.n_segments), -1, dtype=np.int64)
-        self.adc_step, self.adc_range = z((L, m)), np.full((L, m), np.inf)
-        # Fault tables over the N + 1 readings where any loop has a fault, else one row.
-        # (A loop without faults builds no table: a run's packing is on its path.)
-        tables = [fault_table(c.loop.sensors.faults, c.loop.plant.tau, N + 1)
-                  if any(c.loop.sensors.faults) else None for c in cases]
-        self.faulty = np.array([t is not None and t.any for t in tables], dtype=np.bool_)
-        F = N + 1 if self.faulty.any() else 1
-        self.f_offset, self.f_scale = z((L, F, m)), np.ones((L, F, m))
-        self.f_stuck, self.f_present = z((L, F, m)), np.ones((L, F, m))
-        self.gated, self.gate_thr, self.gate_var = z(L, dtype=np.bool_), z(L), z((L, m))
-        self.delay = z(L, dtype=np.int64)
-        self.du_max, self.u_max = np.full(L, np.inf), np.full(L, np.inf)
-        for j in np.flatnonzero(self.faulty):
-            table = tables[j]
-            self.f_offset[j], self.f_scale[j] = table.offset, table.noise_scale
-            self.f_stuck[j], self.f_present[j] = table.stuck, table.present
+        self.x0, self.wh0, self.bound, self.d = (np.zeros((L, n)), np.zeros((L, no)),
+                                                 np.zeros(L), np.zeros((L, N)))
         for j, case in enumerate(cases):
-            self._fill(j, case)
-
-    def _fill(self, j: int, case: LoopCase) -> None:
-        loop = case.loop
-        p = loop.plant
-        no, nv = self.no, self.nv
-        n = self.n
-        self.Phi[j], self.Cy[j] = _padded(p.Phi, (n, n)), _padded(p.C[0], (n,))
-        self.Gam[j], self.Ed[j] = _padded(p.Gamma[:, 0], (n,)), _padded(p.E_d[:, 0], (n,))
-        self.rows[j] = _padded(loop.sensors.rows, (self.m, n))
-        self.Cyh[j] = _padded(loop.model.C[0], (n,))
-        self.obs_rows[j] = _padded(loop.model_rows, (self.m, n))
-        self.std[j] = np.sqrt(loop.sensors.variances)
-        self.weights[j] = loop.observer_input.weights
-        self.obs_row[j] = _padded(np.asarray(loop.observer_input.row), (no,))
-        obs = loop.observer.packing()
-        self.obs_step[j], self.vector[j] = obs["step"], obs["vector"]
-        self.has_dh[j] = obs["has_estimate"]
-        self.H[j], self.Aw[j] = _padded(obs["H"], (nv, no)), _padded(obs["Aw"], (no, no))
-        self.Bw[j] = _padded(obs["Bw"], (no,))
-        self.M[j], self.G[j] = _padded(obs["M"], (no, nv)), _padded(obs["G"], (no, nv))
-        self.Dprev[j], self.Dff[j] = _padded(obs["Dprev"], (no,)), _padded(obs["Dff"], (no,))
-        self.st[j] = obs["st"]
-        ctrl = loop.controller.packing(loop.model.n)
-        self.ctrl_step[j], self.sliding[j] = ctrl["step"], ctrl["sliding"]
-        self.c[j], self.F[j] = _padded(ctrl["c"], (self.n,)), _padded(ctrl["F"], (self.n,))
-        self.gamma[j], self.d_gain[j] = ctrl["gamma"], ctrl["d_gain"]
-        self.ff[j] = _FF[loop.controller.feedforward]
-        self.x0[j] = _padded(np.asarray(case.x0, dtype=float), (self.n,))
-        self.wh0[j] = _padded(np.asarray(case.x_hat0), (no,))
-        self.adc_step[j], self.adc_range[j] = loop.sensors.adc_step, loop.sensors.adc_range
-        if loop.gating is not None:
-            self.gated[j] = True
-            self.gate_thr[j], self.gate_var[j] = loop.gating.threshold, loop.gating.variances
-        act = loop.actuation
-        self.delay[j], self.du_max[j], self.u_max[j] = act.delay, act.step_bound, act.u_max
-        self.bound[j] = case.state_bound
-        self.d[j] = case.disturbance
-        ends = np.asarray(case.segments, dtype=np.int64)
-        if len(ends) == 0 or ends[-1] != self.N or np.any(np.diff(ends) < 1) or ends[0] < 1:
-            raise DesignError(f"segment ends {case.segments} do not cover the {self.N} samples")
-        self.seg_end[j, :len(ends)] = ends
+            self.x0[j] = _padded(np.asarray(case.x0, dtype=float), (n,))
+            self.wh0[j] = _padded(np.asarray(case.x_hat0), (no,))
+            self.bound[j] = case.state_bound
+            self.d[j] = case.disturbance
+            ends = np.asarray(case.segments, dtype=np.int64)
+            if len(ends) == 0 or ends[-1] != N or np.any(np.diff(ends) < 1) or ends[0] < 1:
+                raise DesignError(f"segment ends {case.segments} do not cover the {N} samples")
+            self.seg_end[j, :len(ends)] = ends
 
     def loop_args(self):
         return tuple(getattr(self, name) for name in K.LOOP_ARGS)
@@ -588,6 +610,7 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
                                        case.loop.plant.tau, case.state_bound))
     loop = case.loop
     x, x_hat = x[:, :loop.plant.n], x_hat[:, :loop.model.n]  # the padding of _shape
+    base = baseline(case) if with_baseline else None
     return SimulationResult(
         t=np.arange(N) * loop.plant.tau, d=np.asarray(case.disturbance, dtype=float), x=x,
         x_hat=x_hat, y=x @ loop.plant.C[0], y_hat=x_hat @ loop.model.C[0], y_meas=y_meas, z=z,
@@ -596,9 +619,9 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
         actuated=loop.actuation.limited or loop.actuation.delay > 0,
         saturation_fraction=float(metrics[0, K.METRICS.index("saturation_fraction")]),
         rejected_fraction=rej[0] if loop.gating is not None else None,
-        y_open_loop=baseline(case).y if with_baseline else np.full(N, np.nan),
-        segment_ends=case.segments,
-        open_loop=case.open_loop, open_loop_stable=open_loop_stable(loop.plant.Phi),
+        y_open_loop=base.y if with_baseline else np.full(N, np.nan),
+        segment_ends=case.segments, open_loop=case.open_loop,
+        open_loop_stable=base.stable if with_baseline else open_loop_stable(loop.plant.Phi),
         sensor_names=list(loop.sensors.names),
         fused=isinstance(loop.observer_input, MinimumVarianceFusion),
         separate_design=loop.design is not None)
