@@ -26,7 +26,7 @@ touch only numbers; it imports the plant model's type and the cache.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -59,6 +59,8 @@ class Baseline:
     max_abs_output: float
     segment_ise: np.ndarray
     stable: bool = True
+    #: ``max_k max_i |x_ol,i(k)|``, the open loop's largest state entry (NaN if unstable).
+    peak_state: float = float("nan")
 
 
 def segment_bounds(ends) -> list[tuple[int, int]]:
@@ -73,6 +75,11 @@ def open_loop_output(Phi, E_d, C, d, x0) -> np.ndarray:
     Computed by :func:`scipy.signal.dlsim` (cached bit for bit, keyed by the exact
     inputs).
     """
+    return open_loop_response(Phi, E_d, C, d, x0)[0]
+
+
+def open_loop_response(Phi, E_d, C, d, x0) -> tuple[np.ndarray, float]:
+    """:func:`open_loop_output`'s ``y_ol`` and ``max_k max_i |x_i(k)|``, k = 0..N-1."""
     Phi = np.asarray(Phi, dtype=float)
     E_d = np.asarray(E_d, dtype=float).reshape(-1, 1)
     C = np.asarray(C, dtype=float).reshape(1, -1)
@@ -83,14 +90,20 @@ def open_loop_output(Phi, E_d, C, d, x0) -> np.ndarray:
         from scipy.signal import dlsim
 
         if len(d) == 1:  # dlsim needs two samples; one sample's output is C x0
-            return {"y": np.array([float(C[0] @ x0)])}
-        _, y, _ = dlsim((Phi, E_d, C, np.zeros((1, 1)), 1.0), d.reshape(-1, 1), x0=x0)
-        return {"y": np.asarray(y[:, 0], dtype=float)}
+            return {"y": np.array([float(C[0] @ x0)]), "x_peak": np.array(np.max(np.abs(x0)))}
+        # An unstable open loop may overflow: its output is then not finite (and no
+        # baseline, see baseline()), its peak state inf.
+        with np.errstate(invalid="ignore", over="ignore"):
+            _, y, x = dlsim((Phi, E_d, C, np.zeros((1, 1)), 1.0), d.reshape(-1, 1), x0=x0)
+            peak = float(np.max(np.abs(x)))
+        peak = peak if np.isfinite(peak) else np.inf
+        return {"y": np.asarray(y[:, 0], dtype=float), "x_peak": np.array(peak)}
 
     # The drive enters the key by its digest: a 10^7-sample drive as hex would be 160 MB.
     key = {"Phi": Phi, "E": E_d, "C": C, "x0": x0, "N": len(d),
            "d_sha256": hashlib.sha256(d.tobytes()).hexdigest()}
-    return cached("dlsim", key, compute)["y"]
+    got = cached("dlsim_open_loop", key, compute)
+    return got["y"], float(got["x_peak"])
 
 
 #: Baselines of the loops seen last, by the identity of their (frozen) plant and a digest
@@ -111,12 +124,77 @@ def baseline(case) -> Baseline:
     hit = _RECENT.get(key)
     if hit is not None and hit[0] is p:
         return hit[1]
-    base = from_output(open_loop_output(p.Phi, p.E_d, p.C, d, x0), case.segments,
-                       open_loop_stable(p.Phi))
+    y, peak = open_loop_response(p.Phi, p.E_d, p.C, d, x0)
+    stable = open_loop_stable(p.Phi)
+    base = from_output(y, case.segments, stable)
+    if stable:
+        base = replace(base, peak_state=peak)
     if len(_RECENT) >= 64:
         _RECENT.pop(next(iter(_RECENT)))
     _RECENT[key] = (p, base)
     return base
+
+
+#: A run whose state or estimate has an entry beyond this many times the open loop's
+#: largest (or, if that is below 1, beyond this many state units) has diverged: its
+#: default ``plant.state_bound`` (:func:`divergence_bound`). 120 dB above the
+#: uncontrolled structure, where no loop that works goes, and far below where a double
+#: overflows: a diverging loop grows geometrically, so it crosses such a bound within a
+#: few tens of samples of crossing any other.
+DIVERGENCE_FACTOR = 1e6
+
+
+def divergence_bound(case) -> float:
+    """The bound on every ``|x_i|`` and ``|x_hat_i|`` beyond which a run has diverged.
+
+    ``DIVERGENCE_FACTOR`` times the largest of 1, the initial state's and estimate's
+    entries, and the open loop's state over the run (of the plant, and of the design
+    model where it differs, whose coordinates the estimate is in). The floor of 1 (a
+    state unit) keeps a tiny drive from making the loop's own noise-driven or
+    nonlinear motion look like divergence. An open loop that is not stable has no
+    such response: its scale is then what a marginally stable one could reach,
+    ``max|E_d| * sum_k |d(k)|``.
+    """
+    loop = case.loop
+    d = np.asarray(case.disturbance, dtype=float)
+    x0 = np.asarray(case.x0, dtype=float)
+    scale = max(1.0, float(np.max(np.abs(x0), initial=0.0)),
+                float(np.max(np.abs(np.asarray(case.x_hat0, dtype=float)), initial=0.0)))
+    models = [loop.plant] if loop.model is loop.plant else [loop.plant, loop.model]
+    for p in models:
+        if p is loop.plant:
+            base = baseline(case)
+            stable, peak = base.stable, base.peak_state
+        else:
+            stable = open_loop_stable(p.Phi)
+            peak = (open_loop_response(p.Phi, p.E_d, p.C, d, np.zeros(p.n))[1] if stable
+                    else np.nan)
+        if not stable:
+            peak = float(np.max(np.abs(p.E_d))) * float(np.sum(np.abs(d)))
+        scale = max(scale, peak)
+    return DIVERGENCE_FACTOR * scale  # inf where a response overflowed: no bound
+
+
+def sine_divergence_bound(loop, amplitude: float, frequency: float, n_samples: int) -> float:
+    """:func:`divergence_bound` of a run from rest driven by ``amplitude sin(2 pi f t)``.
+
+    The open loop's state there is the steady sine of amplitude ``amplitude
+    |(e^{j 2 pi f tau} I - Phi)^{-1} E_d|`` per entry (the transient from rest stays
+    within a small multiple of it, which the factor covers); computed without
+    simulating, since a stepped-sine frequency response runs one such run a
+    frequency. An unstable open loop: ``max|E_d| * amplitude * n_samples``.
+    """
+    scale = 1.0
+    models = [loop.plant] if loop.model is loop.plant else [loop.plant, loop.model]
+    for p in models:
+        if open_loop_stable(p.Phi):
+            z = np.exp(2j * np.pi * frequency * p.tau)
+            gain = np.linalg.solve(z * np.eye(p.n) - p.Phi, p.E_d[:, 0])
+            peak = abs(amplitude) * float(np.max(np.abs(gain)))
+        else:
+            peak = float(np.max(np.abs(p.E_d))) * abs(amplitude) * n_samples
+        scale = max(scale, peak)
+    return DIVERGENCE_FACTOR * scale
 
 
 def open_loop_stable(Phi) -> bool:

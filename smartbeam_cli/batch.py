@@ -216,7 +216,7 @@ class _Packed:
         for j, case in enumerate(cases):
             self.x0[j] = _padded(np.asarray(case.x0, dtype=float), (n,))
             self.wh0[j] = _padded(np.asarray(case.x_hat0), (no,))
-            self.bound[j] = case.state_bound
+            self.bound[j] = case.bound
             self.d[j] = case.disturbance
             ends = np.asarray(case.segments, dtype=np.int64)
             if len(ends) == 0 or ends[-1] != N or np.any(np.diff(ends) < 1) or ends[0] < 1:
@@ -377,7 +377,8 @@ _NO_RECORD = (False, np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0)), *(np.
 
 def _message(k: int, block: int, reason: int, tau: float, bound: float) -> str:
     what = ("became non-finite" if reason == K.NONFINITE
-            else f"exceeds the bound {bound:g} (plant.state_bound)")
+            else f"exceeds the bound {bound:g}: the run diverged (plant.state_bound; by "
+            "default 1e6 x the open loop's largest state)")
     return f"sample {k} (t = {k * tau:.6g} s): {_BLOCKS[block]} {what}"
 
 
@@ -546,8 +547,7 @@ def _result(metrics, seg_ise, rej, status, order, index, cases) -> BatchResult:
     for b in np.flatnonzero(status[:, 0] >= 0):  # only failed runs have a message
         k, block, reason = map(int, status[b])
         loop_case = cases[index[b]]
-        messages[b] = _message(k, block, reason, loop_case.loop.plant.tau,
-                               loop_case.state_bound)
+        messages[b] = _message(k, block, reason, loop_case.loop.plant.tau, loop_case.bound)
     return BatchResult(metrics, status[:, 0].copy(), messages, names)
 
 
@@ -607,7 +607,7 @@ def simulate_one(case: LoopCase, seed: int, with_baseline: bool = True) -> Simul
     status = status[0]
     if status[0] >= 0:
         raise SimulationError(_message(int(status[0]), int(status[1]), int(status[2]),
-                                       case.loop.plant.tau, case.state_bound))
+                                       case.loop.plant.tau, case.bound))
     loop = case.loop
     x, x_hat = x[:, :loop.plant.n], x_hat[:, :loop.model.n]  # the padding of _shape
     base = baseline(case) if with_baseline else None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -9,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from smartbeam_cli.actuator import Actuation
-from smartbeam_cli.baseline import open_loop_output, open_loop_stable
+from smartbeam_cli.baseline import divergence_bound, open_loop_output, open_loop_stable
 from smartbeam_cli.controllers.base import Controller
 from smartbeam_cli.errors import SimulationError
 from smartbeam_cli.faults import fault_table
@@ -86,9 +87,16 @@ class LoopCase:
     disturbance: np.ndarray
     x0: np.ndarray
     x_hat0: np.ndarray
-    state_bound: float = np.inf
+    #: Largest allowed ``|x_i|`` and ``|x_hat_i|``; None: the bound beyond which the
+    #: run has diverged (:func:`smartbeam_cli.baseline.divergence_bound`, see ``bound``).
+    state_bound: float | None = None
     #: Exclusive end sample of each excitation segment (default: one segment, all N).
     segment_ends: tuple[int, ...] = ()
+
+    @functools.cached_property
+    def bound(self) -> float:
+        """``state_bound``, or where it is None :func:`~smartbeam_cli.baseline.divergence_bound`."""
+        return divergence_bound(self) if self.state_bound is None else float(self.state_bound)
 
     @property
     def segments(self) -> tuple[int, ...]:
@@ -195,7 +203,7 @@ class SimulationResult:
 
 def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
              x0: np.ndarray | None = None, x_hat0: np.ndarray | None = None,
-             state_bound: float = np.inf,
+             state_bound: float | None = None,
              segment_ends: tuple[int, ...] = ()) -> SimulationResult:
     """Simulate ``len(disturbance)`` samples of the loop.
 
@@ -216,7 +224,8 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
         Initial state and initial estimate (zeros by default).
     state_bound : float, optional
         Largest allowed ``|x_i|`` and ``|x_hat_i|``; beyond it (or on NaN/inf) the
-        run stops.
+        run stops. Default: the bound beyond which the run has diverged
+        (:func:`smartbeam_cli.baseline.divergence_bound`), as for a :class:`LoopCase`.
     segment_ends : tuple of int, optional
         Exclusive end sample of each excitation segment (default: one segment).
 
@@ -232,6 +241,10 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
     plant, obs, ctrl = loop.plant, loop.observer, loop.controller
     n, N, m = plant.n, len(disturbance), len(loop.sensors)
     d = np.asarray(disturbance, dtype=float)
+    if state_bound is None:
+        state_bound = LoopCase(loop, d, np.zeros(n) if x0 is None else x0,
+                               np.zeros(loop.model.n) if x_hat0 is None else x_hat0, None,
+                               segment_ends).bound
     noise = loop.sensors.draw_noise(rng, N + 1)
     faults = fault_table(loop.sensors.faults, plant.tau, N + 1)
     x = np.zeros((N + 1, n))
@@ -329,4 +342,5 @@ def _check(k: int, tau: float, bound: float, x_hat, u, x) -> None:
                                   "non-finite")
         if name != "u" and np.max(np.abs(value)) > bound:
             raise SimulationError(f"sample {k} (t = {k * tau:.6g} s): {_BLOCKS[name]} exceeds "
-                                  f"the bound {bound:g} (plant.state_bound)")
+                                  f"the bound {bound:g}: the run diverged (plant.state_bound; "
+                                  "by default 1e6 x the open loop's largest state)")

@@ -463,10 +463,13 @@ def _vector(values, n: int, key: str) -> np.ndarray:
 
 
 def case(experiment: Experiment) -> LoopCase:
-    """The experiment as a batch-engine case (loop, disturbance, initial conditions, bound)."""
-    bound = experiment.scenario.plant.state_bound
+    """The experiment as a batch-engine case (loop, disturbance, initial conditions, bound).
+
+    The bound is ``plant.state_bound``, or where the scenario gives none the bound of a
+    diverged run (:func:`smartbeam_cli.baseline.divergence_bound`).
+    """
     return LoopCase(experiment.loop, experiment.disturbance, experiment.x0, experiment.x_hat0,
-                    np.inf if bound is None else bound,
+                    experiment.scenario.plant.state_bound,
                     experiment.schedule.ends(experiment.loop.plant.tau))
 
 
@@ -566,7 +569,7 @@ def run(experiment: Experiment, seed: int | None = None, source: str | None = No
             result = simulate_one(c, seed)
         else:  # resolve_engine leaves only "compiled" and "reference"
             result = simulate(c.loop, c.disturbance, np.random.default_rng(seed), c.x0,
-                              c.x_hat0, c.state_bound, c.segments)
+                              c.x_hat0, c.bound, c.segments)
     except SmartbeamError as exc:
         raise exc.located(source=source) from None
     metrics = compute_metrics(result)

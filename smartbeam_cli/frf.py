@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from smartbeam_cli.baseline import sine_divergence_bound
 from smartbeam_cli.controllers import OpenLoop, ReachingLawDSMC, StateFeedback
 from smartbeam_cli.engine import Loop, LoopCase
 from smartbeam_cli.errors import DesignError
@@ -258,8 +259,10 @@ def stepped_sine(case: LoopCase, frequency, amplitude: float, seed: int = 0,
         window = _window(f, tau)
         N = settle + window
         t = np.arange(N) * tau
+        bound = (sine_divergence_bound(loop, amplitude, f, N) if case.state_bound is None
+                 else case.state_bound)
         run = LoopCase(loop, amplitude * np.sin(2 * np.pi * f * t), np.zeros(n), np.zeros(n),
-                       case.state_bound)
+                       bound)
         y = simulate_one(run, seed, with_baseline=False).y
         return _first_harmonic(y[settle:], t[settle:], f) / amplitude
 

@@ -520,6 +520,11 @@ def _beyond_section(study: Study) -> list[str]:
     return out
 
 
+def _volts(v) -> str:
+    """``v`` V, or "-" where no realisation finished (NaN)."""
+    return "-" if v is None or not np.isfinite(v) else f"{_fmt(v)} V"
+
+
 def _physical_section(study: Study) -> list[str]:
     table = physical_table(study)
     n = len(study.physical_seeds)
@@ -528,7 +533,9 @@ def _physical_section(study: Study) -> list[str]:
            "Each scenario of scenarios/physical/: the paper's beam and patches as a "
            "finite-element model (`smartbeam model`: 4.51 and 24.60 Hz against the paper's "
            f"5.5 and 30.4 Hz), over the tables' first {n} realisations; an uncertain plant "
-           "is drawn anew for each. Medians (some realisations may diverge); every column: "
+           "is drawn anew for each. Medians over the realisations that finished: a "
+           "realisation whose state grows beyond 1e6 times the open loop's largest has "
+           "diverged, and counts as failed and as worse than the open loop; every column: "
            "physical.csv. docs/paper-notes.md discusses them.", "",
            "| scenario | observer + controller | plant | designed on | attenuation (median, "
            "10th percentile) | worse than open loop | failed | peak control |",
@@ -538,7 +545,7 @@ def _physical_section(study: Study) -> list[str]:
         out.append(f"| {r.scenario} | {r.observer} + {r.controller} | {plant} | "
                    f"{r.design_model} | {_db(r.attenuation_db_median)}, "
                    f"{_db(r.attenuation_db_p10)} | {_pct(r.fraction_worse_than_open_loop)} | "
-                   f"{_pct(r.fraction_failed)} | {_fmt(r.max_abs_control_median)} V |")
+                   f"{_pct(r.fraction_failed)} | {_volts(r.max_abs_control_median)} |")
     out += [""] + [f"- `{name}`: {sc.description}"
                    for name, sc in study.physical_scenarios.items()] + [""]
     return out

@@ -887,7 +887,9 @@ def physical_table(study: Study) -> pd.DataFrame:
 
     Medians over the realisations (robust where some diverge), the 10th percentile of
     the attenuation, the share of realisations worse than the open loop and the share
-    that failed (a signal non-finite, or its sum of squares overflowing).
+    that failed: diverged (a state or estimate beyond ``plant.state_bound``, by default
+    :func:`smartbeam_cli.baseline.divergence_bound`), or a signal non-finite. A failed
+    realisation is worse than the open loop; it enters no median.
     """
     rows = []
     for name, m in study.physical.items():
@@ -907,7 +909,8 @@ def physical_table(study: Study) -> pd.DataFrame:
             else np.nan,
             "attenuation_db_p10": float(np.nanpercentile(att, 10)) if np.isfinite(att).any()
             else np.nan,
-            "fraction_worse_than_open_loop": float(np.mean(att < 0)),
+            "fraction_worse_than_open_loop": float(np.mean((att < 0)
+                                                           | np.isnan(m["output_ise"]))),
             "fraction_failed": len(study.physical_failed.get(name, [])) / n if n else np.nan,
             "max_abs_control_median": float(np.nanmedian(m["max_abs_control"]))
             if np.isfinite(m["max_abs_control"]).any() else np.nan,

@@ -174,3 +174,64 @@ def test_compare_adds_the_open_loop_row_and_the_attenuation_table(tmp_path):
         doc = json.loads((tmp_path / row.scenario / "metrics.json").read_text())["metrics"]
         assert row.attenuation_db == pytest.approx(
             10 * np.log10(doc["open_loop_output_ise"] / doc["output_ise"]), rel=1e-12)
+
+
+# --- the divergence bound: a run beyond it has diverged -----------------------------------
+
+def open_loop_states(Phi, E, d, x0):
+    """x(k), k = 0..N-1, of x(k+1) = Phi x + E d(k), by the recurrence itself (no dlsim)."""
+    x = np.zeros((len(d), len(Phi)))
+    x[0] = x0
+    e = np.asarray(E, dtype=float).reshape(-1)
+    for k in range(len(d) - 1):
+        x[k + 1] = Phi @ x[k] + e * d[k]
+    return x
+
+
+@pytest.mark.parametrize("overrides", [
+    [],  # the open loop's state peaks at 0.02 (below 1): the floor holds, bound 1e6
+    ["excitation=[{kind: sine, frequency: 5.5, amplitude: 40, duration: 0.5}]"],  # 100x
+    ["excitation=[{kind: sine, frequency: 5.5, amplitude: 0.4, duration: 0.5}]",
+     "plant.initial_state=[3, 0, 0, 0]"],  # the initial state dominates
+])
+def test_the_default_bound_is_a_million_times_the_open_loops_largest_state(overrides):
+    short = [] if overrides else ["excitation=[{kind: sine, frequency: 5.5, amplitude: 0.4, "
+                                  "duration: 0.5}]"]
+    c = case_for(*short, *overrides)
+    p = c.loop.plant
+    x = open_loop_states(p.Phi, p.E_d, np.asarray(c.disturbance), np.asarray(c.x0))
+    expected = 1e6 * max(1.0, np.max(np.abs(x)), np.max(np.abs(c.x0)))
+    assert c.state_bound is None
+    np.testing.assert_allclose(c.bound, expected, rtol=1e-12)
+    assert case_for(*short, *overrides, "plant.state_bound=7").bound == 7.0
+
+
+def test_the_sine_bound_is_the_steady_state_amplitude_of_the_open_loop():
+    from smartbeam_cli.baseline import sine_divergence_bound
+
+    loop = case_for().loop
+    p = loop.plant
+    f, a = 5.3, 400.0  # near the first mode: the state's amplitude is well above 1
+    N = 6000  # 60 s: the transient from rest has died out
+    d = a * np.sin(2 * np.pi * f * np.arange(N) * p.tau)
+    x = open_loop_states(p.Phi, p.E_d, d, np.zeros(p.n))[N // 2:]
+    # The steady sine's amplitude per entry is max |x_i| over the 1000-sample period of
+    # 5.3 Hz sampled at 100 Hz (its samples come within pi/1000 rad of each crest).
+    steady = np.max(np.abs(x))
+    assert steady > 1
+    np.testing.assert_allclose(sine_divergence_bound(loop, a, f, N), 1e6 * steady, rtol=1e-5)
+
+
+@pytest.mark.parametrize("engine", ["reference", "compiled"])
+def test_a_stuck_sensor_that_makes_the_paper_loop_diverge_is_a_failed_run(engine):
+    from smartbeam_cli.errors import SimulationError
+    from smartbeam_cli.experiment import run
+
+    # Sensor I stuck from 3 to 5 s: the loop's output reaches 5e10 V by 10 s (it
+    # finished with finite numbers before the bound existed).
+    exp = build(load_scenario(SCENARIOS / "paper" / "hosm_fused.yaml",
+                              ["sensors.0.faults=[{kind: stuck, start: 3.0, duration: 2.0}]"]))
+    with pytest.raises(SimulationError, match=r"exceeds the bound 1e\+06: the run diverged"):
+        run(exp, 1, engine=engine)
+    res = simulate_batch([case(exp)], [1, 2])
+    assert np.isnan(res.metrics[:, 0]).all() and (res.failed_sample > 300).all()

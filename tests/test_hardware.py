@@ -97,7 +97,11 @@ FAULTY = {
 @pytest.mark.parametrize("engine", ["reference", "compiled"])
 @pytest.mark.parametrize("kind", FAULTY)
 def test_each_fault_changes_the_reading_as_defined(kind, engine):
-    exp = experiment(f"sensors.0.faults=[{FAULTY[kind]}]")
+    # With sensor I stuck from 3 to 5 s the paper's loop diverges (|y| reaches 5e10 V by
+    # 10 s, a failed run under the default bound); the reading's definition is checked
+    # over the whole run all the same, under a bound beyond where it goes.
+    bound = ["plant.state_bound=1e12"] if kind == "stuck" else []
+    exp = experiment(f"sensors.0.faults=[{FAULTY[kind]}]", *bound)
     r, _ = run(exp, engine=engine)
     signal, noise = clean_readings(exp, r)
     window = slice(300, 500)

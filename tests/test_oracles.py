@@ -647,8 +647,12 @@ KALMAN_GATING = ["fusion.gating={threshold: 9}", "observer.state_variance=1e-6"]
 def test_converters_faults_and_gating_meet_the_recurrence(obs, fe):
     extra = KALMAN_GATING if fe == "gated" and obs.startswith("kalman") else []
     quantised = fe.startswith("adc")
+    # The paper's HOSM + DSMC loop diverges under converters and faults together (|x|
+    # passes 5e14 within 1.5 s): a failed run since runs have a divergence bound, which
+    # no oracle follows. With the LQR the same front end keeps |x| within 0.02.
+    controller = "lqr" if (obs, fe) == ("hosm", "adc_faults") else FRONT_END_LOOPS[obs]
     exp, results, br = check_against_recurrence(
-        FRONT_END_OBSERVERS[obs] + CONTROLLERS[FRONT_END_LOOPS[obs]] + FRONT_END[fe] + extra,
+        FRONT_END_OBSERVERS[obs] + CONTROLLERS[controller] + FRONT_END[fe] + extra,
         rtol=QUANTISED_HOSM_RTOL if quantised and obs == "hosm" else RTOL,
         exact_z=quantised)
     result = results["compiled"]
@@ -898,7 +902,9 @@ THREE_PATCHES = [
 #: beam (its realisation simulated, the nominal design kept).
 BEAM_CASES = {
     "spillover_lqg": (SPILLOVER, [], True),
-    "spillover_hosm_lqr": (SPILLOVER, HOSM_ON_BEAM, False),
+    # At the shipped r the HOSM + LQR designed on 2 modes diverges on the 6-mode beam
+    # (|x| 6e49 in 1.5 s, a failed run); at r = 0.1 it keeps |x| within 0.09.
+    "spillover_hosm_lqr": (SPILLOVER, [*HOSM_ON_BEAM, "controller.r=0.1"], False),
     "three_patches_vector_kalman": (SPILLOVER, THREE_PATCHES, True),
     # Its extra measurement after the last sample reads three different rows.
     "three_patches_vector_walk": (SPILLOVER, [*THREE_PATCHES, "observer.disturbance=random_walk",

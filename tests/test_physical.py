@@ -15,9 +15,10 @@ from typer.testing import CliRunner
 
 from smartbeam_cli import _kernel as K
 from smartbeam_cli import batch
+from smartbeam_cli.baseline import baseline
 from smartbeam_cli.batch import simulate_one
 from smartbeam_cli.cli import app
-from smartbeam_cli.errors import DesignError, ScenarioError
+from smartbeam_cli.errors import DesignError, ScenarioError, SimulationError
 from smartbeam_cli.experiment import build, case, run
 from smartbeam_cli.scenario import load_scenario
 
@@ -237,12 +238,17 @@ def test_the_analytic_frf_of_a_loop_designed_on_another_model_is_the_stepped_sin
 def test_a_diverging_run_is_a_failed_sweep_row_as_it_is_a_failed_run():
     from smartbeam_cli.experiment import simulate_experiments
 
-    # Spillover at 2400x the control authority: y passes 1e154 V (its square overflows)
-    # within 20 s, and stays finite (it overflows at 29 s).
+    # Spillover at 2400x the control authority: y passes 1e154 V within 20 s. The run
+    # has diverged once a state passes 1e6 times the open loop's largest (or 1e6: the
+    # open loop's state stays below 2e-4 here): a failed row, NaN metrics, the reason.
     e = build(load_scenario(SPILLOVER, ["controller.r=4e-7", "excitation.1.duration=15"]))
+    c = case(e)
+    assert baseline(c).peak_state < 1 and c.bound == 1e6
     res = simulate_experiments([e], [1])
-    assert np.isinf(res.metrics[0, res.names.index("output_ise")])
-    assert "output_ise overflowed" in res.messages[0]
+    assert np.isnan(res.metrics[0, res.names.index("output_ise")])
+    assert "exceeds the bound 1e+06: the run diverged" in res.messages[0]
+    with pytest.raises(SimulationError, match="the run diverged"):
+        run(e, 1, engine="compiled")
 
 
 def test_run_many_records_each_realisations_draw():
