@@ -1,6 +1,7 @@
 """smartbeam: active vibration control of piezo-actuated smart structures.
 
-The Python API (:mod:`smartbeam_cli.api`): ``load`` a scenario (a path, a mapping or
+The Python API (:mod:`smartbeam_cli.api`; its documented import is ``import smartbeam``):
+``load`` a scenario (a path, a mapping or
 YAML text, with ``--set``-style overrides), ``run`` it (a :class:`~.api.Run` with
 ``.metrics``, ``.to_pandas()``, ``.plot()``, ``.design``), ``run_many`` seeds and grid
 points as one batch (a pandas DataFrame), ``tune`` scenario fields with Optuna.
@@ -25,3 +26,8 @@ def __getattr__(name):
 
         return getattr(api, name)
     raise AttributeError(f"module 'smartbeam_cli' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    # Tab completion lists the lazily loaded names too.
+    return sorted(set(globals()) | set(__all__))

@@ -7,8 +7,8 @@
     ...                     grid={"observer.lam": [10, 14, 20]})
 
 A scenario is a YAML file's path, a mapping (as YAML would give), YAML text, or an
-already built :class:`~smartbeam_cli.experiment.Experiment`. Overrides are
-``KEY.PATH=VALUE`` strings, as ``--set``. Errors are the CLI's:
+already built :class:`~smartbeam_cli.experiment.Experiment`. Overrides are a mapping
+(``{"observer.lam": 12}``) or ``KEY.PATH=VALUE`` strings, as ``--set``. Errors are the CLI's:
 :class:`~smartbeam_cli.errors.SmartbeamError` with one line naming the source, the key
 and the reason.
 
@@ -47,10 +47,39 @@ def _seed(value, what: str = "seed") -> int:
     return int(value)
 
 
+def _flatten(mapping: Mapping, prefix: str = "") -> list[str]:
+    """``{"observer": {"lam": 12}}`` and ``{"observer.lam": 12}`` as ``["observer.lam=12"]``.
+
+    A nested mapping sets its fields one by one (the others keep the scenario's values);
+    each value goes in as JSON, which YAML reads back as the same value and type (the
+    string ``"1"`` stays a string, ``None`` is null, a list or numpy array a list).
+    """
+    import json
+
+    out = []
+    for key, value in mapping.items():
+        if not isinstance(key, str) or not key or "=" in key:
+            raise ScenarioError(f"each key must be a dotted path such as 'observer.lam', got "
+                                f"{key!r}", source="overrides")
+        path = f"{prefix}{key}"
+        if isinstance(value, Mapping) and value:
+            out += _flatten(value, f"{path}.")
+            continue
+        try:
+            text = json.dumps(_plain(value), allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise ScenarioError(f"{path}: {value!r} is not a number, string, bool, None, list "
+                                f"or mapping of them ({exc})", source="overrides") from None
+        out.append(f"{path}={text}")
+    return out
+
+
 def _overrides(value) -> list[str]:
-    """``value`` as a list of ``KEY.PATH=VALUE`` strings (None: none)."""
+    """``value`` as a list of ``KEY.PATH=VALUE`` strings (None: none; a mapping: flattened)."""
     if value is None:
         return []
+    if isinstance(value, Mapping):
+        return _flatten(value)
     if isinstance(value, str):
         raise ScenarioError(f"must be a list of KEY.PATH=VALUE strings, not one string "
                             f"({value[:40]!r}): write [{value[:40]!r}]", source="overrides")
@@ -82,8 +111,10 @@ def load(scenario: ScenarioLike, overrides: Sequence[str] = ()) -> Experiment:
     ----------
     scenario : path, mapping, YAML text or Experiment
         A string is a path when it names a file, else YAML text.
-    overrides : sequence of str
-        ``KEY.PATH=VALUE`` items (``"observer.lam=10"``), applied before validation.
+    overrides : mapping or sequence of str
+        Scenario fields to change before validation: ``{"observer.lam": 10}`` (nested
+        mappings set fields one by one: ``{"observer": {"lam": 10, "W": 4}}``) or
+        ``KEY.PATH=VALUE`` strings as ``--set`` takes them (``["observer.lam=10"]``).
 
     Raises
     ------
@@ -91,32 +122,67 @@ def load(scenario: ScenarioLike, overrides: Sequence[str] = ()) -> Experiment:
         Bad input or a failing design, in one line.
     """
     overrides = _overrides(overrides)
+    try:
+        return _load(scenario, overrides)
+    except ScenarioError as exc:
+        if exc.source != "--set":
+            raise
+        # The same errors as the CLI's, about this function's argument, not a flag.
+        raise ScenarioError(exc.reason, source="overrides", key=exc.key) from None
+
+
+def _load(scenario: ScenarioLike, overrides: list[str]) -> Experiment:
     if isinstance(scenario, Experiment):
         if overrides:
-            return load(scenario.scenario.model_dump(mode="json"), overrides)
+            return _load(scenario.scenario.model_dump(mode="json"), overrides)
         return scenario
     if isinstance(scenario, Mapping):
         from smartbeam_cli.scenario import check_depth
 
         check_depth(scenario, "<mapping>")
-        sc = scenario_from_dict(dict(scenario), overrides=overrides)
+        sc = scenario_from_dict(dict(scenario), overrides=overrides, label="overrides")
         return build(sc, source="<mapping>")
     if not isinstance(scenario, str | Path):
         raise ScenarioError(f"must be a path, a mapping, YAML text or an Experiment, got "
                             f"{type(scenario).__name__}", source="scenario")
     if isinstance(scenario, Path) or ("\n" not in scenario and Path(scenario).is_file()):
-        return build(load_scenario(scenario, overrides), source=str(scenario))
+        return build(load_scenario(scenario, overrides, label="overrides"),
+                     source=str(scenario))
     if "\n" not in scenario and (scenario.endswith((".yaml", ".yml"))
                                  or "/" in scenario or "\\" in scenario):
         # One line that names a file: a missing file, not YAML text missing every key.
-        return build(load_scenario(scenario, overrides), source=str(scenario))
+        return build(load_scenario(scenario, overrides, label="overrides"),
+                     source=str(scenario))
     raw = parse_yaml(str(scenario), "<text>")
     sc = scenario_from_dict(raw if isinstance(raw, dict) else {}, source="<text>",
-                            overrides=list(overrides), text=str(scenario))
+                            overrides=list(overrides), text=str(scenario), label="overrides")
     return build(sc, source="<text>")
 
 
-@dataclass
+def _native(value, key: str = ""):
+    """The design report's JSON form as numpy values.
+
+    Matrices and vectors become float arrays, eigenvalues and zeros complex arrays
+    (JSON gives a complex number as [re, im]).
+    """
+    if isinstance(value, Mapping):
+        return {k: _native(v, k) for k, v in value.items()}
+    if not isinstance(value, list) or not value:
+        return value
+    if key.endswith(("eigenvalues", "zeros")):
+        return np.array([complex(*v) if isinstance(v, list) else complex(v) for v in value])
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError):  # a list of checks (mappings) or of strings
+        return [_native(v) for v in value]
+    return array
+
+
+#: The metrics a Run's one-line repr shows, where it has them.
+_REPR_METRICS = ("attenuation_db", "output_ise", "max_abs_control")
+
+
+@dataclass(repr=False)
 class Run:
     """One simulated run: its signals, metrics, design and warnings.
 
@@ -149,8 +215,31 @@ class Run:
 
     @property
     def design(self) -> dict:
-        """The design report (``smartbeam design --json``)."""
-        return describe(self.experiment)
+        """The design report of ``smartbeam design --json``, with numpy values.
+
+        Matrices and vectors are float arrays (``r.design["plant"]["Phi_tau"]``),
+        eigenvalues and zeros complex arrays, the checks a list of mappings. The JSON
+        form itself: :func:`smartbeam_cli.experiment.describe`.
+        """
+        return _native(describe(self.experiment))
+
+    def _shown(self) -> list[tuple[str, str]]:
+        return [(k, f"{self.metrics[k]:.4g}") for k in _REPR_METRICS if k in self.metrics]
+
+    def __repr__(self) -> str:
+        items = ", ".join(f"{k}={v}" for k, v in self._shown())
+        return (f"Run({self.experiment.scenario.name!r}, seed={self.seed}, "
+                f"engine={self.engine!r}, {len(self.result.t)} samples, {items})")
+
+    def _repr_html_(self) -> str:
+        from html import escape
+
+        rows = "".join(f"<tr><td>{escape(k)}</td><td>{escape(v)}</td></tr>"
+                       for k, v in self._shown())
+        return (f"<b>Run</b> {escape(self.experiment.scenario.name)}, seed {self.seed}, "
+                f"{escape(self.engine)} engine, {len(self.result.t)} samples"
+                f"<table>{rows}</table>" + "".join(
+                    f"<div>warning: {escape(w)}</div>" for w in self.warnings))
 
     def plot(self):
         """A matplotlib figure of the output (closed and open loop) and the control."""
@@ -168,7 +257,7 @@ def run_title(name: str, seed: int, metrics: dict) -> str:
 
 
 def run(scenario: ScenarioLike, seed: int | None = None, engine: str = "auto",
-        overrides: Sequence[str] = ()) -> Run:
+        overrides: Mapping | Sequence[str] = ()) -> Run:
     """Simulate one run of ``scenario`` (default seed: the scenario's own).
 
     ``engine`` as ``smartbeam run --engine``: ``auto``, ``compiled`` or ``reference``;
@@ -187,7 +276,8 @@ def run(scenario: ScenarioLike, seed: int | None = None, engine: str = "auto",
 
 
 def run_many(scenario: ScenarioLike, seeds: int | Sequence[int] = 100,
-             grid: Mapping[str, Sequence] | None = None, overrides: Sequence[str] = ()):
+             grid: Mapping[str, Sequence] | None = None,
+             overrides: Mapping | Sequence[str] = ()):
     """Every grid point with every seed, in one batch of the compiled engine.
 
     Parameters
@@ -297,7 +387,7 @@ class Tuned:
 
 def tune(scenario: str | Path, params: Sequence[str], objectives: Sequence[str],
          statistic: str = "mean", constraints: Sequence[str] = (),
-         overrides: Sequence[str] = (), seeds: int = 16, trials: int = 50,
+         overrides: Mapping | Sequence[str] = (), seeds: int = 16, trials: int = 50,
          sampler: str = "tpe", batch: int = 8, storage=None, seed: int | None = None,
          validation_seeds: int | None = None, resume: bool = False, jobs: int = 1,
          scheduler: str | None = None) -> Tuned:

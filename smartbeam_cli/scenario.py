@@ -557,7 +557,8 @@ class Scenario(_Spec):
 # --------------------------------------------------------------------------- loading
 
 
-def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
+def load_scenario(path: str | Path, overrides: list[str] | None = None,
+                  label: str = "--set") -> Scenario:
     """Read, override and validate a scenario file.
 
     Parameters
@@ -567,6 +568,8 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
     overrides : list of str, optional
         ``KEY.PATH=VALUE`` items; ``VALUE`` is read as YAML
         (``sensors.0.variance=0.02``, ``observer.poles=[0.1,0.2,0.3,0.4]``).
+    label : str, optional
+        What an error in an overridden key says it came from (the API: its argument).
 
     Raises
     ------
@@ -574,7 +577,8 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
         One line naming the file, the key and the reason.
     """
     raw, text = read_scenario_file(path)
-    return scenario_from_dict(raw, source=str(path), overrides=overrides, text=text)
+    return scenario_from_dict(raw, source=str(path), overrides=overrides, text=text,
+                              label=label)
 
 
 #: Largest scenario file read, bytes (a scenario is a few kB; drive signals go in CSV files).
@@ -739,19 +743,20 @@ def read_scenario_file(path: str | Path) -> tuple[dict, str]:
 
 def scenario_from_dict(raw: dict, source: str = "<scenario>",
                        overrides: list[str] | None = None, text: str | None = None,
-                       origins: dict[str, str] | None = None) -> Scenario:
+                       origins: dict[str, str] | None = None,
+                       label: str = "--set") -> Scenario:
     """Validate an already-parsed scenario mapping, after applying ``overrides``.
 
     ``text``, the YAML the mapping was read from, lets errors give line and column;
     an error in an overridden key says where the override came from: ``origins``
-    maps a key to its option (default ``--set``).
+    maps a key to its option (default ``label``).
     """
     raw = copy.deepcopy(raw)
     overridden = {}
     for item in overrides or []:
         apply_override(raw, item, source)
         key = item.partition("=")[0].strip().removesuffix("+").strip()
-        overridden[key] = (origins or {}).get(key, "--set")
+        overridden[key] = (origins or {}).get(key, label)
     try:
         scenario = Scenario.model_validate(raw)
     except ValidationError as exc:

@@ -118,3 +118,93 @@ def test_the_api_takes_none_overrides_and_numpy_grid_values(monkeypatch):
     monkeypatch.setenv("SMARTBEAM_MAX_MEMORY_GB", "0.1")
     with pytest.raises(SmartbeamError, match="would need about"):
         sb.run(main, overrides=["excitation.0.duration=2000"])
+
+
+# ----------------------------------------------------------- import smartbeam, natively
+
+def test_import_smartbeam_lists_and_gives_the_apis_names():
+    import smartbeam
+    import smartbeam_cli.api
+    import smartbeam_cli.errors
+
+    public = [n for n in dir(smartbeam) if not n.startswith("_")]
+    assert set(smartbeam.__all__) - {"__version__"} == set(public)  # tab completion
+    for name in ("load", "run", "run_many", "tune", "Run", "Tuned"):
+        assert getattr(smartbeam, name) is getattr(smartbeam_cli.api, name)
+    assert smartbeam.SimulationError is smartbeam_cli.errors.SimulationError
+    assert smartbeam.__version__ == sb.__version__
+    assert "run" in dir(sb) and "load" in dir(sb)  # smartbeam_cli lists its lazy names too
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        smartbeam.nope  # noqa: B018
+
+
+@pytest.mark.parametrize("overrides", [
+    {"observer.lam": 12, "sensors.1.variance": 2e-5},
+    {"observer": {"lam": 12}, "sensors": {"1": {"variance": 2e-5}}},
+    {"observer.lam": np.float64(12.0), "sensors.1": {"variance": 2e-5}},
+])
+def test_mapping_overrides_are_the_set_strings(overrides):
+    want = sb.load(MAIN, ["observer.lam=12", "sensors.1.variance=2e-5"]).scenario
+    got = sb.load(MAIN, overrides).scenario
+    assert got == want and got.observer.lam == 12 and got.sensors[1].variance == 2e-5
+    assert got.observer.W == sb.load(MAIN).scenario.observer.W  # the others kept
+
+
+def test_mapping_overrides_keep_types_and_errors_name_the_argument():
+    from smartbeam_cli.errors import SmartbeamError
+
+    # Values go in as JSON, not as YAML text: the string "123" stays a string (YAML
+    # would read 123, a number, which a name refuses).
+    assert sb.load(MAIN, {"name": "123"}).scenario.name == "123"
+    with pytest.raises(SmartbeamError):
+        sb.load(MAIN, ["name=123"])
+    with pytest.raises(SmartbeamError) as err:
+        sb.load(MAIN, {"observer": {"lamx": 3}})
+    line = err.value.one_line()
+    assert "--set" not in line and "observer.lamx (from overrides): unknown key" in line
+    with pytest.raises(SmartbeamError, match=r"^overrides: sensors.5: index 5 out of range"):
+        sb.load(MAIN, {"sensors.5.variance": 1.0})
+    with pytest.raises(SmartbeamError, match="overrides: each key must be a dotted path"):
+        sb.load(MAIN, {"observer.lam=3": 1})
+    with pytest.raises(SmartbeamError, match="overrides: observer.lam: .* is not a number"):
+        sb.load(MAIN, {"observer.lam": object()})
+
+
+def test_run_design_is_numpy_and_its_eigenvalues_complex():
+    from scipy.linalg import expm
+
+    from smartbeam_cli.plant import paper_beam
+
+    r = sb.run(MAIN)
+    design = r.design
+    Phi = design["plant"]["Phi_tau"]
+    assert isinstance(Phi, np.ndarray) and Phi.shape == (4, 4)
+    eig = design["plant"]["open_loop_eigenvalues"]
+    assert eig.dtype == complex and eig.shape == (4,)
+    # Similar to e^{A tau} of the paper's continuous model (scipy's expm here): the same
+    # eigenvalues, two complex pairs.
+    expected = np.linalg.eigvals(expm(paper_beam().A * 0.01))
+    np.testing.assert_allclose(np.sort_complex(eig), np.sort_complex(expected), rtol=1e-10)
+    assert np.sum(np.abs(eig.imag) > 0.1) == 4
+    assert isinstance(design["checks"], list) and isinstance(design["checks"][0], dict)
+
+
+def test_a_runs_repr_is_one_informative_line():
+    r = sb.run(MAIN, seed=5)
+    text = repr(r)
+    assert "\n" not in text and len(text) < 200
+    assert text.startswith("Run('fused_hosm', seed=5, engine='reference', 1000 samples")
+    assert f"attenuation_db={r.metrics['attenuation_db']:.4g}" in text
+    html = r._repr_html_()
+    assert "<table>" in html and "fused_hosm" in html
+
+
+def test_import_smartbeam_loads_nothing_heavy():
+    import subprocess
+    import sys
+
+    code = "import smartbeam, sys; print(sorted(m for m in ('numpy', 'scipy', 'pydantic') " \
+           "if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=ROOT).stdout
+    assert out.strip() == "[]"
