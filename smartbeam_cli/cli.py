@@ -1065,8 +1065,8 @@ def frf(
     else:
         word = "amplifies" if worst["db"] > 0 else "attenuates everywhere; least"
         console.print(f"the closed loop {word} {abs(worst['db']):.1f} dB at "
-                      f"{worst['frequency_hz']:.4g} Hz (largest closed/open-loop ratio over the "
-                      f"measured frequencies in {band})", highlight=False, markup=False)
+                      f"{worst['frequency_hz']:.4g} Hz (largest closed/open-loop ratio in "
+                      f"{band}: {worst['found']})", highlight=False, markup=False)
     if worst["coherent_fraction"] < 0.5:
         err_console.print(f"warning: {escape(str(scenario))}: only "
                           f"{100 * worst['coherent_fraction']:.0f} % of the frequencies have a "
@@ -1091,11 +1091,11 @@ def _frf_files(study, name, table, to_json) -> dict:
            "analytic": {"open_loop": study.analytic_open_loop is not None,
                         "closed_loop": study.analytic_closed_loop is not None},
            "modes": study.modes,
-           "largest_amplification": {k: finite_or_none(v)
+           "largest_amplification": {k: v if isinstance(v, str) else finite_or_none(v)
                                      for k, v in study.largest_amplification.items()}}
     files = {"frf.csv": table(study).to_csv(index=False, float_format="%.10g"),
              "frf.json": to_json(doc)}
-    files.update(bode(study, f"{name}: d -> y"))
+    files.update(bode(study, f"{name}: d -> y ({study.conditions})"))
     return files
 
 

@@ -59,17 +59,21 @@ def _duration_check(i: int, duration: float, tau: float) -> dict:
     return {"name": f"excitation {i} duration is a whole number of samples",
             "passed": bool(whole), "value": float(exact), "soft": True,
             "key": f"excitation.{i}.duration",
-            "message": f"{duration:g} s is {exact:.6g} samples at tau = {tau:g} s; "
+            "message": f"{duration:g} s is {n} samples at tau = {tau:g} s" if whole else
+                       f"{duration:g} s is {exact:.6g} samples at tau = {tau:g} s; "
                        f"rounded to {n} samples ({n * tau:.6g} s)"}
 
 
 def _nyquist_check(i: int, key: str, frequency: float, tau: float, what: str) -> dict:
     ratio = frequency / (0.5 / tau)
+    passed = bool(ratio <= NEAR_NYQUIST)
+    # A passing check states the fact only; the consequence belongs to a failing one.
     return {"name": f"excitation {i} {key} below {NEAR_NYQUIST:.0%} of Nyquist",
-            "passed": bool(ratio <= NEAR_NYQUIST), "value": float(ratio), "soft": True,
+            "passed": passed, "value": float(ratio), "soft": True,
             "key": f"excitation.{i}.{key}",
             "message": f"{frequency:g} Hz is {ratio:.0%} of the Nyquist rate {0.5 / tau:g} Hz "
-                       f"({2 / ratio if ratio else np.inf:.3g} samples a period); {what}"}
+                       f"({2 / ratio if ratio else np.inf:.3g} samples a period)"
+                       + ("" if passed else f"; {what}")}
 
 
 def _below_nyquist(i: int, key: str, frequency: float, tau: float) -> None:

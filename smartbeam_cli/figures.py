@@ -260,8 +260,8 @@ def frf_cases(study: Study) -> dict[str, bytes]:
             st = study.frf[(o, i)]
             ax.semilogx(st.closed_loop.frequency, st.closed_loop.magnitude_db, lw=1,
                         color=INPUT_COLOURS[i], label=i.replace("_", " "))
-        ax.set(xlabel="frequency (Hz)", title=f"{OBSERVER_NAMES[o]} observer (noise-free, "
-               f"{first.amplitude:g} V)")
+        ax.set(xlabel="frequency (Hz)",
+               title=f"{OBSERVER_NAMES[o]} observer ({first.conditions})")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
     axes[0].set_ylabel("|y / d| (dB)")
@@ -312,6 +312,15 @@ def bode(study, title: str) -> dict[str, bytes]:
         ax_m.annotate(f"{f:.2f} Hz\n{mode['attenuation_db']:+.1f} dB",
                       (f, mode["open_loop_peak_db"]), textcoords="offset points",
                       xytext=(-8, 6), fontsize=8, ha="right")
+    worst = study.largest_amplification
+    if np.isfinite(worst["db"]) and worst["db"] > 0:
+        cl = study.closed_loop
+        f = worst["frequency_hz"]
+        at = float(np.interp(np.log(f), np.log(cl.frequency), cl.magnitude_db))
+        ax_m.plot([f], [at], "v", color="tab:orange", ms=7,
+                  label=f"largest amplification, {worst['db']:+.1f} dB")
+        ax_m.annotate(f"{f:.2f} Hz\n{worst['db']:+.1f} dB", (f, at), textcoords="offset points",
+                      xytext=(8, 6), fontsize=8, ha="left", color="tab:orange")
     ax_m.margins(y=0.18)
     ax_m.set_ylabel("|y / d|, dB")
     ax_p.set_ylabel("phase, deg")

@@ -339,6 +339,38 @@ def refine_peak(response, f_lo: float, f_hi: float, points: int = 21,
     return float(found.x)
 
 
+def _refined_amplification(opened, closed, ol: FRF, cl: FRF, worst: int, amplitude: float,
+                           seed: int) -> tuple[FRF, FRF, dict]:
+    """The largest closed/open-loop gain near grid point ``worst``, refined.
+
+    :func:`refine_peak` searches between its two neighbours (a stepped sine of both
+    loops at each frequency tried); the frequency found joins both curves.
+
+    The grid alone is too coarse near the second mode: 100 points gave 13.3 dB at
+    28.37 Hz where the gain peaks at 14.6 dB at 27.93 Hz.
+    """
+    last = len(cl.frequency) - 1
+    lo, hi = cl.frequency[max(worst - 1, 0)], cl.frequency[min(worst + 1, last)]
+
+    def ratio(freqs) -> FRF:
+        return FRF(np.asarray(freqs, dtype=float),
+                   stepped_sine(closed, freqs, amplitude, seed).response
+                   / stepped_sine(opened, freqs, amplitude, seed).response)
+
+    f = refine_peak(ratio, lo, hi)
+    ol = ol.merged(stepped_sine(opened, [f], amplitude, seed))
+    cl = cl.merged(stepped_sine(closed, [f], amplitude, seed))
+    gain = cl.magnitude_db - ol.magnitude_db
+    k = int(np.argmax(gain))
+    # With sensor noise the search may settle below a grid point's value: the largest
+    # measured value is reported either way, and says how it was found.
+    found = ("refined between the measured frequencies by a bounded search (scipy's "
+             "minimize_scalar)" if cl.frequency[k] == f else
+             "the largest over the measured frequencies")
+    return ol, cl, {"frequency_hz": float(cl.frequency[k]), "db": float(gain[k]),
+                    "found": found}
+
+
 METHODS = ("stepped-sine", "chirp", "random")
 
 
@@ -365,8 +397,12 @@ class Study:
     largest_amplification : dict
         Where the closed loop exceeds the open loop most over the measured frequencies:
         ``frequency_hz`` and ``db`` (closed minus open loop; negative if the control
-        attenuates everywhere), and ``coherent_fraction``, the share of frequencies
-        used (H1: both coherences at least :data:`COHERENT`; stepped sine: all).
+        attenuates everywhere), ``found`` (how: a noise-free stepped sine refines the
+        grid's largest between its neighbours), and ``coherent_fraction``, the share
+        of frequencies used (H1: both coherences at least :data:`COHERENT`; stepped
+        sine: all).
+    noise : bool
+        Measured with the sensors' noise (else noise-free).
     """
 
     method: str
@@ -378,6 +414,12 @@ class Study:
     modes: list
     settling_samples: dict
     largest_amplification: dict
+    noise: bool = False
+
+    @property
+    def conditions(self) -> str:
+        """How it was measured, for titles: ``"with sensor noise, 0.4 V"``."""
+        return f"{'with sensor noise' if self.noise else 'noise-free'}, {self.amplitude:g} V"
 
 
 def measure(case: LoopCase, method: str = "stepped-sine", fmin: float = 1.0,
@@ -458,12 +500,20 @@ def measure(case: LoopCase, method: str = "stepped-sine", fmin: float = 1.0,
         usable = (ol.coherence >= COHERENT) & (cl.coherence >= COHERENT)
     if np.any(usable):
         worst = int(np.flatnonzero(usable)[np.argmax(gain[usable])])
-        amplification = {"frequency_hz": float(cl.frequency[worst]), "db": float(gain[worst])}
+        amplification = {"frequency_hz": float(cl.frequency[worst]), "db": float(gain[worst]),
+                         "found": "the largest over the measured frequencies"}
+        # With sensor noise each frequency's value is a draw: a search would pick the
+        # largest of more draws, not a better estimate.
+        if method == "stepped-sine" and not noise:
+            ol, cl, amplification = _refined_amplification(opened, closed, ol, cl, worst,
+                                                           amplitude, seed)
+            usable = np.ones(len(cl.frequency), dtype=bool)
     else:
-        amplification = {"frequency_hz": float("nan"), "db": float("nan")}
+        amplification = {"frequency_hz": float("nan"), "db": float("nan"),
+                         "found": "no coherent frequency"}
     amplification["coherent_fraction"] = float(np.mean(usable))
     return Study(method, float(amplitude), ol, cl, analytic(opened, ol.frequency),
-                 analytic(closed, cl.frequency), modes, settle, amplification)
+                 analytic(closed, cl.frequency), modes, settle, amplification, bool(noise))
 
 
 def table(study: Study):

@@ -28,6 +28,7 @@ from smartbeam_cli.reproduce import (
     beyond_table,
     beyond_winners,
     beyond_wins,
+    cell_ratio_range,
     evaluate_claims,
     hardware_table,
     holding_ranges,
@@ -135,11 +136,16 @@ def _summary(study: Study, claims: list[dict], summary: pd.DataFrame, amp) -> li
              for (o, i), r in rows.items() if r["attenuation_db_mean"] > 0]
     stated = [f"{o}/{i.replace('_', ' ')} {_db(r['attenuation_db_at_stated_noise_mean'])}"
               for (o, i), r in rows.items() if r["attenuation_db_at_stated_noise_mean"] > 0]
-    g = summary.geometric_mean_ratio.min()
+    best = summary.loc[summary.geometric_mean_ratio.idxmin()]
+    low, high = cell_ratio_range(best)
     lines = [
         f"- **Reproduces** (at the shipped noise, {len(study.seeds)} realisations): "
-        f"{len(held)} of the paper's {len(paper)} claims hold: {', '.join(held) or 'none'}; "
-        f"the tables come within a typical factor of {g:.2g} of the printed ones at best.",
+        f"{len(held)} of the paper's {len(paper)} claims hold: {', '.join(held) or 'none'}. "
+        f"The tables' numbers do not reproduce: even at the noise level that fits them best "
+        f"({best.scale:.3g} x the paper's stated variances), a typical cell is "
+        f"{best.geometric_mean_ratio:.2g} times off the printed one (geometric mean of "
+        f"the ratios, either way), and the cells range from "
+        f"{low:.2g} to {high:.2g} times the printed values.",
         f"- **Does not reproduce**: {'; '.join(not_held) or 'nothing'}.",
         f"- **Does the control help?** At the shipped noise {len(helps)} of the 6 closed loops "
         f"vibrate less than the open loop (mean output-ISE attenuation): "
@@ -622,10 +628,12 @@ def _amplitude_section(study: Study, amp: pd.DataFrame) -> list[str]:
 
 
 def _frf_section(study: Study) -> list[str]:
+    first = next(iter(study.frf.values()))
+    how = ("`smartbeam frf --noise`: with the shipped sensor noise, at each scenario's seed"
+           if first.noise else "`smartbeam frf`: noise-free")
     out = ["## Frequency response of the six cases (not in the paper)", "",
-           "Stepped sine (`smartbeam frf --noise`: with the shipped sensor noise, at each "
-           "scenario's seed), drive amplitude "
-           f"{next(iter(study.frf.values())).amplitude:g} V: the closed loop's first-harmonic "
+           f"Stepped sine ({how}), drive amplitude "
+           f"{first.amplitude:g} V: the closed loop's first-harmonic "
            "magnitude at each open-loop resonance, and where the closed loop exceeds the open "
            "loop most. Without noise the three inputs measure the same output and give the "
            "same response: the differences between inputs are the noise's. The fit also picks "
@@ -647,7 +655,7 @@ def _frf_section(study: Study) -> list[str]:
 
 
 def frf_table(study: Study) -> pd.DataFrame:
-    """The six cases' closed-loop FRF magnitudes beside the open loop's (noise-free)."""
+    """The six cases' closed-loop FRF magnitudes beside the open loop's."""
     first = next(iter(study.frf.values()))
     cols = {"frequency_hz": first.open_loop.frequency,
             "open_loop_magnitude_db": first.open_loop.magnitude_db}

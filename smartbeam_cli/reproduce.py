@@ -542,6 +542,16 @@ def geometric_mean_ratio(means: dict, tables_=("table3", "table4", "table5")) ->
     return float(np.exp(np.mean(logs)))
 
 
+def cell_ratio_range(row) -> tuple[float, float]:
+    """Smallest and largest smartbeam / printed ratio over the cells of Tables 3-5.
+
+    ``row`` is a row of :func:`noise_summary` (one noise scale: its ``<o>_<i>_<metric>``
+    means).
+    """
+    ratios = [row[f"{o}_{i}_{mt}"] / printed_cell(t, o, i, mt) for t, o, i, mt in _cells()]
+    return float(np.min(ratios)), float(np.max(ratios))
+
+
 def beyond_table(study: Study) -> pd.DataFrame:
     """Per noise level and observer x controller: each index's mean and 95 % interval."""
     rows = []

@@ -292,6 +292,8 @@ def test_hosm_report_and_eq11(plant):
     eq11 = rep["checks"][-1]
     rate = abs(CE) / 0.01 * 76.0
     assert eq11["passed"] is True and eq11["value"] == pytest.approx(rate, rel=1e-12)
+    assert " satisfy Eq. 11 " in eq11["message"] and "not" not in eq11["message"]
+    assert f"perturbation rate {rate:.4g} <= {bound:.4g}" in eq11["message"]
     assert rep["eq11_perturbation_rate"] == pytest.approx(rate, rel=1e-12)
     assert rep["eq11_disturbance_rate_bound"] == 76.0 and rep["eq11_bound_source"] == "test"
     assert rep["eq11_rate_bound_max"] == pytest.approx(bound, rel=1e-12)
@@ -333,6 +335,10 @@ def test_excitation_soft_checks():
     assert "rounded to 100 samples (1 s)" in dur["message"]
     assert by["excitation.1.duration"]["passed"] is True
     assert by["excitation.1.duration"]["value"] == pytest.approx(100.0)
+    # A passing check states the fact, no failure's words ("rounded", "poorly resolved").
+    assert by["excitation.1.duration"]["message"] == "1 s is 100 samples at tau = 0.01 s"
+    assert by["excitation.1.frequency"]["message"] == ("30.4 Hz is 61% of the Nyquist rate "
+                                                       "50 Hz (3.29 samples a period)")
     # 41 Hz is 0.82 of the 50 Hz Nyquist rate (> 0.8): a warning; 30.4 Hz, 0.608, none.
     ny = by["excitation.0.frequency"]
     assert ny["passed"] is False and ny["value"] == pytest.approx(0.82) and ny["soft"] is True

@@ -141,8 +141,9 @@ def test_frf_command_writes_its_files(tmp_path):
     import pandas as pd
 
     t = pd.read_csv(tmp_path / "f" / "frf.csv")
-    # The 40 frequencies and the two refined resonances, whose values frf.json reports.
-    assert len(t) == 42 and "analytic_open_loop_magnitude_db" in t
+    # The 40 frequencies, the two refined resonances and the refined largest
+    # amplification, whose values frf.json reports.
+    assert len(t) == 43 and "analytic_open_loop_magnitude_db" in t
     for m in doc["modes"]:
         row = t.iloc[int(np.argmin(np.abs(t.frequency_hz - m["open_loop_peak_hz"])))]
         assert row.frequency_hz == pytest.approx(m["open_loop_peak_hz"], abs=1e-6)

@@ -119,11 +119,27 @@ def test_largest_amplification_is_the_largest_closed_over_open_gain_where_cohere
 
 def test_largest_amplification_of_a_stepped_sine_against_scipy_with_its_sign():
     c = frf.without_noise(case(build(load_scenario(MAIN, LINEAR))))
-    study = frf.measure(c, points=40)
-    f = study.closed_loop.frequency
-    gain = db(closed_loop_response(c.loop, f)) - db(plant_response(c.loop, f))
+    from scipy.optimize import minimize_scalar
+
+    # From 8 Hz: below, this loop's gain rises to the band's edge (+25.9 dB at 1 Hz, the
+    # low-frequency drift), which no search between grid points refines.
+    study = frf.measure(c, fmin=8.0, points=40)
+    edge = frf.measure(c, points=12).largest_amplification
+    assert edge["frequency_hz"] == 1.0 and edge["found"].startswith("the largest over")
+
+    def gain(f):
+        f = np.atleast_1d(f)
+        return db(closed_loop_response(c.loop, f)) - db(plant_response(c.loop, f))
+
+    # The true largest gain: a dense grid of the independent responses, then Brent.
+    dense = np.geomspace(8.0, 45.0, 20_000)
+    k = int(np.argmax(gain(dense)))
+    true = minimize_scalar(lambda f: -gain(f)[0],
+                           bounds=(dense[max(k - 1, 0)], dense[min(k + 1, len(dense) - 1)]),
+                           method="bounded", options={"xatol": 1e-6})
     got = study.largest_amplification
-    k = int(np.argmax(gain))
-    assert got["frequency_hz"] == pytest.approx(f[k])
-    assert got["db"] == pytest.approx(gain[k], abs=0.1)
-    assert np.sign(got["db"]) == np.sign(gain[k]) and got["coherent_fraction"] == 1.0
+    # Refined (a 40-point grid alone is 1.1 Hz apart there): within 0.05 dB of the truth.
+    assert got["db"] == pytest.approx(-true.fun, abs=0.05)
+    assert got["frequency_hz"] == pytest.approx(true.x, abs=0.05)
+    assert got["found"].startswith("refined") and got["coherent_fraction"] == 1.0
+    assert np.sign(got["db"]) == np.sign(-true.fun)

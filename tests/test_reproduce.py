@@ -257,7 +257,7 @@ def test_reproduce_check_compares_by_the_detectors_rules_and_touches_nothing(tmp
     assert snapshot() == before
 
 
-def test_amplitude_study_and_frequency_responses(tmp_path):
+def test_amplitude_study_and_frequency_responses(tmp_path, paper):
     from smartbeam_cli.reproduce import amplitude_summary
 
     calls = []
@@ -288,6 +288,30 @@ def test_amplitude_study_and_frequency_responses(tmp_path):
     assert sum(ln.startswith("- ") for ln in head) <= 5  # the summary
     assert "## Amplitude study" in text and "## Frequency response of the six cases" in text
     assert "hosm_suppression" not in text and "control_helps" not in text  # readable names
+    # The figure's title and the text come from the setting the FRFs were measured with.
+    assert all(f.noise for f in st.frf.values()) and "with the shipped sensor noise" in text
+    assert next(iter(st.frf.values())).conditions == "with sensor noise, 0.4 V"
+    # "The tables' numbers do not reproduce": the range of the cells' ratios at the best
+    # noise scale, recomputed from noise_study.csv and the paper's printed values.
+    import re
+
+    import pandas as pd
+
+    noise = pd.read_csv(tmp_path / "r" / "noise_study.csv")
+    best = noise.loc[noise.geometric_mean_ratio.idxmin()]
+    ratios = []
+    for o in ("hosm", "luenberger"):
+        for i in ("sensor_I", "sensor_II", "fused"):
+            for mt, v in paper["table3"][o][i].items():
+                ratios.append(best[f"{o}_{i}_{mt}"] / v)
+            table = "table4" if o == "hosm" else "table5"
+            for mt, v in paper[table][i].items():
+                ratios.append(best[f"{o}_{i}_{mt}"] / v)
+    assert len(ratios) == 36
+    said = re.search(r"the cells range from (\S+) to (\S+) times the printed values", text)
+    assert said and float(said[1]) == pytest.approx(min(ratios), rel=0.06)
+    assert float(said[2]) == pytest.approx(max(ratios), rel=0.06)
+    assert f"typical cell is {best.geometric_mean_ratio:.2g} times off" in text
 
 
 # ----------------------------------------------------------------- beyond the paper

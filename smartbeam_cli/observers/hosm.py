@@ -228,15 +228,18 @@ class HOSMObserver(Observer):
             report["eq11_perturbation_rate"] = rate
             report["eq11_disturbance_rate_bound"] = disturbance_rate_bound
             report["eq11_bound_source"] = bound_source
+            met = bool(rate <= rate_max)
+            where = (f"|dd/dt| <= {disturbance_rate_bound:.4g} V/s (from {bound_source}): "
+                     f"perturbation rate {rate:.4g}")
             checks.append({
                 "name": "super-twisting sufficient conditions (Eq. 11) for the disturbance bound",
-                "passed": bool(rate <= rate_max), "value": rate, "soft": True,
+                "passed": met, "value": rate, "soft": True,
                 "key": "observer",
-                "message": (f"lam = {self.lam:g}, W = {self.W:g} do not satisfy Eq. 11 for "
-                            f"|dd/dt| <= {disturbance_rate_bound:.4g} V/s (from "
-                            f"{bound_source}): perturbation rate {rate:.4g} > "
-                            f"{rate_max:.4g}; sufficient condition only, the observer may "
-                            "still converge"),
+                "message": (f"lam = {self.lam:g}, W = {self.W:g} satisfy Eq. 11 for {where} "
+                            f"<= {rate_max:.4g}") if met else
+                           (f"lam = {self.lam:g}, W = {self.W:g} do not satisfy Eq. 11 for "
+                            f"{where} > {rate_max:.4g}; sufficient condition only, the "
+                            "observer may still converge"),
             })
         report["checks"] = checks
         return report
