@@ -250,10 +250,11 @@ class Run:
 
 
 def run_title(name: str, seed: int, metrics: dict) -> str:
-    """The title of a run's figure: scenario, seed, attenuation."""
+    """The title of a run's figure: scenario, seed, and what the attenuation measures."""
     att = metrics.get("attenuation_db")
-    return f"{name}, seed {seed}" + ("" if att is None or not np.isfinite(att)
-                                     else f": {att:+.1f} dB")
+    return f"{name}, seed {seed}" + ("" if att is None or not np.isfinite(att) else
+                                     f": attenuation {att:+.1f} dB (output ISE, open loop / "
+                                     "closed loop)")
 
 
 def run(scenario: ScenarioLike, seed: int | None = None, engine: str = "auto",

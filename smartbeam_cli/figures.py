@@ -37,9 +37,12 @@ def _save(fig, name: str) -> dict[str, bytes]:
 
 
 def run_figure(result, title: str):
-    """One run's output (closed loop, open loop in grey) and applied control, over time."""
+    """One run's drive, output (closed loop, open loop in grey) and applied control."""
     plt = _pyplot()
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    fig, (ax_d, ax_y, ax_u) = plt.subplots(3, 1, sharex=True, figsize=(8, 6.4),
+                                           gridspec_kw={"height_ratios": (1, 2, 2)})
+    ax_d.plot(result.t, result.d, lw=0.8, color="tab:orange")
+    ax_d.set_ylabel("d (V)")
     ax_y.plot(result.t, result.y_open_loop, color="0.7", lw=0.8, label="open loop")
     ax_y.plot(result.t, result.y, lw=0.8, label="closed loop")
     ax_y.set_ylabel("y (V)")
@@ -47,7 +50,7 @@ def run_figure(result, title: str):
     ax_u.plot(result.t, result.u, lw=0.8)
     ax_u.set_ylabel("u (V)")
     ax_u.set_xlabel("t (s)")
-    ax_y.set_title(title)
+    ax_d.set_title(title)
     fig.tight_layout()
     return fig
 
@@ -170,6 +173,11 @@ def output_ise_boxplot(study: Study) -> dict[str, bytes]:
     for patch, (o, _) in zip(box["boxes"], keys, strict=True):
         patch.set_facecolor(COLOURS[o])
         patch.set_alpha(0.5)
+    # The open loop's ISE is the same in every realisation (no noise reaches it).
+    open_loop = float(np.nanmedian(study.metrics[keys[0]]["open_loop_output_ise"]))
+    ax.axhline(open_loop, color="0.4", lw=1.0, ls="--",
+               label=f"open loop ({open_loop:.3g} V^2): above it the control makes it worse")
+    ax.legend(fontsize=8, loc="upper left")
     ax.set_yscale("log")
     ax.set(ylabel="output ISE (V^2)",
            title=f"Closed-loop output ISE over {len(study.seeds)} noise realisations")

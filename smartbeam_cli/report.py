@@ -244,7 +244,7 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
     for c in claims:
         runs = holding_ranges(summary, c["key"])
         where = ", ".join(f"{a:.3g}" if a == b else f"{a:.3g} to {b:.3g}" for a, b in runs)
-        where = where or "none of the study's"
+        where = (where + _gaps(summary, c["key"], runs)) or "none of the study's"
         if c["in_paper"]:
             own = "yes" if all(p["paper"] for p in c["comparisons"]) else "**no**"
         else:
@@ -328,6 +328,7 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
     out += ["## Figures", "", "Every figure is also written as SVG.", "",
             "### Fig. 2: open loop", "", "![open loop](fig2_open_loop.png)", "",
             "### Fig. 3: closed-loop output, open loop in grey", "",
+            _drift(study), "",
             "![closed-loop output](fig3_closed_loop_output.png)", "",
             "### Fig. 4: controller effort", "",
             "![controller effort](fig4_control_effort.png)", "",
@@ -529,6 +530,46 @@ def _beyond_section(study: Study) -> list[str]:
 def _volts(v) -> str:
     """``v`` V, or "-" where no realisation finished (NaN)."""
     return "-" if v is None or not np.isfinite(v) else f"{_fmt(v)} V"
+
+
+def _gaps(summary: pd.DataFrame, key: str, runs: list[tuple[float, float]]) -> str:
+    """Why a claim's noise ranges have gaps: its lowest fraction between two of them."""
+    parts = []
+    for (_, end), (start, _) in zip(runs, runs[1:], strict=False):
+        inside = summary[(summary.scale > end) & (summary.scale < start)]
+        low = inside.loc[inside[f"claim_{key}"].idxmin()]
+        parts.append(f"{_pct(low[f'claim_{key}'])} at {low.scale:.3g}")
+    if not parts:
+        return ""
+    return (" (between them it is true in fewer than 95 % of the realisations: "
+            f"{', '.join(parts)})")
+
+
+def _slowest(eigenvalues) -> complex:
+    """The eigenvalue of largest modulus, from the design report's JSON form."""
+    values = [complex(*v) if isinstance(v, list) else complex(v) for v in eigenvalues]
+    return max(values, key=abs)
+
+
+def _drift(study: Study) -> str:
+    """Why the closed loops wander slowly in Fig. 3-4: their slowest pole, from the design."""
+    from smartbeam_cli.experiment import describe
+
+    report = describe(study.experiments[("hosm", "fused")])
+    tau = report["plant"]["tau"]
+    slow = _slowest(report["controller"]["sliding_mode_eigenvalues"])
+    ol = _slowest(report["plant"]["open_loop_eigenvalues"])
+
+    def seconds(z: complex) -> float:
+        return -tau / np.log(abs(z))
+
+    kind = "real " if abs(slow.imag) < 1e-12 else ""
+    return (f"The closed loops drift slowly (visible at low frequency here and in Fig. 4): "
+            f"on its sliding surface the DSMC loop has a {kind}pole at {abs(slow):.6f} (time "
+            f"constant {seconds(slow):.3g} s), slower than the open loop's slowest, "
+            f"|z| = {abs(ol):.6f} ({seconds(ol):.3g} s). The sensor noise drives the control "
+            "at every frequency; its slow part passes through that pole and decays over "
+            "seconds, where the open loop's response to it would have died out.")
 
 
 def _physical_section(study: Study) -> list[str]:

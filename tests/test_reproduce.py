@@ -312,6 +312,15 @@ def test_amplitude_study_and_frequency_responses(tmp_path, paper):
     assert said and float(said[1]) == pytest.approx(min(ratios), rel=0.06)
     assert float(said[2]) == pytest.approx(max(ratios), rel=0.06)
     assert f"typical cell is {best.geometric_mean_ratio:.2g} times off" in text
+    # Fig. 3's drift: the sliding dynamics' slowest pole, (I - Gamma c^T / c^T Gamma) Phi
+    # computed here, against the open loop's slowest, |eig(Phi)|.
+    exp = st.experiments[("hosm", "fused")]
+    p, c = exp.loop.plant, np.asarray(exp.scenario.controller.c)
+    g = p.Gamma[:, 0]
+    sliding = (np.eye(p.n) - np.outer(g, c) / (c @ g)) @ p.Phi
+    slow = np.max(np.abs(np.linalg.eigvals(sliding)))
+    assert f"pole at {slow:.6f} (time constant {-0.01 / np.log(slow):.3g} s)" in text
+    assert f"|z| = {np.max(np.abs(np.linalg.eigvals(p.Phi))):.6f}" in text
 
 
 # ----------------------------------------------------------------- beyond the paper
@@ -528,3 +537,18 @@ def test_the_tuned_study_reports_what_its_values_give_on_fresh_realisations(smal
     write_reproduction(small_study, tmp_path / "r", "cmd", with_figures=False)
     text = (tmp_path / "r" / "REPORT.md").read_text()
     assert "## Tuned (not in the paper)" in text and "- **Tuned** (12 trials a loop" in text
+
+
+def test_a_claims_noise_ranges_say_why_they_have_gaps():
+    import pandas as pd
+
+    from smartbeam_cli.report import _gaps
+    from smartbeam_cli.reproduce import holding_ranges
+
+    summary = pd.DataFrame({"scale": [1e-6, 1e-5, 1e-4, 1e-3, 1e-2],
+                            "claim_x": [0.99, 0.9, 0.5, 0.97, 1.0]})
+    runs = holding_ranges(summary, "x")
+    assert runs == [(1e-6, 1e-6), (1e-3, 1e-2)]
+    assert _gaps(summary, "x", runs) == (" (between them it is true in fewer than 95 % of the "
+                                         "realisations: 50.0 % at 0.0001)")
+    assert _gaps(summary, "x", runs[:1]) == ""
