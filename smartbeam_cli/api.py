@@ -140,7 +140,8 @@ def _load(scenario: ScenarioLike, overrides: list[str]) -> Experiment:
         from smartbeam_cli.scenario import check_depth
 
         check_depth(scenario, "<mapping>")
-        sc = scenario_from_dict(dict(scenario), overrides=overrides, label="overrides")
+        sc = scenario_from_dict(dict(scenario), source="<mapping>", overrides=overrides,
+                                label="overrides")
         return build(sc, source="<mapping>")
     if not isinstance(scenario, str | Path):
         raise ScenarioError(f"must be a path, a mapping, YAML text or an Experiment, got "

@@ -235,3 +235,45 @@ def test_a_stuck_sensor_that_makes_the_paper_loop_diverge_is_a_failed_run(engine
         run(exp, 1, engine=engine)
     res = simulate_batch([case(exp)], [1, 2])
     assert np.isnan(res.metrics[:, 0]).all() and (res.failed_sample > 300).all()
+
+
+# --- an unstable plant with no controller: no baseline, its own output ---------------------
+
+UNSTABLE = {
+    "name": "unstable_open", "seed": 4,
+    # One mode grows (+0.05 1/s: x1.65 over 10 s), one decays; y sees both.
+    "plant": {"tau": 0.01, "A": [[0.05, 0.0], [0.0, -1.0]], "B": [1.0, 1.0], "E": [1.0, 0.5],
+              "C": [1.0, 1.0]},
+    "sensors": [{"name": "s", "variance": 1e-4}], "fusion": {"enabled": False, "sensor": "s"},
+    "observer": {"kind": "kalman"},
+    "controller": {"kind": "none"},
+    "excitation": [{"kind": "sine", "frequency": 2.0, "amplitude": 0.3, "duration": 10.0}],
+}
+
+
+@pytest.mark.parametrize("engine", ["reference", "compiled"])
+def test_an_unstable_plant_without_control_has_no_baseline_and_its_own_output(engine):
+    from scipy.signal import cont2discrete
+
+    import smartbeam as sb
+
+    r = sb.run(UNSTABLE, engine=engine)
+    m = r.metrics
+    # The output by scipy's ZOH of the continuous model and the recurrence, here.
+    A, E, C = np.array(UNSTABLE["plant"]["A"]), np.array([[1.0], [0.5]]), np.array([[1, 1.0]])
+    Phi, E_tau, *_ = cont2discrete((A, E, C, np.zeros((1, 1))), 0.01, method="zoh")
+    d = 0.3 * np.sin(2 * np.pi * 2.0 * np.arange(1000) * 0.01)
+    x, y = np.zeros(2), np.zeros(1000)
+    for k in range(1000):
+        y[k] = (C @ x)[0]
+        x = Phi @ x + E_tau[:, 0] * d[k]
+    np.testing.assert_allclose(r.result.y, y, rtol=0, atol=1e-10 * np.max(np.abs(y)))
+    assert m["output_ise"] == pytest.approx(np.sum(y**2), rel=1e-9)
+    assert m["max_abs_output"] == pytest.approx(np.max(np.abs(y)), rel=1e-9)
+    assert np.max(np.abs(np.linalg.eigvals(Phi))) == pytest.approx(np.exp(0.05 * 0.01))
+    # No baseline to attenuate against: every attenuation and open-loop index is NaN.
+    for name in ("attenuation_db", "peak_attenuation_db", "open_loop_output_ise",
+                 "open_loop_max_abs_output", "segment_0_attenuation_db"):
+        assert np.isnan(m[name]), name
+    assert verdict(m["attenuation_db"], np.exp(0.05 * 0.01)).startswith(
+        "the open loop is unstable")

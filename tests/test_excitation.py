@@ -41,6 +41,29 @@ def test_chirp_instantaneous_frequency_from_its_zero_crossings(method):
     np.testing.assert_allclose(seg.instantaneous_frequency(mid), expected, rtol=1e-12)
 
 
+@pytest.mark.parametrize("method", ["linear", "logarithmic"])
+@pytest.mark.parametrize(("f0", "f1"), [(20.0, 1.0), (1.0, 20.0)])
+def test_a_chirps_rate_bound_holds_downward_as_upward(method, f0, f1):
+    """The bound on |dd/dt| (Eq. 11's check) against the sampled signal's own slope: a
+    downward chirp starts at its highest frequency, so the bound is 2 pi f0 A there."""
+    seg = Chirp(duration=4.0, f0=f0, f1=f1, amplitude=0.3, method=method)
+    tau = 1e-5  # the central difference's error is ~(2 pi f tau)^2 / 6 = 1e-5 relative
+    d = seg.signal(tau)
+    slope = np.abs(np.diff(d)) / tau
+    bound = 2 * np.pi * max(f0, f1) * 0.3
+    assert seg.rate_bound(tau) == pytest.approx(bound, rel=1e-12)
+    assert np.max(slope) <= bound * (1 + 1e-9)
+    # Reached where the frequency is highest (the start of a downward chirp, the end of an
+    # upward one): within the frequency's change over the last period (2 % for the
+    # logarithmic sweep's last 0.05 s).
+    assert np.max(slope) == pytest.approx(bound, rel=2e-2)
+    top = np.argmax(slope) * tau
+    assert (top < 0.1) if f0 > f1 else (top > 3.9)
+    # The scenario's check takes the same bound from the segment.
+    sched = Schedule([seg])
+    assert sched.rate_bound(tau) == pytest.approx(bound, rel=1e-12)
+
+
 def test_random_segment_has_its_rms_and_no_power_outside_its_band():
     seg = RandomNoise(duration=20.0, rms=0.25, band=(4.0, 12.0), seed=7)
     d = seg.signal(TAU)

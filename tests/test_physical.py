@@ -296,3 +296,41 @@ def test_reproduce_runs_the_physical_scenarios_on_the_tables_realisations(tmp_pa
     names = write_reproduction(st, tmp_path / "r", "cmd", with_figures=False)
     assert "physical.csv" in names
     assert "## The physical beam" in (tmp_path / "r" / "REPORT.md").read_text()
+
+
+def test_an_uncertain_beams_realisation_is_the_documented_draw_and_not_the_noises():
+    """The multipliers recomputed here from the documented stream ([seed, "unce"]: the four
+    ASCII bytes 0x756E6365) and formula (lognormal, mean 1: exp(s z - s^2/2), s^2 =
+    log(1 + sigma^2); frequency, then damping, one per mode), against the simulated
+    plant's own modes (its discrete poles mapped back to s), and the sensor noise of the
+    uncertain run the one the seed gives without uncertainty."""
+    from smartbeam_cli.experiment import realisation
+
+    seed = 11
+    e = build(load_scenario(UNCERTAIN))
+    u = e.scenario.plant.uncertainty
+    rng = np.random.default_rng([seed, int.from_bytes(b"unce", "big")])
+
+    def factors(sigma, n=2):
+        s2 = np.log(1 + sigma**2)
+        return np.exp(np.sqrt(s2) * rng.standard_normal(n) - s2 / 2)
+
+    f_scale, z_scale = factors(u.frequency), factors(u.damping)
+
+    def modes(plant):
+        s = np.log(np.linalg.eigvals(plant.Phi).astype(complex)) / plant.tau
+        s = s[s.imag > 0]
+        s = s[np.argsort(np.abs(s))]
+        return np.abs(s), -s.real / np.abs(s)  # natural frequency (rad/s), damping ratio
+
+    w0, z0 = modes(e.loop.plant)
+    w1, z1 = modes(realisation(e, seed).loop.plant)
+    np.testing.assert_allclose(w1 / w0, f_scale, rtol=1e-9)
+    np.testing.assert_allclose(z1 / z0, z_scale, rtol=1e-8)
+    assert np.all(np.abs(f_scale - 1) > 1e-4)  # a real draw, not the nominal beam
+    # The noise stream does not depend on the plant's draw.
+    r = run(e, seed, engine="reference")[0]
+    rows = realisation(e, seed).loop.sensors.rows
+    std = np.sqrt([s.variance for s in e.scenario.sensors])
+    noise = np.random.default_rng(seed).standard_normal((len(r.t) + 1, len(std)))[:-1] * std
+    np.testing.assert_allclose(r.z - r.x @ rows.T, noise, rtol=0, atol=1e-12)
