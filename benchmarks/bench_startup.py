@@ -38,7 +38,16 @@ def _commands(out: Path, before: Path | None) -> list[tuple[str, list[str], dict
         # What any run must import: numpy, YAML, Typer with its pydantic-based coercion, Rich.
         ("the libraries' floor: `import numpy, yaml, typer.main, typer._adapters, rich.table`",
          [py, "-c", "import numpy, yaml, typer.main, typer._adapters, rich.table"], env),
+        # ... and pydantic, which validates every scenario (its import, not our models).
+        ("the floor with pydantic: the same and `import pydantic; pydantic.BaseModel`",
+         [py, "-c", "import numpy, yaml, typer.main, typer._adapters, rich.table, pydantic; "
+                    "pydantic.BaseModel"], env),
         ("`smartbeam --help`", [py, "-m", "smartbeam_cli", "--help"], env),
+        # Everything a run does but the simulating: its start-up.
+        (f"`smartbeam run {SCENARIO.relative_to(ROOT)}` of one sample (`--set "
+         "excitation=...0.01 s`)",
+         [py, "-m", "smartbeam_cli", "run", str(SCENARIO), "--out", str(out / "one"), "--set",
+          "excitation=[{kind: sine, frequency: 5.5, amplitude: 0.4, duration: 0.01}]"], env),
         (f"`smartbeam run {SCENARIO.relative_to(ROOT)}`",
          [py, "-m", "smartbeam_cli", "run", str(SCENARIO), "--out", str(out / "now")], env),
     ]
@@ -48,6 +57,13 @@ def _commands(out: Path, before: Path | None) -> list[tuple[str, list[str], dict
                      [py, "-m", "smartbeam_cli", "run", str(SCENARIO), "--out",
                       str(out / "before")], old))
     return rows
+
+
+def _editable() -> bool:
+    """Whether this interpreter's site-packages hold an editable install's finder."""
+    import site
+
+    return any(any(Path(d).glob("__editable__*smartbeam*")) for d in site.getsitepackages())
 
 
 def main() -> None:
@@ -68,12 +84,20 @@ def main() -> None:
     base = statistics.median(times[commands[0][0]])
     lines = [HEADING, "",
              f"Process start to exit, {args.rounds} rounds, each command in turn "
-             "(benchmarks/bench_startup.py).", "",
+             f"(benchmarks/bench_startup.py; interpreter {sys.executable}, whose "
+             f"environment {'has' if _editable() else 'has no'} editable install of "
+             "smartbeam: its finder costs ~20 ms of every start).", "",
              "| command | median s | min s | median - import numpy, s |",
              "|---|---:|---:|---:|"]
     for label, values in times.items():
         med = statistics.median(values)
         lines.append(f"| {label} | {med:.3f} | {min(values):.3f} | {med - base:+.3f} |")
+    med = {label: statistics.median(v) for label, v in times.items()}
+    labels = [label for label, _, _ in commands]
+    floor, one, full = med[labels[2]], med[labels[4]], med[labels[5]]
+    lines += ["", f"Start-up of a run beyond the libraries' floor with pydantic: "
+              f"{one - floor:+.3f} s (the one-sample run); its 1000 samples' simulation in "
+              f"the plain loop: {full - one:.3f} s (the whole run minus the one-sample run)."]
     section = "\n".join(lines) + "\n"
     print(section)
     write_section(HEADING, section)

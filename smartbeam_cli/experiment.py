@@ -20,7 +20,6 @@ import scipy
 from smartbeam_cli import __version__
 from smartbeam_cli._json import complex_list, finite_or_none
 from smartbeam_cli.actuator import Actuation
-from smartbeam_cli.beam import Beam, FEModel, Patch, assemble, modal_model
 from smartbeam_cli.controllers import LQR, OpenLoop, ReachingLawDSMC, StateFeedback
 from smartbeam_cli.engine import Loop, LoopCase, SimulationResult, simulate
 from smartbeam_cli.errors import DesignError, SimulationError, SmartbeamError
@@ -197,8 +196,11 @@ def draw_columns(experiment: Experiment, seed: int) -> dict[str, float]:
     return out
 
 
-def fe_model(p) -> FEModel:
+def fe_model(p):
     """The finite-element model of a ``model: beam`` plant spec (cached per spec)."""
+    # Imported here: a run of a matrix plant (most runs) does not pay for the beam.
+    from smartbeam_cli.beam import Beam, Patch, assemble
+
     key = p.model_dump_json(include={"beam", "patches", "elements"})
     if key not in _FE_MODELS:
         beam = Beam(**p.beam.model_dump())
@@ -207,7 +209,7 @@ def fe_model(p) -> FEModel:
     return _FE_MODELS[key]
 
 
-_FE_MODELS: dict[str, FEModel] = {}
+_FE_MODELS: dict = {}
 
 
 def continuous_model(p, prefix: str = "plant", scale=None):
@@ -218,6 +220,8 @@ def continuous_model(p, prefix: str = "plant", scale=None):
     """
     if p.model != "beam":
         return (paper_beam() if p.A is None else ContinuousPlant(p.A, p.B, p.E, p.C)), None
+    from smartbeam_cli.beam import modal_model
+
     try:
         modal = modal_model(fe_model(p), p.modes, p.damping, scale)
         names = list(modal.rows)
@@ -598,7 +602,7 @@ def model_report(spec) -> dict:
     DesignError
         More modes than the mesh's degrees of freedom, a bad patch.
     """
-    from smartbeam_cli.beam import PAPER_FREQUENCIES_HZ, damping_ratios
+    from smartbeam_cli.beam import PAPER_FREQUENCIES_HZ, damping_ratios, modal_model
     from smartbeam_cli.scenario import PAPER_PATCHES, BeamSpec
 
     out: dict = {"model": spec.model}

@@ -74,7 +74,7 @@ MAX_DIMENSION = 64
 
 
 class _Spec(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, defer_build=True)
 
 
 class BeamSpec(_Spec):
