@@ -42,7 +42,7 @@ SEGMENT_KINDS = ("sine", "constant", "step", "zero", "impulse", "chirp", "random
 #: need ~10 GB, which the memory check (SMARTBEAM_MAX_MEMORY_GB, default 4) refuses
 #: first; batches keep only metrics and may use the whole length.
 MAX_SAMPLES = 10_000_000
-#: Fraction of the Nyquist rate above which a frequency gets a warning.
+#: Fraction of the Nyquist frequency above which a frequency gets a warning.
 NEAR_NYQUIST = 0.8
 #: Largest drive file read, bytes.
 MAX_FILE_BYTES = 200 * 2**20
@@ -71,14 +71,14 @@ def _nyquist_check(i: int, key: str, frequency: float, tau: float, what: str) ->
     return {"name": f"excitation {i} {key} below {NEAR_NYQUIST:.0%} of Nyquist",
             "passed": passed, "value": float(ratio), "soft": True,
             "key": f"excitation.{i}.{key}",
-            "message": f"{frequency:g} Hz is {ratio:.0%} of the Nyquist rate {0.5 / tau:g} Hz "
+            "message": f"{frequency:g} Hz is {ratio:.0%} of the Nyquist frequency {0.5 / tau:g} Hz "
                        f"({2 / ratio if ratio else np.inf:.3g} samples a period)"
                        + ("" if passed else f"; {what}")}
 
 
 def _below_nyquist(i: int, key: str, frequency: float, tau: float) -> None:
     if frequency >= 0.5 / tau:
-        raise DesignError(f"frequency {frequency:g} Hz is at or above the Nyquist rate "
+        raise DesignError(f"frequency {frequency:g} Hz is at or above the Nyquist frequency "
                           f"{0.5 / tau:g} Hz", key=f"excitation.{i}.{key}")
 
 
@@ -245,10 +245,10 @@ class RandomNoise:
             raise DesignError(f"band [{lo:g}, {hi:g}] Hz must have 0 <= f_lo < f_hi",
                               key=f"excitation.{i}.band")
         if lo >= 0.5 / tau:
-            raise DesignError(f"band starts at {lo:g} Hz, at or above the Nyquist rate "
+            raise DesignError(f"band starts at {lo:g} Hz, at or above the Nyquist frequency "
                               f"{0.5 / tau:g} Hz", key=f"excitation.{i}.band")
         if hi >= 0.5 / tau:
-            raise DesignError(f"band ends at {hi:g} Hz, at or above the Nyquist rate "
+            raise DesignError(f"band ends at {hi:g} Hz, at or above the Nyquist frequency "
                               f"{0.5 / tau:g} Hz", key=f"excitation.{i}.band")
         f = np.fft.rfftfreq(n, tau)
         if not np.any((f >= lo) & (f <= hi) & (f > 0)):
@@ -351,7 +351,7 @@ class FileSignal:
         """Duration soft check (when given), and aliasing of a finer-sampled file.
 
         A file sampled faster than the loop is only interpolated, not filtered: its
-        content above the loop's Nyquist rate folds down. The check measures the share
+        content above the loop's Nyquist frequency folds down. The check measures the share
         of the file's power (numpy.fft.rfft of its samples, taken as uniform) above it.
         """
         out = [] if self.duration is None else [_duration_check(i, self.duration, tau)]
@@ -362,12 +362,13 @@ class FileSignal:
             f = np.fft.rfftfreq(len(d), step)
             share = float(power[f > 0.5 / tau].sum() / power.sum()) if power.sum() else 0.0
             out.append({
-                "name": f"excitation {i} file has no content above the Nyquist rate",
+                "name": f"excitation {i} file has no content above the Nyquist frequency",
                 "passed": share <= 0.01, "value": share, "soft": True,
                 "key": f"excitation.{i}.path",
-                "message": f"{100 * share:.0f} % of the file's power lies above the Nyquist rate "
-                           f"{0.5 / tau:g} Hz of the loop (file sampled every {step:g} s): it "
-                           "folds down to lower frequencies; low-pass filter the file first"})
+                "message": f"{100 * share:.0f} % of the file's power lies above the Nyquist "
+                           f"frequency {0.5 / tau:g} Hz of the loop (file sampled every "
+                           f"{step:g} s): it folds down to lower frequencies; low-pass "
+                           "filter the file first"})
         return out
 
 

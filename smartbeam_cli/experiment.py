@@ -759,7 +759,9 @@ def metrics_document(experiment: Experiment, metrics: dict, seed: int,
         "controller": sc.controller.kind,
         "seed": seed,
         "smartbeam_version": __version__,
-        "metrics": {k: finite_or_none(v) for k, v in metrics.items()},
+        # A count is an integer in every output (as in --json).
+        "metrics": {k: int(v) if k == "n_samples" and np.isfinite(v) else finite_or_none(v)
+                    for k, v in metrics.items()},
         "definitions": {k: dict(zip(("unit", "definition"), definition(k), strict=True))
                         for k in metrics},
         "provenance": {

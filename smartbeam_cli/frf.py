@@ -235,7 +235,7 @@ def stepped_sine(case: LoopCase, frequency, amplitude: float, seed: int = 0,
         The loop (its own drive and initial state are replaced: zero initial state,
         ``amplitude sin(2 pi f k tau)``).
     frequency : array_like
-        Hz, each below the Nyquist rate.
+        Hz, each below the Nyquist frequency.
     amplitude : float
         Drive amplitude, V (matters only for a loop that is not linear).
     seed : int
@@ -436,7 +436,7 @@ def measure(case: LoopCase, method: str = "stepped-sine", fmin: float = 1.0,
         evenly spaced in log from fmin to fmax; chirp and random give the Welch grid
         in [fmin, fmax] (``points`` is not used).
     fmin, fmax : float
-        Hz; fmax defaults to 90 % of the Nyquist rate.
+        Hz; fmax defaults to 90 % of the Nyquist frequency.
     noise : bool
         Keep the sensor noise (seeded by ``seed``); noise-free by default.
 

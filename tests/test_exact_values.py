@@ -337,12 +337,12 @@ def test_excitation_soft_checks():
     assert by["excitation.1.duration"]["value"] == pytest.approx(100.0)
     # A passing check states the fact, no failure's words ("rounded", "poorly resolved").
     assert by["excitation.1.duration"]["message"] == "1 s is 100 samples at tau = 0.01 s"
-    assert by["excitation.1.frequency"]["message"] == ("30.4 Hz is 61% of the Nyquist rate "
+    assert by["excitation.1.frequency"]["message"] == ("30.4 Hz is 61% of the Nyquist frequency "
                                                        "50 Hz (3.29 samples a period)")
-    # 41 Hz is 0.82 of the 50 Hz Nyquist rate (> 0.8): a warning; 30.4 Hz, 0.608, none.
+    # 41 Hz is 0.82 of the 50 Hz Nyquist frequency (> 0.8): a warning; 30.4 Hz, 0.608, none.
     ny = by["excitation.0.frequency"]
     assert ny["passed"] is False and ny["value"] == pytest.approx(0.82) and ny["soft"] is True
-    assert "Nyquist rate 50 Hz" in ny["message"] and "2.44 samples a period" in ny["message"]
+    assert "Nyquist frequency 50 Hz" in ny["message"] and "2.44 samples a period" in ny["message"]
     assert by["excitation.1.frequency"]["passed"] is True
     assert by["excitation.1.frequency"]["value"] == pytest.approx(0.608)
     assert "excitation.2.duration" not in by  # an impulse has no duration to round
@@ -858,15 +858,15 @@ def test_excitation_errors_name_their_keys_and_say_why():
     cases = [
         ((ok, Segment("sine", 0.004, 0.4, 5.0)), "excitation.1.duration", "0.004 s"),
         ((ok, Segment("sine", 1.0, 0.4, 50.0)), "excitation.1.frequency",
-         "Nyquist rate 50 Hz"),
+         "Nyquist frequency 50 Hz"),
         ((ok, Chirp(0.004, 1.0, 5.0, 0.4)), "excitation.1.duration", "shorter than one"),
-        ((ok, Chirp(1.0, 1.0, 50.0, 0.4)), "excitation.1.f1", "Nyquist rate 50 Hz"),
+        ((ok, Chirp(1.0, 1.0, 50.0, 0.4)), "excitation.1.f1", "Nyquist frequency 50 Hz"),
         ((RandomNoise(0.01, 0.1, (1.0, 5.0), 1),), "excitation.0.duration", "two samples"),
         ((RandomNoise(1.0, 0.1, (5.0, 5.0), 1),), "excitation.0.band", "0 <= f_lo < f_hi"),
         ((RandomNoise(1.0, 0.1, (50.0, 60.0), 1),), "excitation.0.band",
-         "starts at 50 Hz, at or above the Nyquist rate 50 Hz"),
+         "starts at 50 Hz, at or above the Nyquist frequency 50 Hz"),
         ((RandomNoise(1.0, 0.1, (1.0, 50.0), 1),), "excitation.0.band",
-         "ends at 50 Hz, at or above the Nyquist rate 50 Hz"),
+         "ends at 50 Hz, at or above the Nyquist frequency 50 Hz"),
         # 2 s: bins every 0.5 Hz; [1.2, 1.4] holds none.
         ((RandomNoise(2.0, 0.1, (1.2, 1.4), 1),), "excitation.0.band",
          "no frequency of a 2 s segment (resolution 0.5 Hz)"),
@@ -940,7 +940,7 @@ def test_excitation_soft_checks_at_their_boundaries(tmp_path):
     (check,) = FileSignal(fast, "v", "t").checks(TAU, 1)
     assert check["key"] == "excitation.1.path" and check["soft"] is True
     assert check["value"] == pytest.approx(0.8, abs=1e-12) and check["passed"] is False
-    assert "80 % of the file's power lies above the Nyquist rate 50 Hz of the loop (file " \
+    assert "80 % of the file's power lies above the Nyquist frequency 50 Hz of the loop (file " \
         "sampled every 0.005 s)" in check["message"]
     assert FileSignal(fast, "v", "t").checks(0.005, 1) == []  # not faster than tau
     seven = tmp_path / "s.csv"
