@@ -220,6 +220,8 @@ def test_the_sine_bound_is_the_steady_state_amplitude_of_the_open_loop():
     steady = np.max(np.abs(x))
     assert steady > 1
     np.testing.assert_allclose(sine_divergence_bound(loop, a, f, N), 1e6 * steady, rtol=1e-5)
+    # Below one state unit the floor holds: 1e6.
+    assert sine_divergence_bound(loop, a * 1e-3, f, N) == 1e6
 
 
 @pytest.mark.parametrize("engine", ["reference", "compiled"])
@@ -268,6 +270,8 @@ def test_an_unstable_plant_without_control_has_no_baseline_and_its_own_output(en
         y[k] = (C @ x)[0]
         x = Phi @ x + E_tau[:, 0] * d[k]
     np.testing.assert_allclose(r.result.y, y, rtol=0, atol=1e-10 * np.max(np.abs(y)))
+    # The open loop's output is still recorded (it is this run's own: no controller).
+    np.testing.assert_allclose(r.result.y_open_loop, y, rtol=0, atol=1e-10 * np.max(np.abs(y)))
     assert m["output_ise"] == pytest.approx(np.sum(y**2), rel=1e-9)
     assert m["max_abs_output"] == pytest.approx(np.max(np.abs(y)), rel=1e-9)
     assert np.max(np.abs(np.linalg.eigvals(Phi))) == pytest.approx(np.exp(0.05 * 0.01))

@@ -143,3 +143,45 @@ def test_largest_amplification_of_a_stepped_sine_against_scipy_with_its_sign():
     assert got["frequency_hz"] == pytest.approx(true.x, abs=0.05)
     assert got["found"].startswith("refined") and got["coherent_fraction"] == 1.0
     assert np.sign(got["db"]) == np.sign(-true.fun)
+
+
+# --- what the mutation run of frf.py found untested ----------------------------------------
+
+def test_noise_free_measurement_ignores_the_sensors_noise_and_noisy_one_does_not():
+    c = case(build(load_scenario(MAIN, LINEAR)))  # the shipped sensor noise
+    free = frf.measure(c, points=6)
+    same = frf.measure(frf.without_noise(c), points=6)
+    np.testing.assert_array_equal(free.closed_loop.response, same.closed_loop.response)
+    noisy = frf.measure(c, points=6, noise=True)
+    f = np.geomspace(1.0, 45.0, 6)
+    pick = [np.flatnonzero(np.isclose(x.closed_loop.frequency, f[:, None]).any(axis=0))
+            for x in (noisy, free)]
+    assert not np.allclose(noisy.closed_loop.response[pick[0]],
+                           free.closed_loop.response[pick[1]], rtol=1e-6)
+    assert not free.noise and noisy.noise
+
+
+def test_the_band_and_the_frequencies_are_checked_at_their_edges():
+    from smartbeam_cli.errors import DesignError
+
+    c = frf.without_noise(case(build(load_scenario(MAIN, LINEAR))))
+    for fmin, fmax in ((5.0, 5.0), (1.0, 50.0), (0.0, 10.0)):  # equal; Nyquist; zero
+        with pytest.raises(DesignError, match="need 0 < fmin < fmax < 50") as err:
+            frf.measure(c, fmin=fmin, fmax=fmax, points=3)
+        assert err.value.key == "--fmin/--fmax"
+    with pytest.raises(DesignError) as err:
+        frf.measure(c, method="sweep")
+    assert err.value.key == "--method"
+    for f in ([0.0, 1.0], [1.0, 50.0]):  # 0 Hz and the Nyquist frequency itself
+        with pytest.raises(DesignError, match=r"must lie in \(0, 50\) Hz"):
+            frf.stepped_sine(c, f, 0.4)
+    assert frf.stepped_sine(c, [1e-3 + 1.0, 49.9], 0.4).response.shape == (2,)
+
+
+def test_a_drive_of_zero_measures_at_one_volt():
+    c = frf.without_noise(case(build(load_scenario(MAIN, [*LINEAR, "excitation=[{kind: sine, "
+                                                          "frequency: 5.5, amplitude: 0.0, "
+                                                          "duration: 1.0}]"]))))
+    assert frf.measure(c, points=3).amplitude == 1.0
+    assert frf.measure(frf.without_noise(case(build(load_scenario(MAIN, LINEAR)))),
+                       points=3).amplitude == 0.4
