@@ -68,6 +68,25 @@ ResultName = Annotated[StrictStr, Field(min_length=1, max_length=100,
                                               "not starting with . or -, at most 100 "
                                               "characters")]
 Matrix = Annotated[list[Vector], Field(max_length=64)]
+
+
+def _one_column_or_row(value):
+    # A column written as a matrix ([[b1], [b2], ...], as MATLAB or numpy would give it) or
+    # a one-row matrix ([[c1, c2, ...]]) is the same vector; any other matrix is refused
+    # with the shapes that are meant, instead of "Input should be a valid number".
+    if isinstance(value, list) and value and all(isinstance(v, list) for v in value):
+        if all(len(v) == 1 for v in value):
+            return [v[0] for v in value]
+        if len(value) == 1:
+            return value[0]
+        raise ValueError(f"must be one column or row of n numbers ([b1, b2, ...], "
+                         f"[[b1], [b2], ...] or [[b1, b2, ...]]), got a {len(value)} x "
+                         f"{len(value[0])} matrix")
+    return value
+
+
+#: An input column or output row: a flat list, or the same as a one-column or one-row matrix.
+Column = Annotated[Vector, BeforeValidator(_one_column_or_row)]
 #: Most sensors and states a scenario may have: the compiled engine unrolls its loops
 #: over them (it compiled up to ~250 sensors; 64 keeps the compile time short).
 MAX_DIMENSION = 64
@@ -135,9 +154,12 @@ class PlantSpec(_Spec):
     model: Literal["matrices", "beam"] = Field(
         "matrices", description="matrices: A, B, E, C (or the paper's); beam: finite elements")
     A: Matrix | None = Field(None, description="continuous system matrix, n x n, 1/s")
-    B: Vector | None = Field(None, description="control-input column, n entries")
-    E: Vector | None = Field(None, description="disturbance-input column, n entries")
-    C: Vector | None = Field(None, description="controlled-output row, n entries")
+    B: Column | None = Field(None, description="control-input column, n entries (a flat "
+                                               "list or an n x 1 matrix)")
+    E: Column | None = Field(None, description="disturbance-input column, n entries (a flat "
+                                               "list or an n x 1 matrix)")
+    C: Column | None = Field(None, description="controlled-output row, n entries (a flat "
+                                               "list or a 1 x n matrix)")
     beam: BeamSpec = Field(BeamSpec(), description="model: beam: the host beam")
     patches: Annotated[list[PatchSpec], Field(max_length=64)] = Field(
         default_factory=lambda: list(PAPER_PATCHES),

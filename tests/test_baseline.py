@@ -281,3 +281,18 @@ def test_an_unstable_plant_without_control_has_no_baseline_and_its_own_output(en
         assert np.isnan(m[name]), name
     assert verdict(m["attenuation_db"], np.exp(0.05 * 0.01)).startswith(
         "the open loop is unstable")
+
+
+def test_a_column_or_row_matrix_is_the_same_input_or_output_vector():
+    import copy
+
+    import smartbeam as sb
+
+    flat = sb.load(UNSTABLE).scenario.plant
+    m = copy.deepcopy(UNSTABLE)
+    m["plant"].update(B=[[1.0], [1.0]], E=[[1.0], [0.5]], C=[[1.0, 1.0]])  # as numpy gives
+    assert sb.load(m).scenario.plant == flat
+    m["plant"]["B"] = [[1.0, 0.0], [1.0, 0.0]]
+    with pytest.raises(sb.ScenarioError, match=r"plant.B: must be one column or row of n "
+                                               r"numbers .* got a 2 x 2 matrix"):
+        sb.load(m)
