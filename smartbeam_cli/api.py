@@ -113,8 +113,10 @@ def load(scenario: ScenarioLike, overrides: Sequence[str] = ()) -> Experiment:
         A string is a path when it names a file, else YAML text.
     overrides : mapping or sequence of str
         Scenario fields to change before validation: ``{"observer.lam": 10}`` (nested
-        mappings set fields one by one: ``{"observer": {"lam": 10, "W": 4}}``) or
-        ``KEY.PATH=VALUE`` strings as ``--set`` takes them (``["observer.lam=10"]``).
+        mappings set fields one by one: ``{"observer": {"lam": 10, "W": 4}}``, the
+        block's other keys kept) or ``KEY.PATH=VALUE`` strings as ``--set`` takes them
+        (``["observer.lam=10"]``). To replace a whole block, give it as a string:
+        ``["observer={kind: kalman}"]``.
 
     Raises
     ------
