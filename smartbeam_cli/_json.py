@@ -16,6 +16,11 @@ def complex_list(values) -> list:
     return out
 
 
+def from_complex_list(values) -> np.ndarray:
+    """The inverse of :func:`complex_list`: a complex array."""
+    return np.array([complex(*v) if isinstance(v, list) else complex(v) for v in values])
+
+
 def finite_or_none(value: float) -> float | None:
     """``None`` (JSON null) for NaN and infinities: JSON has no NaN."""
     return value if math.isfinite(value) else None

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from smartbeam_cli._json import from_complex_list
 from smartbeam_cli.engine import SimulationResult
 from smartbeam_cli.errors import ScenarioError
 from smartbeam_cli.experiment import Experiment, build, describe, resolve_engine, warnings
@@ -173,7 +174,7 @@ def _native(value, key: str = ""):
     if not isinstance(value, list) or not value:
         return value
     if key.endswith(("eigenvalues", "zeros")):
-        return np.array([complex(*v) if isinstance(v, list) else complex(v) for v in value])
+        return from_complex_list(value)
     try:
         array = np.array(value, dtype=float)
     except (TypeError, ValueError):  # a list of checks (mappings) or of strings

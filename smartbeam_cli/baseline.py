@@ -142,6 +142,8 @@ def baseline(case) -> Baseline:
 #: overflows: a diverging loop grows geometrically, so it crosses such a bound within a
 #: few tens of samples of crossing any other.
 DIVERGENCE_FACTOR = 1e6
+#: What a run's error says after "exceeds the bound B" (both engines).
+DIVERGED = "the run diverged (plant.state_bound; by default 1e6 x the open loop's largest state)"
 
 
 def divergence_bound(case) -> float:
@@ -158,21 +160,21 @@ def divergence_bound(case) -> float:
     loop = case.loop
     d = np.asarray(case.disturbance, dtype=float)
     x0 = np.asarray(case.x0, dtype=float)
-    scale = max(1.0, float(np.max(np.abs(x0), initial=0.0)),
-                float(np.max(np.abs(np.asarray(case.x_hat0, dtype=float)), initial=0.0)))
-    models = [loop.plant] if loop.model is loop.plant else [loop.plant, loop.model]
-    for p in models:
-        if p is loop.plant:
-            base = baseline(case)
-            stable, peak = base.stable, base.peak_state
-        else:
-            stable = open_loop_stable(p.Phi)
-            peak = (open_loop_response(p.Phi, p.E_d, p.C, d, np.zeros(p.n))[1] if stable
-                    else np.nan)
-        if not stable:
-            peak = float(np.max(np.abs(p.E_d))) * float(np.sum(np.abs(d)))
-        scale = max(scale, peak)
-    return DIVERGENCE_FACTOR * scale  # inf where a response overflowed: no bound
+    drive = float(np.sum(np.abs(d)))
+    base = baseline(case)
+    scales = [1.0, float(np.max(np.abs(x0), initial=0.0)),
+              float(np.max(np.abs(np.asarray(case.x_hat0, dtype=float)), initial=0.0)),
+              base.peak_state if base.stable else _marginal(loop.plant, drive)]
+    if loop.model is not loop.plant:
+        m = loop.model
+        scales.append(open_loop_response(m.Phi, m.E_d, m.C, d, np.zeros(m.n))[1]
+                      if open_loop_stable(m.Phi) else _marginal(m, drive))
+    return DIVERGENCE_FACTOR * max(scales)  # inf where a response overflowed: no bound
+
+
+def _marginal(p, drive: float) -> float:
+    """What a marginally stable open loop of ``p`` could reach under ``sum |d|`` = drive."""
+    return float(np.max(np.abs(p.E_d))) * drive
 
 
 def sine_divergence_bound(loop, amplitude: float, frequency: float, n_samples: int) -> float:
@@ -184,17 +186,15 @@ def sine_divergence_bound(loop, amplitude: float, frequency: float, n_samples: i
     simulating, since a stepped-sine frequency response runs one such run a
     frequency. An unstable open loop: ``max|E_d| * amplitude * n_samples``.
     """
-    scale = 1.0
-    models = [loop.plant] if loop.model is loop.plant else [loop.plant, loop.model]
-    for p in models:
+    scales = [1.0]
+    for p in [loop.plant] if loop.model is loop.plant else [loop.plant, loop.model]:
         if open_loop_stable(p.Phi):
             z = np.exp(2j * np.pi * frequency * p.tau)
             gain = np.linalg.solve(z * np.eye(p.n) - p.Phi, p.E_d[:, 0])
-            peak = abs(amplitude) * float(np.max(np.abs(gain)))
+            scales.append(abs(amplitude) * float(np.max(np.abs(gain))))
         else:
-            peak = float(np.max(np.abs(p.E_d))) * abs(amplitude) * n_samples
-        scale = max(scale, peak)
-    return DIVERGENCE_FACTOR * scale
+            scales.append(_marginal(p, abs(amplitude) * n_samples))
+    return DIVERGENCE_FACTOR * max(scales)
 
 
 def open_loop_stable(Phi) -> bool:

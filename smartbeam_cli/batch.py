@@ -29,7 +29,7 @@ import numpy as np
 
 from smartbeam_cli import _kernel as K
 from smartbeam_cli import _noise
-from smartbeam_cli.baseline import attenuation, baseline, open_loop_stable
+from smartbeam_cli.baseline import DIVERGED, attenuation, baseline, open_loop_stable
 from smartbeam_cli.engine import LoopCase, SimulationResult
 from smartbeam_cli.errors import DesignError, SimulationError
 from smartbeam_cli.faults import fault_table
@@ -377,8 +377,7 @@ _NO_RECORD = (False, np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0)), *(np.
 
 def _message(k: int, block: int, reason: int, tau: float, bound: float) -> str:
     what = ("became non-finite" if reason == K.NONFINITE
-            else f"exceeds the bound {bound:g}: the run diverged (plant.state_bound; by "
-            "default 1e6 x the open loop's largest state)")
+            else f"exceeds the bound {bound:g}: {DIVERGED}")
     return f"sample {k} (t = {k * tau:.6g} s): {_BLOCKS[block]} {what}"
 
 

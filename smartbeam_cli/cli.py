@@ -283,13 +283,11 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
     if json_:
         from smartbeam_cli.experiment import warnings
 
-        metrics = {k: int(v) if k == "n_samples" and v is not None else v
-                   for k, v in doc["metrics"].items()}
         print(json.dumps({"scenario": doc["scenario"], "seed": doc["seed"],
                           "overrides": list(set_ or []),
                           "engine": doc["provenance"]["engine"],
                           "warnings": warnings(experiment, doc["metrics"]),
-                          "metrics": metrics}, indent=2))
+                          "metrics": doc["metrics"]}, indent=2))
         return
     _warn_soft_checks(experiment, scenario or from_, doc["metrics"])
     table = Table(title=f"{doc['scenario']}: {doc['observer']} observer on "

@@ -10,7 +10,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from smartbeam_cli.actuator import Actuation
-from smartbeam_cli.baseline import divergence_bound, open_loop_output, open_loop_stable
+from smartbeam_cli.baseline import (
+    DIVERGED,
+    divergence_bound,
+    open_loop_output,
+    open_loop_stable,
+)
 from smartbeam_cli.controllers.base import Controller
 from smartbeam_cli.errors import SimulationError
 from smartbeam_cli.faults import fault_table
@@ -342,5 +347,4 @@ def _check(k: int, tau: float, bound: float, x_hat, u, x) -> None:
                                   "non-finite")
         if name != "u" and np.max(np.abs(value)) > bound:
             raise SimulationError(f"sample {k} (t = {k * tau:.6g} s): {_BLOCKS[name]} exceeds "
-                                  f"the bound {bound:g}: the run diverged (plant.state_bound; "
-                                  "by default 1e6 x the open loop's largest state)")
+                                  f"the bound {bound:g}: {DIVERGED}")

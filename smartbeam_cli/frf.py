@@ -339,6 +339,12 @@ def refine_peak(response, f_lo: float, f_hi: float, points: int = 21,
     return float(found.x)
 
 
+#: How the largest amplification was found (frf.json's ``found``).
+ON_THE_GRID = "the largest over the measured frequencies"
+REFINED = ("refined between the measured frequencies by a bounded search (scipy's "
+           "minimize_scalar)")
+
+
 def _refined_amplification(opened, closed, ol: FRF, cl: FRF, worst: int, amplitude: float,
                            seed: int) -> tuple[FRF, FRF, dict]:
     """The largest closed/open-loop gain near grid point ``worst``, refined.
@@ -364,9 +370,7 @@ def _refined_amplification(opened, closed, ol: FRF, cl: FRF, worst: int, amplitu
     k = int(np.argmax(gain))
     # With sensor noise the search may settle below a grid point's value: the largest
     # measured value is reported either way, and says how it was found.
-    found = ("refined between the measured frequencies by a bounded search (scipy's "
-             "minimize_scalar)" if cl.frequency[k] == f else
-             "the largest over the measured frequencies")
+    found = REFINED if cl.frequency[k] == f else ON_THE_GRID
     return ol, cl, {"frequency_hz": float(cl.frequency[k]), "db": float(gain[k]),
                     "found": found}
 
@@ -501,7 +505,7 @@ def measure(case: LoopCase, method: str = "stepped-sine", fmin: float = 1.0,
     if np.any(usable):
         worst = int(np.flatnonzero(usable)[np.argmax(gain[usable])])
         amplification = {"frequency_hz": float(cl.frequency[worst]), "db": float(gain[worst]),
-                         "found": "the largest over the measured frequencies"}
+                         "found": ON_THE_GRID}
         # With sensor noise each frequency's value is a draw: a search would pick the
         # largest of more draws, not a better estimate.
         if method == "stepped-sine" and not noise:

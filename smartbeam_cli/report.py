@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from smartbeam_cli import __version__
+from smartbeam_cli._json import from_complex_list
 from smartbeam_cli.paper import paper_values
 from smartbeam_cli.reproduce import (
     BEYOND_ATTENUATION,
@@ -547,8 +548,8 @@ def _gaps(summary: pd.DataFrame, key: str, runs: list[tuple[float, float]]) -> s
 
 def _slowest(eigenvalues) -> complex:
     """The eigenvalue of largest modulus, from the design report's JSON form."""
-    values = [complex(*v) if isinstance(v, list) else complex(v) for v in eigenvalues]
-    return max(values, key=abs)
+    values = from_complex_list(eigenvalues)
+    return complex(values[np.argmax(np.abs(values))])
 
 
 def _drift(study: Study) -> str:
