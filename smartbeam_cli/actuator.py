@@ -17,7 +17,10 @@ commanded and what its amplifier does with it. A sample is *at a limit* when
 
 :class:`Actuation` holds the parameters and the plain step; :func:`actuation_lanes` is
 the same step over the compiled loop's lanes (numba source, compiled by
-:mod:`smartbeam_cli._kernel`). This module may import numpy and math only.
+:mod:`smartbeam_cli._kernel`); :meth:`Actuation.c_limits` the limits in C for ``smartbeam
+export``, which applies them to the command before the delay
+(:mod:`smartbeam_cli.digital`: the same u(k)). This module may import numpy, math and
+:mod:`smartbeam_cli._c` only.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from smartbeam_cli._c import literal
 
 
 @dataclass
@@ -66,6 +71,22 @@ class Actuation:
         """Before a run: no command queued, u(-1) = 0."""
         self._queue = [0.0] * self.delay
         self._last = 0.0
+
+    def c_limits(self, precision: str = "double") -> str:
+        """The limits in C: ``cmd`` from ``s->u_command`` and the last limited ``s->v_last``.
+
+        Only the limits that act are written (no code for a feature not used).
+        """
+        code = "    cmd = s->u_command;\n"
+        if math.isfinite(self.slew_rate):
+            du = literal(self.step_bound, precision)
+            code += ("    /* Rate limit (smartbeam_cli.actuator). */\n"
+                     f"    cmd = SB_MIN(SB_MAX(cmd, s->v_last - {du}), s->v_last + {du});\n")
+        if math.isfinite(self.u_max):
+            um = literal(self.u_max, precision)
+            code += ("    /* Saturation (smartbeam_cli.actuator). */\n"
+                     f"    cmd = SB_MIN(SB_MAX(cmd, -{um}), {um});\n")
+        return code + "    s->v_last = cmd;\n"
 
     def apply(self, u_cmd: float) -> tuple[float, bool]:
         """The applied ``u(k)`` for the command of sample k, and whether it is at a limit."""

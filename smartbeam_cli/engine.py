@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -17,6 +18,7 @@ from smartbeam_cli.baseline import (
     open_loop_stable,
 )
 from smartbeam_cli.controllers.base import Controller
+from smartbeam_cli.digital import DigitalController
 from smartbeam_cli.errors import SimulationError
 from smartbeam_cli.faults import fault_table
 from smartbeam_cli.fusion import Gating, MinimumVarianceFusion, ObserverInput
@@ -209,7 +211,7 @@ class SimulationResult:
 def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
              x0: np.ndarray | None = None, x_hat0: np.ndarray | None = None,
              state_bound: float | None = None,
-             segment_ends: tuple[int, ...] = ()) -> SimulationResult:
+             segment_ends: tuple[int, ...] = (), controller=None) -> SimulationResult:
     """Simulate ``len(disturbance)`` samples of the loop.
 
     Per sample ``k``: measure, fuse, correct the estimate (current-form
@@ -233,6 +235,10 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
         (:func:`smartbeam_cli.baseline.divergence_bound`), as for a :class:`LoopCase`.
     segment_ends : tuple of int, optional
         Exclusive end sample of each excitation segment (default: one segment).
+    controller : callable, optional
+        Builds the loop's digital part from ``(loop, x_hat0)``: by default
+        :class:`~smartbeam_cli.digital.DigitalController`; the exported C code's
+        (:func:`smartbeam_cli.export.compiled`) has the same interface.
 
     Raises
     ------
@@ -261,57 +267,40 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
     s = np.full(N, np.nan)
     innovation = np.zeros(N)
     d_hat = np.full(N, np.nan)
-    state = obs.initial_state(np.zeros(loop.model.n) if x_hat0 is None else x_hat0)
-    row = loop.observer_input.row
-    d_estimate = 0.0  # feed-forward estimate of d(k) before any is known
-    source, gate, act = loop.observer_input, loop.gating, loop.actuation
-    act.reset()
+    digital = (DigitalController if controller is None else controller)(
+        loop, np.zeros(loop.model.n) if x_hat0 is None else x_hat0)
+    gate, act = loop.gating, loop.actuation
+    queue = deque([0.0] * act.delay)  # the computation delay: v(k - delay) .. v(k-1)
     held = np.zeros(m)  # each sensor's last reading, for a stuck fault
     rejected = np.zeros(m)
-    at_limit = 0
 
     def read(k):
-        """Sample k's readings (NaN where none exists) and which the observer uses."""
-        nonlocal held, rejected
+        """Sample k's readings as they reach the controller (NaN where none exists)."""
+        nonlocal held
         reading = loop.sensors.measure(x[k], noise[k], faults.noise_scale[k], faults.offset[k])
         reading = np.where(faults.stuck[k], held, reading)
         present = faults.present[k]
         held = np.where(present, reading, held)
-        use = present
-        if gate is not None:
-            accepted = gate.accept(reading - loop.model_rows @ obs.prior(state))
-            if k < N:  # the extra measurement after the last sample is not counted
-                rejected = rejected + (present & ~accepted)
-            use = present & accepted
-        return np.where(present, reading, np.nan), use
+        return np.where(present, reading, np.nan)
 
     for k in range(N):
-        z[k], use = read(k)
-        y_meas[k] = source.combine_used(z[k], use)
-        # A missing channel corrects nothing: every sensor of a vector measurement has its
-        # own, the one measurement of a fused or single input exists if any of its own do.
-        mu = source.measurement(np.where(use, z[k], 0.0)) if source.vector else y_meas[k]
-        mask = use if source.vector else math.isfinite(y_meas[k])
-        innovation[k] = obs.prior(state) @ row - y_meas[k]
-        state, x_hat[k] = obs.correct(state, mu, mask)
-        if obs.has_disturbance_estimate:
-            if k > 0:
-                d_hat[k - 1] = obs.disturbance_estimate(state)
-            d_estimate = obs.disturbance_feedforward(state, k)
-        d_ff = d[k] if ctrl.feedforward == "measured" else d_estimate
-        u_cmd[k], s[k] = ctrl.control(x_hat[k], d_ff)
-        u[k], limited = act.apply(u_cmd[k])
-        at_limit += limited
-        state = obs.predict(state, x_hat[k], mu, u[k], mask)
+        z[k] = read(k)
+        v = digital.step(z[k], d[k])
+        if gate is not None:
+            rejected += faults.present[k] & ~digital.accepted
+        x_hat[k], u_cmd[k], s[k] = digital.x_hat, digital.u_command, digital.s
+        y_meas[k], innovation[k] = digital.y_meas, digital.innovation
+        if k > 0:
+            d_hat[k - 1] = digital.d_hat
+        queue.append(v)
+        u[k] = queue.popleft()
         x[k + 1] = plant.step(x[k], u[k], d[k])
         _check(k, plant.tau, state_bound, x_hat=x_hat[k], u=u_cmd[k], x=x[k + 1])
 
     if obs.has_disturbance_estimate:
-        z_last, use = read(N)
-        y_last = source.combine_used(z_last, use)
-        mu = source.measurement(np.where(use, z_last, 0.0)) if source.vector else y_last
-        state, _ = obs.correct(state, mu, use if source.vector else math.isfinite(y_last))
-        d_hat[N - 1] = obs.disturbance_estimate(state)
+        d_hat[N - 1] = digital.finish(read(N))
+    # At a limit: the applied u(k) differs from the command of sample k - delay.
+    at_limit = int(np.count_nonzero(u != np.concatenate((np.zeros(act.delay), u_cmd))[:N]))
 
     return SimulationResult(
         t=np.arange(N) * plant.tau, d=d, x=x[:N], x_hat=x_hat, y=x[:N] @ plant.C[0],

@@ -12,6 +12,10 @@ which is Eq. 14's variance. For two sensors it is
 :math:`\bar z = z^i + R^i (R^i + R^j)^{-1} (z^j - z^i)`; the paper's printed
 Eq. 13 starts from :math:`z^j` instead, which would weight the sensors by more
 than one in total and not give Eq. 14 (see ``docs/paper-notes.md``).
+
+:func:`c_fusion` and :meth:`Gating.c_test` are the same steps in C for ``smartbeam
+export`` (:mod:`smartbeam_cli.export` composes them). This module may import numpy, the
+sensors and :mod:`smartbeam_cli._c`.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from smartbeam_cli._c import array, dot, literal
 from smartbeam_cli.errors import DesignError
 from smartbeam_cli.sensors import SensorArray
 
@@ -155,3 +160,47 @@ class Gating:
     def accept(self, innovation: np.ndarray) -> np.ndarray:
         """Which sensors pass the test, for their innovations ``z_i - c_i xhat-`` (V)."""
         return innovation**2 <= self.threshold * self.variances
+
+    def c_test(self, rows: np.ndarray, precision: str = "double") -> tuple[str, str]:
+        """The test in C: (constants, code) clearing ``use[i]`` and setting ``accepted[i]``.
+
+        ``rows`` (m, n) are the sensors' rows in the observer's model, applied to the
+        prior ``s->w`` (its first n entries).
+        """
+        consts = "\n".join((array("SB_GATE_ROWS", rows, precision),
+                            array("SB_GATE_VAR", self.variances, precision)))
+        code = ("    /* Gating (smartbeam_cli.fusion.Gating): a reading whose squared innovation\n"
+                "       exceeds the threshold times its variance is not used. */\n"
+                "    for (j = 0; j < SB_N_SENSORS; ++j) {\n"
+                "    " + dot("SB_GATE_ROWS[j]", "s->w", rows.shape[1], "p") + "\n"
+                "        nu = z[j] - p;\n"
+                f"        s->accepted[j] = nu * nu <= {literal(self.threshold, precision)}"
+                " * SB_GATE_VAR[j];\n"
+                "        if (use[j] && !s->accepted[j]) use[j] = 0;\n"
+                "    }\n")
+        return consts, code
+
+
+def c_fusion(weights: np.ndarray, masked: bool, precision: str = "double") -> tuple[str, str]:
+    """:meth:`ObserverInput.combine_used` in C: (constants, code) setting ``y`` and ``has``.
+
+    ``masked``: a reading may be missing or rejected (``use[i]`` 0), and the weights are
+    renormalised over the used ones; else every reading is used as it is.
+    """
+    consts = array("SB_WEIGHTS", weights, precision)
+    zero = literal(0.0, precision)
+    if not masked:
+        return consts, (f"    /* Fusion (smartbeam_cli.fusion): y = sum_i w_i z_i. */\n"
+                        f"    y = {zero};\n"
+                        "    for (j = 0; j < SB_N_SENSORS; ++j) y = y + z[j] * SB_WEIGHTS[j];\n"
+                        "    has = 1;\n")
+    return consts, (
+        "    /* Fusion (smartbeam_cli.fusion): the used readings, their weights renormalised;\n"
+        "       none used: no measurement (NAN). */\n"
+        f"    y = {zero}; ws = {zero}; every = 1;\n"
+        "    for (j = 0; j < SB_N_SENSORS; ++j) {\n"
+        "        if (use[j]) { y = y + z[j] * SB_WEIGHTS[j]; ws += SB_WEIGHTS[j]; }\n"
+        "        else if (SB_WEIGHTS[j] != 0) every = 0;\n"
+        "    }\n"
+        f"    if (!every) y = ws > 0 ? y / ws : NAN;\n"
+        "    has = every || ws > 0;\n")

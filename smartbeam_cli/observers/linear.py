@@ -12,16 +12,24 @@ measurement :math:`\mu(k)` (one number, or every sensor's reading):
 
 and the controller reads :math:`\hat x(k) = \hat w_{1..n}(k)`. The compiled lane
 step of the same equations is :func:`injection_lanes` (compiled by
-:mod:`smartbeam_cli._kernel`, which composes it with the other blocks).
+:mod:`smartbeam_cli._kernel`, which composes it with the other blocks); :func:`c_steps`
+writes them in C for ``smartbeam export`` (:mod:`smartbeam_cli.export`).
 
-This module may import numpy and :mod:`smartbeam_cli.observers.base` only.
+This module may import numpy, :mod:`smartbeam_cli._c` and
+:mod:`smartbeam_cli.observers.base` only.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from smartbeam_cli.observers.base import STEP_LINEAR_CURRENT, STEP_PREDICTION, Observer
+from smartbeam_cli._c import array, dot, literal
+from smartbeam_cli.observers.base import (
+    STEP_LINEAR_CURRENT,
+    STEP_PREDICTION,
+    STEP_SUPER_TWISTING,
+    Observer,
+)
 
 
 class LinearObserver(Observer):
@@ -115,3 +123,67 @@ def innovation_lanes(S, L, W, V, Z, Y_MEAS, MASK, H_t, NO, NV, vector):
             mu = S[Z + j, ln] if vector else S[Y_MEAS, ln]
             used = S[MASK + j, ln] if vector else S[MASK, ln]
             S[V + j, ln] = mu - p if used > 0 else 0.0
+
+
+def c_steps(pack: dict, masked: bool, precision: str = "double") -> dict:
+    """The observer's correction, estimate rows and prediction in C (its ``packing()``).
+
+    Returns the constants and the code of each phase, in the compiled loop's order of
+    operations: ``innovation`` (current form: ``v = mu - H w``, 0 for a missing
+    channel), ``injection`` (``w_hat = w + M v``, or ``w`` itself in prediction form),
+    ``estimates`` (a disturbance model's rows ``Dff``, ``Dprev``), ``residual`` (``H w_hat
+    - mu``) and ``prediction`` (``w(k+1) = Aw w_hat + Bw u - G r``). Names of the composing
+    source (:mod:`smartbeam_cli.export`): ``s->w``, ``xh``, ``v``, ``res``, ``mu(j)``,
+    ``used(j)``, ``ua`` (the applied u).
+    """
+    H, Aw, M, G = (np.atleast_2d(pack[k]) for k in ("H", "Aw", "M", "G"))
+    no, nv = Aw.shape[0], H.shape[0]
+    consts = [array("SB_H", H, precision), array("SB_AW", Aw, precision),
+              array("SB_BW", pack["Bw"], precision), array("SB_G", G, precision)]
+    code = {"innovation": "", "injection": "", "estimates": ""}
+    zero = literal(0.0, precision)
+    if pack["step"] == STEP_LINEAR_CURRENT:
+        code["innovation"] = (
+            "    /* Current-form innovation v = mu - H w (0 where a channel has no reading). */\n"
+            "    for (j = 0; j < SB_NV; ++j) {\n"
+            "    " + dot("SB_H[j]", "s->w", no, "p") + "\n"
+            f"        v[j] = used(j) ? mu(j) - p : {zero};\n"
+            "    }\n")
+    if pack["step"] == STEP_PREDICTION:
+        code["injection"] = "    for (i = 0; i < SB_NW; ++i) xh[i] = s->w[i];\n"
+    else:
+        consts.append(array("SB_M", M, precision))
+        code["injection"] = (
+            "    /* The corrected state w_hat = w + M v. */\n"
+            "    for (i = 0; i < SB_NW; ++i) {\n"
+            "        a = s->w[i] + v[0] * SB_M[i][0];\n"
+            "        for (j = 1; j < SB_NV; ++j) a += v[j] * SB_M[i][j];\n"
+            "        xh[i] = a;\n"
+            "    }\n")
+    if pack["has_estimate"] and pack["step"] != STEP_SUPER_TWISTING:
+        consts += [array("SB_DFF", pack["Dff"], precision),
+                   array("SB_DPREV", pack["Dprev"], precision)]
+        code["estimates"] = (
+            "    /* The disturbance model's estimates of d(k) (feed-forward) and d(k-1). */\n"
+            "    " + dot("SB_DFF", "xh", no, "s->d_ff") + "\n"
+            "    if (s->k > 0) {\n"
+            "    " + dot("SB_DPREV", "xh", no, "s->d_hat") + "\n"
+            "    }\n")
+    mask = (f"        if (!used(j)) r = {zero};\n" if masked else "")
+    code["residual"] = (
+        "    /* The residual after correction, fed back by the prediction. */\n"
+        "    for (j = 0; j < SB_NV; ++j) {\n"
+        "    " + dot("SB_H[j]", "xh", no, "r") + "\n"
+        "        r = r - mu(j);\n" + mask +
+        "        res[j] = r;\n"
+        "    }\n")
+    code["prediction"] = (
+        "    /* The prediction w(k+1) = Aw w_hat + Bw u - G r. */\n"
+        "    for (i = 0; i < SB_NW; ++i) {\n"
+        "    " + dot("SB_AW[i]", "xh", no, "a") + "\n"
+        "        a = a + ua * SB_BW[i];\n"
+        "        for (j = 0; j < SB_NV; ++j) a = a - res[j] * SB_G[i][j];\n"
+        "        wn[i] = a;\n"
+        "    }\n"
+        "    for (i = 0; i < SB_NW; ++i) s->w[i] = wn[i];\n")
+    return {"consts": "\n".join(consts), "nw": no, "nv": nv, **code}

@@ -32,7 +32,8 @@ injection. With :math:`w = \tilde e_{k+1} + \tau z_k` it has a unique solution:
 
 :func:`implicit_super_twisting_step` is the plain step (numpy);
 :func:`st_lanes` the same step over the compiled loop's lanes (numba source,
-compiled by :mod:`smartbeam_cli._kernel`). This module may import numpy and math only.
+compiled by :mod:`smartbeam_cli._kernel`); :func:`c_step` the same step in C for
+``smartbeam export``. This module may import numpy, math and :mod:`smartbeam_cli._c` only.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from smartbeam_cli._c import literal
 
 
 def implicit_super_twisting_step(e_free, z, tau, lam, W, rho):
@@ -134,3 +137,44 @@ def st_lanes(S, L, E_FREE, Z_INT, TAU_V, R, tau, lam, W, rho):
         v = (e_new - e_free) / tau
         S[Z_INT, ln] = S[Z_INT, ln] - tau * W * sigma
         S[TAU_V, ln] = tau * v
+
+
+def c_step(tau, lam, W, rho, precision="double") -> str:
+    """:func:`st_lanes` for one run in C99: ``sb_super_twisting(e_free, &z_int, &tau_v)``.
+
+    The same operations in the same order (the exported controller computes the engines'
+    numbers); ``sb_real``, ``SB_MAX``, ``SB_FABS``, ``SB_SQRT`` and ``SB_POW`` are the
+    composing source's (:mod:`smartbeam_cli.export`).
+    """
+    def c(x):
+        return literal(x, precision)
+
+    if rho == 0.5:
+        solve = (f"    root = {c(0.5)} * (-tl + SB_SQRT(tl * tl + {c(4.0)} * excess));\n"
+                 "    r = root * root;\n")
+    else:  # r + tau lam r^rho = excess, by bisection as the engines solve it
+        solve = ("    lo = 0; hi = excess;\n"
+                 "    for (i = 0; i < 200; ++i) {\n"
+                 f"        mid = {c(0.5)} * (lo + hi);\n"
+                 f"        if (mid + tl * SB_POW(mid, {c(rho)}) > excess) hi = mid;\n"
+                 "        else lo = mid;\n"
+                 "    }\n"
+                 f"    r = {c(0.5)} * (lo + hi);\n")
+    locals_ = "sb_real root;" if rho == 0.5 else "sb_real lo, hi, mid; int i;"
+    return (
+        "/* Implicit super-twisting step (smartbeam_cli.observers.super_twisting): the error\n"
+        "   without injection in, the integral term updated, tau times the injection out. */\n"
+        "static void sb_super_twisting(sb_real e_free, sb_real *z_int, sb_real *tau_v)\n{\n"
+        f"    const sb_real tau = {c(tau)}, W = {c(W)};\n"
+        f"    const sb_real dead = tau * tau * W, tl = tau * {c(lam)};\n"
+        f"    sb_real w, excess, r, sg, sigma, e_new, v; {locals_}\n"
+        "    w = e_free + tau * *z_int;\n"
+        f"    excess = SB_MAX(SB_FABS(w) - dead, {c(0.0)});\n"
+        + solve +
+        f"    sg = w > 0 ? {c(1.0)} : {c(-1.0)};\n"
+        "    sigma = SB_FABS(w) <= dead ? w / dead : sg;\n"
+        f"    e_new = SB_FABS(w) <= dead ? {c(0.0)} : sg * r;\n"
+        "    v = (e_new - e_free) / tau;\n"
+        "    *z_int = *z_int - tau * W * sigma;\n"
+        "    *tau_v = tau * v;\n"
+        "}\n")

@@ -1,0 +1,484 @@
+"""The designed controller as code for a real-time target (C99), and that code back in the loop.
+
+:func:`c_code` writes the loop's digital part (:mod:`smartbeam_cli.digital`: gating,
+fusion, observer, control law, limits) as a self-contained C99 header and source, with
+the scenario's designed numbers as constants, no dynamic memory, no global state and only
+``<math.h>``. Each block writes its own C form beside its plain and compiled steps
+(``c_*`` of :mod:`smartbeam_cli.fusion`, :mod:`smartbeam_cli.observers.linear`,
+:mod:`smartbeam_cli.observers.super_twisting`, :mod:`smartbeam_cli.controllers.base`,
+:mod:`smartbeam_cli.actuator`); this module only composes them, in the compiled loop's
+order of operations (:mod:`smartbeam_cli._kernel`), so that the C step computes the
+engines' numbers.
+
+:func:`build` compiles the code with the system C compiler into a shared library and
+:class:`CompiledController` runs it through ctypes with the interface of
+:class:`~smartbeam_cli.digital.DigitalController`: ``engine.simulate(...,
+controller=compiled(...))`` is the software-in-the-loop simulation.
+
+This module may import numpy, ctypes, subprocess and the block modules; it writes only
+into directories it is given or creates.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import shlex
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from smartbeam_cli import _c
+from smartbeam_cli.controllers.base import STEP_FEEDBACK, STEP_OPEN, c_control
+from smartbeam_cli.errors import DesignError
+from smartbeam_cli.fusion import c_fusion
+from smartbeam_cli.observers import linear as _linear
+from smartbeam_cli.observers import super_twisting as _st
+from smartbeam_cli.observers.base import STEP_SUPER_TWISTING
+
+if TYPE_CHECKING:
+    from smartbeam_cli.engine import Loop
+
+HEADER, SOURCE = "smartbeam_controller.h", "smartbeam_controller.c"
+#: The flags the tests compile with: the code must build without a warning under them.
+#: No contraction into fused multiply-adds: with it the step's numbers would depend on the
+#: target (the engines do not fuse either).
+CFLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-Wall", "-Wextra", "-Werror", "-pedantic",
+          "-fPIC")
+PRECISIONS = tuple(_c.TYPES)
+
+
+class CompilerError(RuntimeError):
+    """No C compiler, or the exported code did not compile (the compiler's message)."""
+
+
+@dataclass(frozen=True)
+class CExport:
+    """The exported C code of one loop.
+
+    Attributes
+    ----------
+    header, source : str
+        ``smartbeam_controller.h`` and ``smartbeam_controller.c``.
+    precision : {"double", "single"}
+    info : dict
+        Blocks, sizes, constants, approximate flops and stack bytes per step (for
+        ``export.json``).
+    measured_feedforward : bool
+        ``sb_step`` takes the measured disturbance as a third argument.
+    n_sensors, n_states : int
+        Readings in, estimated states out.
+    gated : bool
+        The state records which readings passed the gating test.
+    """
+
+    header: str
+    source: str
+    precision: str
+    info: dict = field(default_factory=dict)
+    measured_feedforward: bool = False
+    n_sensors: int = 0
+    n_states: int = 0
+    gated: bool = False
+
+    def write(self, directory: Path) -> list[Path]:
+        """Write the header and source into ``directory`` (which must exist)."""
+        paths = [Path(directory) / HEADER, Path(directory) / SOURCE]
+        paths[0].write_text(self.header)
+        paths[1].write_text(self.source)
+        return paths
+
+
+def _masked(loop: Loop) -> bool:
+    """A reading may be missing (a fault) or left out (gating) in this scenario."""
+    return any(loop.sensors.faults) or loop.gating is not None
+
+
+def _blocks(loop: Loop) -> dict:
+    """The blocks the code contains, as the scenario names them."""
+    obs, ctrl, act = loop.observer, loop.controller, loop.actuation
+    return {"fusion": type(loop.observer_input).__name__,
+            "gating": loop.gating is not None,
+            "observer": type(obs).__name__, "observer_form": obs.form,
+            "controller": ctrl.kind, "feedforward": ctrl.feedforward,
+            "u_max": act.u_max if math.isfinite(act.u_max) else None,
+            "slew_rate": act.slew_rate if math.isfinite(act.slew_rate) else None,
+            "delay": act.delay, "missing_readings": _masked(loop)}
+
+
+def c_code(loop: Loop, x_hat0: np.ndarray, precision: str = "double",
+           scenario: str = "") -> CExport:
+    """The loop's digital part as C99 (module docstring).
+
+    Parameters
+    ----------
+    loop : Loop
+        The designed loop.
+    x_hat0 : ndarray (n_model,)
+        The initial estimate ``sb_init`` sets.
+    precision : {"double", "single"}
+        ``double`` or ``float`` throughout.
+    scenario : str
+        Named in the header's comment.
+
+    Raises
+    ------
+    DesignError
+        For a block kind that has no C form (naming its key).
+    """
+    if precision not in PRECISIONS:
+        raise DesignError(f"precision must be one of {PRECISIONS}", key="precision")
+    try:
+        pack = loop.observer.packing()
+    except NotImplementedError as exc:
+        raise DesignError(f"{type(loop.observer).__name__} has no C form", key="observer.kind"
+                          ) from exc
+    try:
+        ctrl_pack = loop.controller.packing(loop.model.n)
+    except NotImplementedError as exc:
+        raise DesignError(f"{type(loop.controller).__name__} has no C form",
+                          key="controller.kind") from exc
+    real = _c.TYPES[precision]
+    masked = _masked(loop)
+    m, n = len(loop.sensors), loop.model.n
+    obs = _linear.c_steps(pack, masked, precision)
+    nw, nv = obs["nw"], obs["nv"]
+    twist = pack["step"] == STEP_SUPER_TWISTING
+    has_dh = bool(pack["has_estimate"])
+    ff = loop.controller.feedforward
+    measured = ff == "measured" and ctrl_pack["step"] == STEP_FEEDBACK
+    act, gate = loop.actuation, loop.gating
+    fusion_consts, fusion_code = c_fusion(loop.observer_input.weights, masked, precision)
+    ctrl_consts, ctrl_code = c_control(ctrl_pack, ff, n, precision)
+    zero = _c.literal(0.0, precision)
+    vector = bool(pack["vector"])
+
+    consts = ["/* The observer input's output row (the innovation recorded). */",
+              _c.array("SB_OBS_ROW", _padded(loop.observer_input.row, nw), precision),
+              _c.array("SB_X_HAT0", _padded(x_hat0, nw), precision),
+              fusion_consts, obs["consts"], ctrl_consts]
+    gate_code = ""
+    if gate is not None:
+        g_consts, gate_code = gate.c_test(np.asarray(loop.model_rows), precision)
+        consts.append(g_consts)
+    st_code = ""
+    if twist:
+        tau, lam, W, rho, CE = (float(v) for v in pack["st"])
+        st_code = _st.c_step(tau, lam, W, rho, precision)
+
+    # The state: what persists between samples, then the last step's values for logging.
+    fields = [f"    {real} w[SB_NW];        /* observer state: prediction of x(k) "
+              "(and of a disturbance model's states) */"]
+    if twist:
+        fields.append(f"    {real} z_int;           /* super-twisting integral term */")
+    if has_dh:
+        fields.append(f"    {real} d_ff;            /* estimate of d(k) for the feed-forward */")
+    fields.append(f"    {real} v_last;          /* last limited command, V */")
+    if act.delay:
+        fields += [f"    {real} queue[SB_DELAY]; /* the last SB_DELAY commands, V */",
+                   "    int slot;"]
+    fields += ["    long k;                  /* samples stepped */",
+               "    /* The last step's values (for logging; sb_step does not read them): */",
+               f"    {real} x_hat[SB_N_STATES]; /* estimate of x(k) used by the control law */",
+               f"    {real} u_command;       /* control law's command before the limits, V */",
+               f"    {real} s;               /* sliding variable c x_hat (NAN: none) */",
+               f"    {real} y_meas;          /* fused or single measurement, V (NAN: none) */",
+               f"    {real} innovation;      /* c x_hat_prior - y_meas, V */",
+               f"    {real} d_hat;           /* estimate of d(k-1), V (NAN: none yet) */"]
+    if gate is not None:
+        fields.append("    int accepted[SB_N_SENSORS]; /* readings that passed the gating */")
+
+    extra = f", {real} d_measured" if measured else ""
+    signature = f"{real} sb_step(sb_state *s, const {real} z[SB_N_SENSORS]{extra})"
+    blocks = _blocks(loop)
+    header = _header(scenario, precision, m, n, nw, nv, act, loop.plant.tau, fields, signature,
+                     blocks, measured, masked)
+
+    if precision == "single":
+        math_macros = ("#define SB_FABS fabsf\n#define SB_SQRT sqrtf\n#define SB_POW powf")
+    else:
+        math_macros = "#define SB_FABS fabs\n#define SB_SQRT sqrt\n#define SB_POW pow"
+    mu = "z[j]" if vector else "y"
+    used = "use[j]" if vector else "has"
+    locals_ = [f"{real} xh[SB_NW], wn[SB_NW], v[SB_NV], res[SB_NV];",
+               f"{real} y, p, a, r, ux, cmd, ua;", "int i, j, q, has;"]
+    if masked:
+        locals_ += [f"{real} ws;", "int every;"]
+    locals_.append("int use[SB_N_SENSORS];")
+    if gate is not None:
+        locals_.append(f"{real} nu;")
+    if ctrl_pack["sliding"]:
+        locals_.append(f"{real} sgn;")
+    if twist and masked:
+        locals_.append(f"{real} z_save;")
+    body = ["    " + line for line in locals_]
+    body.append(f"    for (j = 0; j < SB_NV; ++j) v[j] = {zero};")
+    body.append(
+        "    for (j = 0; j < SB_N_SENSORS; ++j) use[j] = " + ("!isnan(z[j]);" if masked
+                                                           else "1;"))
+    text = "\n".join(body) + "\n" + gate_code + fusion_code
+    text += ("    /* The innovation before the correction. */\n"
+             "    " + _c.dot("SB_OBS_ROW", "s->w", nw, "p") + "\n"
+             "    s->y_meas = y;\n    s->innovation = p - y;\n")
+    if twist:
+        text += "    /* The HOSM's super-twisting injection on the output error. */\n"
+        if masked:
+            text += "    z_save = s->z_int;\n"
+        text += "    sb_super_twisting(s->innovation, &s->z_int, &v[0]);\n"
+        if masked:
+            text += f"    if (!has) {{ s->z_int = z_save; v[0] = {zero}; }}\n"
+        text += (f"    if (s->k > 0) s->d_hat = {_c.literal(pack['st'][0], precision)} * s->z_int"
+                 f" / {_c.literal(pack['st'][4], precision)};\n"
+                 f"    s->d_ff = s->k > 0 ? s->d_hat : {zero};\n")
+    text += obs["innovation"].replace("used(j)", used).replace("mu(j)", mu)
+    text += obs["injection"] + obs["estimates"]
+    text += obs["residual"].replace("used(j)", used).replace("mu(j)", mu)
+    text += "    for (i = 0; i < SB_N_STATES; ++i) s->x_hat[i] = xh[i];\n"
+    text += ctrl_code + act.c_limits(precision)
+    if act.delay:
+        text += ("    /* The plant receives the command of SB_DELAY samples ago now. */\n"
+                 "    ua = s->queue[s->slot];\n    s->queue[s->slot] = cmd;\n"
+                 "    s->slot = (s->slot + 1) % SB_DELAY;\n")
+    else:
+        text += "    ua = cmd;\n"
+    text += obs["prediction"] + "    s->k += 1;\n    return cmd;\n"
+    init = ["    int i;", "    for (i = 0; i < SB_NW; ++i) s->w[i] = SB_X_HAT0[i];",
+            f"    for (i = 0; i < SB_N_STATES; ++i) s->x_hat[i] = {zero};"]
+    if twist:
+        init.append(f"    s->z_int = {zero};")
+    if has_dh:
+        init.append(f"    s->d_ff = {zero};")
+    init += [f"    s->v_last = {zero};", "    s->k = 0;",
+             f"    s->u_command = {zero};", "    s->s = NAN;", "    s->y_meas = NAN;",
+             "    s->innovation = NAN;", "    s->d_hat = NAN;"]
+    if act.delay:
+        init += [f"    for (i = 0; i < SB_DELAY; ++i) s->queue[i] = {zero};", "    s->slot = 0;"]
+    if gate is not None:
+        init.append("    for (i = 0; i < SB_N_SENSORS; ++i) s->accepted[i] = 1;")
+    source = (f"/* smartbeam_controller.c: generated by smartbeam export from "
+              f"{scenario or 'a loop'}; see smartbeam_controller.h. */\n"
+              f'#include "{HEADER}"\n#include <math.h>\n\n{_c.MINMAX}\n{math_macros}\n\n'
+              + "\n".join(c for c in consts if c) + "\n\n" + st_code
+              + "\nvoid sb_init(sb_state *s)\n{\n" + "\n".join(init) + "\n}\n\n"
+              + signature + "\n{\n" + _quiet(text) + "}\n")
+    size = 8 if precision == "double" else 4
+    info = {"blocks": blocks, "precision": precision, "sensors": m, "states": n,
+            "observer_states": nw, "measurement_channels": nv,
+            "constants": int(sum(np.size(a) for a in _constants(loop, pack, ctrl_pack))),
+            "flops_per_step": _flops(m, n, nw, nv, gate is not None, twist, pack["st"][3]),
+            "stack_bytes": size * (2 * nw + 2 * nv + 12) + 4 * (m + 5)}
+    return CExport(header, source, precision, info, measured, m, n, gate is not None)
+
+
+def _quiet(text: str) -> str:
+    """Mark the step's locals that this loop's shape does not use as used (-Wextra)."""
+    names = ("p", "a", "r", "ux", "i", "j", "q", "has", "use", "v")
+    uses = "".join(f"    (void){name};\n" for name in names)
+    head, _, tail = text.partition("    for (j = 0; j < SB_NV; ++j) v[j]")
+    return head + uses + "    for (j = 0; j < SB_NV; ++j) v[j]" + tail
+
+
+def _padded(a, size: int) -> np.ndarray:
+    out = np.zeros(size)
+    a = np.asarray(a, dtype=float).ravel()
+    out[:a.size] = a
+    return out
+
+
+def _constants(loop, pack, ctrl_pack) -> list:
+    """Every designed number written into the code (for the report's count)."""
+    out = [pack[k] for k in ("H", "Aw", "Bw", "G")] + [loop.observer_input.weights]
+    if pack["step"] != 0:
+        out.append(pack["M"])
+    if ctrl_pack["step"] != STEP_OPEN:
+        out += [ctrl_pack["F"], ctrl_pack["c"] if ctrl_pack["sliding"] else []]
+    return out
+
+
+def _flops(m, n, nw, nv, gated, twist, rho) -> int:
+    """Floating-point operations of one step, counted from the code's loops (approximate)."""
+    flops = 2 * m + 2 * nw  # fusion, innovation
+    flops += 4 * m * n if gated else 0
+    flops += (20 if rho == 0.5 else 20 + 200 * 4) if twist else 0
+    flops += 2 * nw * nv * 3  # innovation or injection, residual, the prediction's G r
+    flops += 4 * n + 6  # control law, limits
+    flops += 2 * nw * nw + 2 * nw  # prediction
+    return int(flops)
+
+
+def _header(scenario, precision, m, n, nw, nv, act, tau, fields, signature, blocks, measured,
+            masked) -> str:
+    real = _c.TYPES[precision]
+    extra = ("\n *   d_measured: the disturbance drive d(k), V (feedforward: measured)."
+             if measured else "")
+    missing = (" A reading that is missing (a dropout) is NAN: the others' weights are"
+               "\n * renormalised, and with none the observer predicts only." if masked else
+               " Every reading must be present (this scenario has no\n * faults or gating; "
+               "export one that has, to handle a missing reading).")
+    delay = f"#define SB_DELAY {act.delay}          /* samples of computation delay */\n" \
+        if act.delay else ""
+    return f"""/* smartbeam_controller.h: the digital part of a smartbeam loop, exported by
+ * `smartbeam export` from {scenario or 'a loop'}.
+ *
+ * Blocks: {", ".join(f"{k}={v}" for k, v in blocks.items())}
+ *
+ * Use (C99, no dynamic memory, no global state, only <math.h>):
+ *
+ *     #include "smartbeam_controller.h"
+ *     sb_state s;
+ *     sb_init(&s);                       // the state as the simulation starts
+ *     every SB_TAU seconds:
+ *         read z[0..SB_N_SENSORS-1]      // the sensors' readings, V, in the scenario's order
+ *         u = sb_step(&s, z{", d" if measured else ""});           // the command, V
+ *         write u to the amplifier
+ *
+ * sb_step takes the sample's readings as they reach the controller (after the
+ * converters, as timeseries.csv's z_<sensor> columns) and returns the command after the
+ * controller's limits.{missing}
+ * The computation delay of the scenario ({act.delay} samples) is the hardware's: the code
+ * does not wait, but its observer predicts with the command the plant receives now.{extra}
+ * Compile: cc {" ".join(CFLAGS[:-1])} -c smartbeam_controller.c
+ */
+#ifndef SMARTBEAM_CONTROLLER_H
+#define SMARTBEAM_CONTROLLER_H
+
+#define SB_N_SENSORS {m}      /* readings per sample */
+#define SB_N_STATES {n}       /* states of the estimate x_hat */
+#define SB_NW {nw}             /* observer states */
+#define SB_NV {nv}             /* observer measurement channels */
+#define SB_TAU {_c.literal(tau)}      /* sample period, s */
+{delay}
+typedef {real} sb_real;
+
+typedef struct {{
+{chr(10).join(fields)}
+}} sb_state;
+
+/* The state as the simulation starts (the scenario's initial estimate). */
+void sb_init(sb_state *s);
+
+/* One sample: the readings in, the limited command out (V). */
+{signature};
+
+#endif
+"""
+
+
+def compiler() -> list[str]:
+    """The C compiler command: ``$CC`` or ``cc`` (split as a shell would)."""
+    cc = shlex.split(os.environ.get("CC", "") or "cc")
+    if shutil.which(cc[0]) is None:
+        raise CompilerError(f"no C compiler: '{cc[0]}' is not on PATH (install one, or set CC)")
+    return cc
+
+
+_SIL = """#include "smartbeam_controller.h"
+#include <stddef.h>
+size_t sb_sil_size(void) { return sizeof(sb_state); }
+void sb_sil_read(const sb_state *s, double *out)
+{
+    int i;
+    for (i = 0; i < SB_N_STATES; ++i) out[i] = s->x_hat[i];
+    out[SB_N_STATES] = s->u_command;
+    out[SB_N_STATES + 1] = s->s;
+    out[SB_N_STATES + 2] = s->y_meas;
+    out[SB_N_STATES + 3] = s->innovation;
+    out[SB_N_STATES + 4] = s->d_hat;
+%s}
+"""
+
+
+def build(export: CExport, directory: Path | None = None) -> Path:
+    """Compile ``export`` (and a read-out of its state) into a shared library; its path.
+
+    Raises
+    ------
+    CompilerError
+        No compiler, or the code did not compile under :data:`CFLAGS`.
+    """
+    cc = compiler()
+    directory = Path(tempfile.mkdtemp(prefix="smartbeam-c-") if directory is None else directory)
+    export.write(directory)
+    accepted = ("    for (i = 0; i < SB_N_SENSORS; ++i) out[SB_N_STATES + 5 + i] = "
+                "s->accepted[i];\n" if export.gated else "")
+    (directory / "sb_sil.c").write_text(_SIL % accepted)
+    library = directory / "libsmartbeam_controller.so"
+    command = [*cc, *CFLAGS, "-shared", "-o", str(library), str(directory / SOURCE),
+               str(directory / "sb_sil.c"), "-lm"]
+    done = subprocess.run(command, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        first = (done.stderr.strip().splitlines() or ["(no message)"])[0]
+        raise CompilerError(f"the exported code did not compile: {first}")
+    return library
+
+
+class CompiledController:
+    """The exported C step as the loop's digital part (the interface of DigitalController).
+
+    Parameters
+    ----------
+    export : CExport
+        The exported code (compiled here, into a temporary directory, unless
+        ``library`` is given).
+    library : Path, optional
+        A library :func:`build` made of it.
+    """
+
+    def __init__(self, export: CExport, library: Path | None = None):
+        self.export = export
+        self._lib = ctypes.CDLL(str(build(export) if library is None else library))
+        real = ctypes.c_double if export.precision == "double" else ctypes.c_float
+        self._real = real
+        self._lib.sb_sil_size.restype = ctypes.c_size_t
+        self._buffer = ctypes.create_string_buffer(int(self._lib.sb_sil_size()))
+        self._lib.sb_init.argtypes = [ctypes.c_void_p]
+        self._lib.sb_init.restype = None
+        args = [ctypes.c_void_p, ctypes.POINTER(real)] + ([real] if export.measured_feedforward
+                                                          else [])
+        self._lib.sb_step.argtypes = args
+        self._lib.sb_step.restype = real
+        self._lib.sb_sil_read.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)]
+        self._z = (real * export.n_sensors)()
+        self._out = (ctypes.c_double * (export.n_states + 5 + export.n_sensors))()
+        self._lib.sb_init(self._buffer)
+        self._read()
+
+    def __call__(self, loop, x_hat0):
+        """A fresh controller for a run (``engine.simulate``'s ``controller`` factory)."""
+        self._lib.sb_init(self._buffer)
+        self._read()
+        return self
+
+    def _read(self) -> None:
+        out = np.frombuffer(self._out, dtype=np.float64)
+        self._lib.sb_sil_read(self._buffer, self._out)
+        n = self.export.n_states
+        self.x_hat = out[:n].copy()
+        self.u_command, self.s, self.y_meas, self.innovation, self.d_hat = (
+            float(v) for v in out[n:n + 5])
+        self.accepted = out[n + 5:].astype(bool) if self.export.gated else np.ones(
+            self.export.n_sensors, dtype=bool)
+
+    def step(self, z: np.ndarray, d_measured: float = math.nan) -> float:
+        """One sample of the compiled step (see DigitalController.step)."""
+        self._z[:] = [float(v) for v in z]
+        extra = (d_measured,) if self.export.measured_feedforward else ()
+        v = float(self._lib.sb_step(self._buffer, self._z, *extra))
+        self._read()
+        return v
+
+    def finish(self, z: np.ndarray) -> float:
+        """Step once more and keep only the estimate of the last step's d."""
+        self.step(z, 0.0)
+        return self.d_hat
+
+
+def compiled(loop: Loop, x_hat0: np.ndarray, precision: str = "double") -> CompiledController:
+    """The loop's exported C step, compiled, as ``engine.simulate``'s ``controller``."""
+    return CompiledController(c_code(loop, x_hat0, precision))
