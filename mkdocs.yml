@@ -22,6 +22,7 @@ nav:
   - What is simulated: what-is-simulated.md
   - Metrics: metrics.md
   - Tuning: tune.md
+  - Deploying a controller: export.md
   - Exit codes, limits and safe output: output-and-limits.md
   - The paper: paper-notes.md
   - Testing: testing.md

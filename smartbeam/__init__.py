@@ -27,14 +27,17 @@ __all__ = [
     "SmartbeamError",
     "Tuned",
     "__version__",
+    "export",
     "load",
     "run",
     "run_many",
+    "to_control",
     "tune",
 ]
 
 _FROM = {
-    "load": "api", "run": "api", "run_many": "api", "tune": "api", "Run": "api",
+    "load": "api", "run": "api", "export": "api", "to_control": "api", "run_many": "api",
+    "tune": "api", "Run": "api",
     "Tuned": "api", "Experiment": "experiment", "SimulationResult": "engine",
     "SmartbeamError": "errors", "ScenarioError": "errors", "DesignError": "errors",
     "SimulationError": "errors",

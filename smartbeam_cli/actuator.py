@@ -26,7 +26,7 @@ export``, which applies them to the command before the delay
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -54,8 +54,6 @@ class Actuation:
     u_max: float = math.inf
     slew_rate: float = math.inf
     delay: int = 0
-    _queue: list = field(default_factory=list, repr=False)
-    _last: float = field(default=0.0, repr=False)
 
     @property
     def limited(self) -> bool:
@@ -67,10 +65,15 @@ class Actuation:
         """Largest change of u in one sample, V (``inf`` without a rate limit)."""
         return self.slew_rate * self.tau
 
-    def reset(self) -> None:
-        """Before a run: no command queued, u(-1) = 0."""
-        self._queue = [0.0] * self.delay
-        self._last = 0.0
+    def limit(self, u_cmd: float, last: float) -> float:
+        """The limited command, V: ``u_cmd`` rate-limited about ``last``, then saturated.
+
+        ``last`` is the previous limited command. The plain step of the limits
+        (:mod:`smartbeam_cli.digital` applies it before the delay).
+        """
+        du = self.step_bound
+        v = min(max(u_cmd, last - du), last + du)
+        return min(max(v, -self.u_max), self.u_max)
 
     def c_limits(self, precision: str = "double") -> str:
         """The limits in C: ``cmd`` from ``s->u_command`` and the last limited ``s->v_last``.
@@ -87,16 +90,6 @@ class Actuation:
             code += ("    /* Saturation (smartbeam_cli.actuator). */\n"
                      f"    cmd = SB_MIN(SB_MAX(cmd, -{um}), {um});\n")
         return code + "    s->v_last = cmd;\n"
-
-    def apply(self, u_cmd: float) -> tuple[float, bool]:
-        """The applied ``u(k)`` for the command of sample k, and whether it is at a limit."""
-        self._queue.append(float(u_cmd))
-        delayed = self._queue.pop(0)
-        du = self.step_bound
-        u = min(max(delayed, self._last - du), self._last + du)
-        u = min(max(u, -self.u_max), self.u_max)
-        self._last = u
-        return u, u != delayed
 
 
 def actuation_lanes(S, L, U_CMD, U, SAT, ubuf, k, delay, du, u_max):

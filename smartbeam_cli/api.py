@@ -245,6 +245,15 @@ class Run:
                 f"<table>{rows}</table>" + "".join(
                     f"<div>warning: {escape(w)}</div>" for w in self.warnings))
 
+    def to_control(self) -> dict:
+        """The loop as python-control systems (:func:`smartbeam_cli.export.to_control`).
+
+        ``plant``, and for a linear loop ``controller`` and ``closed_loop``.
+        """
+        from smartbeam_cli.export import to_control
+
+        return to_control(self.experiment.loop)
+
     def plot(self):
         """A matplotlib figure of the output (closed and open loop) and the control."""
         from smartbeam_cli.figures import run_figure
@@ -265,8 +274,9 @@ def run(scenario: ScenarioLike, seed: int | None = None, engine: str = "auto",
         overrides: Mapping | Sequence[str] = ()) -> Run:
     """Simulate one run of ``scenario`` (default seed: the scenario's own).
 
-    ``engine`` as ``smartbeam run --engine``: ``auto``, ``compiled`` or ``reference``;
-    the numbers are those of ``smartbeam run`` with the same scenario, seed and engine.
+    ``engine`` as ``smartbeam run --engine``: ``auto``, ``compiled``, ``reference`` or
+    ``c`` (the exported C controller in the loop); the numbers are those of ``smartbeam
+    run`` with the same scenario, seed and engine.
     """
     from smartbeam_cli.errors import check_memory
     from smartbeam_cli.experiment import run_memory
@@ -427,3 +437,32 @@ def tune(scenario: str | Path, params: Sequence[str], objectives: Sequence[str],
 
 
 __all__ = ["Run", "Tuned", "load", "run", "run_many", "tune"]
+
+
+def export(scenario: ScenarioLike, target: str = "c", precision: str = "double",
+           seed: int | None = None, overrides: Mapping | Sequence[str] = (),
+           out: str | Path | None = None, timing: bool = True) -> tuple[dict, dict]:
+    """``smartbeam export``: the files (name -> text or bytes) and the report.
+
+    ``target`` is ``c``, ``python-control``, ``mat`` or ``json``
+    (:func:`smartbeam_cli.export.files`). With ``out`` the files are also written to
+    ``out/<name>/``, as the CLI writes them (replacing only a folder smartbeam wrote).
+    """
+    from smartbeam_cli.atomic import write_folder_atomically
+    from smartbeam_cli.experiment import case, realisation
+    from smartbeam_cli.export import files
+
+    experiment = load(scenario, overrides)
+    seed = experiment.scenario.seed if seed is None else _seed(seed)
+    written, doc = files(case(realisation(experiment, seed)), seed, target, precision,
+                         experiment.scenario.name, timing)
+    if out is not None:
+        write_folder_atomically(Path(out) / experiment.scenario.name, written)
+    return written, doc
+
+
+def to_control(scenario: ScenarioLike, overrides: Mapping | Sequence[str] = ()) -> dict:
+    """The scenario's loop as python-control systems (see :meth:`Run.to_control`)."""
+    from smartbeam_cli.export import to_control as systems
+
+    return systems(load(scenario, overrides).loop)

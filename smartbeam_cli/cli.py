@@ -261,10 +261,11 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
         from_: Annotated[Path | None, typer.Option(
             "--from", help="Rerun exactly the run recorded in a metrics.json.",
             show_default=False)] = None,
-        engine: Annotated[Literal["auto", "compiled", "reference"] | None, typer.Option(
+        engine: Annotated[Literal["auto", "compiled", "reference", "c"] | None, typer.Option(
             "--engine", help="auto (plain loop up to 5000 samples, compiled beyond), "
-            "compiled (numba) or reference (plain Python loop); default auto, or with --from "
-            "the recorded one.", show_default=False)] = None,
+            "compiled (numba), reference (plain Python loop) or c (the plain loop with the "
+            "controller of 'smartbeam export', compiled by cc or $CC); default auto, or with "
+            "--from the recorded one.", show_default=False)] = None,
         force: Annotated[bool, typer.Option(
             "--force", help="With --from: rerun even if the recorded scenario does not match "
             "its recorded SHA-256.")] = False,
@@ -1095,6 +1096,63 @@ def _frf_files(study, name, table, to_json) -> dict:
              "frf.json": to_json(doc)}
     files.update(bode(study, f"{name}: d -> y ({study.conditions})"))
     return files
+
+
+@app.command()
+def export(scenario: ScenarioArg,
+           target: Annotated[Literal["c", "python-control", "mat", "json"], typer.Option(
+               "--target", help="c (C99 header and source, checked in the loop), "
+               "python-control (state-space systems), mat (MATLAB/Octave) or json.")] = "c",
+           precision: Annotated[Literal["double", "single"], typer.Option(
+               "--precision", help="C target: double or float throughout.")] = "double",
+           out: Annotated[Path, typer.Option("--out", help="Folder for OUT/<name>/.")]
+           = Path("export"),
+           seed: SeedOpt = None, set_: SetOpt = None, json_: JsonOpt = False) -> None:
+    """Export the designed controller for hardware or another tool; write OUT/<name>/.
+
+    With --target c the scenario is also run with the compiled code as the controller
+    and compared with the reference loop (export.json).
+    """
+    from smartbeam_cli.atomic import write_folder_atomically
+    from smartbeam_cli.experiment import case, realisation
+    from smartbeam_cli.export import files
+
+    try:
+        experiment = _load(scenario, set_)
+        seed = experiment.scenario.seed if seed is None else seed
+        c = case(realisation(experiment, seed))
+        written, doc = files(c, seed, target, precision, experiment.scenario.name)
+        folder = out / experiment.scenario.name
+        write_folder_atomically(folder, written)
+    except SmartbeamError as exc:
+        raise _fail(exc.located(source=str(scenario))) from None
+    if json_:
+        print(json.dumps({**doc, "folder": str(folder), "files": sorted(written)}, indent=2))
+        return
+    sil = doc.get("software_in_the_loop", {})
+    if "failed" in sil:
+        err_console.print(f"[yellow]warning:[/] {escape(str(scenario))}: the scenario's run "
+                          f"failed, in the loop as in the reference: {escape(sil['failed'])}",
+                          highlight=False, soft_wrap=True)
+    elif sil:
+        worst = max(sil["max_relative_difference_from_reference"].values())
+        console.print(f"in the loop: every signal within {worst:.2g} of the reference loop's "
+                      f"(relative); attenuation {_fmt(sil['attenuation_db'], 4)} dB",
+                      highlight=False, markup=False, soft_wrap=True)
+        if "single_precision" in sil and "failed" not in sil["single_precision"]:
+            sp = sil["single_precision"]
+            console.print(f"single precision: attenuation {_fmt(sp['attenuation_db'], 4)} dB "
+                          f"({sp['attenuation_difference_db']:+.2g} dB from double), largest "
+                          f"|u - u_double| {sp['max_abs_u_difference_V']:.3g} V",
+                          highlight=False, markup=False, soft_wrap=True)
+    if "time_per_step_ns" in doc:
+        console.print(f"sb_step: {doc['time_per_step_ns']:.0f} ns on this machine "
+                      f"({doc['fraction_of_sample_period']:.2g} of the sample period)",
+                      highlight=False, markup=False, soft_wrap=True)
+    if "note" in doc:
+        console.print(doc["note"], highlight=False, markup=False, soft_wrap=True)
+    console.print(f"wrote {folder}/ ({', '.join(sorted(written))})", highlight=False,
+                  markup=False)
 
 
 @app.command()

@@ -66,8 +66,7 @@ class DigitalController:
         self.loop = loop
         self.observer, self.control_law = loop.observer, loop.controller
         self.source, self.gate = loop.observer_input, loop.gating
-        act = loop.actuation
-        self.u_max, self.step_bound, self.delay = act.u_max, act.step_bound, act.delay
+        self.actuation, self.delay = loop.actuation, loop.actuation.delay
         self.feedforward = loop.controller.feedforward
         self._state = self.observer.initial_state(np.asarray(x_hat0, dtype=float))
         self._k = 0
@@ -122,9 +121,7 @@ class DigitalController:
         mu, mask = self._correct(np.asarray(z, dtype=float))
         d_ff = d_measured if self.feedforward == "measured" else self._d_estimate
         self.u_command, self.s = self.control_law.control(self.x_hat, d_ff)
-        du = self.step_bound
-        v = min(max(self.u_command, self._last - du), self._last + du)
-        v = min(max(v, -self.u_max), self.u_max)
+        v = self.actuation.limit(self.u_command, self._last)
         self._last = v
         if self.delay:
             self._queue.append(v)

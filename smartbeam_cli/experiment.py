@@ -477,14 +477,14 @@ def case(experiment: Experiment) -> LoopCase:
                     experiment.schedule.ends(experiment.loop.plant.tau))
 
 
-ENGINES = ("auto", "compiled", "reference")
+ENGINES = ("auto", "compiled", "reference", "c")
 #: Longest run ``auto`` gives the plain loop: it needs ~45 us a sample but starts at
 #: once, while loading the compiled loop costs ~0.3 s (numba import and cache load).
 AUTO_REFERENCE_SAMPLES = 5000
 
 
 def resolve_engine(experiment: Experiment, engine: str = "auto") -> str:
-    """``"reference"`` or ``"compiled"``: what ``engine`` (possibly ``"auto"``) runs.
+    """``"reference"``, ``"compiled"`` or ``"c"``: what ``engine`` (possibly ``"auto"``) runs.
 
     Raises
     ------
@@ -553,7 +553,9 @@ def run(experiment: Experiment, seed: int | None = None, source: str | None = No
 
     ``engine`` is ``"compiled"`` (the batch engine's loop), ``"reference"`` (the
     plain Python loop it is tested against; both give the same numbers to ~1e-12
-    relative) or ``"auto"``: the reference loop up to
+    relative), ``"c"`` (the reference loop with the controller exported in C and compiled
+    by the system compiler, :mod:`smartbeam_cli.export`: software in the loop) or
+    ``"auto"``: the reference loop up to
     :data:`AUTO_REFERENCE_SAMPLES` samples, where it finishes before the compiled
     code is even loaded, the compiled loop beyond. Errors name ``source``
     (default: the scenario's name).
@@ -571,9 +573,14 @@ def run(experiment: Experiment, seed: int | None = None, source: str | None = No
             from smartbeam_cli.batch import simulate_one
 
             result = simulate_one(c, seed)
-        else:  # resolve_engine leaves only "compiled" and "reference"
+        else:  # "reference", or "c": the reference loop with the exported C controller
+            controller = None
+            if engine == "c":
+                from smartbeam_cli.export import compiled
+
+                controller = compiled(c.loop, c.x_hat0)
             result = simulate(c.loop, c.disturbance, np.random.default_rng(seed), c.x0,
-                              c.x_hat0, c.bound, c.segments)
+                              c.x_hat0, c.bound, c.segments, controller=controller)
     except SmartbeamError as exc:
         raise exc.located(source=source) from None
     metrics = compute_metrics(result)

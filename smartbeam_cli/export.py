@@ -36,7 +36,7 @@ import numpy as np
 
 from smartbeam_cli import _c
 from smartbeam_cli.controllers.base import STEP_FEEDBACK, STEP_OPEN, c_control
-from smartbeam_cli.errors import DesignError
+from smartbeam_cli.errors import DesignError, SmartbeamError
 from smartbeam_cli.fusion import c_fusion
 from smartbeam_cli.observers import linear as _linear
 from smartbeam_cli.observers import super_twisting as _st
@@ -54,8 +54,8 @@ CFLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-Wall", "-Wextra", "-Werror",
 PRECISIONS = tuple(_c.TYPES)
 
 
-class CompilerError(RuntimeError):
-    """No C compiler, or the exported code did not compile (the compiler's message)."""
+class CompilerError(SmartbeamError):
+    """No C compiler, or the exported code did not compile (the compiler's first line)."""
 
 
 @dataclass(frozen=True)
@@ -374,7 +374,8 @@ def compiler() -> list[str]:
     """The C compiler command: ``$CC`` or ``cc`` (split as a shell would)."""
     cc = shlex.split(os.environ.get("CC", "") or "cc")
     if shutil.which(cc[0]) is None:
-        raise CompilerError(f"no C compiler: '{cc[0]}' is not on PATH (install one, or set CC)")
+        raise CompilerError(f"no C compiler: '{cc[0]}' is not on PATH (install one, or set CC)",
+                            source="CC" if os.environ.get("CC") else "cc")
     return cc
 
 
@@ -394,8 +395,8 @@ void sb_sil_read(const sb_state *s, double *out)
 """
 
 
-def build(export: CExport, directory: Path | None = None) -> Path:
-    """Compile ``export`` (and a read-out of its state) into a shared library; its path.
+def build(export: CExport, directory: Path) -> Path:
+    """Compile ``export`` (and a read-out of its state) into a library in ``directory``.
 
     Raises
     ------
@@ -403,7 +404,7 @@ def build(export: CExport, directory: Path | None = None) -> Path:
         No compiler, or the code did not compile under :data:`CFLAGS`.
     """
     cc = compiler()
-    directory = Path(tempfile.mkdtemp(prefix="smartbeam-c-") if directory is None else directory)
+    directory = Path(directory)
     export.write(directory)
     accepted = ("    for (i = 0; i < SB_N_SENSORS; ++i) out[SB_N_STATES + 5 + i] = "
                 "s->accepted[i];\n" if export.gated else "")
@@ -432,7 +433,12 @@ class CompiledController:
 
     def __init__(self, export: CExport, library: Path | None = None):
         self.export = export
-        self._lib = ctypes.CDLL(str(build(export) if library is None else library))
+        if library is None:
+            # Built in a folder of its own, removed once loaded (the loaded library stays).
+            with tempfile.TemporaryDirectory(prefix="smartbeam-c-") as folder:
+                self._lib = ctypes.CDLL(str(build(export, Path(folder))))
+        else:
+            self._lib = ctypes.CDLL(str(library))
         real = ctypes.c_double if export.precision == "double" else ctypes.c_float
         self._real = real
         self._lib.sb_sil_size.restype = ctypes.c_size_t
@@ -482,3 +488,353 @@ class CompiledController:
 def compiled(loop: Loop, x_hat0: np.ndarray, precision: str = "double") -> CompiledController:
     """The loop's exported C step, compiled, as ``engine.simulate``'s ``controller``."""
     return CompiledController(c_code(loop, x_hat0, precision))
+
+
+def numbers(loop: Loop, x_hat0: np.ndarray) -> dict:
+    """Every matrix, gain and constant of the loop, by name (``--target json`` and ``mat``).
+
+    The simulated plant (``plant_*``; the design model's, ``model_*``, where the observer
+    was designed on another), the sensors, the fusion, the observer as its step of the
+    compiled loop (``observer_*``: ``w_hat = w + M (mu - H w)``, ``w(k+1) = Aw w_hat + Bw u
+    - G (H w_hat - mu)``; a HOSM's super-twisting gains), the control law (``u = F x_hat
+    + gamma sgn(c x_hat) + d_gain d_ff``) and the limits. SI units: V, s.
+    """
+    p, obs, ctrl, act = loop.plant, loop.observer, loop.controller, loop.actuation
+    pack, cpack = obs.packing(), ctrl.packing(loop.model.n)
+    out = {"tau": p.tau, "plant_Phi": p.Phi, "plant_Gamma": p.Gamma[:, 0],
+           "plant_E_d": p.E_d[:, 0], "plant_C": p.C[0], "sensor_rows": loop.sensors.rows,
+           "sensor_variances": loop.sensors.variances,
+           "sensor_names": list(loop.sensors.names),
+           "fusion_weights": np.asarray(loop.observer_input.weights, dtype=float),
+           "observer_kind": type(obs).__name__, "observer_form": obs.form,
+           "observer_vector_measurement": bool(pack["vector"]),
+           "observer_H": pack["H"], "observer_Aw": pack["Aw"], "observer_Bw": pack["Bw"],
+           "observer_M": pack["M"], "observer_G": pack["G"], "x_hat0": np.asarray(x_hat0)}
+    if loop.design is not None:
+        m = loop.design
+        out.update(model_Phi=m.Phi, model_Gamma=m.Gamma[:, 0], model_E_d=m.E_d[:, 0],
+                   model_C=m.C[0], model_sensor_rows=np.asarray(loop.model_rows))
+    if pack["step"] == STEP_SUPER_TWISTING:
+        tau, lam, W, rho, CE = (float(v) for v in pack["st"])
+        out.update(super_twisting_lambda=lam, super_twisting_W=W, super_twisting_rho=rho,
+                   C_E_tau=CE)
+    elif pack["has_estimate"]:
+        out.update(observer_Dprev=pack["Dprev"], observer_Dff=pack["Dff"])
+    out.update(controller_kind=ctrl.kind, controller_feedforward=ctrl.feedforward)
+    if cpack["step"] != STEP_OPEN:
+        out.update(controller_F=np.asarray(cpack["F"], float),
+                   controller_gamma=float(cpack["gamma"]),
+                   controller_d_gain=float(cpack["d_gain"]))
+        if cpack["sliding"]:
+            out["controller_c"] = np.asarray(cpack["c"], float)
+    out.update(u_max=act.u_max, slew_rate=act.slew_rate, delay=act.delay)
+    if loop.gating is not None:
+        out.update(gating_threshold=loop.gating.threshold,
+                   gating_variances=loop.gating.variances)
+    return out
+
+
+def controller_state_space(loop: Loop):
+    r"""The observer and control law as one linear system from the readings to u, or None.
+
+    For a linear observer and a linear control law (no switching term), without limits
+    or missing readings: with :math:`\mu = W z` (the fused or single reading; ``W = I``
+    for a vector measurement) and :math:`K_w` the control law on ``w`` (its estimated
+    feed-forward included),
+
+    .. math::
+
+        A_K = (A_w - G H + B_w K_w)(I - M H), \quad B_K = [(A_w - G H + B_w K_w) M + G] W,
+        \quad C_K = K_w (I - M H), \quad D_K = K_w M W,
+
+    plus, for ``feedforward: measured``, the input ``d`` with gain ``d_gain`` (its column
+    ``B_w d_gain`` of B_K). Returns ``(A, B, C, D, inputs)``.
+    """
+    from smartbeam_cli.controllers.base import OpenLoop
+    from smartbeam_cli.observers.linear import LinearObserver
+
+    obs, ctrl = loop.observer, loop.controller
+    if isinstance(ctrl, OpenLoop) or not isinstance(obs, LinearObserver):
+        return None
+    cpack = ctrl.packing(loop.model.n)
+    if cpack["sliding"] and cpack["gamma"] != 0:
+        return None
+    no = obs.n_state
+    Kw = np.zeros(no)
+    Kw[:loop.model.n] = cpack["F"]
+    if ctrl.feedforward == "estimated":
+        Kw = Kw + cpack["d_gain"] * obs.Dff
+    source = loop.observer_input
+    m = len(loop.sensors)
+    W = np.eye(m) if source.vector else np.asarray(source.weights, float)[None, :]
+    P = np.eye(no) - obs.M @ obs.H
+    A_loop = obs.Aw - obs.G @ obs.H + np.outer(obs.Bw, Kw)
+    A = A_loop @ P
+    B = (A_loop @ obs.M + obs.G) @ W
+    C = (Kw @ P)[None, :]
+    D = (Kw @ obs.M @ W)[None, :]
+    inputs = [f"z_{name}" for name in loop.sensors.names]
+    if ctrl.feedforward == "measured":
+        B = np.hstack([B, (obs.Bw * cpack["d_gain"])[:, None]])
+        D = np.hstack([D, [[cpack["d_gain"]]]])
+        inputs.append("d")
+    return A, B, C, D, inputs
+
+
+def to_control(loop: Loop) -> dict:
+    """The loop as python-control systems (``dt = tau``): plant, controller, closed loop.
+
+    ``plant`` has inputs ``u`` and ``d`` and outputs the sensors' readings ``z_<name>``
+    and ``y``; ``controller`` (a linear loop only) maps the readings (and ``d`` for a
+    measured feed-forward) to ``u``; ``closed_loop`` (the same) maps ``d`` to ``y``,
+    connected by :func:`control.interconnect`. Limits and faults are not linear and are
+    left out. Needs the ``control`` package.
+
+    Raises
+    ------
+    SmartbeamError
+        python-control is not installed.
+    """
+    try:
+        import control
+    except ImportError:
+        raise SmartbeamError("needs python-control: pip install control",
+                             source="python-control") from None
+    p = loop.plant
+    names = [f"z_{name}" for name in loop.sensors.names]
+    plant = control.ss(p.Phi, np.hstack([p.Gamma, p.E_d]),
+                       np.vstack([loop.sensors.rows, p.C]), np.zeros((len(names) + 1, 2)),
+                       dt=p.tau, inputs=["u", "d"], outputs=[*names, "y"], name="plant")
+    out = {"plant": plant}
+    ss = controller_state_space(loop)
+    if ss is not None:
+        A, B, C, D, inputs = ss
+        out["controller"] = control.ss(A, B, C, D, dt=p.tau, inputs=inputs, outputs=["u"],
+                                       name="controller")
+        out["closed_loop"] = control.interconnect([plant, out["controller"]], inplist=["d"],
+                                                  outlist=["y"], name="closed_loop")
+    return out
+
+
+_BENCH = """#define _POSIX_C_SOURCE 199309L
+#include "smartbeam_controller.h"
+#include <stdio.h>
+#include <time.h>
+/* Time per sb_step (ns): best of 7 passes of STEPS steps on a sine reading. */
+#define STEPS 20000
+int main(void)
+{
+    sb_state s;
+    sb_real z[SB_N_SENSORS];
+    struct timespec t0, t1;
+    double best = 1e300, sink = 0, ns;
+    int pass, k, j;
+    for (pass = 0; pass < 7; ++pass) {
+        sb_init(&s);
+        clock_gettime(CLOCK_MONOTONIC, &t0);
+        for (k = 0; k < STEPS; ++k) {
+            for (j = 0; j < SB_N_SENSORS; ++j) z[j] = (sb_real)(1e-3 * ((k * 7 + j) %% 61 - 30));
+            sink += sb_step(&s, z%s);
+        }
+        clock_gettime(CLOCK_MONOTONIC, &t1);
+        ns = ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / STEPS;
+        if (ns < best) best = ns;
+    }
+    printf("%%.6g %%.17g\\n", best, sink);
+    return 0;
+}
+"""
+
+
+def time_per_step(export: CExport) -> float:
+    """Measured ns per ``sb_step`` of the code compiled at -O2 on this machine (best of 7).
+
+    Includes writing the readings (a few ns); the readings are a synthetic saw-tooth, so
+    the loop does what a real one does but its numbers mean nothing.
+    """
+    cc = compiler()
+    with tempfile.TemporaryDirectory(prefix="smartbeam-c-") as folder:
+        folder = Path(folder)
+        export.write(folder)
+        (folder / "bench.c").write_text(_BENCH % (", 0" if export.measured_feedforward else ""))
+        binary = folder / "bench"
+        command = [*cc, *[f for f in CFLAGS if f != "-fPIC"], "-o", str(binary),
+                   str(folder / SOURCE), str(folder / "bench.c"), "-lm"]
+        done = subprocess.run(command, capture_output=True, text=True, check=False)
+        if done.returncode != 0:
+            first = (done.stderr.strip().splitlines() or ["(no message)"])[0]
+            raise CompilerError(f"the timing harness did not compile: {first}")
+        ran = subprocess.run([str(binary)], capture_output=True, text=True, check=True,
+                             timeout=60)
+        return float(ran.stdout.split()[0])
+
+
+def compile_command() -> str:
+    """The compiler command the tests and the software-in-the-loop runs use."""
+    return " ".join([*compiler(), *CFLAGS, "-shared", "-o", "libsmartbeam_controller.so",
+                     SOURCE, "-lm"])
+
+
+def _relative_difference(a, b) -> float:
+    """Largest |a - b| over the largest |a| (NaN where both are NaN: skipped)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if np.all(np.isnan(a)) and np.all(np.isnan(b)):
+        return 0.0
+    scale = max(float(np.nanmax(np.abs(a))), 1e-300)
+    return float(np.nanmax(np.abs(a - b)) / scale)
+
+
+#: The signals the software-in-the-loop check compares with the reference loop.
+SIL_SIGNALS = ("x", "x_hat", "y", "z", "y_meas", "u", "u_command", "s", "d_hat", "innovation")
+
+
+def report(case, seed: int, precision: str = "double", scenario: str = "",
+           timing: bool = True) -> tuple[CExport, dict]:
+    """Export ``case``'s controller and check it in the loop: the code and ``export.json``.
+
+    The scenario is run with ``seed`` by the reference loop and by the same loop with the
+    compiled C step (each signal's largest difference, relative to its size, is
+    reported), in double precision and, for ``single``, in single as well (its
+    attenuation and largest command difference from double).
+    """
+    from smartbeam_cli.engine import simulate
+    from smartbeam_cli.errors import SimulationError
+    from smartbeam_cli.metrics import compute_metrics
+
+    code = c_code(case.loop, case.x_hat0, precision, scenario)
+
+    def run(controller=None):
+        return simulate(case.loop, case.disturbance, np.random.default_rng(seed), case.x0,
+                        case.x_hat0, case.bound, case.segments, controller=controller)
+
+    sil: dict = {"seed": int(seed), "samples": len(case.disturbance)}
+    try:
+        ref = run()
+        double = run(CompiledController(code if precision == "double" else
+                                        c_code(case.loop, case.x_hat0, "double", scenario)))
+    except SimulationError as exc:
+        sil["failed"] = exc.one_line()
+    else:
+        att = compute_metrics(ref)["attenuation_db"]
+        sil["max_relative_difference_from_reference"] = {
+            name: _relative_difference(getattr(ref, name), getattr(double, name))
+            for name in SIL_SIGNALS}
+        sil["attenuation_db"] = compute_metrics(double)["attenuation_db"]
+        sil["reference_attenuation_db"] = att
+        if precision == "single":
+            try:
+                single = run(CompiledController(code))
+            except SimulationError as exc:
+                sil["single_precision"] = {"failed": exc.one_line()}
+            else:
+                a1 = compute_metrics(single)["attenuation_db"]
+                sil["single_precision"] = {
+                    "attenuation_db": a1,
+                    "attenuation_difference_db": a1 - sil["attenuation_db"],
+                    "max_abs_u_difference_V": float(np.max(np.abs(single.u - double.u)))}
+    tau = case.loop.plant.tau
+    doc = {"scenario": scenario, "target": "c", "precision": precision,
+           "files": [HEADER, SOURCE], **code.info, "compiler_command": compile_command(),
+           "software_in_the_loop": sil}
+    if timing:
+        ns = time_per_step(code)
+        doc["time_per_step_ns"] = ns
+        doc["fraction_of_sample_period"] = ns * 1e-9 / tau
+    return code, doc
+
+
+TARGETS = ("c", "python-control", "mat", "json")
+
+_LOADER = '''"""The loop exported by smartbeam as python-control systems (dt = tau).
+
+    import smartbeam_systems
+    systems = smartbeam_systems.load()          # {"plant": ..., "controller": ..., ...}
+    control.bode_plot(systems["closed_loop"])
+
+The matrices are in smartbeam_systems.npz beside this file (no pickle).
+"""
+from pathlib import Path
+
+import control
+import numpy as np
+
+
+def load(path=None):
+    """The systems in the .npz (default: the one beside this file), by name."""
+    data = np.load(Path(__file__).with_suffix(".npz") if path is None else path)
+    tau = float(data["tau"])
+    out = {}
+    for name in [str(n) for n in data["systems"]]:
+        inputs = [str(s) for s in data[name + "_inputs"]]
+        outputs = [str(s) for s in data[name + "_outputs"]]
+        out[name] = control.ss(data[name + "_A"], data[name + "_B"], data[name + "_C"],
+                               data[name + "_D"], dt=tau, inputs=inputs, outputs=outputs,
+                               name=name)
+    return out
+'''
+
+
+def _plain(value):
+    """A JSON/MAT-friendly form of one of :func:`numbers`' values."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return None if math.isinf(value) else float(value)
+    return value
+
+
+def files(case, seed: int, target: str, precision: str = "double", scenario: str = "",
+          timing: bool = True) -> tuple[dict[str, str | bytes], dict]:
+    """The files of ``smartbeam export`` for ``target`` (name -> content), and its report.
+
+    ``c``: the header, the source and ``export.json`` (:func:`report`); ``json``:
+    ``controller.json`` (:func:`numbers`, an infinite limit as null); ``mat``:
+    ``controller.mat`` (:func:`scipy.io.savemat`, the same names; an infinite limit as
+    Inf); ``python-control``: ``smartbeam_systems.npz`` and its loader
+    ``smartbeam_systems.py`` (:func:`to_control`'s systems).
+    """
+    import io
+    import json
+
+    if target not in TARGETS:
+        raise DesignError(f"target must be one of {TARGETS}", key="--target")
+    loop = case.loop
+    if target == "c":
+        code, doc = report(case, seed, precision, scenario, timing)
+        return ({HEADER: code.header, SOURCE: code.source,
+                 "export.json": json.dumps(doc, indent=2, allow_nan=False) + "\n"}, doc)
+    values = numbers(loop, case.x_hat0)
+    doc = {"scenario": scenario, "target": target, "names": sorted(values)}
+    if target == "json":
+        text = json.dumps({"scenario": scenario, **{k: _plain(v) for k, v in values.items()}},
+                          indent=2, allow_nan=False)
+        return {"controller.json": text + "\n"}, doc
+    if target == "mat":
+        import scipy.io
+
+        buffer = io.BytesIO()
+        # Names as a cell array (a char matrix would pad them with blanks), flags as 0/1.
+        mat = {k: (np.array(v, dtype=object) if isinstance(v, list) else
+                   int(v) if isinstance(v, bool) else
+                   v if isinstance(v, str) else np.asarray(v, dtype=float))
+               for k, v in values.items()}
+        scipy.io.savemat(buffer, mat, do_compression=True, oned_as="row")
+        return {"controller.mat": buffer.getvalue()}, doc
+    systems = to_control(loop)
+    arrays: dict = {"tau": np.float64(loop.plant.tau), "systems": np.array(list(systems))}
+    for name, sys in systems.items():
+        arrays.update({f"{name}_A": sys.A, f"{name}_B": sys.B, f"{name}_C": sys.C,
+                       f"{name}_D": sys.D,
+                       f"{name}_inputs": np.array(sys.input_labels),
+                       f"{name}_outputs": np.array(sys.output_labels)})
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    doc["systems"] = list(systems)
+    if "controller" not in systems:
+        doc["note"] = ("the observer or the control law is not linear (a HOSM observer, a "
+                       "switching term): only the plant is a linear system")
+    return {"smartbeam_systems.npz": buffer.getvalue(), "smartbeam_systems.py": _LOADER}, doc

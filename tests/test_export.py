@@ -74,3 +74,192 @@ def test_exported_controller_runs_the_reference_loop_with_hardware(hw, obs):
 
 def test_the_signals_compared_are_every_recorded_signal():
     assert {"x", "x_hat", "u", "s", "d_hat", "innovation", "y_meas", "z"} <= set(SIGNALS)
+
+
+# ------------------------------------------------------------------ smartbeam export
+
+PAPER = "scenarios/paper/hosm_fused.yaml"
+LQG = ["observer={kind: kalman}", "controller={kind: lqr, r: 1e-3}"]
+
+
+def _cli(*args):
+    from typer.testing import CliRunner
+
+    from smartbeam_cli.cli import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def test_export_c_writes_code_that_compiles_alone_and_a_report_of_its_check(tmp_path):
+    import json
+    import subprocess
+
+    done = _cli("export", PAPER, "--out", tmp_path, "--json")
+    assert done.exit_code == 0, done.output
+    folder = tmp_path / "hosm_fused"
+    doc = json.loads((folder / "export.json").read_text())
+    assert sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")) == [
+        "export.json", "smartbeam_controller.c", "smartbeam_controller.h"]
+    # Self-contained C99: compiles alone, without a warning, against <math.h> only.
+    source = (folder / "smartbeam_controller.c").read_text()
+    includes = {line for line in source.splitlines() if line.startswith("#include")}
+    assert includes == {'#include "smartbeam_controller.h"', "#include <math.h>"}
+    assert "malloc" not in source and "static double" not in source  # no global state
+    subprocess.run(["cc", *export.CFLAGS, "-c", "smartbeam_controller.c", "-o", "x.o"],
+                   cwd=folder, check=True)
+    sil = doc["software_in_the_loop"]
+    assert set(sil["max_relative_difference_from_reference"]) == set(export.SIL_SIGNALS)
+    assert max(sil["max_relative_difference_from_reference"].values()) <= 1e-12
+    assert sil["attenuation_db"] == pytest.approx(sil["reference_attenuation_db"], rel=1e-12)
+    assert doc["time_per_step_ns"] > 0 and doc["fraction_of_sample_period"] < 1e-3
+    # The paper's HOSM + DSMC: no gating, no limits, no delay, so no code for them.
+    assert "SB_GATE" not in source and "SB_DELAY" not in source and "v_last -" not in source
+
+
+def test_single_precision_uses_float_throughout_and_reports_its_difference(tmp_path):
+    import json
+
+    done = _cli("export", PAPER, "--out", tmp_path, "--precision", "single")
+    assert done.exit_code == 0, done.output
+    folder = tmp_path / "hosm_fused"
+    source = (folder / "smartbeam_controller.c").read_text()
+    assert "double" not in source.replace("(double)", "")
+    sp = json.loads((folder / "export.json").read_text())["software_in_the_loop"][
+        "single_precision"]
+    # float's 24-bit mantissa: ~6e-8 relative per operation. The observer is stable, so
+    # the loop stays within a small fraction of a dB and of the 0.2 V command's size.
+    assert abs(sp["attenuation_difference_db"]) < 0.01
+    assert 0 < sp["max_abs_u_difference_V"] < 1e-3
+
+
+def test_the_limits_and_the_delay_are_in_the_code_only_when_the_scenario_has_them():
+    case = case_for("controller.limits={u_max: 0.5, slew_rate: 50}", "loop.delay=2")
+    code = export.c_code(case.loop, case.x_hat0)
+    assert "#define SB_DELAY 2" in code.header
+    assert "SB_MIN(SB_MAX(cmd, -0.5), 0.5)" in code.source
+    assert "s->v_last - 0.5" in code.source  # 50 V/s over 0.01 s
+
+
+def test_run_engine_c_gives_the_reference_runs_numbers(tmp_path):
+    import json
+
+    for engine in ("c", "reference"):
+        done = _cli("run", PAPER, "--out", tmp_path / engine, "--engine", engine,
+                    "--set", "loop.delay=1", "--set", "controller.limits={u_max: 0.1}")
+        assert done.exit_code == 0, done.output
+    c, ref = (json.loads((tmp_path / e / "hosm_fused" / "metrics.json").read_text())
+              for e in ("c", "reference"))
+    assert c["provenance"]["engine"] == "c"
+    for name, value in ref["metrics"].items():
+        assert c["metrics"][name] == pytest.approx(value, rel=1e-12, nan_ok=True), name
+
+
+def test_no_compiler_is_one_line_exit_2_and_nothing_written(tmp_path, monkeypatch):
+    monkeypatch.setenv("CC", "no-such-compiler-xyz")
+    done = _cli("export", PAPER, "--out", tmp_path)
+    assert done.exit_code == 2
+    assert "no C compiler: 'no-such-compiler-xyz' is not on PATH" in done.output
+    assert "Traceback" not in done.output and not list(tmp_path.iterdir())
+
+
+def test_a_block_without_a_c_form_is_refused_naming_its_key(monkeypatch):
+    from smartbeam_cli.errors import DesignError
+    from smartbeam_cli.observers.hosm import HOSMObserver
+
+    case = case_for()
+
+    def none(self):
+        raise NotImplementedError
+
+    monkeypatch.setattr(HOSMObserver, "packing", none)
+    with pytest.raises(DesignError, match="observer.kind: HOSMObserver has no C form"):
+        export.c_code(case.loop, case.x_hat0)
+
+
+# ---------------------------------------------------- python-control, MATLAB and JSON
+
+def _matched(a, b):
+    """Largest distance from each of ``a`` to its nearest in ``b`` (and back)."""
+    a, b = np.asarray(a), np.asarray(b)
+    d = np.abs(a[:, None] - b[None, :])
+    return max(d.min(axis=1).max(), d.min(axis=0).max())
+
+
+@pytest.mark.parametrize("overrides", [
+    LQG,
+    ["observer={kind: kalman, measurement: vector, disturbance: random_walk, "
+     "disturbance_variance: 1e-4}", "controller={kind: lqr, r: 1e-3, feedforward: estimated}"],
+    ["observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}",
+     "controller={kind: lqr, r: 1e-3, feedforward: measured}"],
+])
+def test_python_control_closed_loop_has_smartbeams_poles_and_frequency_response(overrides):
+    control = pytest.importorskip("control")
+    from smartbeam_cli import frf
+
+    case = case_for(*overrides)
+    systems = export.to_control(case.loop)
+    cl = systems["closed_loop"]
+    assert cl.dt == case.loop.plant.tau
+    A = frf.linear_loop(case.loop)[0]
+    assert _matched(control.poles(cl), np.linalg.eigvals(A)) < 1e-9
+    f = np.linspace(0.5, 49.5, 40)
+    expected = frf.analytic(case, f).response
+    got = control.frequency_response(cl, 2 * np.pi * f).complex.ravel()
+    assert np.max(np.abs(got - expected) / np.abs(expected)) < 1e-9
+    # The plant alone: its open-loop poles are Phi's.
+    assert _matched(control.poles(systems["plant"]), np.linalg.eigvals(case.loop.plant.Phi)
+                    ) < 1e-12
+
+
+def test_python_control_target_loads_with_its_own_loader(tmp_path):
+    control = pytest.importorskip("control")
+    import importlib.util
+
+    written, doc = export.files(case_for(*LQG), 1, "python-control", scenario="lqg")
+    for name, content in written.items():
+        (tmp_path / name).write_bytes(content if isinstance(content, bytes)
+                                      else content.encode())
+    spec = importlib.util.spec_from_file_location("smartbeam_systems",
+                                                  tmp_path / "smartbeam_systems.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    systems = module.load()
+    direct = export.to_control(case_for(*LQG).loop)
+    assert set(systems) == set(direct) == {"plant", "controller", "closed_loop"}
+    for name in systems:
+        np.testing.assert_array_equal(systems[name].A, direct[name].A)
+        assert systems[name].input_labels == direct[name].input_labels
+    assert control.poles(systems["closed_loop"]).size == 8
+
+
+def test_a_sliding_mode_loop_exports_only_its_plant_as_a_linear_system():
+    pytest.importorskip("control")
+    assert set(export.to_control(case_for().loop)) == {"plant"}
+
+
+def test_mat_and_json_hold_every_number_by_name():
+    import io
+    import json
+
+    import scipy.io
+
+    case = case_for("controller.limits={u_max: 0.5}")
+    values = export.numbers(case.loop, case.x_hat0)
+    written, _ = export.files(case, 1, "mat")
+    mat = scipy.io.loadmat(io.BytesIO(written["controller.mat"]), squeeze_me=True)
+    doc = json.loads(export.files(case, 1, "json")[0]["controller.json"])
+    assert set(values) <= set(mat) and set(values) <= set(doc)
+    for name, value in values.items():
+        if isinstance(value, str | list):
+            assert list(np.atleast_1d(mat[name])) == list(np.atleast_1d(value)), name
+            assert doc[name] == value, name
+            continue
+        expected = np.asarray(value, float)
+        np.testing.assert_array_equal(np.asarray(mat[name], float).reshape(expected.shape),
+                                      expected, err_msg=name)
+        # JSON has no infinity: an absent limit is null.
+        got = np.asarray(doc[name] if doc[name] is not None else np.inf, float)
+        np.testing.assert_array_equal(got.reshape(expected.shape), expected, err_msg=name)
+    # What the engine simulates: the plant's matrices are the loop's own.
+    np.testing.assert_array_equal(mat["plant_Phi"], case.loop.plant.Phi)
+    assert mat["u_max"] == 0.5 and np.isinf(mat["slew_rate"])
