@@ -3,8 +3,9 @@
 Every block combination of the engines' registry (tests/test_batch.py: every observer,
 controller and input variant, and every hardware block with two observers) is exported,
 compiled with the system C compiler under -Werror, and run as the loop's digital part:
-every recorded signal must equal the compiled engine's bit for bit (the C step does the
-same operations in the same order) and the reference loop's to 1e-12 of its size. A kind
+fed the compiled engine's readings, the C step must give that engine's numbers bit for
+bit (the same operations in the same order), and in the loop every recorded signal must
+equal the reference loop's to 1e-12 of its size. A kind
 registered without a C form fails here the moment it is registered.
 """
 
@@ -41,17 +42,49 @@ def in_the_loop(case, seed=7, precision="double"):
 
 #: Where the reference loop itself differs from the compiled engine by more than 1e-12: the
 #: rate-limited vector Kalman filter amplifies the difference between numpy's (BLAS)
-#: grouping of the 5 x 5 products and a left-to-right sum to 8.1e-12 of x (the compiled
-#: engine, whose numbers the C step reproduces bit for bit, shows the same 8.1e-12).
-REFERENCE_RTOL = {("limits", "kalman_vector_walk"): 2e-11}
+#: grouping of the 5 x 5 products and a left-to-right sum to 8.1e-12 of x here (the
+#: compiled engine shows the same 8.1e-12); BLAS's grouping depends on the CPU, hence the
+#: margin.
+REFERENCE_RTOL = {("limits", "kalman_vector_walk"): 1e-10}
+
+
+def replay(case, recorded):
+    """The compiled C step fed the readings of a recorded run, sample by sample.
+
+    Returns the step's outputs as the run's signals: the applied u(k) (its command of
+    sample k - delay), and x_hat, u_command, s, y_meas, innovation and d_hat.
+    """
+    controller = export.compiled(case.loop, case.x_hat0)
+    N, delay = len(case.disturbance), case.loop.actuation.delay
+    out = {name: np.full(N, np.nan) for name in ("u", "u_command", "s", "y_meas",
+                                                  "innovation", "d_hat")}
+    out["x_hat"] = np.zeros((N, case.loop.model.n))
+    for k in range(N):
+        v = controller.step(recorded.z[k], case.disturbance[k])
+        if k + delay < N:
+            out["u"][k + delay] = v
+        for name in ("x_hat", "u_command", "s", "y_meas", "innovation"):
+            out[name][k] = getattr(controller, name)
+        if k > 0:
+            out["d_hat"][k - 1] = controller.d_hat
+    out["u"][:delay] = 0.0
+    return out
 
 
 def assert_same_run(case, key=()):
+    """The C step against the compiled engine (bit for bit) and the reference loop."""
+    # Fed the compiled engine's own readings, the C step computes its numbers exactly: the
+    # same operations in the same order (no BLAS on either side, no fused multiply-add).
+    fast = simulate_one(case, seed=7)
+    got = replay(case, fast)
+    for name, value in got.items():
+        expected = getattr(fast, name)
+        if name == "d_hat":  # the last one needs the reading after the last sample
+            value, expected = value[:-1], expected[:-1]
+        np.testing.assert_array_equal(value, expected, err_msg=name)
+    # In the loop, against the reference loop, whose products numpy groups its own way.
     ref = reference(case, seed=7)
     sil = in_the_loop(case)
-    fast = simulate_one(case, seed=7)
-    for name in (*SIGNALS, "u_command"):
-        np.testing.assert_array_equal(getattr(sil, name), getattr(fast, name), err_msg=name)
     rtol = REFERENCE_RTOL.get(key, 1e-12)
     assert_signals_agree(ref, sil, rtol=rtol)
     np.testing.assert_allclose(sil.u_command, ref.u_command, rtol=0,
@@ -263,3 +296,48 @@ def test_mat_and_json_hold_every_number_by_name():
     # What the engine simulates: the plant's matrices are the loop's own.
     np.testing.assert_array_equal(mat["plant_Phi"], case.loop.plant.Phi)
     assert mat["u_max"] == 0.5 and np.isinf(mat["slew_rate"])
+
+
+# ------------------------------------------- the shipped scenarios, design models included
+
+def _shipped_case(path):
+    from smartbeam_cli.experiment import build, case, realisation
+    from smartbeam_cli.scenario import load_scenario
+
+    experiment = build(load_scenario(path))
+    return case(realisation(experiment, experiment.scenario.seed))
+
+
+DESIGN_MODEL_SCENARIOS = ["physical/spillover_design_6_modes.yaml",
+                          "physical/uncertain_beam_hosm.yaml"]
+
+
+@pytest.mark.parametrize("name", DESIGN_MODEL_SCENARIOS)
+def test_a_controller_designed_on_another_model_runs_the_reference_loop(name):
+    """A 6-mode beam under a 2-mode design model (estimate and plant of different sizes),
+    and a drawn realisation of an uncertain beam under the nominal design."""
+    from .conftest import SCENARIOS
+
+    case = _shipped_case(SCENARIOS / name)
+    assert case.loop.design is not None
+    assert_same_run(case)
+
+
+@pytest.mark.extended
+def test_every_shipped_scenario_exports_and_runs_the_reference_loop():
+    from smartbeam_cli.errors import SimulationError
+
+    from .conftest import SCENARIOS
+
+    ran = 0
+    for path in sorted(SCENARIOS.rglob("*.yaml")):
+        case = _shipped_case(path)
+        try:
+            reference(case, seed=7)
+        except SimulationError:  # a loop that diverges (paper_model_on_beam) fails alike
+            with pytest.raises(SimulationError):
+                in_the_loop(case)
+            continue
+        assert_same_run(case)
+        ran += 1
+    assert ran >= 20
