@@ -1156,6 +1156,98 @@ def export(scenario: ScenarioArg,
 
 
 @app.command()
+def identify(
+        data: Annotated[Path, typer.Argument(help="CSV file of the measured record.",
+                                             show_default=False)],
+        input_: Annotated[list[str], typer.Option(
+            "--input", help="An input column: COL, u=COL (the control input) or d=COL (the "
+            "disturbance); repeat for each. Unnamed: the first is u, the second d.",
+            show_default=False)],
+        output: Annotated[list[str], typer.Option(
+            "--output", help="An output column (a sensor's reading); repeat for each.",
+            show_default=False)],
+        order: Annotated[int, typer.Option("--order", help="States of the model (2 per mode).",
+                                           show_default=False)],
+        horizon: Annotated[int | None, typer.Option(
+            "--horizon", help="Block rows of the Hankel matrices (default max(2 order, 20)).",
+            show_default=False)] = None,
+        tau: Annotated[float | None, typer.Option(
+            "--tau", help="Sampling interval, s (default: from the time column).",
+            show_default=False)] = None,
+        time_column: Annotated[str, typer.Option("--time-column", help="Time column, s.")]
+        = "t",
+        validation: Annotated[float, typer.Option(
+            "--validation", help="Share of the record, at its end, held out for validation.")]
+        = 0.3,
+        method: Annotated[Literal["moesp"], typer.Option(
+            "--method", help="Subspace method: past-output MOESP.")] = "moesp",
+        out: Annotated[Path, typer.Option("--out", help="Folder for OUT/identify-<file>/.")]
+        = Path("results"),
+        json_: JsonOpt = False) -> None:
+    """Identify a state-space model from measured inputs and outputs (subspace method).
+
+    Writes model.yaml (a plant: block a scenario can use), identify.json (fit, singular
+    values, modes) and figures into OUT/identify-<file name>/.
+    """
+    import numpy as np
+
+    from smartbeam_cli.atomic import write_folder_atomically
+    from smartbeam_cli.errors import DesignError
+    from smartbeam_cli.excitation import read_columns
+    from smartbeam_cli.figures import identification
+    from smartbeam_cli.identify import even_step, model_yaml, parse_inputs, study
+
+    source = str(data)
+    try:
+        inputs = parse_inputs(input_)
+        wanted = [(c, "--input") for c, _ in inputs] + [(c, "--output") for c in output]
+        if tau is None:
+            wanted.append((time_column, "--time-column"))
+        elif not (math.isfinite(tau) and tau > 0):
+            raise DesignError(f"must be a finite number > 0, got {tau}", key="--tau")
+        columns = read_columns(data, wanted, key="DATA")
+        u = np.column_stack(columns[:len(inputs)])
+        y = np.column_stack(columns[len(inputs):len(inputs) + len(output)])
+        if tau is None:
+            tau = even_step(columns[-1], source, "--time-column")
+        model, doc = study(u, y, tau, order, inputs, output, validation, horizon)
+        doc["data"] = source
+        name = f"identify-{data.stem}"
+        text = model_yaml(model, doc, data.name)  # records in doc whether it was written
+        files = {"identify.json": json.dumps(doc, indent=2, allow_nan=False) + "\n"}
+        if text is not None:
+            files["model.yaml"] = text
+        files.update(identification(model, doc, u, y, data.name))
+        folder = out / name
+        write_folder_atomically(folder, files)
+    except SmartbeamError as exc:
+        raise _fail(exc.located(source=source)) from None
+    if json_:
+        print(json.dumps({**doc, "folder": str(folder), "files": sorted(files)}, indent=2))
+        return
+    table = Table(title=f"{data.name}: order {order}, {doc['method']}")
+    for col in ("mode", "frequency (Hz)", "damping ratio"):
+        table.add_column(col, justify="right")
+    for i, m in enumerate(doc["modes"], 1):
+        table.add_row(str(i), _fmt(m["frequency_hz"], 6), _fmt(m["damping_ratio"], 4))
+    console.print(table)
+    for part in ("estimation", "validation"):
+        if f"fit_{part}" in doc:
+            fits = ", ".join(f"{o} {v:.1f} %" for o, v in zip(
+                output, doc[f"fit_{part}"]["nrmse_fit"], strict=True))
+            console.print(f"fit on the {part} part (NRMSE): {fits}", highlight=False,
+                          markup=False, soft_wrap=True)
+    sv = doc["singular_values"]
+    console.print("singular values: " + ", ".join(f"{v:.3g}" for v in sv[:order + 3])
+                  + (" ..." if len(sv) > order + 3 else ""), highlight=False, markup=False,
+                  soft_wrap=True)
+    if text is None:
+        err_console.print(f"[yellow]warning:[/] {escape(source)}: model.yaml "
+                          f"{escape(doc['model_yaml'])}", highlight=False, soft_wrap=True)
+    console.print(f"wrote {folder}/", highlight=False, markup=False)
+
+
+@app.command()
 def design(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False) -> None:
     """Print the derived design (no simulation): matrices, gains, eigenvalues, checks."""
     from smartbeam_cli.experiment import describe

@@ -379,11 +379,20 @@ def _read_drive(path_text: str, stamp, column: str, time_column: str,
     return _parse_drive(Path(path_text), column, time_column, i)
 
 
-def _parse_drive(path: Path, column: str, time_column: str, i: int):
-    """Read and check a drive CSV: ``(t, d)``; DesignError naming the key and CSV line."""
+def read_columns(path: Path, columns: list[tuple[str, str]], key: str) -> list[np.ndarray]:
+    """Named numeric columns of a CSV file, each checked finite; errors name key and line.
+
+    Parameters
+    ----------
+    path : Path
+        The CSV file (read only if it is a regular file of at most MAX_FILE_BYTES).
+    columns : list of (column, key)
+        Each column's name and the key an error about it names.
+    key : str
+        The key an error about the file itself names.
+    """
     import pandas as pd
 
-    key = f"excitation.{i}.path"
     path = _shown(path)
     try:
         data = read_drive_bytes(path)
@@ -403,18 +412,25 @@ def _parse_drive(path: Path, column: str, time_column: str, i: int):
                           f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})",
                           key=key) from None
     out = []
-    for name, what in ((time_column, "time_column"), (column, "column")):
+    for name, what in columns:
         if name not in table.columns:
             raise DesignError(f"{path} has no column {name!r} (columns: "
-                              f"{', '.join(map(repr, table.columns[:8]))})",
-                              key=f"excitation.{i}.{what}")
+                              f"{', '.join(map(repr, table.columns[:8]))})", key=what)
         values = pd.to_numeric(table[name], errors="coerce").to_numpy(dtype=float)
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
             raise DesignError(f"{path} line {bad[0] + 2}: {name} = "
-                              f"{table[name].iloc[bad[0]]!r} is not a finite number",
-                              key=f"excitation.{i}.{what}")
+                              f"{table[name].iloc[bad[0]]!r} is not a finite number", key=what)
         out.append(values)
+    return out
+
+
+def _parse_drive(path: Path, column: str, time_column: str, i: int):
+    """Read and check a drive CSV: ``(t, d)``; DesignError naming the key and CSV line."""
+    key = f"excitation.{i}.path"
+    out = read_columns(path, [(time_column, f"excitation.{i}.time_column"),
+                              (column, f"excitation.{i}.column")], key)
+    path = _shown(path)
     t, d = out
     if len(t) < 2:
         raise DesignError(f"{path} needs at least two rows", key=key)

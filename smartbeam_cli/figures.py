@@ -446,3 +446,72 @@ def tuned_vs_default(default, tuned, title: str, responses=None, frf_title: str 
         ax_f.set_title(frf_title, fontsize=9)
     fig.tight_layout()
     return _save(fig, "tuned")
+
+
+def identification(model, doc: dict, u: np.ndarray, y: np.ndarray, title: str
+                   ) -> dict[str, bytes]:
+    """The singular values, the validation part against the model, and the model's FRF.
+
+    The FRF of each input to the first output beside the data's own H1 estimate
+    (:func:`scipy.signal.csd` over :func:`scipy.signal.welch`), an estimate the model
+    does not enter.
+    """
+    import scipy.signal
+
+    plt = _pyplot()
+    files = {}
+    sv = np.asarray(doc["singular_values"])
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.semilogy(np.arange(1, len(sv) + 1), sv, "o-", ms=3)
+    ax.axvline(doc["order"] + 0.5, color="0.5", ls="--", lw=0.8, label=f"order {doc['order']}")
+    ax.set_xlabel("index")
+    ax.set_ylabel("singular value")
+    ax.set_title(f"{title}: singular values")
+    ax.legend()
+    files.update(_save(fig, "fig_singular_values"))
+
+    n_est = doc["samples"]["estimation"]
+    y_model = model.simulate(u, model.x0)
+    t = np.arange(len(u)) * model.tau
+    fig, axes = plt.subplots(len(doc["outputs"]), 1, sharex=True, squeeze=False,
+                             figsize=(8, 2.4 * len(doc["outputs"])))
+    part = slice(n_est, None) if doc["samples"]["validation"] else slice(None)
+    for i, (ax, name) in enumerate(zip(axes[:, 0], doc["outputs"], strict=True)):
+        ax.plot(t[part], y[part, i], lw=0.7, color="0.5", label="measured")
+        ax.plot(t[part], y_model[part, i], lw=0.7, label="model (free run)")
+        ax.set_ylabel(f"{name} (V)")
+    axes[0, 0].legend(loc="upper right")
+    shown = "validation part" if doc["samples"]["validation"] else "record"
+    axes[0, 0].set_title(f"{title}: {shown}")
+    axes[-1, 0].set_xlabel("t (s)")
+    files.update(_save(fig, "fig_validation"))
+
+    # The data's own H1 with every input at once: H(f) = S_yu(f) S_uu(f)^-1 (one input's
+    # alone would count the others as noise), where each input has power.
+    fs = 1 / model.tau
+    m = u.shape[1]
+    seg = min(1024, len(u))
+    f, _ = scipy.signal.welch(u[:, 0], fs=fs, nperseg=seg)
+    Suu = np.empty((len(f), m, m), dtype=complex)
+    Syu = np.empty((len(f), m), dtype=complex)
+    for a in range(m):
+        for b in range(m):
+            Suu[:, a, b] = scipy.signal.csd(u[:, b], u[:, a], fs=fs, nperseg=seg)[1]
+        Syu[:, a] = scipy.signal.csd(u[:, a], y[:, 0], fs=fs, nperseg=seg)[1]
+    power = np.real(np.einsum("kii->ki", Suu))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    h_model = model.response(f[1:])
+    for j, spec in enumerate(doc["inputs"]):
+        h1 = np.full(len(f), np.nan, dtype=complex)
+        ok = power.min(axis=1) > 1e-6 * power.max(axis=0).min()
+        h1[ok] = np.linalg.solve(np.transpose(Suu[ok], (0, 2, 1)), Syu[ok][..., None])[:, j, 0]
+        ax.semilogy(f[1:], np.abs(h1[1:]), color="0.6", lw=0.7)
+        ax.semilogy(f[1:], np.abs(h_model[:, 0, j]), lw=1.0,
+                    label=f"{spec['column']} -> {doc['outputs'][0]}")
+    ax.plot([], [], color="0.6", lw=0.7, label="H1 from the data")
+    ax.set_xlabel("frequency (Hz)")
+    ax.set_ylabel("|H| (V/V)")
+    ax.set_title(f"{title}: the model's frequency response")
+    ax.legend()
+    files.update(_save(fig, "fig_frf"))
+    return files

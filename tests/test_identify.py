@@ -1,0 +1,234 @@
+"""Subspace identification (smartbeam identify) against known systems and the paper's plant.
+
+References: a known system's own eigenvalues and Markov parameters (noise-free data must
+give them back exactly), scipy's zero-order hold (the continuous model discretised again),
+the scenario's true modes and sensor variances (noisy data), and the loop designed on the
+true model (a loop designed on the identified one must attenuate nearly as well).
+"""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from smartbeam_cli.controllers.base import Controller
+from smartbeam_cli.errors import DesignError
+from smartbeam_cli.identify import Model, fit, moesp, parse_inputs
+
+PAPER = "scenarios/paper/hosm_fused.yaml"
+
+
+def known_system(seed=0, n=4, m=2, ny=2):
+    """A random stable, lightly damped system of two modes, and noise-free data of it."""
+    rng = np.random.default_rng(seed)
+    poles = []
+    for r, th in ((0.98, 0.35), (0.95, 1.4)):
+        poles += [r * np.exp(1j * th), r * np.exp(-1j * th)]
+    # A real block-diagonal A with those poles, in random coordinates.
+    blocks = [np.array([[p.real, -p.imag], [p.imag, p.real]]) for p in poles[::2]]
+    T = rng.standard_normal((n, n))
+    A = np.linalg.solve(T, scipy.linalg.block_diag(*blocks) @ T)
+    B = rng.standard_normal((n, m))
+    C = rng.standard_normal((ny, n))
+    u = rng.standard_normal((3000, m))
+    _, y, _ = scipy.signal.dlsim((A, B, C, np.zeros((ny, m)), 0.01), u)
+    return A, B, C, u, y
+
+
+def markov(A, B, C, count=20):
+    return np.array([C @ np.linalg.matrix_power(A, k) @ B for k in range(count)])
+
+
+def test_noise_free_data_give_the_system_back_exactly():
+    import scipy.linalg  # noqa: F401  (block_diag above)
+
+    A, B, C, u, y = known_system()
+    model = moesp(u, y, 4, 0.01)
+    assert np.max(np.abs(np.sort_complex(np.linalg.eigvals(model.A))
+                         - np.sort_complex(np.linalg.eigvals(A)))) < 1e-8
+    # Coordinates are arbitrary; the Markov parameters C A^k B are not.
+    expected = markov(A, B, C)
+    assert np.max(np.abs(markov(model.A, model.B, model.C) - expected)) < 1e-8 * np.max(
+        np.abs(expected))
+    assert np.max(np.abs(model.simulate(u, model.x0) - y)) < 1e-8 * np.max(np.abs(y))
+    assert fit(y, model.simulate(u, model.x0))["nrmse_fit"] == pytest.approx([100, 100])
+    # The order shows: four singular values, then nothing.
+    sv = model.singular_values
+    assert sv[3] > 1e-3 * sv[0] and sv[4] < 1e-12 * sv[0]
+
+
+def test_a_feedthrough_is_estimated_when_asked():
+    A, B, C, u, y = known_system(seed=1)
+    D = np.array([[0.3, -0.2], [0.1, 0.5]])
+    model = moesp(u, y + u @ D.T, 4, 0.01, feedthrough=True)
+    np.testing.assert_allclose(model.D, D, atol=1e-8)
+    assert np.max(np.abs(moesp(u, y, 4, 0.01).D)) == 0.0  # by default D = 0
+
+
+def test_the_continuous_model_discretises_back_to_the_identified_one():
+    A, B, C, u, y = known_system(seed=2)
+    model = moesp(u, y, 4, 0.01)
+    Ac, Bc = model.continuous()
+    Ad, Bd, *_ = scipy.signal.cont2discrete((Ac, Bc, model.C, model.D), 0.01, method="zoh")
+    np.testing.assert_allclose(Ad, model.A, atol=1e-10)
+    np.testing.assert_allclose(Bd, model.B, atol=1e-10)
+    # A negative real pole has no real logarithm: no continuous model.
+    odd = dataclasses.replace(model, A=np.diag([-0.5, 0.3, 0.2, 0.1]))
+    assert odd.continuous() is None
+
+
+def test_modes_are_the_eigenvalues_frequencies_and_damping():
+    wn, zeta, tau = 2 * np.pi * 5.0, 0.02, 0.01
+    s = -zeta * wn + 1j * wn * np.sqrt(1 - zeta**2)
+    z = np.exp(s * tau)
+    A = np.array([[z.real, -z.imag], [z.imag, z.real]])
+    model = Model(A, np.ones((2, 1)), np.ones((1, 2)), np.zeros((1, 1)), tau, np.zeros(2),
+                  np.ones(2))
+    (mode,) = model.modes()
+    assert mode["frequency_hz"] == pytest.approx(5.0, rel=1e-12)
+    assert mode["damping_ratio"] == pytest.approx(0.02, rel=1e-10)
+
+
+# ----------------------------------------------------- the paper's plant, from smartbeam
+
+class Drive(Controller):
+    """Plays a recorded command: the control actuator driven open loop, as in a lab test."""
+
+    kind = "drive"
+
+    def __init__(self, u):
+        self.u, self.k = u, 0
+
+    def control(self, x_hat, d_ff):
+        self.k += 1
+        return float(self.u[self.k - 1]), float("nan")
+
+
+@pytest.fixture(scope="module")
+def record():
+    """60 s of the paper's beam with both actuators driven by independent noise, read by
+    the shipped sensors with their noise (a smartbeam run of the reference loop)."""
+    import smartbeam as sb
+    from smartbeam_cli.engine import simulate
+
+    ex = sb.load(PAPER, overrides=["excitation=[{kind: random, rms: 0.4, band: [0.5, 45], "
+                                   "duration: 60, seed: 5}]", "controller={kind: none}"])
+    drive = np.random.default_rng(11).standard_normal(len(ex.disturbance)) * 0.4
+    loop = dataclasses.replace(ex.loop, controller=Drive(drive))
+    return ex, simulate(loop, ex.disturbance, np.random.default_rng(3))
+
+
+def test_the_papers_plant_is_identified_from_noisy_smartbeam_data(record):
+    ex, r = record
+    u, y = np.column_stack([r.u, r.d]), r.z
+    model = moesp(u, y, 4, ex.loop.plant.tau)
+    # The true modes from the scenario's own plant.
+    s = np.log(np.linalg.eigvals(ex.loop.plant.Phi)) / ex.loop.plant.tau
+    s = np.sort_complex(s[s.imag > 0])
+    true = [(abs(v) / (2 * np.pi), -v.real / abs(v)) for v in s]
+    found = [(m["frequency_hz"], m["damping_ratio"]) for m in model.modes()]
+    for (f, z), (f0, z0) in zip(found, true, strict=True):
+        assert f == pytest.approx(f0, rel=0.005)
+        assert z == pytest.approx(z0, rel=0.2)
+    # A wrong order shows in the singular values: four above the noise floor, then flat.
+    sv = model.singular_values
+    assert sv[3] / sv[4] > 10 and sv[4] / sv[8] < 1.5
+    # The residuals are the sensors' noise: their variance is the scenario's.
+    resid = (y - model.simulate(u, model.x0)).var(axis=0)
+    np.testing.assert_allclose(resid, ex.loop.sensors.variances, rtol=0.1)
+
+
+def test_a_loop_designed_on_the_identified_model_works_on_the_true_plant(record):
+    """An LQG designed on the identified model attenuates within 1 dB of the one designed
+    on the true model (measured: 6.75 against 6.50 dB).
+
+    The paper's HOSM + DSMC (its c in the canonical coordinates) is far more sensitive to
+    the identified model: 4.4 dB here against 7.19 dB (3.4 to 6.6 dB over five records of
+    40-200 s and two drive levels, measured), while noise-free data give 7.1908 dB exactly;
+    it must still attenuate.
+    """
+    import smartbeam as sb
+    from smartbeam_cli.identify import model_yaml, study
+
+    _, r = record
+    u, y = np.column_stack([r.u, r.d]), r.z
+    model, doc = study(u, y, 0.01, 4, [("u", "u"), ("d", "d")], ["z_sensor_I", "z_sensor_II"])
+    import yaml
+
+    plant = yaml.safe_load(model_yaml(model, doc, "record.csv"))["plant"]
+    design = "design_model=" + json.dumps({k: v for k, v in plant.items() if k != "tau"})
+    lqg = ["observer={kind: kalman}", "controller={kind: lqr, r: 1e-3}"]
+    true = sb.run(PAPER, overrides=lqg).metrics["attenuation_db"]
+    ident = sb.run(PAPER, overrides=[*lqg, design]).metrics["attenuation_db"]
+    assert abs(ident - true) < 1.0, (true, ident)
+    assert sb.run(PAPER, overrides=[design]).metrics["attenuation_db"] > 1.0
+
+
+# ------------------------------------------------------------------- the command
+
+def _cli(*args):
+    from typer.testing import CliRunner
+
+    from smartbeam_cli.cli import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def test_identify_writes_a_plant_block_a_scenario_runs(record, tmp_path):
+    import smartbeam as sb
+
+    _, r = record
+    r.to_pandas().to_csv(tmp_path / "rec.csv", index=False)
+    done = _cli("identify", tmp_path / "rec.csv", "--input", "u", "--input", "d",
+                "--output", "z_sensor_I", "--output", "z_sensor_II", "--order", 4,
+                "--out", tmp_path / "out", "--json")
+    assert done.exit_code == 0, done.output
+    folder = tmp_path / "out" / "identify-rec"
+    assert {"model.yaml", "identify.json", "fig_frf.png", "fig_singular_values.png",
+            "fig_validation.png"} <= {p.name for p in folder.iterdir()}
+    doc = json.loads((folder / "identify.json").read_text())
+    assert doc["tau"] == 0.01 and doc["samples"] == {"estimation": 4200, "validation": 1800}
+    assert min(doc["fit_validation"]["vaf"]) > 80
+    # model.yaml is a plant block as is: a scenario runs on it.
+    text = (folder / "model.yaml").read_text()
+    run = sb.run(PAPER, overrides=[f"plant={json.dumps(_plant(text))}"])
+    assert np.isfinite(run.metrics["attenuation_db"])
+
+
+def _plant(text):
+    import yaml
+
+    return yaml.safe_load(text)["plant"]
+
+
+@pytest.mark.parametrize(("rows", "args", "message"), [
+    ("t,u,y\n0,1,2\n0.01,x,3\n", ["--input", "u", "--output", "y"],
+     "line 3: u = 'x' is not a finite number"),
+    ("t,u,y\n0,1,2\n", ["--input", "u", "--output", "nope"], "has no column 'nope'"),
+    ("t,u,y\n0,1,2\n0.01,1,2\n0.02,1,2\n0.04,1,2\n0.05,1,2\n",
+     ["--input", "u", "--output", "y"], "line 5: samples are not evenly spaced"),
+    ("t,u,y\n" + "".join(f"{k / 100},1,{k}\n" for k in range(400)),
+     ["--input", "u", "--output", "y"], "input: input 1 is constant: it excites nothing"),
+    ("t,u,y\n0,1,2\n0.01,2,3\n", ["--input", "w=u", "--output", "y"],
+     "--input: role must be one of ('u', 'd')"),
+    ("t,u,y\n" + "".join(f"{k / 100},{k % 7},{k}\n" for k in range(30)),
+     ["--input", "u", "--output", "y"],
+     "the estimation part (70% of the record): 21 samples are too few for a horizon of 20"),
+])
+def test_bad_data_is_one_line_naming_file_key_and_line_exit_2(tmp_path, rows, args, message):
+    path = tmp_path / "data.csv"
+    path.write_text(rows)
+    done = _cli("identify", path, *args, "--order", 2, "--out", tmp_path / "out")
+    assert done.exit_code == 2, done.output
+    assert message in done.output and str(path) in done.output
+    assert "Traceback" not in done.output and not (tmp_path / "out").exists()
+
+
+def test_input_roles():
+    assert parse_inputs(["a", "b"]) == [("a", "u"), ("b", "d")]
+    assert parse_inputs(["d", "x"]) == [("d", "d"), ("x", "u")]
+    assert parse_inputs(["d=force", "u=volts"]) == [("force", "d"), ("volts", "u")]
+    with pytest.raises(DesignError, match="given twice"):
+        parse_inputs(["u=a", "u=b"])
