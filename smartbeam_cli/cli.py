@@ -1111,7 +1111,8 @@ def export(scenario: ScenarioArg,
     """Export the designed controller for hardware or another tool; write OUT/<name>/.
 
     With --target c the scenario is also run with the compiled code as the controller
-    and compared with the reference loop (export.json).
+    and compared with the reference loop (export.json); if that run fails (the design
+    diverges), the code is still written and the exit code is 1.
     """
     from smartbeam_cli.atomic import write_folder_atomically
     from smartbeam_cli.experiment import case, realisation
@@ -1126,18 +1127,24 @@ def export(scenario: ScenarioArg,
         write_folder_atomically(folder, written)
     except SmartbeamError as exc:
         raise _fail(exc.located(source=str(scenario))) from None
+    sil = doc.get("software_in_the_loop", {})
     if json_:
         print(json.dumps({**doc, "folder": str(folder), "files": sorted(written)}, indent=2))
+        if "failed" in sil:
+            raise typer.Exit(code=EXIT_FAILED_RUN)
         return
-    sil = doc.get("software_in_the_loop", {})
     if "failed" in sil:
+        alike = ("the compiled step fails it alike" if sil["failed_alike"] else
+                 "and the compiled step does NOT fail it alike")
         err_console.print(f"[yellow]warning:[/] {escape(str(scenario))}: the scenario's run "
-                          f"failed, in the loop as in the reference: {escape(sil['failed'])}",
-                          highlight=False, soft_wrap=True)
+                          f"fails ({escape(sil['failed'])}); {alike}: the code is the "
+                          "design's, check the design", highlight=False, soft_wrap=True)
     elif sil:
         worst = max(sil["max_relative_difference_from_reference"].values())
-        console.print(f"in the loop: every signal within {worst:.2g} of the reference loop's "
-                      f"(relative); attenuation {_fmt(sil['attenuation_db'], 4)} dB",
+        same = ("equals the reference loop's exactly" if worst == 0 else
+                f"is within {worst:.2g} of the reference loop's (relative)")
+        console.print(f"in the loop (double precision, seed {sil['seed']}): every signal "
+                      f"{same}; attenuation {_fmt(sil['attenuation_db'], 4)} dB",
                       highlight=False, markup=False, soft_wrap=True)
         if "single_precision" in sil and "failed" not in sil["single_precision"]:
             sp = sil["single_precision"]
@@ -1152,7 +1159,9 @@ def export(scenario: ScenarioArg,
     if "note" in doc:
         console.print(doc["note"], highlight=False, markup=False, soft_wrap=True)
     console.print(f"wrote {folder}/ ({', '.join(sorted(written))})", highlight=False,
-                  markup=False)
+                  markup=False, soft_wrap=True)
+    if "failed" in sil:  # written, as compare keeps its other results, but not a success
+        raise typer.Exit(code=EXIT_FAILED_RUN)
 
 
 @app.command()

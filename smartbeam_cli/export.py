@@ -183,7 +183,9 @@ def c_code(loop: Loop, x_hat0: np.ndarray, precision: str = "double",
     if act.delay:
         fields += [f"    {real} queue[SB_DELAY]; /* the last SB_DELAY commands, V */",
                    "    int slot;"]
-    fields += ["    long k;                  /* samples stepped */",
+    fields += ["    int started;             /* 1 after the first step (d can be estimated) */",
+               "    int fault;               /* 1 after a step whose command was not finite "
+               "(it returned 0 V) */",
                "    /* The last step's values (for logging; sb_step does not read them): */",
                f"    {real} x_hat[SB_N_STATES]; /* estimate of x(k) used by the control law */",
                f"    {real} u_command;       /* control law's command before the limits, V */",
@@ -201,9 +203,11 @@ def c_code(loop: Loop, x_hat0: np.ndarray, precision: str = "double",
                      blocks, measured, masked)
 
     if precision == "single":
-        math_macros = ("#define SB_FABS fabsf\n#define SB_SQRT sqrtf\n#define SB_POW powf")
+        math_macros = ("#define SB_FABS fabsf\n#define SB_SQRT sqrtf\n#define SB_POW powf\n"
+                       "#define SB_HUGE HUGE_VALF")
     else:
-        math_macros = "#define SB_FABS fabs\n#define SB_SQRT sqrt\n#define SB_POW pow"
+        math_macros = ("#define SB_FABS fabs\n#define SB_SQRT sqrt\n#define SB_POW pow\n"
+                       "#define SB_HUGE HUGE_VAL")
     mu = "z[j]" if vector else "y"
     used = "use[j]" if vector else "has"
     locals_ = [f"{real} xh[SB_NW], wn[SB_NW], v[SB_NV], res[SB_NV];",
@@ -233,9 +237,9 @@ def c_code(loop: Loop, x_hat0: np.ndarray, precision: str = "double",
         text += "    sb_super_twisting(s->innovation, &s->z_int, &v[0]);\n"
         if masked:
             text += f"    if (!has) {{ s->z_int = z_save; v[0] = {zero}; }}\n"
-        text += (f"    if (s->k > 0) s->d_hat = {_c.literal(pack['st'][0], precision)} * s->z_int"
+        text += (f"    if (s->started) s->d_hat = {_c.literal(pack['st'][0], precision)} * s->z_int"
                  f" / {_c.literal(pack['st'][4], precision)};\n"
-                 f"    s->d_ff = s->k > 0 ? s->d_hat : {zero};\n")
+                 f"    s->d_ff = s->started ? s->d_hat : {zero};\n")
     text += obs["innovation"].replace("used(j)", used).replace("mu(j)", mu)
     text += obs["injection"] + obs["estimates"]
     text += obs["residual"].replace("used(j)", used).replace("mu(j)", mu)
@@ -247,14 +251,18 @@ def c_code(loop: Loop, x_hat0: np.ndarray, precision: str = "double",
                  "    s->slot = (s->slot + 1) % SB_DELAY;\n")
     else:
         text += "    ua = cmd;\n"
-    text += obs["prediction"] + "    s->k += 1;\n    return cmd;\n"
+    text += obs["prediction"] + "    s->started = 1;\n"
+    # Never a NaN or an infinity to the amplifier: the simulation stops such a run (the
+    # controller block fails); the deployed code holds 0 V and raises its flag.
+    text += f"    if (!(SB_FABS(cmd) <= SB_HUGE)) {{ s->fault = 1; return {zero}; }}\n"
+    text += "    return cmd;\n"
     init = ["    int i;", "    for (i = 0; i < SB_NW; ++i) s->w[i] = SB_X_HAT0[i];",
             f"    for (i = 0; i < SB_N_STATES; ++i) s->x_hat[i] = {zero};"]
     if twist:
         init.append(f"    s->z_int = {zero};")
     if has_dh:
         init.append(f"    s->d_ff = {zero};")
-    init += [f"    s->v_last = {zero};", "    s->k = 0;",
+    init += [f"    s->v_last = {zero};", "    s->started = 0;", "    s->fault = 0;",
              f"    s->u_command = {zero};", "    s->s = NAN;", "    s->y_meas = NAN;",
              "    s->innovation = NAN;", "    s->d_hat = NAN;"]
     if act.delay:
@@ -312,6 +320,13 @@ def _flops(m, n, nw, nv, gated, twist, rho) -> int:
     return int(flops)
 
 
+def _word(value) -> str:
+    """A block's setting as the header's comment says it: yes, no, none, or the value."""
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return "none" if value is None else f"{value:g}" if isinstance(value, float) else str(value)
+
+
 def _header(scenario, precision, m, n, nw, nv, act, tau, fields, signature, blocks, measured,
             masked) -> str:
     real = _c.TYPES[precision]
@@ -323,10 +338,11 @@ def _header(scenario, precision, m, n, nw, nv, act, tau, fields, signature, bloc
                "export one that has, to handle a missing reading).")
     delay = f"#define SB_DELAY {act.delay}          /* samples of computation delay */\n" \
         if act.delay else ""
+    listed = ", ".join(f"{k} {_word(v)}" for k, v in blocks.items())
     return f"""/* smartbeam_controller.h: the digital part of a smartbeam loop, exported by
  * `smartbeam export` from {scenario or 'a loop'}.
  *
- * Blocks: {", ".join(f"{k}={v}" for k, v in blocks.items())}
+ * Blocks: {listed}
  *
  * Use (C99, no dynamic memory, no global state, only <math.h>):
  *
@@ -373,10 +389,34 @@ void sb_init(sb_state *s);
 def compiler() -> list[str]:
     """The C compiler command: ``$CC`` or ``cc`` (split as a shell would)."""
     cc = shlex.split(os.environ.get("CC", "") or "cc")
-    if shutil.which(cc[0]) is None:
-        raise CompilerError(f"no C compiler: '{cc[0]}' is not on PATH (install one, or set CC)",
-                            source="CC" if os.environ.get("CC") else "cc")
+    if not cc or shutil.which(cc[0]) is None:
+        name = cc[0] if cc else ""
+        raise CompilerError(f"no C compiler: '{name}' is not an executable program on PATH "
+                            "(install one, or set CC)", source=_cc_source())
     return cc
+
+
+def _cc_source() -> str:
+    return "CC" if os.environ.get("CC") else "cc"
+
+
+def _compile(command: list[str], product: Path, what: str) -> None:
+    """Run the compiler; CompilerError (its first error line) unless it made ``product``."""
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, check=False,
+                              timeout=300)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise CompilerError(f"'{command[0]}' could not be run: {exc}",
+                            source=_cc_source()) from None
+    if done.returncode != 0:
+        lines = done.stderr.strip().splitlines()
+        first = next((ln for ln in lines if "error" in ln), lines[0] if lines else "")
+        raise CompilerError(f"{what} did not compile ('{command[0]}' exited with "
+                            f"{done.returncode}){': ' + first if first else ''}",
+                            source=_cc_source())
+    if not product.is_file():
+        raise CompilerError(f"'{command[0]}' exited with 0 but made no {product.name}: is "
+                            "it a C compiler?", source=_cc_source())
 
 
 _SIL = """#include "smartbeam_controller.h"
@@ -391,6 +431,7 @@ void sb_sil_read(const sb_state *s, double *out)
     out[SB_N_STATES + 2] = s->y_meas;
     out[SB_N_STATES + 3] = s->innovation;
     out[SB_N_STATES + 4] = s->d_hat;
+    out[SB_N_STATES + 5] = s->fault;
 %s}
 """
 
@@ -406,17 +447,22 @@ def build(export: CExport, directory: Path) -> Path:
     cc = compiler()
     directory = Path(directory)
     export.write(directory)
-    accepted = ("    for (i = 0; i < SB_N_SENSORS; ++i) out[SB_N_STATES + 5 + i] = "
+    accepted = ("    for (i = 0; i < SB_N_SENSORS; ++i) out[SB_N_STATES + 6 + i] = "
                 "s->accepted[i];\n" if export.gated else "")
     (directory / "sb_sil.c").write_text(_SIL % accepted)
     library = directory / "libsmartbeam_controller.so"
     command = [*cc, *CFLAGS, "-shared", "-o", str(library), str(directory / SOURCE),
                str(directory / "sb_sil.c"), "-lm"]
-    done = subprocess.run(command, capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        first = (done.stderr.strip().splitlines() or ["(no message)"])[0]
-        raise CompilerError(f"the exported code did not compile: {first}")
+    _compile(command, library, "the exported code")
     return library
+
+
+def _load(library: Path) -> ctypes.CDLL:
+    try:
+        return ctypes.CDLL(str(library))
+    except OSError as exc:
+        raise CompilerError(f"the compiled library could not be loaded: {exc}",
+                            source=_cc_source()) from None
 
 
 class CompiledController:
@@ -436,9 +482,9 @@ class CompiledController:
         if library is None:
             # Built in a folder of its own, removed once loaded (the loaded library stays).
             with tempfile.TemporaryDirectory(prefix="smartbeam-c-") as folder:
-                self._lib = ctypes.CDLL(str(build(export, Path(folder))))
+                self._lib = _load(build(export, Path(folder)))
         else:
-            self._lib = ctypes.CDLL(str(library))
+            self._lib = _load(Path(library))
         real = ctypes.c_double if export.precision == "double" else ctypes.c_float
         self._real = real
         self._lib.sb_sil_size.restype = ctypes.c_size_t
@@ -451,7 +497,7 @@ class CompiledController:
         self._lib.sb_step.restype = real
         self._lib.sb_sil_read.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)]
         self._z = (real * export.n_sensors)()
-        self._out = (ctypes.c_double * (export.n_states + 5 + export.n_sensors))()
+        self._out = (ctypes.c_double * (export.n_states + 6 + export.n_sensors))()
         self._lib.sb_init(self._buffer)
         self._read()
 
@@ -468,7 +514,8 @@ class CompiledController:
         self.x_hat = out[:n].copy()
         self.u_command, self.s, self.y_meas, self.innovation, self.d_hat = (
             float(v) for v in out[n:n + 5])
-        self.accepted = out[n + 5:].astype(bool) if self.export.gated else np.ones(
+        self.fault = bool(out[n + 5])
+        self.accepted = out[n + 6:].astype(bool) if self.export.gated else np.ones(
             self.export.n_sensors, dtype=bool)
 
     def step(self, z: np.ndarray, d_measured: float = math.nan) -> float:
@@ -612,7 +659,8 @@ def to_control(loop: Loop) -> dict:
         out["controller"] = control.ss(A, B, C, D, dt=p.tau, inputs=inputs, outputs=["u"],
                                        name="controller")
         out["closed_loop"] = control.interconnect([plant, out["controller"]], inplist=["d"],
-                                                  outlist=["y"], name="closed_loop")
+                                                  outlist=["y"], inputs=["d"], outputs=["y"],
+                                                  name="closed_loop")
     return out
 
 
@@ -660,10 +708,7 @@ def time_per_step(export: CExport) -> float:
         binary = folder / "bench"
         command = [*cc, *[f for f in CFLAGS if f != "-fPIC"], "-o", str(binary),
                    str(folder / SOURCE), str(folder / "bench.c"), "-lm"]
-        done = subprocess.run(command, capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            first = (done.stderr.strip().splitlines() or ["(no message)"])[0]
-            raise CompilerError(f"the timing harness did not compile: {first}")
+        _compile(command, binary, "the timing harness")
         ran = subprocess.run([str(binary)], capture_output=True, text=True, check=True,
                              timeout=60)
         return float(ran.stdout.split()[0])
@@ -707,40 +752,54 @@ def report(case, seed: int, precision: str = "double", scenario: str = "",
         return simulate(case.loop, case.disturbance, np.random.default_rng(seed), case.x0,
                         case.x_hat0, case.bound, case.segments, controller=controller)
 
-    sil: dict = {"seed": int(seed), "samples": len(case.disturbance)}
+    sil: dict = {"seed": int(seed), "samples": len(case.disturbance), "precision": "double"}
+    double_code = code if precision == "double" else c_code(case.loop, case.x_hat0, "double",
+                                                            scenario)
     try:
         ref = run()
-        double = run(CompiledController(code if precision == "double" else
-                                        c_code(case.loop, case.x_hat0, "double", scenario)))
     except SimulationError as exc:
+        # The loop diverges: the compiled step must fail it alike (same sample, same block).
         sil["failed"] = exc.one_line()
-    else:
-        att = compute_metrics(ref)["attenuation_db"]
-        sil["max_relative_difference_from_reference"] = {
-            name: _relative_difference(getattr(ref, name), getattr(double, name))
-            for name in SIL_SIGNALS}
-        sil["attenuation_db"] = compute_metrics(double)["attenuation_db"]
-        sil["reference_attenuation_db"] = att
-        if precision == "single":
-            try:
-                single = run(CompiledController(code))
-            except SimulationError as exc:
-                sil["single_precision"] = {"failed": exc.one_line()}
-            else:
-                a1 = compute_metrics(single)["attenuation_db"]
-                sil["single_precision"] = {
-                    "attenuation_db": a1,
-                    "attenuation_difference_db": a1 - sil["attenuation_db"],
-                    "max_abs_u_difference_V": float(np.max(np.abs(single.u - double.u)))}
+        try:
+            run(CompiledController(double_code))
+        except SimulationError as in_loop:
+            sil["failed_alike"] = in_loop.one_line() == exc.one_line()
+        else:
+            sil["failed_alike"] = False
+        return code, _report_doc(case, scenario, precision, code, sil, timing)
+    double = run(CompiledController(double_code))
+    sil["max_relative_difference_from_reference"] = {
+        name: _relative_difference(getattr(ref, name), getattr(double, name))
+        for name in SIL_SIGNALS}
+    sil["attenuation_db"] = compute_metrics(double)["attenuation_db"]
+    sil["reference_attenuation_db"] = compute_metrics(ref)["attenuation_db"]
+    if precision == "single":
+        try:
+            single = run(CompiledController(code))
+        except SimulationError as exc:
+            sil["single_precision"] = {"failed": exc.one_line()}
+        else:
+            a1 = compute_metrics(single)["attenuation_db"]
+            sil["single_precision"] = {
+                "attenuation_db": a1,
+                "attenuation_difference_db": a1 - sil["attenuation_db"],
+                "max_abs_u_difference_V": float(np.max(np.abs(single.u - double.u)))}
+    return code, _report_doc(case, scenario, precision, code, sil, timing)
+
+
+def _report_doc(case, scenario, precision, code, sil, timing) -> dict:
+    """``export.json`` (see :func:`report`)."""
     tau = case.loop.plant.tau
     doc = {"scenario": scenario, "target": "c", "precision": precision,
-           "files": [HEADER, SOURCE], **code.info, "compiler_command": compile_command(),
+           "files": [HEADER, SOURCE, "export.json"], **code.info,
+           "compiler_command": compile_command(),
+           "deploy_command": " ".join([*compiler(), *CFLAGS[:-1], "-c", SOURCE]),
            "software_in_the_loop": sil}
     if timing:
         ns = time_per_step(code)
         doc["time_per_step_ns"] = ns
         doc["fraction_of_sample_period"] = ns * 1e-9 / tau
-    return code, doc
+    return doc
 
 
 TARGETS = ("c", "python-control", "mat", "json")
@@ -802,16 +861,21 @@ def files(case, seed: int, target: str, precision: str = "double", scenario: str
 
     if target not in TARGETS:
         raise DesignError(f"target must be one of {TARGETS}", key="--target")
+    if precision != "double" and target != "c":
+        raise DesignError(f"applies to --target c only (the {target} target holds the "
+                          "designed numbers in double precision)", key="--precision")
     loop = case.loop
     if target == "c":
         code, doc = report(case, seed, precision, scenario, timing)
         return ({HEADER: code.header, SOURCE: code.source,
                  "export.json": json.dumps(doc, indent=2, allow_nan=False) + "\n"}, doc)
-    values = numbers(loop, case.x_hat0)
-    doc = {"scenario": scenario, "target": target, "names": sorted(values)}
+    values = {"scenario": scenario, **numbers(loop, case.x_hat0)}
+    doc = {"scenario": scenario, "target": target}
+    if target in ("json", "mat"):
+        doc["names"] = sorted(values)
     if target == "json":
-        text = json.dumps({"scenario": scenario, **{k: _plain(v) for k, v in values.items()}},
-                          indent=2, allow_nan=False)
+        text = json.dumps({k: _plain(v) for k, v in values.items()}, indent=2,
+                          allow_nan=False)
         return {"controller.json": text + "\n"}, doc
     if target == "mat":
         import scipy.io

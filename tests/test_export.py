@@ -191,8 +191,47 @@ def test_no_compiler_is_one_line_exit_2_and_nothing_written(tmp_path, monkeypatc
     monkeypatch.setenv("CC", "no-such-compiler-xyz")
     done = _cli("export", PAPER, "--out", tmp_path)
     assert done.exit_code == 2
-    assert "no C compiler: 'no-such-compiler-xyz' is not on PATH" in done.output
+    assert "CC: no C compiler: 'no-such-compiler-xyz' is not an executable program" in done.output
     assert "Traceback" not in done.output and not list(tmp_path.iterdir())
+
+
+def test_a_program_that_makes_no_library_is_not_taken_for_a_compiler(tmp_path, monkeypatch):
+    monkeypatch.setenv("CC", "/bin/true")
+    done = _cli("export", PAPER, "--out", tmp_path)
+    assert done.exit_code == 2
+    assert "CC: '/bin/true' exited with 0 but made no libsmartbeam_controller.so" in done.output
+    monkeypatch.setenv("CC", "false")
+    done = _cli("run", PAPER, "--engine", "c", "--out", tmp_path)
+    assert done.exit_code == 2 and "CC: the exported code did not compile ('false' exited " \
+        "with 1)" in done.output
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_diverging_design_is_exported_with_exit_1_and_its_failure_checked_in_the_loop(
+        tmp_path):
+    import json
+
+    done = _cli("export", PAPER, "--out", tmp_path, "--set", "controller.eps_tau=1e9")
+    assert done.exit_code == 1
+    sil = json.loads((tmp_path / "hosm_fused" / "export.json").read_text())[
+        "software_in_the_loop"]
+    assert "the run diverged" in sil["failed"] and sil["failed_alike"] is True
+
+
+def test_precision_is_refused_where_it_means_nothing(tmp_path):
+    done = _cli("export", PAPER, "--out", tmp_path, "--target", "json", "--precision", "single")
+    assert done.exit_code == 2 and "--precision: applies to --target c only" in done.output
+
+
+def test_a_non_finite_command_never_reaches_the_amplifier():
+    """A NaN reading in a scenario without faults is not handled (documented): the state is
+    lost, but the step returns 0 V and raises its fault flag."""
+    case = case_for()
+    controller = export.compiled(case.loop, case.x_hat0)
+    assert controller.step(np.array([1e-3, 1e-3])) != 0 and not controller.fault
+    assert controller.step(np.array([np.nan, 1e-3])) == 0.0 and controller.fault
+    code = export.c_code(case.loop, case.x_hat0)
+    assert "long" not in code.header  # no counter to overflow on a 32-bit target
 
 
 def test_a_block_without_a_c_form_is_refused_naming_its_key(monkeypatch):
@@ -233,6 +272,7 @@ def test_python_control_closed_loop_has_smartbeams_poles_and_frequency_response(
     systems = export.to_control(case.loop)
     cl = systems["closed_loop"]
     assert cl.dt == case.loop.plant.tau
+    assert cl.input_labels == ["d"] and cl.output_labels == ["y"]
     A = frf.linear_loop(case.loop)[0]
     assert _matched(control.poles(cl), np.linalg.eigvals(A)) < 1e-9
     f = np.linspace(0.5, 49.5, 40)

@@ -166,7 +166,7 @@ def c_steps(pack: dict, masked: bool, precision: str = "double") -> dict:
         code["estimates"] = (
             "    /* The disturbance model's estimates of d(k) (feed-forward) and d(k-1). */\n"
             "    " + dot("SB_DFF", "xh", no, "s->d_ff") + "\n"
-            "    if (s->k > 0) {\n"
+            "    if (s->started) {\n"
             "    " + dot("SB_DPREV", "xh", no, "s->d_hat") + "\n"
             "    }\n")
     mask = (f"        if (!used(j)) r = {zero};\n" if masked else "")
