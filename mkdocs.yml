@@ -23,7 +23,7 @@ nav:
   - Metrics: metrics.md
   - Tuning: tune.md
   - Deploying a controller: export.md
-  - A model from measurements: identify.md
+  - From measurements to a model: identify.md
   - Exit codes, limits and safe output: output-and-limits.md
   - The paper: paper-notes.md
   - Testing: testing.md

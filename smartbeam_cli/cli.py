@@ -1256,6 +1256,136 @@ def identify(
     console.print(f"wrote {folder}/", highlight=False, markup=False)
 
 
+def _numbers(text: str, key: str) -> list[float]:
+    from smartbeam_cli.errors import DesignError
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise DesignError(f"must be numbers separated by commas, got {text!r}",
+                          key=key) from None
+    if not all(math.isfinite(v) for v in values):
+        raise DesignError(f"must be finite numbers, got {text!r}", key=key)
+    return values
+
+
+def _identified_targets(path: Path) -> tuple[list[float], list[float]]:
+    """The modes' frequencies and damping ratios of an identify.json."""
+    from smartbeam_cli.errors import DesignError
+    from smartbeam_cli.scenario import read_limited
+
+    try:
+        doc = json.loads(read_limited(path, MAX_PROVENANCE_BYTES).decode("utf-8"))
+        modes = [m for m in doc["modes"] if m["frequency_hz"] > 0 and m["damping_ratio"] < 1]
+        return ([float(m["frequency_hz"]) for m in modes],
+                [float(m["damping_ratio"]) for m in modes])
+    except DesignError:
+        raise
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError, OSError):
+        raise DesignError("not an identify.json with modes", key="--targets") from None
+
+
+@app.command()
+def calibrate(
+        scenario: ScenarioArg,
+        free: Annotated[list[str], typer.Option(
+            "--free", help="A parameter to adjust: plant.beam.KEY, plant.patches.I.KEY or "
+            "plant.patches.*.KEY, optionally =LOW:HIGH (default: half to twice its value).",
+            show_default=False)],
+        target_frequencies: Annotated[str | None, typer.Option(
+            "--target-frequencies", help="The first modes' frequencies, Hz: F1,F2,...",
+            show_default=False)] = None,
+        target_damping: Annotated[str | None, typer.Option(
+            "--target-damping", help="Their damping ratios (written into the calibrated "
+            "scenario as they are).", show_default=False)] = None,
+        targets: Annotated[Path | None, typer.Option(
+            "--targets", help="Take the targets from an identify.json.", show_default=False)]
+        = None,
+        uncertainty: Annotated[float, typer.Option(
+            "--target-uncertainty", help="Relative standard deviation of each target "
+            "frequency, for the standard errors.")] = 0.01,
+        out: OutOpt = Path("results"), set_: SetOpt = None, json_: JsonOpt = False) -> None:
+    """Update a finite-element beam until its modes match targets (least squares).
+
+    Writes calibrated.yaml (the scenario with the estimates) and calibrate.json
+    (estimates, standard errors, residual per mode, identifiability) into
+    OUT/<name>_calibrated/.
+    """
+    import yaml
+
+    from smartbeam_cli.atomic import write_folder_atomically
+    from smartbeam_cli.calibrate import calibrate as fit
+    from smartbeam_cli.calibrate import parse_free, with_values
+    from smartbeam_cli.errors import DesignError
+    from smartbeam_cli.scenario import load_scenario, scenario_from_dict
+
+    try:
+        sc = load_scenario(scenario, set_)
+        if (target_frequencies is None) == (targets is None):
+            raise DesignError("give the targets: --target-frequencies F1,F2,... or --targets "
+                              "identify.json", key="--target-frequencies")
+        if targets is not None:
+            freqs, damping = _identified_targets(targets)
+            damping = damping if target_damping is None else _numbers(
+                target_damping, "--target-damping")
+        else:
+            freqs = _numbers(target_frequencies, "--target-frequencies")
+            damping = None if target_damping is None else _numbers(target_damping,
+                                                                   "--target-damping")
+        if damping is not None and (len(damping) != len(freqs) or not all(
+                0 <= z < 1 for z in damping)):
+            raise DesignError(f"must be {len(freqs)} damping ratios in [0, 1)",
+                              key="--target-damping")
+        if not (math.isfinite(uncertainty) and uncertainty > 0):
+            raise DesignError(f"must be a finite number > 0, got {uncertainty}",
+                              key="--target-uncertainty")
+        if sc.plant.model != "beam":
+            raise DesignError("calibrate updates a finite-element beam: the plant must be "
+                              "model: beam", key="plant.model")
+        frees = [parse_free(f, sc.plant) for f in free]
+        doc = fit(sc.plant, freqs, frees, uncertainty)
+        calibrated = with_values(sc.plant, {p["key"]: p["estimate"]
+                                            for p in doc["parameters"]})
+        if damping is not None:
+            calibrated = calibrated.model_copy(update={"damping": damping})
+        resolved = sc.model_dump(mode="json", exclude_unset=True)
+        resolved["name"] = f"{sc.name}_calibrated"
+        resolved["plant"] = calibrated.model_dump(mode="json", exclude_none=True)
+        header = (f"# {scenario} calibrated by smartbeam calibrate to "
+                  f"{', '.join(f'{f:g}' for f in freqs)} Hz; free: "
+                  f"{', '.join(p['key'] for p in doc['parameters'])}.\n")
+        text = header + yaml.safe_dump(resolved, sort_keys=False)
+        scenario_from_dict(yaml.safe_load(text), source="calibrated.yaml")  # it loads back
+        doc = {"scenario": sc.name, "targets_hz": freqs, "target_damping": damping, **doc}
+        folder = out / f"{sc.name}_calibrated"
+        write_folder_atomically(folder, {"calibrated.yaml": text,
+                                         "calibrate.json": json.dumps(doc, indent=2) + "\n"})
+    except SmartbeamError as exc:
+        raise _fail(exc.located(source=str(scenario))) from None
+    if json_:
+        print(json.dumps({**doc, "folder": str(folder)}, indent=2))
+        return
+    where = escape(str(scenario))
+    for text in doc["warnings"]:
+        err_console.print(f"[yellow]warning:[/] {where}: {escape(text)}", highlight=False,
+                          soft_wrap=True)
+    table = Table(title=f"{sc.name}: calibrated")
+    for col in ("parameter", "start", "estimate", "change %", "std. error"):
+        table.add_column(col, justify="right")
+    for p in doc["parameters"]:
+        table.add_row(p["key"], _fmt(p["start"]), _fmt(p["estimate"]),
+                      f"{p['change_percent']:+.3g}", _fmt(p["standard_error"], 3))
+    console.print(table)
+    modes = Table(title="modes")
+    for col in ("mode", "target (Hz)", "before (Hz)", "after (Hz)", "residual %"):
+        modes.add_column(col, justify="right")
+    for f in doc["frequencies"]:
+        modes.add_row(str(f["mode"]), _fmt(f["target_hz"]), _fmt(f["before_hz"]),
+                      _fmt(f["after_hz"]), f"{f['residual_percent']:+.3g}")
+    console.print(modes)
+    console.print(f"wrote {folder}/", highlight=False, markup=False)
+
+
 @app.command()
 def design(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False) -> None:
     """Print the derived design (no simulation): matrices, gains, eigenvalues, checks."""
