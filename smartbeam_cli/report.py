@@ -29,6 +29,7 @@ from smartbeam_cli.reproduce import (
     beyond_table,
     beyond_winners,
     beyond_wins,
+    calibration_table,
     cell_ratio_range,
     evaluate_claims,
     hardware_table,
@@ -269,6 +270,7 @@ def report(study: Study, tables: dict[str, pd.DataFrame], summary: pd.DataFrame,
         *(_tuned_section(study) if study.tuned is not None else []),
         *(_hardware_section(study) if study.hardware else []),
         *(_physical_section(study) if study.physical else []),
+        *(_calibration_section(study) if study.calibration else []),
         *(_amplitude_section(study, amp) if amp is not None else []),
         *(_frf_section(study) if study.frf else []),
         "## Noise level",
@@ -573,6 +575,43 @@ def _drift(study: Study) -> str:
             "seconds, where the open loop's response to it would have died out.")
 
 
+def _calibration_section(study: Study) -> list[str]:
+    """The calibrated beam: each single parameter fitted, and the scenarios on the best."""
+    table = calibration_table(study)
+    key, value = study.calibrated_change
+    best = table.loc[table["parameter"] == key].iloc[0]
+    out = ["## The calibrated beam (not in the paper)", "",
+           "The finite-element beam of the paper's printed geometry and materials has its two "
+           f"modes at {best.mode_1_before_hz:.4g} and {best.mode_2_before_hz:.4g} Hz, the "
+           f"paper's identified model (its Eq. 1) at {best.mode_1_target_hz:.4g} and "
+           f"{best.mode_2_target_hz:.4g} Hz. `smartbeam calibrate` fits one parameter at a "
+           "time to both (bounded least squares on the relative residuals, a quarter to four "
+           "times the paper's value; calibration.csv):", "",
+           "| parameter | paper's value | calibrated | change | mode 1 residual | mode 2 "
+           "residual | RMS |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for r in table.itertuples():
+        bound = " (its bound)" if r.at_bound else ""
+        out.append(f"| {r.parameter} | {r.paper_value:.4g} | "
+                   f"{r.calibrated_value:.4g}{bound} | {r.change_percent:+.1f} % | "
+                   f"{r.mode_1_residual_percent:+.2f} % | {r.mode_2_residual_percent:+.2f} % | "
+                   f"{r.rms_residual_percent:.2f} % |")
+    worst = max(abs(best.mode_1_residual_percent), abs(best.mode_2_residual_percent))
+    out += ["", f"The single change that explains both modes best is {key} "
+            f"{best.change_percent:+.1f} %: both within {worst:.2g} %. The physical scenarios "
+            f"on the calibrated beam ({key} = {value:.4g}; its design models inherit it; the "
+            "paper model's damping ratios), beside the uncalibrated, each driven at its own "
+            "beam's modes (the scenarios' sines at 4.51 and 24.6 Hz moved to the calibrated modes; "
+           "physical_calibrated.csv):", ""]
+    cal = physical_table(study, "physical_calibrated").set_index("scenario")
+    raw = physical_table(study).set_index("scenario")
+    out += ["| scenario | attenuation, paper's geometry | attenuation, calibrated | failed, "
+            "calibrated |", "|---|---:|---:|---:|"]
+    for name, r in cal.iterrows():
+        out.append(f"| {name} | {_db(raw.loc[name, 'attenuation_db_median'])} | "
+                   f"{_db(r.attenuation_db_median)} | {_pct(r.fraction_failed)} |")
+    return out + [""]
+
+
 def _physical_section(study: Study) -> list[str]:
     table = physical_table(study)
     n = len(study.physical_seeds)
@@ -752,6 +791,11 @@ def write_reproduction(study: Study, out: Path, command: str,
         files["hardware.csv"] = hardware_table(study).to_csv(index=False, float_format="%.10g")
     if study.physical:
         files["physical.csv"] = physical_table(study).to_csv(index=False, float_format="%.10g")
+    if study.calibration:
+        files["calibration.csv"] = calibration_table(study).to_csv(index=False,
+                                                                   float_format="%.10g")
+        files["physical_calibrated.csv"] = physical_table(study, "physical_calibrated").to_csv(
+            index=False, float_format="%.10g")
     if study.frf:
         files["frf_cases.csv"] = frf_table(study).to_csv(index=False, float_format="%.10g")
         files["frf_modes.csv"] = frf_modes(study).to_csv(index=False, float_format="%.10g")

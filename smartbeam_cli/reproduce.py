@@ -111,6 +111,14 @@ class Study:
     physical_seeds: list = field(default_factory=list)
     physical_scenarios: dict = field(default_factory=dict)
     physical_failed: dict = field(default_factory=dict)
+    #: "The calibrated beam": one row per single free parameter fitted to the paper's
+    #: identified modes (:func:`_calibration_study`), the change applied (key, value), and
+    #: the physical scenarios run on the calibrated beam (as ``physical``).
+    calibration: list = field(default_factory=list)
+    calibrated_change: tuple | None = None
+    physical_calibrated: dict = field(default_factory=dict)
+    physical_calibrated_scenarios: dict = field(default_factory=dict)
+    physical_calibrated_failed: dict = field(default_factory=dict)
     #: "Tuned": :func:`smartbeam_cli.reproduce_tuned.tuned_study`'s table (None: not run),
     #: its trials per study and search realisations.
     tuned: pd.DataFrame | None = None
@@ -392,7 +400,9 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
                                            for col, mt in enumerate(hres.names)}
     if physical is not None:
         stage()
-        _physical_study(study, _load_physical(physical), seeds[:physical_seeds])
+        loaded = _load_physical(physical)
+        _physical_study(study, loaded, seeds[:physical_seeds])
+        _calibration_study(study, loaded, seeds[:physical_seeds])
     if tune_trials:
         stage()
         from smartbeam_cli.reproduce_tuned import tuned_study
@@ -413,17 +423,98 @@ def run_study(folder: Path, open_loop: Path, n_seeds: int = 1000, noise_seeds: i
     return study
 
 
-def _physical_study(study: Study, scenarios: dict, seeds: list) -> None:
-    """Fill the study's physical-beam part: each scenario over ``seeds``."""
+def _physical_study(study: Study, scenarios: dict, seeds: list, into: str = "physical"
+                    ) -> None:
+    """Fill the study's physical-beam part (or ``physical_calibrated``): each over ``seeds``."""
     from smartbeam_cli.experiment import simulate_experiments
 
     study.physical_seeds = list(seeds)
     for name, (sc, path) in scenarios.items():
         experiment = build(sc, source=str(path))
         res = simulate_experiments([experiment], seeds)
-        study.physical_scenarios[name] = sc
-        study.physical[name] = {mt: res.metrics[:, c] for c, mt in enumerate(res.names)}
-        study.physical_failed[name] = [m for m in res.messages if m]
+        getattr(study, f"{into}_scenarios")[name] = sc
+        getattr(study, into)[name] = {mt: res.metrics[:, c] for c, mt in enumerate(res.names)}
+        getattr(study, f"{into}_failed")[name] = [m for m in res.messages if m]
+
+
+#: The single parameters the calibrated beam tries, each free from a quarter to 4 times
+#: the paper's value.
+CALIBRATION_KEYS = ("plant.beam.thickness", "plant.beam.youngs_modulus",
+                    "plant.patches.*.youngs_modulus", "plant.beam.density")
+
+
+def paper_modes() -> tuple[np.ndarray, np.ndarray]:
+    """Frequencies (Hz) and damping ratios of the paper's identified model (its Eq. 1)."""
+    from smartbeam_cli.plant import paper_beam
+
+    lam = np.linalg.eigvals(paper_beam().A)
+    lam = sorted((v for v in lam if v.imag > 0), key=abs)
+    return (np.array([abs(v) / (2 * np.pi) for v in lam]),
+            np.array([-v.real / abs(v) for v in lam]))
+
+
+def _calibration_study(study: Study, scenarios: dict, seeds: list) -> None:
+    """The paper's beam calibrated to its identified model's modes, one parameter at a time.
+
+    The change that explains both modes best (the smallest RMS residual), to 4 digits, is
+    applied to every ``model: beam`` physical scenario's beam (its design model inherits
+    it), with the paper model's damping ratios, and each is run over ``seeds`` beside the
+    uncalibrated. The scenarios drive the beam at its modes (4.51 and 24.6 Hz): a sine at a
+    mode of the uncalibrated beam drives the calibrated one at the same mode, so that both compare a
+    loop against the vibration it is meant for (at the old frequencies, off resonance,
+    the calibrated beam barely moves and the loop's noise is all that is left).
+    """
+    from smartbeam_cli.calibrate import Free, calibrate, with_values
+    from smartbeam_cli.scenario import PlantSpec
+
+    targets, damping = paper_modes()
+    beam = PlantSpec(tau=0.01, model="beam")
+    for key in CALIBRATION_KEYS:
+        start = _calibration_start(beam, key)
+        doc = calibrate(beam, targets, [Free(key, start, start / 4, start * 4)])
+        (par,) = doc["parameters"]
+        res = [f["residual_percent"] for f in doc["frequencies"]]
+        study.calibration.append({
+            "parameter": key, "paper_value": start, "calibrated_value": par["estimate"],
+            "change_percent": par["change_percent"], "at_bound": par["at_bound"],
+            **{f"mode_{i + 1}_target_hz": t for i, t in enumerate(targets)},
+            **{f"mode_{i + 1}_before_hz": f["before_hz"]
+               for i, f in enumerate(doc["frequencies"])},
+            **{f"mode_{i + 1}_after_hz": f["after_hz"]
+               for i, f in enumerate(doc["frequencies"])},
+            **{f"mode_{i + 1}_residual_percent": r for i, r in enumerate(res)},
+            "rms_residual_percent": float(np.sqrt(np.mean(np.square(res))))})
+    best = min(study.calibration, key=lambda row: row["rms_residual_percent"])
+    # Applied to 4 digits, as a lab would state it (1.228 mm): the physical runs then do
+    # not depend on the fit's last digits, which differ across machines by ~2e-7.
+    study.calibrated_change = (best["parameter"], float(f"{best['calibrated_value']:.4g}"))
+    moved = {best[f"mode_{i + 1}_before_hz"]: best[f"mode_{i + 1}_after_hz"]
+             for i in range(len(targets))}
+    calibrated = {}
+    for name, (sc, path) in scenarios.items():
+        if sc.plant.model != "beam":
+            continue
+        plant = with_values(sc.plant, dict([study.calibrated_change]))
+        plant = plant.model_copy(update={"damping": damping.tolist()})
+        drive = [_at_mode(seg, moved) for seg in sc.excitation]
+        calibrated[name] = (sc.model_copy(update={"plant": plant, "excitation": drive}), path)
+    _physical_study(study, calibrated, seeds, into="physical_calibrated")
+
+
+def _at_mode(segment, moved: dict):
+    """A sine at (within 1 % of) an uncalibrated mode moved to that mode's new frequency."""
+    if segment.kind != "sine":
+        return segment
+    for old, new in moved.items():
+        if abs(segment.frequency - old) <= 0.01 * old:
+            return segment.model_copy(update={"frequency": float(f"{new:.4g}")})
+    return segment
+
+
+def _calibration_start(plant, key: str) -> float:
+    from smartbeam_cli.calibrate import parse_free
+
+    return parse_free(key, plant).start
 
 
 def _stages(n_seeds, noise_seeds, n_scales, amplitude_seeds, n_amplitudes, beyond, hardware,
@@ -892,7 +983,12 @@ __all__ = ["AMPLITUDES", "BEYOND_CONTROLLERS", "BEYOND_OBSERVERS", "CLAIMS", "PA
            "shipped_scale", "tables", "verdict"]
 
 
-def physical_table(study: Study) -> pd.DataFrame:
+def calibration_table(study: Study) -> pd.DataFrame:
+    """One row per single parameter fitted to the paper's identified modes."""
+    return pd.DataFrame(study.calibration)
+
+
+def physical_table(study: Study, which: str = "physical") -> pd.DataFrame:
     """Per physical-beam scenario: its plant and design model, and the loop's outcome.
 
     Medians over the realisations (robust where some diverge), the 10th percentile of
@@ -902,8 +998,9 @@ def physical_table(study: Study) -> pd.DataFrame:
     realisation is worse than the open loop; it enters no median.
     """
     rows = []
-    for name, m in study.physical.items():
-        sc = study.physical_scenarios[name]
+    failed = getattr(study, f"{which}_failed")
+    for name, m in getattr(study, which).items():
+        sc = getattr(study, f"{which}_scenarios")[name]
         p, dm = sc.plant, sc.design_model
         att = m["attenuation_db"]
         n = len(att)
@@ -921,7 +1018,7 @@ def physical_table(study: Study) -> pd.DataFrame:
             else np.nan,
             "fraction_worse_than_open_loop": float(np.mean((att < 0)
                                                            | np.isnan(m["output_ise"]))),
-            "fraction_failed": len(study.physical_failed.get(name, [])) / n if n else np.nan,
+            "fraction_failed": len(failed.get(name, [])) / n if n else np.nan,
             "max_abs_control_median": float(np.nanmedian(m["max_abs_control"]))
             if np.isfinite(m["max_abs_control"]).any() else np.nan,
         })

@@ -75,6 +75,10 @@ RULES = {
                                               "6e-9 relative"),
     "physical.csv": Rule(1e-5, reason="the beam's eigenvectors (LAPACK) and a diverging "
                                       "loop: measured spread 1e-7 relative"),
+    "calibration.csv": Rule(1e-3, reason="least-squares fits of finite-element frequencies "
+                                         "(LAPACK eigh, ~1e-8): measured spread 2e-5 in the "
+                                         "estimates, 3e-4 in the small residuals"),
+    "physical_calibrated.csv": Rule(1e-5, reason="as physical.csv, on the calibrated beam"),
     "tuned.csv": Rule(1e-6, reason="Monte-Carlo means at the points Optuna's TPE chose, "
                                    "which reads the values only through their order; "
                                    "Riccati designs: measured spread 6e-9 relative"),

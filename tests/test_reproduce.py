@@ -42,7 +42,8 @@ CHANGE_DETECTOR = ROOT / "tests" / "data" / "reproduce_small"
 #: The files of results/paper/ the small study writes and the change detector reads.
 DETECTED = ("table3.csv", "table4.csv", "table5.csv", "attenuation.csv", "noise_study.csv",
             "claims.json", "beyond_the_paper.csv", "beyond_the_paper_wins.csv",
-            "hardware.csv", "physical.csv", "tuned.csv")
+            "hardware.csv", "physical.csv", "calibration.csv", "physical_calibrated.csv",
+            "tuned.csv")
 
 
 @pytest.fixture(scope="module")
