@@ -60,6 +60,9 @@ def parse_free(spec: str, plant) -> Free:
     """
     key, sep, bounds = spec.partition("=")
     start = _value(plant, key)
+    if not start > 0:
+        raise DesignError(f"only a positive quantity can be freed (it is fitted on a "
+                          f"logarithmic scale); this one is {start:g}", key=f"--free {key}")
     if sep:
         try:
             low, high = (float(v) for v in bounds.split(":"))
@@ -117,6 +120,19 @@ def _value(plant, key: str) -> float:
     return value
 
 
+def _no_overlap(plant, keys: list[str]) -> None:
+    """Refuse two keys that set the same quantity (a patch's and every patch's)."""
+    seen: dict = {}
+    for key in keys:
+        parts = _parts(key)
+        targets = ([("beam", parts[2])] if parts[1] == "beam" else
+                   [(i, parts[3]) for i in _patches(plant, parts[2], key)])
+        for t in targets:
+            if t in seen:
+                raise DesignError(f"{seen[t]} and {key} set the same quantity", key="--free")
+            seen[t] = key
+
+
 def with_values(plant, values: dict[str, float]):
     """The plant spec with each free key set to its value (a copy; nothing validated)."""
     beam, patches = plant.beam, list(plant.patches)
@@ -170,11 +186,13 @@ def calibrate(plant, targets_hz, free: list[Free], uncertainty: float = 0.01) ->
     F = np.asarray(targets_hz, dtype=float)
     if F.size == 0 or not np.all(np.isfinite(F) & (F > 0)):
         raise DesignError("must be finite frequencies > 0, Hz", key="--target-frequencies")
+    if np.any(np.diff(F) <= 0):
+        raise DesignError("must increase: the i-th target is the model's i-th mode",
+                          key="--target-frequencies")
     if not free:
         raise DesignError("give at least one parameter to adjust", key="--free")
     keys = [f.key for f in free]
-    if len(set(keys)) < len(keys):
-        raise DesignError("a key is given twice", key="--free")
+    _no_overlap(plant, keys)
     p0 = np.array([f.start for f in free])
 
     def model_hz(theta):
@@ -201,6 +219,9 @@ def calibrate(plant, targets_hz, free: list[Free], uncertainty: float = 0.01) ->
     sv = np.linalg.svd(J, compute_uv=False)
     cond = float((sv[0] / sv[-1]) ** 2) if sv[-1] > 0 else math.inf
     warnings = []
+    if F.size > plant.modes:
+        warnings.append(f"{F.size} targets, but the scenario simulates {plant.modes} modes "
+                        "(plant.modes): the others are fitted and not simulated")
     if len(free) > F.size:
         warnings.append(f"{len(free)} free parameters for {F.size} targets: at most "
                         f"{F.size} can be determined")
@@ -222,8 +243,8 @@ def calibrate(plant, targets_hz, free: list[Free], uncertainty: float = 0.01) ->
                 if abs(correlation[i][j]) > CORRELATED:
                     warnings.append(f"{keys[i]} and {keys[j]} cannot be told apart "
                                     f"(correlation {correlation[i][j]:+.4f})")
-    at_bound = [bool(np.isclose(x, a, rtol=0, atol=1e-9) or np.isclose(x, b, rtol=0,
-                                                                         atol=1e-9))
+    # Within 1e-6 of a bound in ln p (1e-6 relative): the solver stops just inside.
+    at_bound = [bool(x - a <= 1e-6 or b - x <= 1e-6)
                 for x, a, b in zip(fit.x, lo, hi, strict=True)]
     for key, hit in zip(keys, at_bound, strict=True):
         if hit:
@@ -236,7 +257,8 @@ def calibrate(plant, targets_hz, free: list[Free], uncertainty: float = 0.01) ->
         "frequencies": [{"mode": i + 1, "target_hz": float(t), "before_hz": float(b),
                          "after_hz": float(a), "residual_percent": 100 * float(a / t - 1)}
                         for i, (t, b, a) in enumerate(zip(F, before, after, strict=True))],
-        "target_uncertainty": uncertainty, "condition_number": cond,
+        "target_uncertainty": uncertainty,
+        "condition_number": cond if math.isfinite(cond) else None,
         "correlation": correlation, "jacobian_singular_values": sv.tolist(),
         "warnings": warnings, "status": fit.message, "evaluations": int(fit.nfev),
     }

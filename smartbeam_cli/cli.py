@@ -1209,16 +1209,20 @@ def identify(
     source = str(data)
     try:
         inputs = parse_inputs(input_)
+        both = next((c for c, _ in inputs if c in output), None)
+        if both is not None:
+            raise DesignError(f"the column {both!r} is both an input and an output",
+                              key="--output")
         wanted = [(c, "--input") for c, _ in inputs] + [(c, "--output") for c in output]
         if tau is None:
             wanted.append((time_column, "--time-column"))
         elif not (math.isfinite(tau) and tau > 0):
             raise DesignError(f"must be a finite number > 0, got {tau}", key="--tau")
-        columns = read_columns(data, wanted, key="DATA")
+        columns = read_columns(data, wanted, key="DATA", named=False)
         u = np.column_stack(columns[:len(inputs)])
         y = np.column_stack(columns[len(inputs):len(inputs) + len(output)])
         if tau is None:
-            tau = even_step(columns[-1], source, "--time-column")
+            tau = even_step(columns[-1], "--time-column")
         model, doc = study(u, y, tau, order, inputs, output, validation, horizon)
         doc["data"] = source
         name = f"identify-{data.stem}"
@@ -1269,20 +1273,27 @@ def _numbers(text: str, key: str) -> list[float]:
     return values
 
 
-def _identified_targets(path: Path) -> tuple[list[float], list[float]]:
-    """The modes' frequencies and damping ratios of an identify.json."""
-    from smartbeam_cli.errors import DesignError
+def _identified_targets(path: Path, count: int | None) -> tuple[list[float], list[float]]:
+    """The first ``count`` oscillating modes (frequency, damping) of an identify.json."""
+    from smartbeam_cli.errors import DesignError, ScenarioError
     from smartbeam_cli.scenario import read_limited
 
     try:
         doc = json.loads(read_limited(path, MAX_PROVENANCE_BYTES).decode("utf-8"))
-        modes = [m for m in doc["modes"] if m["frequency_hz"] > 0 and m["damping_ratio"] < 1]
-        return ([float(m["frequency_hz"]) for m in modes],
-                [float(m["damping_ratio"]) for m in modes])
-    except DesignError:
-        raise
+        modes = [(float(m["frequency_hz"]), float(m["damping_ratio"])) for m in doc["modes"]]
+    except ScenarioError as exc:  # missing, not a file, too large
+        raise DesignError(exc.reason, key="--targets", source=str(path)) from None
     except (ValueError, KeyError, TypeError, UnicodeDecodeError, OSError):
-        raise DesignError("not an identify.json with modes", key="--targets") from None
+        raise DesignError("not an identify.json: no list of modes with frequency_hz and "
+                          "damping_ratio", key="--targets", source=str(path)) from None
+    # The oscillating modes: a real pole (damping 1) or a non-finite entry is none.
+    modes = [(f, z) for f, z in modes if math.isfinite(f) and f > 0 and 0 <= z < 1]
+    if count is not None:
+        modes = modes[:count]
+    if not modes:
+        raise DesignError("has no oscillating mode to calibrate to", key="--targets",
+                          source=str(path))
+    return [f for f, _ in modes], [z for _, z in modes]
 
 
 @app.command()
@@ -1301,6 +1312,9 @@ def calibrate(
         targets: Annotated[Path | None, typer.Option(
             "--targets", help="Take the targets from an identify.json.", show_default=False)]
         = None,
+        target_modes: Annotated[int | None, typer.Option(
+            "--target-modes", min=1, help="With --targets: its first N modes only (default: "
+            "every oscillating mode).", show_default=False)] = None,
         uncertainty: Annotated[float, typer.Option(
             "--target-uncertainty", help="Relative standard deviation of each target "
             "frequency, for the standard errors.")] = 0.01,
@@ -1325,7 +1339,7 @@ def calibrate(
             raise DesignError("give the targets: --target-frequencies F1,F2,... or --targets "
                               "identify.json", key="--target-frequencies")
         if targets is not None:
-            freqs, damping = _identified_targets(targets)
+            freqs, damping = _identified_targets(targets, target_modes)
             damping = damping if target_damping is None else _numbers(
                 target_damping, "--target-damping")
         else:
@@ -1357,9 +1371,21 @@ def calibrate(
         text = header + yaml.safe_dump(resolved, sort_keys=False)
         scenario_from_dict(yaml.safe_load(text), source="calibrated.yaml")  # it loads back
         doc = {"scenario": sc.name, "targets_hz": freqs, "target_damping": damping, **doc}
+        for i, seg in enumerate(sc.excitation):
+            before = [f["before_hz"] for f in doc["frequencies"]]
+            near = [k for k, f in enumerate(before)
+                    if seg.kind == "sine" and abs(seg.frequency - f) <= 0.01 * f]
+            if near:
+                k = near[0]
+                doc["warnings"].append(
+                    f"excitation.{i} drives the uncalibrated beam's mode {k + 1} "
+                    f"({seg.frequency:g} Hz); the calibrated mode is at "
+                    f"{doc['frequencies'][k]['after_hz']:.4g} Hz: move the sine there to "
+                    "drive the calibrated beam at resonance")
         folder = out / f"{sc.name}_calibrated"
-        write_folder_atomically(folder, {"calibrated.yaml": text,
-                                         "calibrate.json": json.dumps(doc, indent=2) + "\n"})
+        write_folder_atomically(folder, {
+            "calibrated.yaml": text,
+            "calibrate.json": json.dumps(doc, indent=2, allow_nan=False) + "\n"})
     except SmartbeamError as exc:
         raise _fail(exc.located(source=str(scenario))) from None
     if json_:

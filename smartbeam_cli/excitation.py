@@ -379,7 +379,8 @@ def _read_drive(path_text: str, stamp, column: str, time_column: str,
     return _parse_drive(Path(path_text), column, time_column, i)
 
 
-def read_columns(path: Path, columns: list[tuple[str, str]], key: str) -> list[np.ndarray]:
+def read_columns(path: Path, columns: list[tuple[str, str]], key: str,
+                 named: bool = True) -> list[np.ndarray]:
     """Named numeric columns of a CSV file, each checked finite; errors name key and line.
 
     Parameters
@@ -390,10 +391,14 @@ def read_columns(path: Path, columns: list[tuple[str, str]], key: str) -> list[n
         Each column's name and the key an error about it names.
     key : str
         The key an error about the file itself names.
+    named : bool
+        Errors start with the file's path (where the error's source is another file).
     """
     import pandas as pd
 
     path = _shown(path)
+    shown = f"{path}: " if named else ""
+    where = f"{path} " if named else ""
     try:
         data = read_drive_bytes(path)
         if data is None:
@@ -405,21 +410,28 @@ def read_columns(path: Path, columns: list[tuple[str, str]], key: str) -> list[n
         table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
                             compression=None)
     except DesignError as exc:
-        raise DesignError(f"{path}: {exc.reason}", key=key) from None
+        raise DesignError(f"{shown}{exc.reason}", key=key) from None
     except (OSError, UnicodeDecodeError, pd.errors.ParserError,
             pd.errors.EmptyDataError) as exc:
-        raise DesignError(f"{path}: not a readable CSV file "
+        raise DesignError(f"{shown}not a readable CSV file "
                           f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})",
                           key=key) from None
+    # pandas renames a repeated header ("y", "y.1"): which one was meant is not known.
+    header = [h.strip() for h in data.split(b"\n", 1)[0].decode("utf-8", "replace")
+              .rstrip("\r").split(",")]
+    twice = next((h for h in header if header.count(h) > 1), None)
+    if twice is not None:
+        raise DesignError(f"{where}line 1: the column {twice!r} appears twice", key=key)
     out = []
     for name, what in columns:
         if name not in table.columns:
-            raise DesignError(f"{path} has no column {name!r} (columns: "
-                              f"{', '.join(map(repr, table.columns[:8]))})", key=what)
+            raise DesignError(f"{where}has no column {name!r} (columns: "
+                              f"{', '.join(map(repr, table.columns[:8]))})".lstrip(),
+                              key=what)
         values = pd.to_numeric(table[name], errors="coerce").to_numpy(dtype=float)
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
-            raise DesignError(f"{path} line {bad[0] + 2}: {name} = "
+            raise DesignError(f"{where}line {bad[0] + 2}: {name} = "
                               f"{table[name].iloc[bad[0]]!r} is not a finite number", key=what)
         out.append(values)
     return out

@@ -490,7 +490,8 @@ def identification(model, doc: dict, u: np.ndarray, y: np.ndarray, title: str
     # alone would count the others as noise), where each input has power.
     fs = 1 / model.tau
     m = u.shape[1]
-    seg = min(1024, len(u))
+    # At least 8 averaged segments: with fewer, S_uu of two inputs is (nearly) singular.
+    seg = int(min(1024, max(16, len(u) // 8)))
     f, _ = scipy.signal.welch(u[:, 0], fs=fs, nperseg=seg)
     Suu = np.empty((len(f), m, m), dtype=complex)
     Syu = np.empty((len(f), m), dtype=complex)
@@ -503,7 +504,8 @@ def identification(model, doc: dict, u: np.ndarray, y: np.ndarray, title: str
     h_model = model.response(f[1:])
     for j, spec in enumerate(doc["inputs"]):
         h1 = np.full(len(f), np.nan, dtype=complex)
-        ok = power.min(axis=1) > 1e-6 * power.max(axis=0).min()
+        ok = (power.min(axis=1) > 1e-6 * power.max(axis=0).min()) & (
+            np.linalg.cond(Suu) < 1e8)
         h1[ok] = np.linalg.solve(np.transpose(Suu[ok], (0, 2, 1)), Syu[ok][..., None])[:, j, 0]
         ax.semilogy(f[1:], np.abs(h1[1:]), color="0.6", lw=0.7)
         ax.semilogy(f[1:], np.abs(h_model[:, 0, j]), lw=1.0,

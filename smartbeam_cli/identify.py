@@ -59,7 +59,8 @@ class Model:
     x0 : ndarray (n,)
         Initial state of the estimation record.
     singular_values : ndarray
-        Of step 2 (module docstring), largest first: the order's evidence.
+        Of step 2 (module docstring), largest first, of the data scaled to unit largest
+        deviation from the mean: the order's evidence.
     """
 
     A: np.ndarray
@@ -172,16 +173,29 @@ def moesp(u: np.ndarray, y: np.ndarray, order: int, tau: float, horizon: int | N
     ny = y.shape[1]
     s = max(2 * order, 20) if horizon is None else int(horizon)
     if order < 1:
-        raise DesignError(f"must be at least 1, got {order}", key="order")
+        raise DesignError(f"must be at least 1, got {order}", key="--order")
     if s <= order:
-        raise DesignError(f"must exceed the order {order}, got {s}", key="horizon")
+        raise DesignError(f"must exceed the order {order}, got {s}", key="--horizon")
     cols = N - 2 * s + 1
     if cols < 2 * s * (m + ny):
         raise DesignError(f"{N} samples are too few for a horizon of {s} block rows (need "
-                          f"at least {2 * s * (m + ny) + 2 * s - 1})", key="horizon")
+                          f"at least {2 * s * (m + ny) + 2 * s - 1}; a smaller --order or "
+                          "--horizon needs fewer)", key="--horizon" if horizon else "--order")
+    # Each signal scaled by its largest deviation from its mean (the factorisations then
+    # see numbers of one size whatever the units, 1e-200 V or 1e200 V: a variance of
+    # 1e-200 V would underflow), the model scaled back at the end.
+    su = np.max(np.abs(u - u.mean(axis=0)), axis=0)
+    sy = np.max(np.abs(y - y.mean(axis=0)), axis=0)
     for i in range(m):
-        if np.ptp(u[:, i]) == 0:
-            raise DesignError(f"input {i + 1} is constant: it excites nothing", key="input")
+        if not su[i] > 0:
+            raise DesignError(f"input {i + 1} is constant: it excites nothing", key="--input")
+    for i in range(ny):
+        if not sy[i] > 0:
+            raise DesignError(f"output {i + 1} is constant: it shows nothing", key="--output")
+    u, y = u / su, y / sy
+    if m > 1 and np.linalg.cond(np.corrcoef(u.T)) > 1e10:
+        raise DesignError("the inputs are collinear (one is a multiple of another): their "
+                          "effects cannot be told apart", key="--input")
     H = np.vstack([_hankel(u, s, s, cols), _hankel(u, 0, s, cols), _hankel(y, 0, s, cols),
                    _hankel(y, s, s, cols)]) / math.sqrt(cols)
     L = scipy.linalg.qr(H.T, mode="r")[0][: H.shape[0]].T
@@ -194,7 +208,7 @@ def moesp(u: np.ndarray, y: np.ndarray, order: int, tau: float, horizon: int | N
     C = Os[:ny]
     A = np.linalg.lstsq(Os[:-ny], Os[ny:], rcond=None)[0]
     B, D, x0 = _input_matrices(A, C, u, y, feedthrough)
-    return Model(A, B, C, D, float(tau), x0, sv)
+    return Model(A, B / su, C * sy[:, None], D * sy[:, None] / su, float(tau), x0, sv)
 
 
 def _input_matrices(A, C, u, y, feedthrough):
@@ -232,9 +246,16 @@ def fit(y: np.ndarray, y_model: np.ndarray) -> dict[str, list[float]]:
     """
     y = np.asarray(y, float).reshape(len(y), -1)
     e = y - np.asarray(y_model, float).reshape(y.shape)
-    nrmse = 100 * (1 - np.linalg.norm(e, axis=0) / np.linalg.norm(y - y.mean(axis=0), axis=0))
-    vaf = 100 * (1 - e.var(axis=0) / y.var(axis=0))
-    return {"nrmse_fit": nrmse.tolist(), "vaf": vaf.tolist()}
+    scale = np.max(np.abs(y), axis=0)  # squares of 1e-200 V would underflow
+    scale = np.where(scale > 0, scale, 1.0)
+    y, e = y / scale, e / scale
+    spread = np.linalg.norm(y - y.mean(axis=0), axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nrmse = 100 * (1 - np.linalg.norm(e, axis=0) / spread)
+        vaf = 100 * (1 - e.var(axis=0) / y.var(axis=0))
+    # None where the part has no spread (one sample, a constant output): no fit is defined.
+    return {name: [float(v) if np.isfinite(v) else None for v in values]
+            for name, values in (("nrmse_fit", nrmse), ("vaf", vaf))}
 
 
 #: The input roles of a plant block: the control input (``B``) and the disturbance (``E``).
@@ -263,6 +284,9 @@ def parse_inputs(specs: list[str]) -> list[tuple[str, str | None]]:
         if not column:
             raise DesignError(f"no column in {spec!r}", key="--input")
         parsed.append((column, role if role else (column if column in ROLES else None)))
+    if len(parsed) > len(ROLES):
+        raise DesignError(f"a plant has {len(ROLES)} inputs, the control input u and the "
+                          f"disturbance d; got {len(parsed)}", key="--input")
     free = iter(r for r in ROLES if r not in {role for _, role in parsed})
     parsed = [(c, role if role else next(free, None)) for c, role in parsed]
     for what, values in (("column", [c for c, _ in parsed]), ("role", [r for _, r in parsed])):
@@ -272,17 +296,19 @@ def parse_inputs(specs: list[str]) -> list[tuple[str, str | None]]:
     return parsed
 
 
-def even_step(t: np.ndarray, source: str, key: str) -> float:
+def even_step(t: np.ndarray, key: str) -> float:
     """The sampling interval of the times ``t``, s; DesignError unless evenly spaced."""
+    if len(t) < 2:
+        raise DesignError(f"needs at least two rows, got {len(t)}", key="DATA")
     steps = np.diff(t)
-    if len(t) < 2 or not np.all(steps > 0):
-        row = int(np.flatnonzero(steps <= 0)[0]) + 1 if len(t) >= 2 else 0
-        raise DesignError(f"{source} line {row + 2}: time does not increase", key=key)
+    if not np.all(steps > 0):
+        row = int(np.flatnonzero(steps <= 0)[0]) + 1
+        raise DesignError(f"line {row + 2}: time does not increase", key=key)
     typical = float(np.median(steps))
     off = np.flatnonzero(np.abs(steps - typical) > 1e-6 * typical)
     if off.size:
         row = int(off[0]) + 1
-        raise DesignError(f"{source} line {row + 2}: samples are not evenly spaced (a step "
+        raise DesignError(f"line {row + 2}: samples are not evenly spaced (a step "
                           f"of {steps[off[0]]:.6g} s, most are {typical:.6g} s); resample the "
                           "record, or give --tau and no time column", key=key)
     # The mean step, to 12 digits: times printed to ~10 digits round each step differently.
@@ -303,13 +329,31 @@ def study(u: np.ndarray, y: np.ndarray, tau: float, order: int, inputs, outputs,
         raise DesignError(f"must be in [0, 1), got {validation}", key="--validation")
     N = len(u)
     n_est = int(round(N * (1 - validation)))
+    if 0 < N - n_est < 2:
+        raise DesignError(f"leaves {N - n_est} sample of {N} for validation: give 0 (none) or "
+                          "a larger share", key="--validation")
     try:
         model = moesp(u[:n_est], y[:n_est], order, tau, horizon)
     except DesignError as exc:
-        if validation and exc.key == "horizon":
-            raise DesignError(f"the estimation part ({1 - validation:.0%} of the record): "
+        for i, (column, role) in enumerate(inputs):
+            if exc.reason.startswith(f"input {i + 1} is constant"):
+                hint = (" (a smartbeam run has u = 0 without a controller: identify with "
+                        "--input d alone, or drive the control actuator too; see "
+                        "docs/identify.md)" if role == "u" else "")
+                raise DesignError(f"the input {column!r} is constant: it excites nothing"
+                                  f"{hint}", key="--input") from None
+        for i, column in enumerate(outputs):
+            if exc.reason.startswith(f"output {i + 1} is constant"):
+                raise DesignError(f"the output {column!r} is constant: it shows nothing",
+                                  key="--output") from None
+        if validation and exc.key in ("--horizon", "--order") and "too few" in exc.reason:
+            raise DesignError(f"the estimation part ({n_est} of {N} samples): "
                               f"{exc.reason}", key=exc.key) from None
         raise
+    except np.linalg.LinAlgError as exc:
+        raise DesignError(f"the identification failed ({exc}): check that the inputs vary "
+                          "independently and that the order suits the data",
+                          key="--order") from None
     y_model = model.simulate(u, model.x0)
     doc = {"method": "past-output MOESP", "order": order,
            "horizon": max(2 * order, 20) if horizon is None else int(horizon),

@@ -82,7 +82,8 @@ def test_every_patch_at_once_and_bad_keys():
     assert free.start == 47.62e9 and (free.low, free.high) == (0.5 * 47.62e9, 2 * 47.62e9)
     changed = with_values(beam, {"plant.patches.*.youngs_modulus": 50e9})
     assert all(q.youngs_modulus == 50e9 for q in changed.patches)
-    for key, message in (("plant.beam.nope", "'nope' is not a numeric key"),
+    for key, message in (("plant.patches.0.d31", "only a positive quantity can be freed"),
+                         ("plant.beam.nope", "'nope' is not a numeric key"),
                          ("plant.patches.9.length", "no patch 9"),
                          ("plant.patches.0.role", "'role' is not a numeric key"),
                          ("observer.lam", "must be plant.beam.<key>"),
@@ -147,3 +148,43 @@ def test_a_matrix_plant_is_refused(tmp_path):
                 "plant.beam.thickness", "--target-frequencies", "5,30", "--out", tmp_path)
     assert done.exit_code == 2 and "plant.model: calibrate updates a finite-element beam" \
         in done.output
+
+
+def test_targets_must_increase_and_keys_must_not_overlap():
+    beam = plant()
+    with pytest.raises(DesignError, match="must increase"):
+        calibrate(beam, [30.39, 5.54], [parse_free("plant.beam.thickness", beam)])
+    with pytest.raises(DesignError, match="set the same quantity"):
+        calibrate(beam, [5.54, 30.39], [parse_free("plant.patches.0.youngs_modulus", beam),
+                                        parse_free("plant.patches.*.youngs_modulus", beam)])
+
+
+def test_an_unreachable_target_stops_at_the_bound_and_says_so():
+    beam = plant()
+    doc = calibrate(beam, [1e9], [parse_free("plant.beam.thickness", beam)])
+    assert doc["parameters"][0]["at_bound"] and any("bound" in w for w in doc["warnings"])
+
+
+def test_calibrate_json_is_strict_and_the_old_drive_is_pointed_out(tmp_path):
+    done = _cli("calibrate", BEAM, "--free", "plant.beam.thickness=0.001:0.001",
+                "--target-frequencies", "5.54,30.39", "--out", tmp_path, "--json")
+    assert done.exit_code == 0, done.output
+    text = (tmp_path / "spillover_lqg_calibrated" / "calibrate.json").read_text()
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    doc = json.loads(text)
+    assert any("excitation.0 drives the uncalibrated beam's mode 1" in w
+               for w in doc["warnings"])
+
+
+@pytest.mark.parametrize(("content", "message"), [
+    ("not json", "not an identify.json"),
+    ('{"modes": []}', "has no oscillating mode"),
+    ('{"modes": [{"frequency_hz": 0, "damping_ratio": 1.0}]}', "has no oscillating mode"),
+])
+def test_bad_targets_files_are_named(tmp_path, content, message):
+    path = tmp_path / "identify.json"
+    path.write_text(content)
+    done = _cli("calibrate", BEAM, "--free", "plant.beam.thickness", "--targets", path,
+                "--out", tmp_path / "out")
+    assert done.exit_code == 2, done.output
+    assert done.output.startswith(f"error: {path}: --targets: {message}")

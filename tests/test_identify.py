@@ -210,19 +210,33 @@ def _plant(text):
     ("t,u,y\n0,1,2\n0.01,1,2\n0.02,1,2\n0.04,1,2\n0.05,1,2\n",
      ["--input", "u", "--output", "y"], "line 5: samples are not evenly spaced"),
     ("t,u,y\n" + "".join(f"{k / 100},1,{k}\n" for k in range(400)),
-     ["--input", "u", "--output", "y"], "input: input 1 is constant: it excites nothing"),
+     ["--input", "u", "--output", "y"], "--input: the input 'u' is constant: it excites "
+     "nothing (a smartbeam run has u = 0 without a controller"),
+    ("t,u,y\n" + "".join(f"{k / 100},{k % 7},1\n" for k in range(400)),
+     ["--input", "u", "--output", "y"], "--output: the output 'y' is constant"),
+    ("t,u,y\n" + "".join(f"{k / 100},{k % 7},{k % 5}\n" for k in range(400)),
+     ["--input", "u", "--output", "u"], "--output: the column 'u' is both an input and an output"),
+    ("t,u,d,y\n" + "".join(f"{k / 100},{k % 7},{2 * (k % 7)},{k % 5}\n" for k in range(400)),
+     ["--input", "u", "--input", "d", "--output", "y"], "--input: the inputs are collinear"),
+    ("t,u,y,y\n0,1,2,3\n0.01,2,3,4\n", ["--input", "u", "--output", "y"],
+     "DATA: line 1: the column 'y' appears twice"),
+    ("t,u,d,w,y\n0,1,2,3,4\n", ["--input", "u", "--input", "d", "--input", "w", "--output",
+                                 "y"], "--input: a plant has 2 inputs"),
+    ("t,u,y\n0,1,2\n", ["--input", "u", "--output", "y"], "DATA: needs at least two rows"),
     ("t,u,y\n0,1,2\n0.01,2,3\n", ["--input", "w=u", "--output", "y"],
      "--input: role must be one of ('u', 'd')"),
     ("t,u,y\n" + "".join(f"{k / 100},{k % 7},{k}\n" for k in range(30)),
      ["--input", "u", "--output", "y"],
-     "the estimation part (70% of the record): 21 samples are too few for a horizon of 20"),
+     "--order: the estimation part (21 of 30 samples): 21 samples are too few for a "
+     "horizon of 20"),
 ])
 def test_bad_data_is_one_line_naming_file_key_and_line_exit_2(tmp_path, rows, args, message):
     path = tmp_path / "data.csv"
     path.write_text(rows)
     done = _cli("identify", path, *args, "--order", 2, "--out", tmp_path / "out")
     assert done.exit_code == 2, done.output
-    assert message in done.output and str(path) in done.output
+    assert message in done.output and done.output.startswith(f"error: {path}: ")
+    assert done.output.count(str(path)) == 1 and len(done.output.strip().splitlines()) == 1
     assert "Traceback" not in done.output and not (tmp_path / "out").exists()
 
 
@@ -232,3 +246,26 @@ def test_input_roles():
     assert parse_inputs(["d=force", "u=volts"]) == [("force", "d"), ("volts", "u")]
     with pytest.raises(DesignError, match="given twice"):
         parse_inputs(["u=a", "u=b"])
+
+
+def test_short_records_tiny_units_and_no_validation_part_work(tmp_path):
+    """A 15 s record (fewer samples than a Welch segment), outputs of 1e-200 V and the
+    whole record for estimation: identified, with the figures."""
+    A, B, C, u, y = known_system(seed=3)
+    import pandas as pd
+
+    for name, rows, scale, validation in (("short", 1300, 1.0, "0.3"),
+                                          ("tiny", 3000, 1e-200, "0")):
+        frame = pd.DataFrame({"t": np.arange(rows) * 0.01, "u": u[:rows, 0], "d": u[:rows, 1],
+                              "y1": scale * y[:rows, 0], "y2": scale * y[:rows, 1]})
+        frame.to_csv(tmp_path / f"{name}.csv", index=False, float_format="%.17g")
+        done = _cli("identify", tmp_path / f"{name}.csv", "--input", "u", "--input", "d",
+                    "--output", "y1", "--output", "y2", "--order", 4, "--validation",
+                    validation, "--out", tmp_path / "out", "--json")
+        assert done.exit_code == 0, done.output
+        doc = json.loads(done.output)
+        found = sorted(m["frequency_hz"] for m in doc["modes"])
+        true = sorted(abs(np.log(z)) / (2 * np.pi * 0.01)
+                      for z in np.linalg.eigvals(A) if z.imag > 0)
+        np.testing.assert_allclose(found, true, rtol=1e-6)
+        assert "fig_frf.png" in doc["files"]
