@@ -187,6 +187,9 @@ class _Packed:
     """
 
     def __init__(self, cases: Sequence[LoopCase]):
+        if any(c.control_drive is not None for c in cases):
+            raise DesignError("loop.control_drive runs in the reference loop only (smartbeam "
+                              "run with --engine reference or auto)", key="loop.control_drive")
         if not cases:
             raise DesignError("a batch needs at least one loop")
         shapes = {_shape(c) for c in cases}

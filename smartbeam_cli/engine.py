@@ -99,6 +99,8 @@ class LoopCase:
     state_bound: float | None = None
     #: Exclusive end sample of each excitation segment (default: one segment, all N).
     segment_ends: tuple[int, ...] = ()
+    #: A test signal added to the applied control input, V (N,); the reference loop only.
+    control_drive: np.ndarray | None = None
 
     @functools.cached_property
     def bound(self) -> float:
@@ -211,7 +213,8 @@ class SimulationResult:
 def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
              x0: np.ndarray | None = None, x_hat0: np.ndarray | None = None,
              state_bound: float | None = None,
-             segment_ends: tuple[int, ...] = (), controller=None) -> SimulationResult:
+             segment_ends: tuple[int, ...] = (), controller=None,
+             control_drive: np.ndarray | None = None) -> SimulationResult:
     """Simulate ``len(disturbance)`` samples of the loop.
 
     Per sample ``k``: measure, fuse, correct the estimate (current-form
@@ -235,6 +238,10 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
         (:func:`smartbeam_cli.baseline.divergence_bound`), as for a :class:`LoopCase`.
     segment_ends : tuple of int, optional
         Exclusive end sample of each excitation segment (default: one segment).
+    control_drive : ndarray (N,), optional
+        A test signal added to the control input the plant receives, V (a signal
+        generator summed into the amplifier's input, for identification records: the
+        controller does not know it). ``u`` records the sum.
     controller : callable, optional
         Builds the loop's digital part from ``(loop, x_hat0)``: by default
         :class:`~smartbeam_cli.digital.DigitalController`; the exported C code's
@@ -263,7 +270,7 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
     x_hat = np.zeros((N, loop.model.n))
     z = np.zeros((N + 1, m))
     y_meas = np.zeros(N + 1)
-    u, u_cmd = np.zeros(N), np.zeros(N)
+    u, u_cmd, applied = np.zeros(N), np.zeros(N), np.zeros(N)
     s = np.full(N, np.nan)
     innovation = np.zeros(N)
     d_hat = np.full(N, np.nan)
@@ -293,14 +300,16 @@ def simulate(loop: Loop, disturbance: np.ndarray, rng: np.random.Generator,
         if k > 0:
             d_hat[k - 1] = digital.d_hat
         queue.append(v)
-        u[k] = queue.popleft()
+        applied[k] = queue.popleft()
+        u[k] = applied[k] if control_drive is None else applied[k] + control_drive[k]
         x[k + 1] = plant.step(x[k], u[k], d[k])
         _check(k, plant.tau, state_bound, x_hat=x_hat[k], u=u_cmd[k], x=x[k + 1])
 
     if obs.has_disturbance_estimate:
         d_hat[N - 1] = digital.finish(read(N))
     # At a limit: the applied u(k) differs from the command of sample k - delay.
-    at_limit = int(np.count_nonzero(u != np.concatenate((np.zeros(act.delay), u_cmd))[:N]))
+    at_limit = int(np.count_nonzero(applied != np.concatenate((np.zeros(act.delay),
+                                                               u_cmd))[:N]))
 
     return SimulationResult(
         t=np.arange(N) * plant.tau, d=d, x=x[:N], x_hat=x_hat, y=x[:N] @ plant.C[0],

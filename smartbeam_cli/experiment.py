@@ -45,6 +45,8 @@ class Experiment:
     x_hat0: np.ndarray
     #: The modal multipliers of this realisation of an uncertain plant (realisation()).
     draw: dict | None = None
+    #: ``loop.control_drive``'s test signal, V, added to the applied u (None: none).
+    control_drive: np.ndarray | None = None
 
 
 def build(scenario: Scenario, source: str | None = None) -> Experiment:
@@ -357,6 +359,8 @@ def _build(sc: Scenario) -> Experiment:
 
     schedule = Schedule([_segment(s, i, sc.seed) for i, s in enumerate(sc.excitation)])
     disturbance = schedule.signal(p.tau)
+    control_drive = None if sc.loop.control_drive is None else _control_drive(
+        sc, p.tau, len(disturbance))
 
     with _designing("observer"):
         if o.kind == "hosm":
@@ -400,12 +404,29 @@ def _build(sc: Scenario) -> Experiment:
         gating = Gating(sc.fusion.gating.threshold, S)
     loop = Loop(plant, array, observer_input, observer, controller, actuation, gating,
                 design, design_rows)
-    return Experiment(sc, loop, disturbance, schedule, x0, x_hat0)
+    return Experiment(sc, loop, disturbance, schedule, x0, x_hat0, control_drive=control_drive)
+
+
+def _control_drive(sc: Scenario, tau: float, samples: int) -> np.ndarray:
+    """``loop.control_drive``'s signal, V: as long as the excitation, its own random stream."""
+    drive = Schedule([_segment(s, i, sc.seed, CONTROL_DRIVE_STREAM)
+                      for i, s in enumerate(sc.loop.control_drive)])
+    try:
+        signal = drive.signal(tau)
+    except DesignError as exc:  # the segments name their keys as the excitation's
+        raise DesignError(exc.reason, key=(exc.key or "").replace(
+            "excitation", "loop.control_drive", 1)) from None
+    if len(signal) != samples:
+        raise DesignError(f"lasts {len(signal)} samples, the excitation {samples}: give them "
+                          "the same total duration", key="loop.control_drive")
+    return signal
 
 
 #: Second word of a random segment's default seed: the segment's stream differs from the
 #: sensor noise's (seeded by the run's seed alone) and from every other segment's.
 DRIVE_STREAM = 0x64726976  # "driv"
+#: The same for the segments of ``loop.control_drive``: independent of the excitation's.
+CONTROL_DRIVE_STREAM = 0x63747276  # "ctrv"
 
 
 def process_variance(spec, disturbance: np.ndarray) -> float:
@@ -441,14 +462,14 @@ def _kalman(spec, plant, observer_input, disturbance) -> KalmanObserver:
                           spec.disturbance_variance or 0.0, spec.frequency)
 
 
-def _segment(spec, i: int, scenario_seed: int):
+def _segment(spec, i: int, scenario_seed: int, stream: int = DRIVE_STREAM):
     """The excitation segment of a segment spec (``i``: its index in the schedule)."""
     if spec.kind == "chirp":
         return Chirp(spec.duration, spec.f0, spec.f1, spec.amplitude, spec.method)
     if spec.kind == "random":
         # Derived from the scenario's ``seed:``, not the run's noise seed: the drive is
         # the same in every noise realisation, so the open-loop baseline is too.
-        seed = (scenario_seed, DRIVE_STREAM, i) if spec.seed is None else spec.seed
+        seed = (scenario_seed, stream, i) if spec.seed is None else spec.seed
         return RandomNoise(spec.duration, spec.rms, tuple(spec.band), seed)
     if spec.kind == "file":
         return FileSignal(Path(spec.path), spec.column, spec.time_column, spec.duration, i)
@@ -474,7 +495,8 @@ def case(experiment: Experiment) -> LoopCase:
     """
     return LoopCase(experiment.loop, experiment.disturbance, experiment.x0, experiment.x_hat0,
                     experiment.scenario.plant.state_bound,
-                    experiment.schedule.ends(experiment.loop.plant.tau))
+                    experiment.schedule.ends(experiment.loop.plant.tau),
+                    control_drive=experiment.control_drive)
 
 
 ENGINES = ("auto", "compiled", "reference", "c")
@@ -493,9 +515,13 @@ def resolve_engine(experiment: Experiment, engine: str = "auto") -> str:
     """
     if engine not in ENGINES:
         raise DesignError(f"engine must be one of {ENGINES}, got {engine!r}", key="--engine")
+    if experiment.control_drive is not None and engine not in ("auto", "reference", "c"):
+        raise DesignError("loop.control_drive runs in the reference loop only (--engine "
+                          "reference, or auto)", key="--engine")
     if engine == "auto":
         n = len(experiment.disturbance)
-        return "reference" if n <= AUTO_REFERENCE_SAMPLES else "compiled"
+        return ("reference" if n <= AUTO_REFERENCE_SAMPLES or experiment.control_drive
+                is not None else "compiled")
     return engine
 
 
@@ -580,7 +606,8 @@ def run(experiment: Experiment, seed: int | None = None, source: str | None = No
 
                 controller = compiled(c.loop, c.x_hat0)
             result = simulate(c.loop, c.disturbance, np.random.default_rng(seed), c.x0,
-                              c.x_hat0, c.bound, c.segments, controller=controller)
+                              c.x_hat0, c.bound, c.segments, controller=controller,
+                              control_drive=c.control_drive)
     except SmartbeamError as exc:
         raise exc.located(source=source) from None
     metrics = compute_metrics(result)

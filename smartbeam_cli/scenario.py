@@ -338,10 +338,15 @@ class LimitsSpec(_Spec):
 
 
 class LoopSpec(_Spec):
-    """Timing of the digital loop."""
+    """Timing of the digital loop, and a test signal on the control actuator."""
 
     delay: Annotated[int, _NUMBER, Field(strict=True, ge=0, le=1000)] = Field(
         0, description="whole samples between measurement and actuation")
+    control_drive: Annotated[list[AnySegmentSpec], Field(min_length=1, max_length=10_000)
+                             ] | None = Field(
+        None, description="a test signal added to the control actuator's drive u, V, as "
+                          "excitation segments of the excitation's total duration (for "
+                          "identification records; the reference engine only)")
 
 
 class HOSMSpec(_Spec):

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from smartbeam_cli.controllers.base import Controller
 from smartbeam_cli.errors import DesignError
 from smartbeam_cli.identify import Model, fit, moesp, parse_inputs
 
@@ -93,31 +92,20 @@ def test_modes_are_the_eigenvalues_frequencies_and_damping():
 
 # ----------------------------------------------------- the paper's plant, from smartbeam
 
-class Drive(Controller):
-    """Plays a recorded command: the control actuator driven open loop, as in a lab test."""
-
-    kind = "drive"
-
-    def __init__(self, u):
-        self.u, self.k = u, 0
-
-    def control(self, x_hat, d_ff):
-        self.k += 1
-        return float(self.u[self.k - 1]), float("nan")
+RECORD = ["excitation=[{kind: random, rms: 0.4, band: [0.5, 45], duration: 60, seed: 5}]",
+          "loop.control_drive=[{kind: random, rms: 0.4, band: [0.5, 45], duration: 60}]",
+          "controller={kind: none}"]
 
 
 @pytest.fixture(scope="module")
 def record():
-    """60 s of the paper's beam with both actuators driven by independent noise, read by
-    the shipped sensors with their noise (a smartbeam run of the reference loop)."""
+    """60 s of the paper's beam with both actuators driven by independent noise
+    (``loop.control_drive``), read by the shipped sensors with their noise: a smartbeam
+    run, as ``smartbeam run`` makes it."""
     import smartbeam as sb
-    from smartbeam_cli.engine import simulate
 
-    ex = sb.load(PAPER, overrides=["excitation=[{kind: random, rms: 0.4, band: [0.5, 45], "
-                                   "duration: 60, seed: 5}]", "controller={kind: none}"])
-    drive = np.random.default_rng(11).standard_normal(len(ex.disturbance)) * 0.4
-    loop = dataclasses.replace(ex.loop, controller=Drive(drive))
-    return ex, simulate(loop, ex.disturbance, np.random.default_rng(3))
+    run = sb.run(PAPER, overrides=RECORD)
+    return run.experiment, run.result
 
 
 def test_the_papers_plant_is_identified_from_noisy_smartbeam_data(record):
@@ -142,12 +130,12 @@ def test_the_papers_plant_is_identified_from_noisy_smartbeam_data(record):
 
 def test_a_loop_designed_on_the_identified_model_works_on_the_true_plant(record):
     """An LQG designed on the identified model attenuates within 1 dB of the one designed
-    on the true model (measured: 6.75 against 6.50 dB).
+    on the true model (measured: 6.17 against 6.50 dB).
 
     The paper's HOSM + DSMC (its c in the canonical coordinates) is far more sensitive to
-    the identified model: 4.4 dB here against 7.19 dB (3.4 to 6.6 dB over five records of
-    40-200 s and two drive levels, measured), while noise-free data give 7.1908 dB exactly;
-    it must still attenuate.
+    the identified model: 7.28 dB here against 7.19 dB, but 3.4 to 6.6 dB over five other
+    records of 40-200 s and two drive levels (measured), while noise-free data give
+    7.1908 dB exactly; it must still attenuate.
     """
     import smartbeam as sb
     from smartbeam_cli.identify import model_yaml, study
@@ -269,3 +257,34 @@ def test_short_records_tiny_units_and_no_validation_part_work(tmp_path):
                       for z in np.linalg.eigvals(A) if z.imag > 0)
         np.testing.assert_allclose(found, true, rtol=1e-6)
         assert "fig_frf.png" in doc["files"]
+
+
+def test_the_control_drive_is_the_applied_input_and_the_plant_responds_to_both(record):
+    """The record's u is the drive alone (no controller), and y is the plant's response to
+    u and d together, computed here by scipy's dlsim from the plant's matrices."""
+    ex, r = record
+    p = ex.loop.plant
+    np.testing.assert_array_equal(r.u, ex.control_drive)
+    assert np.std(r.u) == pytest.approx(0.4, rel=1e-9)  # its own rms, exactly
+    assert abs(np.corrcoef(r.u, r.d)[0, 1]) < 0.05  # its own stream, not the excitation's
+    _, y, _ = scipy.signal.dlsim((p.Phi, np.hstack([p.Gamma, p.E_d]), p.C, np.zeros((1, 2)),
+                                  p.tau), np.column_stack([r.u, r.d]))
+    np.testing.assert_allclose(r.y, y[:, 0], rtol=0, atol=1e-12 * np.max(np.abs(y)))
+
+
+def test_the_control_drive_runs_in_the_reference_loop_only():
+    import smartbeam as sb
+    from smartbeam_cli.errors import SmartbeamError
+
+    long = [RECORD[0].replace("duration: 60", "duration: 100"),
+            RECORD[1].replace("duration: 60", "duration: 100"), RECORD[2]]
+    assert sb.run(PAPER, overrides=long).engine == "reference"  # 10,000 samples: still
+    with pytest.raises(SmartbeamError, match="--engine: loop.control_drive runs in the "
+                                             "reference loop only"):
+        sb.run(PAPER, overrides=RECORD, engine="compiled")
+    with pytest.raises(SmartbeamError, match="loop.control_drive: lasts 5000 samples, the "
+                                             "excitation 6000"):
+        sb.load(PAPER, overrides=[RECORD[0], RECORD[1].replace("60}", "50}"), RECORD[2]])
+    with pytest.raises(SmartbeamError, match=r"loop.control_drive.0.band"):
+        sb.load(PAPER, overrides=[RECORD[0], RECORD[1].replace("[0.5, 45]", "[0.5, 60]"),
+                                  RECORD[2]])
