@@ -1166,17 +1166,31 @@ def export(scenario: ScenarioArg,
 
 @app.command()
 def identify(
-        data: Annotated[Path, typer.Argument(help="CSV file of the measured record.",
-                                             show_default=False)],
-        input_: Annotated[list[str], typer.Option(
+        data: Annotated[Path | None, typer.Argument(help="CSV file of the measured record.",
+                                                    show_default=False)] = None,
+        input_: Annotated[list[str] | None, typer.Option(
             "--input", help="An input column: COL, u=COL (the control input) or d=COL (the "
             "disturbance); repeat for each. Unnamed: the first is u, the second d.",
-            show_default=False)],
-        output: Annotated[list[str], typer.Option(
+            show_default=False)] = None,
+        output: Annotated[list[str] | None, typer.Option(
             "--output", help="An output column (a sensor's reading); repeat for each.",
-            show_default=False)],
-        order: Annotated[int, typer.Option("--order", help="States of the model (2 per mode).",
-                                           show_default=False)],
+            show_default=False)] = None,
+        order: Annotated[int | None, typer.Option(
+            "--order", help="States of the model (2 per mode).", show_default=False)] = None,
+        frf_file: Annotated[Path | None, typer.Option(
+            "--frf", help="Fit modes to a measured frequency response instead (a CSV of "
+            "frequency, magnitude in dB and phase in degrees, as smartbeam frf writes).",
+            show_default=False)] = None,
+        modes: Annotated[int | None, typer.Option(
+            "--modes", help="With --frf: the number of modes to fit.", show_default=False)]
+        = None,
+        frequency_column: Annotated[str, typer.Option(
+            "--frequency-column", help="With --frf: frequency, Hz.")] = "frequency_hz",
+        magnitude_column: Annotated[str, typer.Option(
+            "--magnitude-column", help="With --frf: magnitude, dB.")]
+        = "open_loop_magnitude_db",
+        phase_column: Annotated[str, typer.Option(
+            "--phase-column", help="With --frf: phase, degrees.")] = "open_loop_phase_deg",
         horizon: Annotated[int | None, typer.Option(
             "--horizon", help="Block rows of the Hankel matrices (default max(2 order, 20)).",
             show_default=False)] = None,
@@ -1196,7 +1210,8 @@ def identify(
     """Identify a state-space model from measured inputs and outputs (subspace method).
 
     Writes model.yaml (a plant: block a scenario can use), identify.json (fit, singular
-    values, modes) and figures into OUT/identify-<file name>/.
+    values, modes) and figures into OUT/identify-<file name>/. With --frf, fits modes to
+    a measured frequency response instead (frf_fit.json and a figure).
     """
     import numpy as np
 
@@ -1206,7 +1221,19 @@ def identify(
     from smartbeam_cli.figures import identification
     from smartbeam_cli.identify import even_step, model_yaml, parse_inputs, study
 
+    if (data is None) == (frf_file is None):
+        raise _fail(SmartbeamError("give either a DATA file (a record) or --frf FILE (a "
+                                   "frequency response)", source="identify"))
+    if frf_file is not None:
+        _identify_frf(frf_file, modes, tau, frequency_column, magnitude_column, phase_column,
+                      out, json_)
+        return
     source = str(data)
+    missing = [n for n, v in (("--input", input_), ("--output", output), ("--order", order))
+               if not v]
+    if missing:
+        raise _fail(SmartbeamError(f"a record needs {', '.join(missing)}", source=source))
+
     try:
         inputs = parse_inputs(input_)
         both = next((c for c, _ in inputs if c in output), None)
@@ -1238,12 +1265,7 @@ def identify(
     if json_:
         print(json.dumps({**doc, "folder": str(folder), "files": sorted(files)}, indent=2))
         return
-    table = Table(title=f"{data.name}: order {order}, {doc['method']}")
-    for col in ("mode", "frequency (Hz)", "damping ratio"):
-        table.add_column(col, justify="right")
-    for i, m in enumerate(doc["modes"], 1):
-        table.add_row(str(i), _fmt(m["frequency_hz"], 6), _fmt(m["damping_ratio"], 4))
-    console.print(table)
+    _print_modes(f"{data.name}: order {order}, {doc['method']}", doc["modes"])
     for part in ("estimation", "validation"):
         if f"fit_{part}" in doc:
             fits = ", ".join(f"{o} {v:.1f} %" for o, v in zip(
@@ -1294,6 +1316,55 @@ def _identified_targets(path: Path, count: int | None) -> tuple[list[float], lis
         raise DesignError("has no oscillating mode to calibrate to", key="--targets",
                           source=str(path))
     return [f for f, _ in modes], [z for _, z in modes]
+
+
+def _print_modes(title: str, modes: list[dict]) -> None:
+    """Each mode's frequency and damping ratio, as a table."""
+    table = Table(title=title)
+    for col in ("mode", "frequency (Hz)", "damping ratio"):
+        table.add_column(col, justify="right")
+    for i, m in enumerate(modes, 1):
+        table.add_row(str(i), _fmt(m["frequency_hz"], 6), _fmt(m["damping_ratio"], 4))
+    console.print(table)
+
+
+def _identify_frf(path: Path, modes, tau, f_col, mag_col, phase_col, out, json_) -> None:
+    """``identify --frf``: modes fitted to a measured frequency response."""
+    import numpy as np
+
+    from smartbeam_cli.atomic import write_folder_atomically
+    from smartbeam_cli.errors import DesignError
+    from smartbeam_cli.excitation import read_columns
+    from smartbeam_cli.figures import modal_fit_figure
+    from smartbeam_cli.identify import modal_fit
+
+    source = str(path)
+    try:
+        if modes is None:
+            raise DesignError("give the number of modes to fit", key="--modes")
+        if tau is not None and not (math.isfinite(tau) and tau > 0):
+            raise DesignError(f"must be a finite number > 0, got {tau}", key="--tau")
+        f, mag_db, phase = read_columns(path, [(f_col, "--frequency-column"),
+                                              (mag_col, "--magnitude-column"),
+                                              (phase_col, "--phase-column")], key="--frf",
+                                        named=False)
+        h = 10 ** (mag_db / 20) * np.exp(1j * np.deg2rad(phase))
+        doc = modal_fit(f, h, modes, tau)
+        fitted = doc.pop("fitted")
+        doc.update(frf=source, columns=[f_col, mag_col, phase_col])
+        files = {"frf_fit.json": json.dumps(doc, indent=2, allow_nan=False) + "\n",
+                 **modal_fit_figure(f, h, fitted, path.name)}
+        folder = out / f"identify-{path.stem}"
+        write_folder_atomically(folder, files)
+    except SmartbeamError as exc:
+        raise _fail(exc.located(source=source)) from None
+    if json_:
+        print(json.dumps({**doc, "folder": str(folder), "files": sorted(files)}, indent=2))
+        return
+    _print_modes(f"{path.name}: {modes} modes, {doc['domain']}", doc["modes"])
+    console.print(f"relative RMS error of the fit: {doc['relative_rms_error']:.3g}",
+                  highlight=False, markup=False)
+    console.print(f"wrote {folder}/", highlight=False, markup=False)
 
 
 @app.command()

@@ -517,3 +517,19 @@ def identification(model, doc: dict, u: np.ndarray, y: np.ndarray, title: str
     ax.legend()
     files.update(_save(fig, "fig_frf"))
     return files
+
+
+def modal_fit_figure(frequency, measured, fitted, title: str) -> dict[str, bytes]:
+    """A measured frequency response against its modal fit: magnitude and phase."""
+    plt = _pyplot()
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    for h, style, label in ((measured, {"color": "0.5", "lw": 0.8}, "measured"),
+                            (fitted, {"lw": 1.0}, "modal fit")):
+        ax_m.semilogy(frequency, np.abs(h), label=label, **style)
+        ax_p.plot(frequency, np.rad2deg(np.unwrap(np.angle(h))), **style)
+    ax_m.set_ylabel("|H| (V/V)")
+    ax_p.set_ylabel("phase (deg)")
+    ax_p.set_xlabel("frequency (Hz)")
+    ax_m.set_title(f"{title}: modal fit")
+    ax_m.legend()
+    return _save(fig, "fig_frf_fit")

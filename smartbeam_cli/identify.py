@@ -411,3 +411,120 @@ def model_yaml(model: Model, doc: dict, source: str) -> str | None:
     lines.append("# canonical: the observable canonical form, in which a DSMC's c is given.")
     doc["model_yaml"] = "written"
     return "\n".join(lines) + "\n" + yaml.safe_dump({"plant": plant}, sort_keys=False)
+
+
+def _poles(theta: np.ndarray, tau: float | None) -> np.ndarray:
+    """Each mode's pole from (ln f_k, ln zeta_k): continuous s, or z = exp(s tau)."""
+    K = len(theta) // 2
+    wn = 2 * np.pi * np.exp(theta[:K])
+    zeta = np.exp(theta[K:])
+    s = -zeta * wn + 1j * wn * np.sqrt(np.maximum(1 - zeta**2, 0.0))
+    return s if tau is None else np.exp(s * tau)
+
+
+def _modal_basis(x: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """Real-coefficient columns of ``sum_k r_k / (x - p_k) + conj`` and a constant term."""
+    cols = []
+    for p in poles:
+        a, b = 1 / (x - p), 1 / (x - np.conj(p))
+        cols += [a + b, 1j * (a - b)]  # Re r_k, Im r_k
+    cols.append(np.ones_like(x))  # the modes out of band, as one real constant
+    return np.column_stack(cols)
+
+
+def _residues(x, h, poles, weight):
+    """The residues and constant that fit ``h`` best for ``poles`` (linear least squares)."""
+    basis = _modal_basis(x, poles) * weight[:, None]
+    target = h * weight
+    stacked = np.vstack([basis.real, basis.imag])
+    theta = np.linalg.lstsq(stacked, np.concatenate([target.real, target.imag]),
+                            rcond=None)[0]
+    return theta, stacked @ theta - np.concatenate([target.real, target.imag])
+
+
+def modal_fit(frequency_hz, response, modes: int, tau: float | None = None) -> dict:
+    r"""Modal parameters of a measured frequency response (least-squares modal fit).
+
+    The response is fitted by ``modes`` pairs of complex-conjugate poles with their
+    residues and a real constant (the modes out of the band),
+
+    .. math::
+
+        H(x) = \sum_k \Big(\frac{r_k}{x - p_k} + \frac{\bar r_k}{x - \bar p_k}\Big) + c,
+
+    with :math:`x = j\omega` (a continuous structure) or, given ``tau``, :math:`x =
+    e^{j\omega\tau}` (a sampled one: smartbeam's own FRFs, whose poles are
+    :math:`e^{s\tau}`). The residues and ``c`` are linear given the poles and are solved
+    for at each step (variable projection); the poles' frequencies and damping ratios
+    (on logarithmic scales) by :func:`scipy.optimize.least_squares` on the residual
+    relative to :math:`|H|`, from the largest peaks of :math:`|H|` and their half-power
+    widths.
+
+    Returns
+    -------
+    dict
+        ``modes`` (frequency Hz, damping ratio, residue), ``constant``,
+        ``relative_rms_error`` and the fitted response at the measured frequencies.
+    """
+    import scipy.optimize
+    import scipy.signal
+
+    f = np.asarray(frequency_hz, dtype=float)
+    h = np.asarray(response, dtype=complex)
+    if f.size != h.size or f.size < 4 * modes + 1:
+        raise DesignError(f"{f.size} frequencies are too few for {modes} modes (need more "
+                          f"than {4 * modes})", key="--modes")
+    if modes < 1:
+        raise DesignError(f"must be at least 1, got {modes}", key="--modes")
+    if np.any(np.diff(f) <= 0) or not np.all(f > 0):
+        raise DesignError("the frequencies must be > 0 and increase", key="--frf")
+    if tau is not None and f[-1] >= 0.5 / tau:
+        raise DesignError(f"the frequencies reach {f[-1]:g} Hz, at or above the Nyquist "
+                          f"frequency {0.5 / tau:g} Hz of tau = {tau:g} s", key="--tau")
+    mag = np.abs(h)
+    if not np.all(np.isfinite(h)) or not np.all(mag > 0):
+        raise DesignError("the response must be finite and nonzero", key="--frf")
+    peaks, props = scipy.signal.find_peaks(np.log(mag), prominence=0)
+    order = np.argsort(props["prominences"])[::-1][:modes] if peaks.size else []
+    starts = sorted(f[peaks[i]] for i in order)
+    while len(starts) < modes:  # fewer peaks than modes: spread the rest over the band
+        starts.append(f[0] * (f[-1] / f[0]) ** ((len(starts) + 0.5) / modes))
+    starts = np.sort(starts)
+    zeta0 = []
+    for fk in starts:
+        i = int(np.argmin(np.abs(f - fk)))
+        half = mag[i] / np.sqrt(2)
+        lo = i
+        while lo > 0 and mag[lo] > half:
+            lo -= 1
+        hi = i
+        while hi < f.size - 1 and mag[hi] > half:
+            hi += 1
+        zeta0.append(float(np.clip((f[hi] - f[lo]) / (2 * fk), 1e-4, 0.5)))
+    w = 2 * np.pi * f
+    x = 1j * w if tau is None else np.exp(1j * w * tau)
+    weight = 1 / mag
+
+    def residual(theta):
+        return _residues(x, h, _poles(theta, tau), weight)[1]
+
+    theta0 = np.concatenate([np.log(starts), np.log(zeta0)])
+    lo = np.concatenate([np.full(modes, np.log(f[0] / 2)), np.full(modes, np.log(1e-6))])
+    hi = np.concatenate([np.full(modes, np.log(2 * f[-1] if tau is None else
+                                               min(2 * f[-1], 0.5 / tau))),
+                         np.full(modes, np.log(0.99))])
+    fit = scipy.optimize.least_squares(residual, np.clip(theta0, lo + 1e-9, hi - 1e-9),
+                                       bounds=(lo, hi), xtol=1e-14, ftol=1e-14, gtol=1e-14,
+                                       max_nfev=2000)
+    poles = _poles(fit.x, tau)
+    coef, _ = _residues(x, h, poles, weight)
+    fitted = _modal_basis(x, poles) @ coef
+    found = [{"frequency_hz": float(np.exp(fit.x[k])), "damping_ratio": float(np.exp(
+        fit.x[modes + k])), "residue": [float(coef[2 * k]), float(coef[2 * k + 1])]}
+        for k in range(modes)]
+    order = np.argsort([m["frequency_hz"] for m in found])
+    return {"method": "modal least squares (variable projection)",
+            "domain": "continuous" if tau is None else f"discrete, tau = {tau:g} s",
+            "modes": [found[i] for i in order], "constant": float(coef[-1]),
+            "relative_rms_error": float(np.sqrt(np.mean(np.abs((fitted - h) / h) ** 2))),
+            "fitted": fitted, "status": fit.message}

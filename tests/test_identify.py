@@ -288,3 +288,76 @@ def test_the_control_drive_runs_in_the_reference_loop_only():
     with pytest.raises(SmartbeamError, match=r"loop.control_drive.0.band"):
         sb.load(PAPER, overrides=[RECORD[0], RECORD[1].replace("[0.5, 45]", "[0.5, 60]"),
                                   RECORD[2]])
+
+
+# ----------------------------------------------------- identify --frf: a modal fit
+
+def _true_modes(plant):
+    s = np.log(np.linalg.eigvals(plant.Phi)) / plant.tau
+    return sorted((abs(v) / (2 * np.pi), -v.real / abs(v)) for v in s if v.imag > 0)
+
+
+def test_the_modal_fit_gives_an_exact_discrete_response_back():
+    from smartbeam_cli import frf
+    from smartbeam_cli.experiment import build, case
+    from smartbeam_cli.identify import modal_fit
+    from smartbeam_cli.scenario import load_scenario
+
+    c = case(build(load_scenario(PAPER)))
+    f = np.geomspace(1, 45, 120)
+    h = frf.analytic(frf.open_loop_case(c), f).response
+    doc = modal_fit(f, h, 2, tau=0.01)
+    got = [(m["frequency_hz"], m["damping_ratio"]) for m in doc["modes"]]
+    np.testing.assert_allclose(got, _true_modes(c.loop.plant), rtol=1e-9)
+    assert doc["relative_rms_error"] < 1e-12
+
+
+def test_the_modal_fit_gives_an_exact_continuous_response_back():
+    from smartbeam_cli.identify import modal_fit
+
+    f = np.linspace(0.5, 60, 300)
+    s = 2j * np.pi * f
+    h = sum(g / (s**2 + 2 * z * (2 * np.pi * fn) * s + (2 * np.pi * fn) ** 2)
+            for g, fn, z in ((3.0, 4.0, 0.03), (-1.5, 22.0, 0.005)))
+    doc = modal_fit(f, h, 2)
+    got = [(m["frequency_hz"], m["damping_ratio"]) for m in doc["modes"]]
+    np.testing.assert_allclose(got, [(4.0, 0.03), (22.0, 0.005)], rtol=1e-9)
+
+
+def test_identify_frf_fits_smartbeams_own_noisy_h1(tmp_path):
+    """smartbeam frf --method random (H1 of a random drive, with the sensor noise), then
+    identify --frf: the modes within 0.5 % and their damping within 20 %."""
+    from smartbeam_cli.experiment import build
+    from smartbeam_cli.scenario import load_scenario
+
+    done = _cli("frf", PAPER, "--method", "random", "--out", tmp_path / "frf")
+    assert done.exit_code == 0, done.output
+    done = _cli("identify", "--frf", tmp_path / "frf" / "frf.csv", "--modes", 2, "--tau", 0.01,
+                "--out", tmp_path / "out", "--json")
+    assert done.exit_code == 0, done.output
+    doc = json.loads(done.output)
+    true = _true_modes(build(load_scenario(PAPER)).loop.plant)
+    for m, (f0, z0) in zip(doc["modes"], true, strict=True):
+        assert m["frequency_hz"] == pytest.approx(f0, rel=0.005)
+        assert m["damping_ratio"] == pytest.approx(z0, rel=0.2)
+    assert {"frf_fit.json", "fig_frf_fit.png"} <= set(doc["files"])
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--modes", 2], "a record needs --input, --output, --order"),
+    (["--frf", "{f}"], "--modes: give the number of modes to fit"),
+    (["--frf", "{f}", "--modes", 40], "--modes: 5 frequencies are too few for 40 modes"),
+    (["--frf", "{f}", "--modes", 1, "--tau", 0.1], "--tau: the frequencies reach 9 Hz, at or "
+     "above the Nyquist frequency 5 Hz"),
+])
+def test_bad_frf_input_is_one_line_exit_2(tmp_path, args, message):
+    path = tmp_path / "frf.csv"
+    path.write_text("frequency_hz,open_loop_magnitude_db,open_loop_phase_deg\n"
+                    + "".join(f"{k},{-k},{-10 * k}\n" for k in (1, 3, 5, 7, 9)))
+    args = [str(a).replace("{f}", str(path)) for a in args]
+    extra = [] if "--frf" in args else [path]
+    done = _cli("identify", *extra, *args, "--out", tmp_path / "out")
+    assert "give either" in _cli("identify", "--modes", 2).output
+    assert done.exit_code == 2, done.output
+    assert message in done.output and "Traceback" not in done.output
+    assert not (tmp_path / "out").exists()
