@@ -1596,6 +1596,29 @@ def validate(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML
 
 
 @app.command()
+def init(folder: Annotated[Path, typer.Argument(help="Where to put scenarios/.")] = Path("."),
+         json_: JsonOpt = False) -> None:
+    """Copy the example scenarios (the paper's, baselines, hardware, physical) to FOLDER/scenarios/.
+
+    The scenarios every example in the documentation uses, so that they run outside a
+    checkout: `smartbeam init && smartbeam run scenarios/fused_hosm.yaml`. An existing
+    FOLDER/scenarios/ is never touched.
+    """
+    from smartbeam_cli.examples_copy import copy_examples
+
+    try:
+        target, names = copy_examples(folder)
+    except SmartbeamError as exc:
+        raise _fail(exc) from None
+    if json_:
+        print(json.dumps({"folder": str(target), "files": names}, indent=2))
+        return
+    console.print(f"wrote {len(names)} scenarios to {target}/ (try: smartbeam run "
+                  f"{target / 'fused_hosm.yaml'})", highlight=False, markup=False,
+                  soft_wrap=True)
+
+
+@app.command()
 def schema() -> None:
     """Print the JSON Schema of scenario files (for editor autocompletion)."""
     from smartbeam_cli.scenario import scenario_schema

@@ -49,3 +49,42 @@ def test_the_cycle_check_finds_a_cycle():
     except graphlib.CycleError:
         return
     raise AssertionError("a cycle plant -> engine -> plant went unnoticed")
+
+
+def test_the_wheel_lists_every_package_and_ships_every_scenario():
+    """pyproject.toml names its packages (the examples are mapped from scenarios/): a new
+    subpackage, or a new folder of scenarios, must be added there."""
+    import tomllib
+
+    root = Path(__file__).resolve().parent.parent
+    config = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(config["packages"])
+    on_disk = {".".join(p.parent.relative_to(root).parts)
+               for p in (root / "smartbeam_cli").rglob("__init__.py")} | {"smartbeam",
+                                                                           "smartbeam_cli.data"}
+    on_disk |= {"smartbeam_cli.examples" + "".join(f".{part}" for part in
+                                                    d.relative_to(root / "scenarios").parts)
+                for d in [root / "scenarios", *(p for p in (root / "scenarios").rglob("*")
+                                                 if p.is_dir())]}
+    assert listed == on_disk
+    assert config["package-dir"] == {"smartbeam_cli.examples": "scenarios"}
+
+
+def test_init_copies_every_scenario_and_never_replaces_a_folder(tmp_path):
+    from typer.testing import CliRunner
+
+    from smartbeam_cli.cli import app
+
+    root = Path(__file__).resolve().parent.parent / "scenarios"
+    done = CliRunner().invoke(app, ["init", str(tmp_path)])
+    assert done.exit_code == 0, done.output
+    copied = {p.relative_to(tmp_path / "scenarios") for p in (tmp_path / "scenarios").rglob(
+        "*.yaml")}
+    assert copied == {p.relative_to(root) for p in root.rglob("*.yaml")}
+    for name in copied:
+        assert (tmp_path / "scenarios" / name).read_bytes() == (root / name).read_bytes()
+    (tmp_path / "scenarios" / "mine.yaml").write_text("my own")
+    again = CliRunner().invoke(app, ["init", str(tmp_path)])
+    assert again.exit_code == 2 and "exists already" in again.output
+    assert (tmp_path / "scenarios" / "mine.yaml").read_text() == "my own"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".smartbeam-init")]
