@@ -351,8 +351,13 @@ def _check_compare_output(scenarios: list[Path], out: Path) -> None:
 
 @app.command()
 def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML files.")],
-            out: OutOpt = Path("results"), seed: SeedOpt = None) -> None:
-    """Run several scenarios and lay out the paper's Tables 3-5 side by side."""
+            out: OutOpt = Path("results"), seed: SeedOpt = None,
+            json_: JsonOpt = False) -> None:
+    """Run several scenarios and lay out the paper's Tables 3-5 side by side.
+
+    --json prints {"scenarios", "failed", "tables": {name: rows}, "files", "folder"}.
+    A table with no row (no Kalman filter among the scenarios) is not written.
+    """
     from smartbeam_cli.atomic import check_owned, write_owned_files
     from smartbeam_cli.output import (
         OPEN_LOOP_ROW,
@@ -393,6 +398,8 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         raise _fail(exc) from None
     files = {"metrics_long.csv": long_frame(docs).to_csv(index=False)}
     for name, df in tables.items():
+        if df.empty:  # a header alone says nothing: no file (an earlier one is removed)
+            continue
         if name == "attenuation":  # one row per run, not a paper-style table
             files[f"{name}.csv"] = df.to_csv(index=False)
             files[f"{name}.json"] = to_json(records(df))
@@ -403,9 +410,19 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         # Tables of a partial set of scenarios would replace complete ones: written only
         # when every scenario ran.
         try:
-            write_owned_files(out, files, COMPARE_MANIFEST)
+            write_owned_files(out, files, COMPARE_MANIFEST, remove=COMPARE_FILES)
         except SmartbeamError as exc:
             raise _fail(exc) from None
+    if json_:
+        print(json.dumps({
+            "scenarios": [d["scenario"] for d in docs], "failed": [str(p) for p in failed],
+            "tables": {name: json.loads(table_json(df) if name != "attenuation" else
+                                        to_json(records(df)))
+                       for name, df in tables.items() if not df.empty},
+            "files": sorted(files) if not failed else [], "folder": str(out)}, indent=2))
+        if failed:
+            raise typer.Exit(code=EXIT_BAD_INPUT if bad_input else EXIT_FAILED_RUN)
+        return
     titles = {"table3": "Table 3: observer output-estimation indices",
               "table4": "Table 4: closed loop with the HOSM observer",
               "table5": "Table 5: closed loop with the conventional observer",
@@ -472,8 +489,13 @@ def sweep(
         "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786 (needs the dask extra: "
         "pip install 'smartbeam\\[dask]').",
         show_default=False)] = None,
+    json_: JsonOpt = False,
 ) -> None:
-    """Sweep scenario fields over a grid x noise seeds; write sweep.csv/.parquet, summary.csv."""
+    """Sweep scenario fields over a grid x noise seeds; write sweep.csv/.parquet, summary.csv.
+
+    --json prints {"points", "seeds", "runs", "failed", "resumed_points", "folder",
+    "files", "summary": one row per point}.
+    """
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -537,6 +559,19 @@ def sweep(
         err_console.print(f"interrupted: finished points are kept in {out}/.journal; "
                           "rerun the same command with --resume", highlight=False, markup=False)
         raise typer.Exit(code=130)
+    if json_:
+        import pandas as pd
+
+        from smartbeam_cli.output import records
+
+        print(json.dumps({
+            "points": outcome.n_points, "seeds": len(plan.seeds), "runs": outcome.n_runs,
+            "failed": outcome.n_failed, "resumed_points": outcome.resumed_points,
+            "folder": str(out), "files": ["summary.csv", "sweep.csv", "sweep.parquet"],
+            "summary": records(pd.read_csv(out / "summary.csv"))}, indent=2))
+        if outcome.n_failed:
+            raise typer.Exit(code=EXIT_FAILED_RUN)
+        return
     console.print(f"{outcome.n_points} points x {len(plan.seeds)} seeds = {outcome.n_runs} runs"
                   + (f" ({outcome.resumed_points} points resumed)" if outcome.resumed_points
                      else "") + f"; wrote sweep.csv, sweep.parquet, summary.csv to {out}/",
@@ -1018,8 +1053,13 @@ def frf(
     out: Annotated[Path | None, typer.Option(
         "--out", help="Results folder (default: results/frf-<scenario name>).",
         show_default=False)] = None,
+    json_: JsonOpt = False,
 ) -> None:
-    """Frequency response d -> y, open and closed loop: frf.csv, frf.json, bode.png/svg."""
+    """Frequency response d -> y, open and closed loop: frf.csv, frf.json, bode.png/svg.
+
+    --json prints frf.json's document (the resonances, the largest amplification, the
+    settings) with "folder" and "files".
+    """
     from smartbeam_cli.atomic import write_folder_atomically
     from smartbeam_cli.errors import ScenarioError
     from smartbeam_cli.experiment import case
@@ -1045,6 +1085,10 @@ def frf(
         write_folder_atomically(target, files)
     except SmartbeamError as exc:
         raise _fail(exc.located(source=str(scenario))) from None
+    if json_:
+        print(json.dumps({**json.loads(files["frf.json"]), "folder": str(target),
+                          "files": sorted(files)}, indent=2))
+        return
     out_table = Table(title=f"{name}: resonances of the open loop and the closed loop there "
                             f"({study.method}, {study.amplitude:g} V)")
     for col in ("open-loop peak, Hz", "open loop, dB", "closed loop, dB", "attenuation, dB"):
@@ -1579,18 +1623,31 @@ def model(scenario: ScenarioArg, set_: SetOpt = None, json_: JsonOpt = False,
 
 @app.command()
 def validate(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML files.")],
-             set_: SetOpt = None) -> None:
-    """Check scenarios (schema and design) without running them; exit 2 if any fails."""
-    failed = 0
+             set_: SetOpt = None, json_: JsonOpt = False) -> None:
+    """Check scenarios (schema and design) without running them; exit 2 if any fails.
+
+    --json prints one entry per file: {"file", "ok", "error", "warnings"}.
+    """
+    from smartbeam_cli.experiment import warnings
+
+    failed, report = 0, []
     for path in scenarios:
         try:
             experiment = _load(path, set_)
         except SmartbeamError as exc:
             failed += 1
-            _print_error(exc)
+            report.append({"file": str(path), "ok": False, "error": exc.one_line(),
+                           "warnings": []})
+            if not json_:
+                _print_error(exc)
         else:
-            _warn_soft_checks(experiment, path)
-            console.print(f"ok: {path}", highlight=False, markup=False)
+            report.append({"file": str(path), "ok": True, "error": None,
+                           "warnings": warnings(experiment)})
+            if not json_:
+                _warn_soft_checks(experiment, path)
+                console.print(f"ok: {path}", highlight=False, markup=False)
+    if json_:
+        print(json.dumps(report, indent=2))
     if failed:
         raise typer.Exit(code=2)
 

@@ -553,3 +553,50 @@ def test_set_appends_to_a_list_with_plus_equals(tmp_path):
 
 def test_shell_completion_is_offered():
     assert "--install-completion" in invoke("--help").stdout
+
+
+# ------------------------------------------------- --json on every command that reports
+
+def _json_of(*args):
+    done = runner.invoke(app, [str(a) for a in args])
+    return done, (json.loads(done.stdout) if done.stdout.strip().startswith(("{", "["))
+                  else None)
+
+
+def test_compare_json_and_no_header_only_table(tmp_path):
+    paper = SCENARIOS / "paper"
+    # An earlier compare with a Kalman filter leaves its table; the next one removes it.
+    done, doc = _json_of("compare", paper / "hosm_fused.yaml",
+                         SCENARIOS / "baselines" / "lqg_fused.yaml", "--out", tmp_path,
+                         "--json")
+    assert done.exit_code == 0, done.output
+    assert "table_kalman" in doc["tables"] and (tmp_path / "table_kalman.csv").exists()
+    done, doc = _json_of("compare", paper / "hosm_fused.yaml", paper / "conventional_fused.yaml",
+                         "--out", tmp_path, "--json")
+    assert done.exit_code == 0, done.output
+    assert doc["scenarios"] == ["hosm_fused", "conventional_fused"] and doc["failed"] == []
+    assert set(doc["tables"]) == {"table3", "table4", "table5", "attenuation"}
+    assert not (tmp_path / "table_kalman.csv").exists()
+    table4 = json.loads((tmp_path / "table4.json").read_text())
+    assert doc["tables"]["table4"] == table4
+
+
+def test_validate_json_one_entry_per_file(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\n")
+    done, doc = _json_of("validate", SCENARIOS / "fused_hosm.yaml", bad, "--json")
+    assert done.exit_code == 2
+    assert [d["ok"] for d in doc] == [True, False] and doc[1]["error"].startswith(str(bad))
+
+
+def test_frf_and_sweep_json(tmp_path):
+    done, doc = _json_of("frf", SCENARIOS / "fused_hosm.yaml", "--points", 5,
+                         "--out", tmp_path / "frf", "--json")
+    assert done.exit_code == 0, done.output
+    assert doc == {**json.loads((tmp_path / "frf" / "frf.json").read_text()),
+                   "folder": str(tmp_path / "frf"), "files": doc["files"]}
+    done, doc = _json_of("sweep", SCENARIOS / "fused_hosm.yaml", "--grid",
+                         "observer.lam=10,14", "--out", tmp_path / "sw", "--json")
+    assert done.exit_code == 0, done.output
+    assert (doc["points"], doc["seeds"], doc["runs"], doc["failed"]) == (2, 1, 2, 0)
+    assert [row["observer.lam"] for row in doc["summary"]] == [10, 14]
