@@ -188,3 +188,35 @@ def test_bad_targets_files_are_named(tmp_path, content, message):
                 "--out", tmp_path / "out")
     assert done.exit_code == 2, done.output
     assert done.output.startswith(f"error: {path}: --targets: {message}")
+
+
+def test_the_mesh_the_scenario_gives_is_the_one_calibrated():
+    """frequencies() builds the scenario's own mesh (plant.elements), as the experiment's
+    finite-element model does."""
+    from smartbeam_cli.experiment import fe_model
+
+    coarse = plant("plant.elements=8")
+    np.testing.assert_array_equal(frequencies(coarse, 3), fe_model(coarse).frequencies_hz(3))
+    assert not np.allclose(frequencies(coarse, 3), frequencies(plant(), 3), rtol=1e-6)
+
+
+@pytest.mark.parametrize(("targets", "message"), [
+    ([0.0, 30.0], "must be finite frequencies > 0"),
+    ([5.54, 5.54], "must increase"),
+])
+def test_zero_and_repeated_targets_are_refused_naming_the_option(targets, message):
+    beam = plant()
+    with pytest.raises(DesignError, match=message) as info:
+        calibrate(beam, targets, [parse_free("plant.beam.thickness", beam)])
+    assert info.value.key == "--target-frequencies"
+
+
+def test_the_keys_of_free_parameter_errors():
+    beam = plant()
+    for key in ("plant.beam.nope", "plant.patches.9.length", "plant.patches.*.role"):
+        with pytest.raises(DesignError) as info:
+            parse_free(key, beam)
+        assert info.value.key == f"--free {key}"
+    with pytest.raises(DesignError) as info:
+        with_values(beam, {"plant.patches.9.length": 0.1})
+    assert info.value.key == "--free plant.patches.9.length"
