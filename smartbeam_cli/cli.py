@@ -36,6 +36,14 @@ def _said_interrupted() -> None:
     _INTERRUPT_SAID = True
 
 
+def _tidy_help(group) -> None:
+    """No ``<bool>`` beside a flag in the help (Typer's default): a flag takes no value."""
+    for command in group.commands.values():
+        for param in command.params:
+            if getattr(param, "is_flag", False):
+                param.metavar = ""
+
+
 class _OneLineErrors(TyperGroup):
     """Usage errors (a bad option value, a missing argument) as one line, like every other.
 
@@ -45,6 +53,7 @@ class _OneLineErrors(TyperGroup):
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True,
              **extra):
+        _tidy_help(self)
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except _CLICK.NoArgsIsHelpError as exc:
@@ -82,12 +91,13 @@ app = typer.Typer(
 console = Console()
 err_console = Console(stderr=True)
 
-ScenarioArg = Annotated[Path, typer.Argument(help="Scenario YAML file.", show_default=False)]
-OutOpt = Annotated[Path, typer.Option("--out", help="Results folder.")]
+ScenarioArg = Annotated[Path, typer.Argument(help="Scenario YAML file.", show_default=False,
+                                             metavar="SCENARIO")]
+OutOpt = Annotated[Path, typer.Option("--out", help="Results folder.", metavar="DIR")]
 SetOpt = Annotated[
     list[str] | None,
     typer.Option("--set", help="Override a scenario field: KEY.PATH=VALUE (repeatable).",
-                 show_default=False),
+                 show_default=False, metavar="KEY.PATH=VALUE"),
 ]
 #: Seeds are integers in [0, 2**64), wherever they come from (numpy's SeedSequence words).
 SEED_MAX = 2**64 - 1
@@ -95,7 +105,7 @@ SEED_MAX = 2**64 - 1
 MAX_SEEDS = 10**6
 SeedOpt = Annotated[int | None, typer.Option("--seed", min=0, max=SEED_MAX,
                                              help="Noise seed (default: the scenario's).",
-                                             show_default=False)]
+                                             show_default=False, metavar="N")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON on stdout for scripts.")]
 
 
@@ -1035,9 +1045,9 @@ def _print_tune(plan, outcome, out: Path, names: list[str]) -> None:
 @app.command()
 def frf(
     scenario: ScenarioArg,
-    method: Annotated[str, typer.Option("--method", help="stepped-sine (one run per "
-                                        "frequency), chirp or random (H1 with coherence).")]
-    = "stepped-sine",
+    method: Annotated[Literal["stepped-sine", "chirp", "random"], typer.Option(
+        "--method", help="stepped-sine (one run per frequency), chirp or random (H1 with "
+        "coherence).")] = "stepped-sine",
     fmin: Annotated[float, typer.Option("--fmin", help="Lowest frequency, Hz.")] = 1.0,
     fmax: Annotated[float | None, typer.Option(
         "--fmax", help="Highest frequency, Hz (default: 90 % of Nyquist).",

@@ -156,7 +156,7 @@ def test_frf_command_writes_its_files(tmp_path):
 
 @pytest.mark.parametrize("args,reason", [
     (["--fmax", "60"], "Nyquist"), (["--fmin", "0"], "0 < fmin"),
-    (["--method", "sweep"], "must be one of"), (["--points", "2"], "from 3 to 10000"),
+    (["--method", "sweep"], "is not one of"), (["--points", "2"], "from 3 to 10000"),
     (["--amplitude", "-1"], "positive number"),
 ])
 def test_frf_bad_options_get_one_line(tmp_path, args, reason):
