@@ -215,7 +215,11 @@ def calibrate(plant, targets_hz, free: list[Free], uncertainty: float = 0.01) ->
                                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
     p = p0 * np.exp(fit.x)
     after = model_hz(fit.x)
-    J = fit.jac
+    # The Jacobian at the estimate for the errors and the conditioning: central differences
+    # of 1e-3 in ln p (truncation ~1e-6, the frequencies' ~1e-8 rounding ~1e-5 of each
+    # entry), steadier than the solver's own steps of 1e-4.
+    J = np.column_stack([(residual(fit.x + h) - residual(fit.x - h)) / 2e-3
+                         for h in 1e-3 * np.eye(len(free))])
     sv = np.linalg.svd(J, compute_uv=False)
     cond = float((sv[0] / sv[-1]) ** 2) if sv[-1] > 0 else math.inf
     warnings = []

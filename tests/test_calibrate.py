@@ -220,3 +220,25 @@ def test_the_keys_of_free_parameter_errors():
     with pytest.raises(DesignError) as info:
         with_values(beam, {"plant.patches.9.length": 0.1})
     assert info.value.key == "--free plant.patches.9.length"
+
+
+def test_the_condition_number_is_that_of_the_dimensionless_jacobian():
+    """cond(J^T J) and the correlation, J_ij = d r_i / d ln p_j with r_i = f_i / F_i - 1,
+    computed here by central differences of the model (the thickness and the density)."""
+    beam = plant()
+    keys = ("plant.beam.thickness", "plant.beam.density")
+    target = frequencies(beam, 2) * np.array([1.02, 1.03])
+    doc = calibrate(beam, target, [parse_free(k, beam) for k in keys])
+    p = {d["key"]: d["estimate"] for d in doc["parameters"]}
+    h, J = 1e-2, np.zeros((2, 2))  # calibrate's own step is 1e-3
+    for j, key in enumerate(keys):
+        up = frequencies(with_values(beam, {**p, key: p[key] * np.exp(h)}), 2)
+        down = frequencies(with_values(beam, {**p, key: p[key] * np.exp(-h)}), 2)
+        J[:, j] = (up - down) / (2 * h) / target
+    assert doc["condition_number"] == pytest.approx(np.linalg.cond(J.T @ J), rel=1e-3)
+    cov = np.linalg.inv(J.T @ J)
+    corr = cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1])
+    assert doc["correlation"][0][1] == pytest.approx(corr, rel=1e-3)
+    # Told apart by the conditioning (909 < 1e4), not by their correlation (0.992 > 0.99).
+    assert doc["warnings"] == [f"{keys[0]} and {keys[1]} cannot be told apart (correlation "
+                               f"{doc['correlation'][0][1]:+.4f})"]
