@@ -111,8 +111,10 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON on stdout for 
 
 def _print_error(exc: SmartbeamError) -> None:
     # escape: user text such as "smartbeam[dask]" or a key "[x]" is not Rich markup.
-    err_console.print(f"[bold red]error:[/] {escape(exc.one_line())}", highlight=False,
-                      soft_wrap=True)
+    first, *rest = exc.lines()
+    err_console.print(f"[bold red]error:[/] {escape(first)}", highlight=False, soft_wrap=True)
+    for line in rest:  # a file with several errors: one line each, after their count
+        err_console.print(escape(line), highlight=False, soft_wrap=True)
 
 
 #: Exit codes: a run that failed (a simulation fault; a partial compare or sweep), and bad

@@ -10,26 +10,42 @@ def _short(text: str, limit: int = 240) -> str:
     return f"{text[:limit - 60]}...({len(text) - limit + 20:,} characters)...{text[-40:]}"
 
 
+def _printable(text: str) -> str:
+    # Keys and paths come from user files: escape control characters (a newline or a
+    # record separator in a YAML key must not break the message into two lines).
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 class SmartbeamError(Exception):
     """Base of every error smartbeam reports to a user (bad input, bad design)."""
 
-    def __init__(self, reason: str, *, source: str | None = None, key: str | None = None):
+    def __init__(self, reason: str, *, source: str | None = None, key: str | None = None,
+                 details: list[str] | None = None):
         self.reason = reason
         self.source = source
         self.key = key
+        #: The separate errors ``reason`` joins (a file with several invalid keys), if more
+        #: than one: the CLI prints one line each.
+        self.details = list(details) if details and len(details) > 1 else None
         super().__init__(self.one_line())
 
     def one_line(self) -> str:
         """Return ``file: key: reason`` with the parts that are known."""
         parts = [_short(p) for p in (self.source, self.key) if p]
-        text = ": ".join([*parts, _short(self.reason, 2000)])
-        # Keys and paths come from user files: escape control characters (a newline or a
-        # record separator in a YAML key must not break the message into two lines).
-        return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+        return _printable(": ".join([*parts, _short(self.reason, 2000)]))
 
     def located(self, source: str | None = None, key: str | None = None) -> SmartbeamError:
         """Return a copy that names ``source`` and ``key`` where this one does not."""
-        return type(self)(self.reason, source=self.source or source, key=self.key or key)
+        return type(self)(self.reason, source=self.source or source, key=self.key or key,
+                          details=self.details)
+
+    def lines(self) -> list[str]:
+        """The error as printed: one line, or a count and then one line per error."""
+        if not self.details:
+            return [self.one_line()]
+        head = SmartbeamError(f"{len(self.details)} errors:", source=self.source,
+                              key=self.key).one_line()
+        return [head, *(f"  {_printable(d)}" for d in self.details)]
 
 
 class ScenarioError(SmartbeamError):

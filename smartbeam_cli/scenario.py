@@ -788,7 +788,8 @@ def scenario_from_dict(raw: dict, source: str = "<scenario>",
         scenario = Scenario.model_validate(raw)
     except ValidationError as exc:
         root = _compose(text)
-        raise ScenarioError(_summarise(exc, root, overridden), source=source) from None
+        entries = _summarise(exc, root, overridden)
+        raise ScenarioError("; ".join(entries), source=source, details=entries) from None
     return _with_absolute_paths(scenario, source)
 
 
@@ -880,8 +881,8 @@ def _append(node, at, value, where: str) -> None:
     node[at].append(value)
 
 
-def _summarise(exc: ValidationError, root=None, overridden=None) -> str:
-    """All validation errors of ``exc`` as ``key (line L, column C): reason`` on one line."""
+def _summarise(exc: ValidationError, root=None, overridden=None) -> list[str]:
+    """Every validation error of ``exc``, each ``key (line L, column C): reason``."""
     items: dict[str, list[str]] = {}
     for err in exc.errors():
         loc = _clean_loc(err["loc"])
@@ -916,7 +917,7 @@ def _summarise(exc: ValidationError, root=None, overridden=None) -> str:
         items.setdefault(f"{key}{where}", [])
         if msg not in items[f"{key}{where}"]:
             items[f"{key}{where}"].append(msg)
-    return "; ".join(f"{where}: {' or '.join(msgs)}" for where, msgs in items.items())
+    return [f"{where}: {' or '.join(msgs)}" for where, msgs in items.items()]
 
 
 #: Blocks whose ``kind`` selects one of several specs: pydantic puts the kind into the

@@ -155,3 +155,15 @@ def pytest_unconfigure(config):
     if proc is not None and proc.poll() is None:
         proc.kill()
         proc.wait()
+
+
+def is_one_error(stderr: str) -> bool:
+    """One error line, or a file's several errors: ``N errors:``, then N indented lines."""
+    import re
+
+    lines = stderr.strip().splitlines()
+    if len(lines) == 1:
+        return lines[0].startswith("error: ")
+    head = re.match(r"error: .*: (\d+) errors:$", lines[0]) if lines else None
+    return bool(head) and int(head.group(1)) == len(lines) - 1 and all(
+        ln.startswith("  ") and ln.strip() for ln in lines[1:])

@@ -600,3 +600,19 @@ def test_frf_and_sweep_json(tmp_path):
     assert done.exit_code == 0, done.output
     assert (doc["points"], doc["seeds"], doc["runs"], doc["failed"]) == (2, 1, 2, 0)
     assert [row["observer.lam"] for row in doc["summary"]] == [10, 14]
+
+
+def test_a_file_with_several_errors_gets_their_count_and_one_line_each(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text((SCENARIOS / "fused_hosm.yaml").read_text().replace(
+        "seed: 1", "seed: x").replace("  tau: 0.01", "  tau: -1"))
+    done = runner.invoke(app, ["validate", str(bad)])
+    assert done.exit_code == 2 and "Traceback" not in done.output
+    lines = done.output.strip().splitlines()
+    assert lines[0] == f"error: {bad}: 2 errors:"
+    assert lines[1].startswith("  seed (line ") and "valid integer" in lines[1]
+    assert lines[2].startswith("  plant.tau (line ") and "greater than 0" in lines[2]
+    one = tmp_path / "one.yaml"
+    one.write_text((SCENARIOS / "fused_hosm.yaml").read_text().replace("seed: 1", "seed: x"))
+    done = runner.invoke(app, ["validate", str(one)])
+    assert len(done.output.strip().splitlines()) == 1  # a single error stays one line

@@ -1,4 +1,4 @@
-"""Fuzzing the scenario loader through the CLI: exit 0, or exit 2 with one line; never a crash."""
+"""Fuzzing the scenario loader through the CLI: exit 0, or exit 2 with one error; never a crash."""
 
 import copy
 import os
@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from smartbeam_cli.cli import app
-from tests.conftest import SCENARIOS
+from tests.conftest import SCENARIOS, is_one_error
 
 #: CI runs the counts below; SMARTBEAM_FUZZ_SCALE=20 runs twenty times as many locally.
 SCALE = float(os.environ.get("SMARTBEAM_FUZZ_SCALE", "1"))
@@ -79,7 +79,7 @@ def check_cli(tmp_path, data, command, *extra):
     assert res.exception is None or isinstance(res.exception, SystemExit), repr(res.exception)
     assert res.exit_code in (0, 2), (res.exit_code, res.output)
     if res.exit_code == 2:
-        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert is_one_error(res.stderr), res.stderr
         assert "Traceback" not in res.output
     return res
 
@@ -220,13 +220,13 @@ def test_overrides_and_option_values_never_crash(tmp_path, items, seed):
     res = runner.invoke(app, args, env={"COLUMNS": "120"})
     assert res.exit_code in (0, 2) and "Traceback" not in res.output, res.output
     if res.exit_code == 2:
-        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert is_one_error(res.stderr), res.stderr
     if seed is not None:
         out = Path(tempfile.mkdtemp(dir=tmp_path)) / "out"  # tmp_path is shared by examples
         res = runner.invoke(app, ["run", str(path), "--out", str(out), "--seed", seed, "--json"])
         assert res.exit_code in (0, 2) and "Traceback" not in res.output, res.output
         if res.exit_code == 2:
-            assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()
+            assert is_one_error(res.stderr) and not out.exists()
 
 
 # The API and the --set/--grid value parsers (issue 24): Unicode digits, nesting, aliases.
