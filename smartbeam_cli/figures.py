@@ -14,9 +14,14 @@ INPUT_COLOURS = {"sensor_I": "tab:green", "sensor_II": "tab:red", "fused": "tab:
 
 
 def _pyplot():
+    import sys
+
     import matplotlib
 
-    matplotlib.use("Agg")
+    # Files need no screen; a notebook keeps its own (inline) backend, so that
+    # ``Run.plot()`` shows the figure there.
+    if "ipykernel" not in sys.modules:
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     # Reproducible files: no date in the SVG, a fixed id salt, no software tag.
