@@ -284,7 +284,11 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
         plot: Annotated[bool, typer.Option(
             "--plot", help="Also write figure.png and figure.svg (y and u over time).")]
         = False) -> None:
-    """Run one scenario; write metrics.json, metrics.csv, timeseries.csv to OUT/<name>/."""
+    """Run one scenario; write metrics.json, metrics.csv, timeseries.csv to OUT/<name>/.
+
+    Examples: smartbeam run scenarios/fused_hosm.yaml --set observer.lam=10 --plot;
+    smartbeam run --from results/fused_hosm/metrics.json
+    """
     if (scenario is None) == (from_ is None):
         raise _fail(SmartbeamError("give either a SCENARIO file or --from metrics.json",
                                    source="run"))
@@ -369,6 +373,8 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
 
     --json prints {"scenarios", "failed", "tables": {name: rows}, "files", "folder"}.
     A table with no row (no Kalman filter among the scenarios) is not written.
+
+    Example: smartbeam compare scenarios/paper/*.yaml
     """
     from smartbeam_cli.atomic import check_owned, write_owned_files
     from smartbeam_cli.output import (
@@ -507,6 +513,9 @@ def sweep(
 
     --json prints {"points", "seeds", "runs", "failed", "resumed_points", "folder",
     "files", "summary": one row per point}.
+
+    Example: smartbeam sweep scenarios/fused_hosm.yaml --grid observer.lam=8,14,20
+    --grid sensors.0.variance=1e-6:1e-2:5:log --seeds 100
     """
     from rich.progress import (
         BarColumn,
@@ -649,7 +658,10 @@ def reproduce(
         "number is within its tolerance, 1 otherwise. Give the options --out was made "
         "with (its REPORT.md names them).")] = False,
 ) -> None:
-    """Reproduce the paper: Tables 3-5 with CIs over seeds, claims, noise study, REPORT.md."""
+    """Reproduce the paper: Tables 3-5 with CIs over seeds, claims, noise study, REPORT.md.
+
+    Examples: smartbeam reproduce; smartbeam reproduce --check results/paper
+    """
     from smartbeam_cli.atomic import check_replaceable
     from smartbeam_cli.report import write_reproduction
     from smartbeam_cli.reproduce import evaluate_claims, run_study
@@ -826,7 +838,11 @@ def tune(
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the "
                                           "optimisation history and the tuned loop.")] = True,
 ) -> None:
-    """Tune scenario fields with Optuna over noise realisations; validate the best."""
+    """Tune scenario fields with Optuna over noise realisations; validate the best.
+
+    Example: smartbeam tune scenarios/fused_hosm.yaml --param observer.lam=2:200:log
+    --objective attenuation_db:max --constraint 'q95(max_abs_control) <= 5' --trials 100
+    """
     from smartbeam_cli.atomic import check_ancestors, check_owned, write_owned_files
     from smartbeam_cli.output import to_json
     from smartbeam_cli.tuning import SAMPLERS, make_sampler, plan_tune, run_study, tuned_yaml
@@ -1071,6 +1087,8 @@ def frf(
 
     --json prints frf.json's document (the resonances, the largest amplification, the
     settings) with "folder" and "files".
+
+    Example: smartbeam frf scenarios/fused_hosm.yaml --method random --noise
     """
     from smartbeam_cli.atomic import write_folder_atomically
     from smartbeam_cli.errors import ScenarioError
@@ -1169,6 +1187,9 @@ def export(scenario: ScenarioArg,
     With --target c the scenario is also run with the compiled code as the controller
     and compared with the reference loop (export.json); if that run fails (the design
     diverges), the code is still written and the exit code is 1.
+
+    Examples: smartbeam export scenarios/fused_hosm.yaml --precision single;
+    smartbeam export scenarios/baselines/lqg_fused.yaml --target python-control
     """
     from smartbeam_cli.atomic import write_folder_atomically
     from smartbeam_cli.experiment import case, realisation
@@ -1268,6 +1289,9 @@ def identify(
     Writes model.yaml (a plant: block a scenario can use), identify.json (fit, singular
     values, modes) and figures into OUT/identify-<file name>/. With --frf, fits modes to
     a measured frequency response instead (frf_fit.json and a figure).
+
+    Examples: smartbeam identify record.csv --input u --input d --output z_sensor_I
+    --order 4; smartbeam identify --frf results/frf-hosm_fused/frf.csv --modes 2 --tau 0.01
     """
     import numpy as np
 
@@ -1451,6 +1475,9 @@ def calibrate(
     Writes calibrated.yaml (the scenario with the estimates) and calibrate.json
     (estimates, standard errors, residual per mode, identifiability) into
     OUT/<name>_calibrated/.
+
+    Example: smartbeam calibrate scenarios/physical/spillover_lqg.yaml --free
+    plant.beam.thickness --target-frequencies 5.54,30.39
     """
     import yaml
 
