@@ -307,7 +307,9 @@ def run(scenario: Annotated[Path | None, typer.Argument(help="Scenario YAML file
                           "metrics": doc["metrics"]}, indent=2))
         return
     _warn_soft_checks(experiment, scenario or from_, doc["metrics"])
-    table = Table(title=f"{doc['scenario']}: {doc['observer']} observer on "
+    # The paper's name beside the scenario's kind (the docs say "conventional").
+    shown = {"luenberger": "conventional (luenberger)"}.get(doc["observer"], doc["observer"])
+    table = Table(title=f"{doc['scenario']}: {shown} observer on "
                         f"{doc['observer_input']}, controller {doc['controller']}, "
                         f"seed {doc['seed']}")
     table.add_column("metric")
@@ -452,10 +454,17 @@ def compare(scenarios: Annotated[list[Path], typer.Argument(help="Scenario YAML 
         if name == "attenuation":
             table = Table(title=titles[name])
             heads = {"attenuation_db": "output ISE", "peak_attenuation_db": "peak"}
+            # The names never wrap or truncate ("luenberg..." at 80 columns): the numbers'
+            # headers wrap instead.
+            widths = {label: max([len(label), *(len(str(v)) for v in df.iloc[:, i])])
+                      for i, label in enumerate(("observer", "observer input", "controller"))}
             for col in ("observer", "observer input", "controller", *(heads.get(c) or c.replace(
-                    "_attenuation_db", "").replace("_", " ") for c in df.columns[4:])):
-                table.add_column(col, justify="left" if col in ("observer", "observer input",
-                                                                "controller") else "right")
+                    "_attenuation_db", "").replace("segment_", "seg. ").replace("_", " ")
+                    for c in df.columns[4:])):
+                if col in widths:
+                    table.add_column(col, no_wrap=True, min_width=widths[col])
+                else:
+                    table.add_column(col, justify="right")
             for row in df.itertuples(index=False):
                 table.add_row(escape(row[0]), escape(row[1]), escape(row[2]),
                               *[_fmt(v, 3) for v in row[4:]])
