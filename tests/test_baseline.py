@@ -296,3 +296,23 @@ def test_a_column_or_row_matrix_is_the_same_input_or_output_vector():
     with pytest.raises(sb.ScenarioError, match=r"plant.B: must be one column or row of n "
                                                r"numbers .* got a 2 x 2 matrix"):
         sb.load(m)
+
+
+def test_an_unstable_open_loops_divergence_bound_is_what_a_marginal_one_could_reach():
+    """1e6 x max|E_tau| x sum_k |d(k)|, with E_tau from scipy's ZOH of the continuous model
+    (the unstable plant above); and the unit circle itself is not stable."""
+    from scipy.signal import cont2discrete
+
+    import smartbeam as sb
+    from smartbeam_cli.baseline import DIVERGENCE_FACTOR, divergence_bound, open_loop_stable
+    from smartbeam_cli.experiment import case
+
+    # In the given coordinates (not the canonical form), where E_tau is scipy's.
+    c = case(sb.load({**UNSTABLE, "plant": {**UNSTABLE["plant"], "canonical": False}}))
+    A, E = np.array(UNSTABLE["plant"]["A"]), np.array([[1.0], [0.5]])
+    _, E_tau, *_ = cont2discrete((A, E, np.ones((1, 2)), np.zeros((1, 1))), 0.01, method="zoh")
+    d = 0.3 * np.sin(2 * np.pi * 2.0 * np.arange(1000) * 0.01)
+    expected = DIVERGENCE_FACTOR * np.max(np.abs(E_tau)) * np.sum(np.abs(d))
+    assert DIVERGENCE_FACTOR == 1e6
+    assert divergence_bound(c) == pytest.approx(expected, rel=1e-9)
+    assert not open_loop_stable(np.diag([1.0, 0.5])) and open_loop_stable(np.diag([0.999, 0.5]))
