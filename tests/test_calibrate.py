@@ -224,8 +224,9 @@ def test_the_keys_of_free_parameter_errors():
 
 def test_the_condition_number_is_that_of_the_dimensionless_jacobian():
     """cond(J^T J) and the correlation, J_ij = d r_i / d ln p_j with r_i = f_i / F_i - 1,
-    computed here by central differences of the model (the thickness and the density)."""
-    beam = plant()
+    computed here by central differences of the model (the thickness and the density; a
+    coarse mesh keeps it quick)."""
+    beam = plant("plant.elements=15")
     keys = ("plant.beam.thickness", "plant.beam.density")
     target = frequencies(beam, 2) * np.array([1.02, 1.03])
     doc = calibrate(beam, target, [parse_free(k, beam) for k in keys])
