@@ -13,6 +13,10 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 
+# In the extended suite (CI runs it): a fresh kernel loads numba and compiles the sweep's
+# loop on its own, up to ~20 s of a cold default run; its cells' API is tested in
+# tests/test_api.py and tests/test_export.py.
+@pytest.mark.extended
 def test_the_example_notebook_runs():
     notebook = nbformat.read(ROOT / "examples" / "tour.ipynb", as_version=4)
     # A fresh kernel, from the repository's root (the scenarios' relative paths).
