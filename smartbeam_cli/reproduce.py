@@ -464,13 +464,13 @@ def _calibration_study(study: Study, scenarios: dict, seeds: list) -> None:
     loop against the vibration it is meant for (at the old frequencies, off resonance,
     the calibrated beam barely moves and the loop's noise is all that is left).
     """
-    from smartbeam_cli.calibrate import Free, calibrate, with_values
+    from smartbeam_cli.calibrate import Free, calibrate, parse_free, with_values
     from smartbeam_cli.scenario import PlantSpec
 
     targets, damping = paper_modes()
     beam = PlantSpec(tau=0.01, model="beam")
     for key in CALIBRATION_KEYS:
-        start = _calibration_start(beam, key)
+        start = parse_free(key, beam).start
         doc = calibrate(beam, targets, [Free(key, start, start / 4, start * 4)])
         (par,) = doc["parameters"]
         res = [f["residual_percent"] for f in doc["frequencies"]]
@@ -509,12 +509,6 @@ def _at_mode(segment, moved: dict):
         if abs(segment.frequency - old) <= 0.01 * old:
             return segment.model_copy(update={"frequency": float(f"{new:.4g}")})
     return segment
-
-
-def _calibration_start(plant, key: str) -> float:
-    from smartbeam_cli.calibrate import parse_free
-
-    return parse_free(key, plant).start
 
 
 def _stages(n_seeds, noise_seeds, n_scales, amplitude_seeds, n_amplitudes, beyond, hardware,
