@@ -80,49 +80,70 @@ def _private_cache(tmp_path_factory):
 EMULATED_CPU = {"OPENBLAS_CORETYPE": "Prescott",
                 "NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4 AVX512_ICL AVX512_SPR"}
 _EMULATED_TEST = "test_change_detector_passes_on_an_emulated_older_cpu"
+#: Where the emulated-CPU reproduction writes (``r/``), logs (``log.txt``) and, when it
+#: ends, its exit code (``done``). Made by the process that starts pytest, so that its
+#: xdist workers share it.
+_EMULATED_DIR = "SMARTBEAM_EMULATED_DIR"
 _emulated: dict = {}
 
 
+def pytest_configure(config):
+    if _EMULATED_DIR not in os.environ:
+        import tempfile
+
+        os.environ[_EMULATED_DIR] = tempfile.mkdtemp(prefix="smartbeam-emulated-")
+        _emulated["owner"] = True
+
+
 def pytest_collection_modifyitems(session, config, items):
-    """Where the emulated-CPU test runs: its reproduction runs beside other tests.
-
-    In one process: last, its process started once a third of the tests ran. Under
-    pytest-xdist (the default: pyproject.toml): first, so that one worker waits for it
-    while the other runs the suite.
-    """
+    """The emulated-CPU test runs last; its reproduction, started beside the other tests
+    once a third of them ran (see :func:`_start_emulated`), has ended by then."""
     it = [i for i in items if i.name == _EMULATED_TEST]
-    rest = [i for i in items if i.name != _EMULATED_TEST]
-    xdist = bool(os.environ.get("PYTEST_XDIST_WORKER"))
-    items[:] = it + rest if xdist else rest + it
-    _emulated["selected"] = bool(it) and not xdist
-    _emulated["start_after"] = len(items) // 3
-    _emulated["finished"] = 0
+    items[:] = [i for i in items if i.name != _EMULATED_TEST] + it
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        _emulated["start_after"] = len(items) // 3 if it else None
+        _emulated["finished"] = 0
 
 
-def _start_emulated() -> None:
-    """Start the emulated-CPU reproduction in a process of its own (about a minute).
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_node_collection_finished(node, ids):
+    # The process that starts the xdist workers runs no test: it counts their reports.
+    if "start_after" not in _emulated:
+        selected = any(i.endswith("::" + _EMULATED_TEST) for i in ids)
+        _emulated["start_after"] = len(ids) // 3 if selected else None
+        _emulated["finished"] = 0
+
+
+def _start_emulated() -> bool:
+    """Start the emulated-CPU reproduction in a process of its own (about a minute cold),
+    unless another process of this run started it. True if this call started it.
 
     Started once a third of the tests ran: by then the suite has compiled the loops it
     shares with the reproduction (numba's cache), so the process loads them instead of
-    compiling them beside the suite.
+    compiling them beside the suite (two compiles, ~35 s of a cold run's CPU).
     """
-    import os
     import subprocess
     import sys
-    import tempfile
 
-    out = Path(tempfile.mkdtemp(prefix="smartbeam-emulated-")) / "r"
-    code = ("import sys; from pathlib import Path; from tests.test_reproduce import "
-            "write_small; write_small(Path(sys.argv[1]))")
-    log = open(out.parent / "log.txt", "w")  # noqa: SIM115 - closed by the fixture
+    folder = Path(os.environ[_EMULATED_DIR])
+    try:
+        os.close(os.open(folder / "started", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    code = ("import sys; from pathlib import Path; from tests.test_reproduce import write_small\n"
+            "folder = Path(sys.argv[1]); rc = 1\n"
+            "try:\n    write_small(folder / 'r'); rc = 0\n"
+            "finally:\n    (folder / 'done').write_text(str(rc))")
+    log = open(folder / "log.txt", "w")  # noqa: SIM115 - closed at the end of the session
     env = {**os.environ, **EMULATED_CPU, "PYTHONPATH": str(ROOT)}
-    _emulated.update(out=out, log=log, proc=subprocess.Popen(
-        [sys.executable, "-c", code, str(out)], cwd=ROOT, env=env, stdout=log,
+    _emulated.update(log=log, proc=subprocess.Popen(
+        [sys.executable, "-c", code, str(folder)], cwd=ROOT, env=env, stdout=log,
         stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
+    return True
 
 
-def pytest_runtest_logfinish(nodeid, location):
-    if not _emulated.get("selected") or "proc" in _emulated:
+def pytest_runtest_logreport(report):
+    if report.when != "teardown" or not _emulated.get("start_after") or "proc" in _emulated:
         return
     _emulated["finished"] += 1
     if _emulated["finished"] >= _emulated["start_after"]:
@@ -134,20 +155,20 @@ def emulated_small():
     """A callable that waits for the emulated-CPU reproduction and returns its folder."""
 
     def wait() -> Path:
-        if "proc" not in _emulated:
-            _start_emulated()
-        proc = _emulated["proc"]
-        code = proc.wait(timeout=900)
-        _emulated["log"].close()
-        log = (_emulated["out"].parent / "log.txt").read_text()
-        assert code == 0, f"the emulated-CPU reproduction failed:\n{log[-3000:]}"
-        return _emulated["out"]
+        import time
 
-    yield wait
-    proc = _emulated.get("proc")
-    if proc is not None and proc.poll() is None:
-        proc.kill()
-        proc.wait()
+        folder = Path(os.environ[_EMULATED_DIR])
+        _start_emulated()
+        deadline = time.monotonic() + 900
+        while not (folder / "done").exists():
+            assert time.monotonic() < deadline, "the emulated-CPU reproduction took > 900 s"
+            time.sleep(0.2)
+        log = (folder / "log.txt").read_text()
+        assert (folder / "done").read_text() == "0", (
+            f"the emulated-CPU reproduction failed:\n{log[-3000:]}")
+        return folder / "r"
+
+    return wait
 
 
 def pytest_unconfigure(config):
@@ -155,6 +176,12 @@ def pytest_unconfigure(config):
     if proc is not None and proc.poll() is None:
         proc.kill()
         proc.wait()
+    if _emulated.get("log"):
+        _emulated["log"].close()
+    if _emulated.get("owner"):
+        import shutil
+
+        shutil.rmtree(os.environ.pop(_EMULATED_DIR), ignore_errors=True)
 
 
 def is_one_error(stderr: str) -> bool:

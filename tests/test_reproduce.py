@@ -46,11 +46,17 @@ DETECTED = ("table3.csv", "table4.csv", "table5.csv", "attenuation.csv", "noise_
             "tuned.csv")
 
 
+#: The tests that share the module's small study run in one xdist worker (--dist loadgroup,
+#: pyproject.toml), which computes it once (~10 s) instead of in each worker.
+SMALL_STUDY = pytest.mark.xdist_group("small_study")
+
+
 @pytest.fixture(scope="module")
 def small_study():
     return run_study(PAPER_DIR, OPEN_LOOP, **SMALL)
 
 
+@SMALL_STUDY
 def test_same_seeds_same_files(small_study, tmp_path):
     again = run_study(PAPER_DIR, OPEN_LOOP, **SMALL)
     write_reproduction(small_study, tmp_path / "a", "cmd", with_figures=False)
@@ -63,6 +69,7 @@ def test_same_seeds_same_files(small_study, tmp_path):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
 
 
+@SMALL_STUDY
 def test_tables_hold_every_printed_cell_with_its_ratio(small_study, paper):
     """Each printed cell: the paper's value from its own transcription, the mean and the
     95 % Student-t interval of the six realisations by scipy.stats, the ratio to the
@@ -110,6 +117,7 @@ def test_tables_hold_every_printed_cell_with_its_ratio(small_study, paper):
     assert ol.loc["max_abs_control", "mean"] == 0
 
 
+@SMALL_STUDY
 def test_control_helps_claims_follow_the_attenuation(small_study):
     by_key = {c["key"]: c for c in evaluate_claims(small_study.metrics)}
     rows = {(r["observer"], r["observer_input"]): r
@@ -160,6 +168,7 @@ def test_claims_are_checked_against_the_paper_s_own_tables():
     assert {c.key for c in CLAIMS} == set(by_key)
 
 
+@SMALL_STUDY
 def test_report_verdicts_follow_the_numbers(small_study):
     from smartbeam_cli.report import report
     from smartbeam_cli.reproduce import noise_summary
@@ -197,6 +206,7 @@ def test_best_scale_and_holding_ranges():
     assert holding_ranges(s, "x") == [(1e-3, 1e-3), (1e-1, 1.0)]
 
 
+@SMALL_STUDY
 def test_figures_are_valid_and_reproducible(small_study):
     from smartbeam_cli.figures import disturbance_estimate, open_loop
 
@@ -332,6 +342,7 @@ def beyond_study(small_study):
     return small_study  # SMALL has the baselines
 
 
+@SMALL_STUDY
 def test_beyond_runs_every_combination_on_the_tables_realisations(beyond_study):
     from smartbeam_cli.reproduce import BEYOND_CONTROLLERS, BEYOND_OBSERVERS
 
@@ -377,6 +388,7 @@ def test_beyond_wins_and_winners_count_what_they_say():
     assert best.loc["output_ise", "factor"] == 1.0
 
 
+@SMALL_STUDY
 def test_report_has_the_beyond_section_and_its_files(beyond_study, tmp_path):
     names = write_reproduction(beyond_study, tmp_path / "r", "cmd", with_figures=False)
     assert {"beyond_the_paper.csv", "beyond_the_paper_wins.csv"} <= set(names)
@@ -389,6 +401,7 @@ def test_report_has_the_beyond_section_and_its_files(beyond_study, tmp_path):
 # ----------------------------------------------------------------- real hardware
 
 
+@SMALL_STUDY
 def test_hardware_runs_the_six_cases_under_each_condition_paired(small_study):
     from smartbeam_cli.reproduce import hardware_table
 
@@ -411,6 +424,7 @@ def test_hardware_runs_the_six_cases_under_each_condition_paired(small_study):
     assert gated.rejected_fraction_sensor_I_mean > 0.3  # the biased sensor is left out
 
 
+@SMALL_STUDY
 def test_change_detector_for_results_paper(small_study, tmp_path):
     """CHANGE DETECTOR, not a correctness test: it proves nothing about the numbers.
 
@@ -443,6 +457,7 @@ def test_change_detector_passes_on_an_emulated_older_cpu(emulated_small):
     assert not mismatches, "\n".join(m.line() for m in mismatches)
 
 
+@SMALL_STUDY
 def test_change_detector_still_sees_a_real_change(small_study, tmp_path):
     """What a real change does: one case's output ISE 1e-5 larger (a deterministic loop),
     one hardware case's every realisation shifted by 4 standard deviations of its
@@ -488,6 +503,7 @@ if __name__ == "__main__":  # regenerate the change detector's files (say why in
     print(f"wrote {len(DETECTED)} files to {CHANGE_DETECTOR}")
 
 
+@SMALL_STUDY
 def test_the_tuned_study_reports_what_its_values_give_on_fresh_realisations(small_study,
                                                                             tmp_path):
     """Every validated number of tuned.csv recomputed here: the tuned (and the scenario's

@@ -180,8 +180,9 @@ def _kill_at(monkeypatch, where: str, call: int):
 
 @pytest.mark.parametrize("sampler", ["tpe", pytest.param("random", marks=pytest.mark.extended),
                                      pytest.param("nsga2", marks=pytest.mark.extended)])
-@pytest.mark.parametrize(("where", "call"), [("ask", 2), ("ask", 5), ("evaluate", 2),
-                                            ("tell", 8)])
+@pytest.mark.parametrize(("where", "call"), [
+    pytest.param("ask", 2, marks=pytest.mark.extended), ("ask", 5), ("evaluate", 2),
+    pytest.param("tell", 8, marks=pytest.mark.extended)])
 def test_a_study_killed_at_any_moment_and_resumed_ends_as_if_never_interrupted(
         tmp_path, monkeypatch, sampler, where, call):
     """Killed while asking a round's candidates (the 2nd ask: just after the enqueued
@@ -461,6 +462,7 @@ def test_importances_find_the_parameter_that_matters(tmp_path):
                      seed=1).importances == {}  # one parameter has all of it
 
 
+@pytest.mark.extended  # the default run draws tune's other figures (history, tuned loop)
 def test_the_cli_draws_the_importances_and_the_front(tmp_path):
     out = tmp_path / "f"
     res = invoke(MAIN, "--param", "observer.lam=5:40:log", "--param", "observer.W=1:10",
