@@ -518,7 +518,7 @@ def sweep(
         show_default=False)] = None,
     json_: JsonOpt = False,
 ) -> None:
-    """Sweep scenario fields over a grid x noise seeds; write sweep.csv/.parquet, summary.csv.
+    """Sweep scenario fields over a grid x noise seeds: sweep.csv, summary.csv (.parquet: pyarrow).
 
     --json prints {"points", "seeds", "runs", "failed", "resumed_points", "folder",
     "files", "summary": one row per point}.
@@ -589,6 +589,9 @@ def sweep(
         err_console.print(f"interrupted: finished points are kept in {out}/.journal; "
                           "rerun the same command with --resume", highlight=False, markup=False)
         raise typer.Exit(code=130)
+    from smartbeam_cli.output import PARQUET_NEEDS
+
+    written = [n for n in ("sweep.csv", "sweep.parquet", "summary.csv") if (out / n).exists()]
     if json_:
         import pandas as pd
 
@@ -597,15 +600,18 @@ def sweep(
         print(json.dumps({
             "points": outcome.n_points, "seeds": len(plan.seeds), "runs": outcome.n_runs,
             "failed": outcome.n_failed, "resumed_points": outcome.resumed_points,
-            "folder": str(out), "files": ["summary.csv", "sweep.csv", "sweep.parquet"],
+            "folder": str(out), "files": written,
             "summary": records(pd.read_csv(out / "summary.csv"))}, indent=2))
         if outcome.n_failed:
             raise typer.Exit(code=EXIT_FAILED_RUN)
         return
     console.print(f"{outcome.n_points} points x {len(plan.seeds)} seeds = {outcome.n_runs} runs"
                   + (f" ({outcome.resumed_points} points resumed)" if outcome.resumed_points
-                     else "") + f"; wrote sweep.csv, sweep.parquet, summary.csv to {out}/",
-                  highlight=False, markup=False)
+                     else "") + f"; wrote {', '.join(written)} to {out}/", highlight=False,
+                  markup=False)
+    if "sweep.parquet" not in written:
+        console.print(f"(sweep.parquet, every double exact, needs {PARQUET_NEEDS})",
+                      highlight=False, markup=False)
     if outcome.n_failed:
         err_console.print(f"{outcome.n_failed} of {outcome.n_runs} runs failed (status and "
                           "message columns of sweep.csv)", highlight=False, markup=False)
@@ -940,11 +946,11 @@ def tune(
                           "study", highlight=False, markup=False)
         raise typer.Exit(code=130) from None
     files = {"trials.csv": outcome.trials.to_csv(index=False, float_format="%.10g")}
-    import io
+    from smartbeam_cli.output import parquet_bytes
 
-    buf = io.BytesIO()
-    outcome.trials.to_parquet(buf, index=False)
-    files["trials.parquet"] = buf.getvalue()
+    parquet = parquet_bytes(outcome.trials)
+    if parquet is not None:
+        files["trials.parquet"] = parquet
     doc = {"command": command, "scenario": str(scenario), "overrides": list(set_ or []),
            "batch": batch, "statistic": statistic,
            "objectives": [o.__dict__ for o in plan.objectives],
@@ -1067,6 +1073,11 @@ def _print_tune(plan, outcome, out: Path, names: list[str]) -> None:
         table.add_row(*cells)
     console.print(table)
     console.print(f"wrote {', '.join(names)} to {out}/", highlight=False, markup=False)
+    if "trials.parquet" not in names:
+        from smartbeam_cli.output import PARQUET_NEEDS
+
+        console.print(f"(trials.parquet, every double exact, needs {PARQUET_NEEDS})",
+                      highlight=False, markup=False)
 
 
 @app.command()

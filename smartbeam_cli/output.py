@@ -20,6 +20,25 @@ from smartbeam_cli.metrics import definition
 if TYPE_CHECKING:
     import pandas as pd
 
+#: What a table written as Parquet needs, and how to get it (the extra of pyproject.toml).
+PARQUET_NEEDS = "pyarrow: pip install 'smartbeam[parquet]'"
+
+
+def parquet_bytes(frame: pd.DataFrame) -> bytes | None:
+    """``frame`` as a Parquet file (every double exact), or None where pyarrow is missing.
+
+    pyarrow (~170 MB installed) is an optional extra: without it, the CSV files beside
+    (10 significant digits) are the tables.
+    """
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        return None
+    buf = io.BytesIO()
+    frame.to_parquet(buf, index=False)
+    return buf.getvalue()
+
+
 #: Columns of the paper's tables, in the paper's order.
 TABLE3_METRICS = ("observer_ise", "observer_iae")
 CLOSED_LOOP_METRICS = ("output_ise", "output_iae", "max_abs_output", "max_abs_control")

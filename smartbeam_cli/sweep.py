@@ -387,16 +387,19 @@ def _tasks(plan: SweepPlan) -> list[list[int]]:
 
 #: The subfolder of a sweep's folder that journals an unfinished sweep.
 JOURNAL = ".journal"
-_TASK_FILE = re.compile(r"^task-(\d{6})\.parquet$")
+_TASK_FILE = re.compile(r"^task-(\d{6})\.json$")
 
 
 class _Journal:
-    """Finished tasks of an unfinished sweep, one Parquet file each, in ``<out>/.journal``.
+    """Finished tasks of an unfinished sweep, one JSON file each, in ``<out>/.journal``.
 
-    Each task file carries, in its Parquet metadata, the sweep's fingerprint, its task
-    id and its row count; a file that is truncated, from another sweep, misnamed or
-    unknown is refused, never merged. The journal folder is created whole (with its
-    manifest) and removed with the old output folder when the results replace it.
+    Each task file carries the sweep's fingerprint, its task id, its row count and its
+    table, column by column with each column's dtype (floats as Python writes them:
+    shortest round-trip text, so a resumed table equals an uninterrupted one bit for
+    bit; no Parquet, which needs pyarrow). A file that is truncated, from another
+    sweep, misnamed or unknown is refused, never merged. The journal folder is created
+    whole (with its manifest) and removed with the old output folder when the results
+    replace it.
     """
 
     def __init__(self, out: Path, fingerprint: str, tasks: list[list[int]], n_seeds: int):
@@ -448,8 +451,6 @@ class _Journal:
         ScenarioError
             Naming the first file that is not a whole task file of this sweep.
         """
-        import pyarrow.parquet as pq
-
         from smartbeam_cli.atomic import MANIFEST, STAGING_PREFIX
 
         frames = {}
@@ -461,42 +462,37 @@ class _Journal:
                 raise self._damaged("not a task file of this sweep", f.name)
             task = int(match[1])
             try:
-                table = pq.read_table(f)
-                meta = json.loads((table.schema.metadata or {})[b"smartbeam"])
-            except Exception as exc:  # pyarrow raises several unrelated types
+                doc = json.loads(f.read_text(encoding="utf-8"))
+                frame = pd.DataFrame({name: pd.Series(values, dtype=dtype) for name, dtype,
+                                      values in zip(doc["columns"], doc["dtypes"],
+                                                    doc["data"], strict=True)})
+                rows = doc["rows"]
+            except (OSError, UnicodeDecodeError, ValueError, TypeError, KeyError) as exc:
                 raise self._damaged(f"unreadable task file ({type(exc).__name__})",
                                     f.name) from None
             expected = len(self.tasks[task]) * self.n_seeds
-            if meta.get("fingerprint") != self.fingerprint or meta.get("task") != task:
+            if doc.get("fingerprint") != self.fingerprint or doc.get("task") != task:
                 raise self._damaged("task file of another sweep or task", f.name)
-            if table.num_rows != expected or meta.get("rows") != expected:
-                raise self._damaged(f"task file has {table.num_rows} rows, not {expected}",
-                                    f.name)
-            frames[task] = table.to_pandas()
+            if len(frame) != expected or rows != expected:
+                raise self._damaged(f"task file has {len(frame)} rows, not {expected}", f.name)
+            frames[task] = frame
         return frames
 
     def save(self, task: int, frame: pd.DataFrame) -> None:
-        import io
-
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
         from smartbeam_cli.atomic import write_owned_files
 
-        table = pa.Table.from_pandas(frame, preserve_index=False)
-        meta = dict(table.schema.metadata or {})
-        meta[b"smartbeam"] = json.dumps({"fingerprint": self.fingerprint, "task": task,
-                                         "rows": len(frame)}).encode()
-        buf = io.BytesIO()
-        pq.write_table(table.replace_schema_metadata(meta), buf)
+        doc = {"fingerprint": self.fingerprint, "task": task, "rows": len(frame),
+               "columns": [str(c) for c in frame.columns],
+               "dtypes": [str(t) for t in frame.dtypes],
+               "data": [frame[c].tolist() for c in frame.columns]}
         # Recorded in the journal's manifest: what lets the results replace the journal.
-        write_owned_files(self.dir, {f"task-{task:06d}.parquet": buf.getvalue()})
+        write_owned_files(self.dir, {f"task-{task:06d}.json": json.dumps(doc)})
 
 
 def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
               scheduler: str | None = None,
               progress: Callable[[int], None] | None = None) -> SweepOutcome:
-    """Run the plan's tasks and write ``sweep.csv``, ``sweep.parquet``, ``summary.csv``.
+    """Run the plan's tasks and write ``sweep.csv``, ``summary.csv`` (and ``sweep.parquet``).
 
     Parameters
     ----------
@@ -703,13 +699,9 @@ def summarise(plan: SweepPlan, table: pd.DataFrame, confidence: float = 0.95) ->
 
 
 def _write_results(plan: SweepPlan, out: Path, table: pd.DataFrame) -> None:
-    import io
-
     from smartbeam_cli.atomic import write_folder_atomically
-    from smartbeam_cli.output import to_json
+    from smartbeam_cli.output import parquet_bytes, to_json
 
-    parquet = io.BytesIO()
-    table.to_parquet(parquet, index=False)
     description = {
         "scenario": plan.source,
         "overrides": plan.overrides,
@@ -725,9 +717,12 @@ def _write_results(plan: SweepPlan, out: Path, table: pd.DataFrame) -> None:
                     "seed": "noise seed: rerun with smartbeam run --seed SEED --set KEY=VALUE",
                     "status": "ok or failed", "message": "why a run failed"},
     }
-    write_folder_atomically(out, {
+    files = {
         "sweep.csv": table.to_csv(index=False, float_format="%.10g"),
-        "sweep.parquet": parquet.getvalue(),
         "summary.csv": summarise(plan, table).to_csv(index=False, float_format="%.10g"),
         "sweep.json": to_json(description),
-    })
+    }
+    parquet = parquet_bytes(table)
+    if parquet is not None:
+        files["sweep.parquet"] = parquet
+    write_folder_atomically(out, files)

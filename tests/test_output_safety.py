@@ -311,33 +311,33 @@ def _unfinished_sweep(tmp_path, monkeypatch):
 
 
 def _foreign_task(journal: Path):
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    table = pq.read_table(journal / "task-000000.parquet")
-    meta = dict(table.schema.metadata)
-    doc = json.loads(meta[b"smartbeam"])
+    doc = json.loads((journal / "task-000000.json").read_text())
     doc["fingerprint"] = "0" * 64
-    meta[b"smartbeam"] = json.dumps(doc).encode()
-    pq.write_table(table.replace_schema_metadata(meta), journal / "task-000000.parquet")
-    assert isinstance(table, pa.Table)
+    (journal / "task-000000.json").write_text(json.dumps(doc))
+
+
+def _short_task(journal: Path):
+    doc = json.loads((journal / "task-000000.json").read_text())
+    doc["data"] = [column[:-1] for column in doc["data"]]
+    (journal / "task-000000.json").write_text(json.dumps(doc))
 
 
 def _renamed_task(journal: Path):
-    (journal / "task-000000.parquet").rename(journal / "task-000001.parquet")
+    (journal / "task-000000.json").rename(journal / "task-000001.json")
 
 
 @pytest.mark.parametrize("damage,reason", [
-    (lambda j: (j / "task-000000.parquet").write_bytes(
-        (j / "task-000000.parquet").read_bytes()[:200]), "unreadable task file"),
+    (lambda j: (j / "task-000000.json").write_bytes(
+        (j / "task-000000.json").read_bytes()[:200]), "unreadable task file"),
     (_foreign_task, "another sweep or task"),
+    (_short_task, "rows, not"),
     (_renamed_task, "another sweep or task"),
-    (lambda j: (j / "task-9.parquet").write_text("x"), "not a task file of this sweep"),
+    (lambda j: (j / "task-9.json").write_text("x"), "not a task file of this sweep"),
     (lambda j: (j / "stray.txt").write_text("x"), "not a task file of this sweep"),
     (lambda j: (j / "manifest.json").write_text("{garbage"), "unreadable sweep manifest"),
     (lambda j: (j / "manifest.json").write_text("[1, 2]"), "not a smartbeam sweep manifest"),
     (lambda j: (j / "manifest.json").unlink(), "without a manifest"),
-], ids=["truncated", "foreign", "misnamed", "unknown", "stray", "garbage-manifest",
+], ids=["truncated", "foreign", "short", "misnamed", "unknown", "stray", "garbage-manifest",
         "wrong-manifest", "no-manifest"])
 def test_a_damaged_journal_is_refused_never_merged_or_discarded(tmp_path, monkeypatch, damage,
                                                                 reason):

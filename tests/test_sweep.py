@@ -193,7 +193,32 @@ def test_interrupted_sweep_resumes_without_recomputing_or_losing(tmp_path, monke
     assert calls == [[2, 3], [4, 5]]  # the first task's points were not recomputed
     assert "2 points resumed" in r.output
     pd.testing.assert_frame_equal(resumed, whole)
+    # Every double and dtype of the journaled task survives its JSON file exactly.
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "cut" / "sweep.parquet"),
+                                  pd.read_parquet(tmp_path / "whole" / "sweep.parquet"),
+                                  check_exact=True)
     assert not (tmp_path / "cut" / ".journal").exists()
+
+
+def test_without_pyarrow_the_tables_are_csv_and_the_user_is_told(tmp_path):
+    """pyarrow is the optional extra 'parquet': without it (a process in which it cannot be
+    imported, as pandas then sees it from the start) sweep writes its CSV tables, no
+    sweep.parquet, says what would give it, and --json lists only what was written."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['pyarrow'] = None; sys.argv[0] = 'smartbeam'; "
+            "from smartbeam_cli._entry import main; main()")
+    args = [sys.executable, "-c", code, "sweep", SCENARIO, "--grid", "observer.lam=10,14",
+            "--seeds", "2", "--out"]
+    r = subprocess.run([*args, str(tmp_path / "s")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (tmp_path / "s").iterdir() if p.suffix == ".csv"
+                  or p.suffix == ".parquet") == ["summary.csv", "sweep.csv"]
+    assert "smartbeam[parquet]" in r.stdout
+    assert len(pd.read_csv(tmp_path / "s" / "sweep.csv")) == 4
+    r = subprocess.run([*args, str(tmp_path / "j"), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0 and json.loads(r.stdout)["files"] == ["sweep.csv", "summary.csv"]
 
 
 def test_worker_processes_give_the_same_table(tmp_path, monkeypatch):
