@@ -34,8 +34,12 @@ Integer codes: feed-forward ``FF_NONE``, ``FF_ESTIMATED``, ``FF_MEASURED``;
 failure block ``FAIL_OBSERVER``, ``FAIL_CONTROLLER``, ``FAIL_PLANT`` with reason
 ``NONFINITE`` or ``BOUND``.
 
-This module may import numba, numpy, :mod:`smartbeam_cli._noise` and the block
-modules' lane steps and step codes.
+A loop's first call in a process compiles it (or loads it from numba's cache) under a
+file lock shared by every process (:func:`_compile_lock_path`): processes that start
+together on a fresh install compile it once, not once each.
+
+This module may import numba, numpy, the standard library, :mod:`smartbeam_cli._noise`
+and the block modules' lane steps and step codes.
 """
 
 from __future__ import annotations
@@ -656,11 +660,78 @@ def kernel(n: int, m: int, no: int | None = None, nv: int = 1, unrolled: bool = 
     else:
         like = tuple((0.0,) * k for k in sizes)
 
-    def with_shape(function):
-        @wraps(getattr(function, "py_func", function))
-        def call(*args):
-            return function(*args, *like)
+    lock = _compile_lock_path(sizes, n > WIDE_STATES or not unrolled)
+    ready = [False]  # run_lanes compiled (or loaded) for these arguments, in this process
 
-        return call
+    def prepared(lane_args):
+        # Compiled under a lock shared with other processes, before the call runs: the
+        # lock is held for the compile (or the load from numba's cache) only.
+        if not ready[0]:
+            sig = tuple(run_lanes.typeof_pyval(a) for a in lane_args)
+            with _held(lock):
+                run_lanes.compile(sig)
+            ready[0] = True
 
-    return Kernel(with_shape(run_lanes), with_shape(run_blocks))
+    @wraps(run_lanes.py_func)
+    def lanes(*args):
+        prepared((*args, *like))
+        return run_lanes(*args, *like)
+
+    @wraps(run_blocks)
+    def blocks(*args):
+        prepared((np.arange(1), *args, *like))  # run_blocks' calls' first argument
+        return run_blocks(*args, *like)
+
+    return Kernel(lanes, blocks)
+
+
+def _compile_lock_path(sizes: tuple, looped: bool) -> str:
+    """The lock file of one compiled loop: held, across processes, by its first call.
+
+    Processes that start together on a fresh cache (a sweep's or tune's worker
+    processes, two commands, the test suite's workers) would each compile the same loop,
+    ~15-20 s of a core each. With the lock, one compiles and writes numba's cache; the
+    others wait for it, then load the loop from the cache (~0.3 s).
+    """
+    import getpass
+    import hashlib
+    import os
+    import tempfile
+
+    src = os.stat(__file__)
+    what = repr(("looped" if looped else sizes, src.st_mtime_ns, src.st_size, nb.__version__,
+                 os.environ.get("NUMBA_CACHE_DIR", ""), nb.config.CPU_NAME))
+    try:
+        user = getpass.getuser()
+    except (KeyError, OSError):  # no name for this uid (a container)
+        user = str(os.getuid()) if hasattr(os, "getuid") else "user"
+    digest = hashlib.sha256(f"{user}:{what}".encode()).hexdigest()[:20]
+    return os.path.join(tempfile.gettempdir(), f"smartbeam-compile-{digest}.lock")
+
+
+class _held:
+    """An exclusive advisory lock on ``path`` (fcntl's flock) for a ``with`` block.
+
+    Where it cannot be taken (no fcntl, an unwritable temporary folder) the block runs
+    unlocked: the lock only saves a duplicate compile, it guards no data.
+    """
+
+    def __init__(self, path: str):
+        self.path, self.fh = path, None
+
+    def __enter__(self):
+        try:
+            import fcntl
+
+            self.fh = open(self.path, "a")  # noqa: SIM115 - closed in __exit__
+            fcntl.flock(self.fh.fileno(), fcntl.LOCK_EX)
+        except (ImportError, OSError):
+            if self.fh is not None:
+                self.fh.close()
+            self.fh = None
+        return self
+
+    def __exit__(self, *exc):
+        if self.fh is not None:
+            self.fh.close()  # releases the lock
+        return False

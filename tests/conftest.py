@@ -130,12 +130,17 @@ def _start_emulated() -> bool:
         os.close(os.open(folder / "started", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
     except FileExistsError:
         return False
+    # Its own smartbeam cache (never the user's), preferring the looped loop as the
+    # suite's does (_private_cache).
     code = ("import sys; from pathlib import Path; from tests.test_reproduce import write_small\n"
+            "from smartbeam_cli import batch, cache\n"
+            "cache.mark('kernel', batch._kernel_key(None))\n"
             "folder = Path(sys.argv[1]); rc = 1\n"
             "try:\n    write_small(folder / 'r'); rc = 0\n"
             "finally:\n    (folder / 'done').write_text(str(rc))")
     log = open(folder / "log.txt", "w")  # noqa: SIM115 - closed at the end of the session
-    env = {**os.environ, **EMULATED_CPU, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, **EMULATED_CPU, "PYTHONPATH": str(ROOT),
+           "SMARTBEAM_CACHE_DIR": str(folder / "cache")}
     _emulated.update(log=log, proc=subprocess.Popen(
         [sys.executable, "-c", code, str(folder)], cwd=ROOT, env=env, stdout=log,
         stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))

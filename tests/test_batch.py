@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -365,3 +366,65 @@ def test_compiled_loop_is_loaded_from_numbas_cache_in_a_new_process():
     after_prepare, after_batch = runs[1].stdout.split("\n")[:2]
     assert after_prepare.split() == ["0", "1"], runs[1].stdout
     assert after_batch.split() == ["0", "1"], runs[1].stdout
+
+
+ROOT = Path(__file__).resolve().parents[1]
+_LOCKED = """
+import sys, time
+from pathlib import Path
+from smartbeam_cli._kernel import _held
+log = Path(sys.argv[2])
+with _held(sys.argv[1]):
+    with log.open("a") as fh:
+        fh.write(sys.argv[3] + " in\\n")
+    time.sleep(float(sys.argv[4]))
+    with log.open("a") as fh:
+        fh.write(sys.argv[3] + " out\\n")
+"""
+
+
+def test_the_compile_lock_lets_one_process_in_at_a_time(tmp_path):
+    """Two processes on one lock file: the second enters only after the first left (the
+    lock each loop's first call holds while it compiles, or loads, run_lanes)."""
+    import time
+
+    lock, log = tmp_path / "k.lock", tmp_path / "log"
+    first = subprocess.Popen([sys.executable, "-c", _LOCKED, lock, log, "A", "1.0"],
+                             cwd=ROOT)
+    while not log.exists():
+        time.sleep(0.01)
+    second = subprocess.Popen([sys.executable, "-c", _LOCKED, lock, log, "B", "0"], cwd=ROOT)
+    assert first.wait(60) == 0 and second.wait(60) == 0
+    assert log.read_text().split("\n")[:4] == ["A in", "A out", "B in", "B out"]
+
+
+_FIRST_USE = """
+import sys
+from smartbeam_cli import _kernel as K
+from smartbeam_cli.batch import simulate_one
+from smartbeam_cli.experiment import build, case
+from smartbeam_cli.scenario import load_scenario
+sys.stdin.read()  # both processes start the loop together
+simulate_one(case(build(load_scenario(sys.argv[1]))), 1)
+print(sum(K.run_lanes.stats.cache_misses.values()), sum(K.run_lanes.stats.cache_hits.values()))
+"""
+
+
+@pytest.mark.extended
+def test_two_processes_on_a_fresh_cache_compile_the_loop_once(tmp_path):
+    """A fresh numba cache, two processes wanting the same loop at once: one compiles it
+    (a cache miss), the other waits for the lock and loads it (a hit)."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba"),
+           "SMARTBEAM_CACHE_DIR": str(tmp_path / "smartbeam"), "PYTHONPATH": str(ROOT)}
+    procs = [subprocess.Popen([sys.executable, "-c", _FIRST_USE,
+                               str(ROOT / "scenarios" / "fused_hosm.yaml")], cwd=ROOT, env=env,
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    for p in procs:
+        p.stdin.close()
+    outs = []
+    for p in procs:
+        with p.stdout:
+            outs.append(p.stdout.read())
+    assert all(p.wait(600) == 0 for p in procs)
+    assert sorted(tuple(map(int, o.split())) for o in outs) == [(0, 1), (1, 0)]
