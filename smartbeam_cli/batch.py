@@ -169,7 +169,11 @@ def _loop_row(case: LoopCase, shape: tuple[int, int, int, int, int]) -> dict:
     dtypes = {"obs_step": np.int64, "ctrl_step": np.int64, "ff": np.int64, "delay": np.int64,
               "vector": np.bool_, "has_dh": np.bool_, "sliding": np.bool_, "faulty": np.bool_,
               "gated": np.bool_}
-    row = {name: np.array(row[name], dtype=dtypes.get(name, float))[None] for name in _LOOP_ROW}
+    # C order whatever the block built (a transposed gain is Fortran-ordered): numba
+    # compiles the loop once per argument layout, and a second layout cost a second
+    # compile (~18 s) wherever a Kalman filter's loop ran after the paper's.
+    row = {name: np.array(row[name], dtype=dtypes.get(name, float), order="C")[None]
+           for name in _LOOP_ROW}
     if len(_ROWS) >= 64:
         _ROWS.pop(next(iter(_ROWS)))
     _ROWS[key] = (loop, row)

@@ -428,3 +428,14 @@ def test_two_processes_on_a_fresh_cache_compile_the_loop_once(tmp_path):
             outs.append(p.stdout.read())
     assert all(p.wait(600) == 0 for p in procs)
     assert sorted(tuple(map(int, o.split())) for o in outs) == [(0, 1), (1, 0)]
+
+
+@pytest.mark.parametrize(("obs", "inp", "ctrl"), COMBOS)
+def test_every_block_packs_to_the_one_argument_layout_the_loop_is_compiled_for(obs, inp,
+                                                                               ctrl):
+    """C-ordered arrays whatever the block built: numba compiles run_lanes once per
+    argument layout, and a Fortran-ordered gain (a transpose) cost a second compile."""
+    packed = batch._Packed([case_for(*OBSERVER_SETS[obs], *INPUTS[inp],
+                                     *CONTROLLER_SETS[ctrl])])
+    for name, value in zip(batch.K.LOOP_ARGS, packed.loop_args(), strict=True):
+        assert value.flags.c_contiguous, name
