@@ -5,6 +5,7 @@ import os
 import tempfile
 from pathlib import Path
 
+import pytest
 import yaml
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
@@ -95,10 +96,16 @@ def short_enough(data: bytes) -> bool:
     return not (total > 100 or (tau > 0 and total / tau > 20_000))
 
 
-@fuzzed(150)
-@given(data=documents)
-def test_validate_never_crashes(tmp_path, data):
+def _validate(tmp_path, data):
     check_cli(tmp_path, data, "validate")
+
+
+# The three longest fuzz tests run a third of their examples in the default run and all
+# of them in the extended one (the same derandomised stream: CI sets CI, and Hypothesis's
+# CI profile derandomises).
+test_validate_never_crashes = fuzzed(50)(given(data=documents)(_validate))
+test_validate_never_crashes_at_length = pytest.mark.extended(
+    fuzzed(150)(given(data=documents)(_validate)))
 
 
 @fuzzed(60)
@@ -188,10 +195,10 @@ def with_segments(draw):
     return yaml.safe_dump(raw).encode()
 
 
-@fuzzed(100)
-@given(data=st.one_of(hostile_text(), with_segments()))
-def test_hostile_files_never_crash(tmp_path, data):
-    check_cli(tmp_path, data, "validate")
+hostile = st.one_of(hostile_text(), with_segments())
+test_hostile_files_never_crash = fuzzed(35)(given(data=hostile)(_validate))
+test_hostile_files_never_crash_at_length = pytest.mark.extended(
+    fuzzed(100)(given(data=hostile)(_validate)))
 
 
 @fuzzed(30)
@@ -207,11 +214,13 @@ override = st.tuples(st.sampled_from([".".join(map(str, p)) for p in PATHS] + ["
                      st.one_of(extreme, st.text(max_size=8))).map(lambda kv: f"{kv[0]}={kv[1]}")
 
 
-@fuzzed(60)
-@given(items=st.lists(override, min_size=1, max_size=3),
-       seed=st.one_of(st.none(), st.sampled_from(["-1", "1.5", "1e400", "x", "", "2**64",
-                                                  "18446744073709551616", "0"])))
-def test_overrides_and_option_values_never_crash(tmp_path, items, seed):
+overrides_and_seeds = {
+    "items": st.lists(override, min_size=1, max_size=3),
+    "seed": st.one_of(st.none(), st.sampled_from(["-1", "1.5", "1e400", "x", "", "2**64",
+                                                  "18446744073709551616", "0"]))}
+
+
+def _overrides_and_options(tmp_path, items, seed):
     path = tmp_path / "fuzz.yaml"
     path.write_text(BASE_TEXT)
     args = ["validate", str(path)]
@@ -227,6 +236,12 @@ def test_overrides_and_option_values_never_crash(tmp_path, items, seed):
         assert res.exit_code in (0, 2) and "Traceback" not in res.output, res.output
         if res.exit_code == 2:
             assert is_one_error(res.stderr) and not out.exists()
+
+
+test_overrides_and_option_values_never_crash = fuzzed(20)(
+    given(**overrides_and_seeds)(_overrides_and_options))
+test_overrides_and_option_values_never_crash_at_length = pytest.mark.extended(
+    fuzzed(60)(given(**overrides_and_seeds)(_overrides_and_options)))
 
 
 # The API and the --set/--grid value parsers (issue 24): Unicode digits, nesting, aliases.
