@@ -4,7 +4,7 @@ The documented import of the Python API (``import smartbeam as sb``)::
 
     import smartbeam as sb
     r = sb.run("scenarios/fused_hosm.yaml", seed=3, overrides={"observer.lam": 12})
-    r.metrics["attenuation_db"], r.to_pandas(), r.design["plant"]["Phi_tau"]
+    r.metrics["attenuation_db"], r.to_pandas(), r.design.plant.Phi_tau
     table = sb.run_many("scenarios/fused_hosm.yaml", seeds=100,
                         grid={"observer.lam": [10, 14, 20]})
 
@@ -18,6 +18,7 @@ from smartbeam_cli import __version__
 
 #: The public names: the API's functions and results, and the errors it raises.
 __all__ = [
+    "Design",
     "DesignError",
     "Experiment",
     "Run",
@@ -27,6 +28,7 @@ __all__ = [
     "SmartbeamError",
     "Tuned",
     "__version__",
+    "design",
     "export",
     "load",
     "run",
@@ -36,8 +38,8 @@ __all__ = [
 ]
 
 _FROM = {
-    "load": "api", "run": "api", "export": "api", "to_control": "api", "run_many": "api",
-    "tune": "api", "Run": "api",
+    "load": "api", "run": "api", "design": "api", "Design": "api", "export": "api",
+    "to_control": "api", "run_many": "api", "tune": "api", "Run": "api",
     "Tuned": "api", "Experiment": "experiment", "SimulationResult": "engine",
     "SmartbeamError": "errors", "ScenarioError": "errors", "DesignError": "errors",
     "SimulationError": "errors",

@@ -182,6 +182,87 @@ def _native(value, key: str = ""):
     return array
 
 
+class Design(Mapping):
+    """A designed loop's numbers by name, as numpy values (read only).
+
+    The report of ``smartbeam design --json`` with matrices and vectors as float arrays
+    and eigenvalues and zeros as complex arrays. Each section is reached by attribute or
+    by key, and tab completion lists them::
+
+        d = sb.design("scenarios/fused_hosm.yaml")
+        d.plant.Phi_tau            # (n, n): x(k+1) = Phi x(k) + Gamma u(k) + E d(k)
+        d["observer"]["Gl"]        # the same object as d.observer.Gl
+        d.controller.closed_loop_eigenvalues
+
+    Sections: ``plant`` (``tau`` s, ``Phi_tau``, ``Gamma_tau`` per V, ``E_tau`` per unit
+    of the drive d, output row ``C``, similarity ``T`` to the canonical form,
+    ``open_loop_eigenvalues``), ``observer_input`` (the fused or single measurement: its
+    ``weights`` and ``variance`` V^2), ``observer`` (its kind, gains and error
+    eigenvalues), ``controller`` (its gains and closed-loop eigenvalues) and ``checks``
+    (the design conditions, each a mapping with ``passed``). Which keys a section has
+    depends on its block: ``repr(d.observer)`` lists them.
+    """
+
+    def __init__(self, data: Mapping):
+        self._data = dict(data)
+
+    def __getitem__(self, key):
+        value = self._data[key]
+        return Design(value) if isinstance(value, Mapping) else value
+
+    def __iter__(self):
+        return iter(self._data)
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        try:
+            return self[name]
+        except KeyError:
+            raise AttributeError(f"the design has no {name!r}; it has "
+                                 f"{', '.join(self._data)}") from None
+
+    def __dir__(self) -> list[str]:
+        return sorted(set(self._data) | set(super().__dir__()))
+
+    def __repr__(self) -> str:
+        def shown(v) -> str:
+            if isinstance(v, np.ndarray):
+                return f"array{v.shape}" if v.ndim else repr(v.item())
+            if isinstance(v, Mapping):
+                return "{" + ", ".join(v) + "}"
+            if isinstance(v, list):
+                return f"[{len(v)} items]"
+            return repr(v)
+
+        return "Design(" + ", ".join(f"{k}={shown(v)}" for k, v in self._data.items()) + ")"
+
+
+def design(scenario: ScenarioLike, overrides: Mapping | Sequence[str] = ()) -> Design:
+    """The scenario's designed loop, by name, without running it (``smartbeam design``).
+
+    Parameters
+    ----------
+    scenario : path, mapping, YAML text or Experiment
+    overrides : mapping or sequence of str
+        As :func:`load`'s.
+
+    Returns
+    -------
+    Design
+
+    Raises
+    ------
+    ScenarioError, DesignError
+        Bad input or a failing design, in one line.
+    """
+    experiment = scenario if isinstance(scenario, Experiment) else load(scenario, overrides)
+    return Design(_native(describe(experiment)))
+
+
 #: The metrics a Run's one-line repr shows, where it has them.
 _REPR_METRICS = ("attenuation_db", "output_ise", "max_abs_control")
 
@@ -218,14 +299,14 @@ class Run:
         return self.result.to_pandas()
 
     @property
-    def design(self) -> dict:
-        """The design report of ``smartbeam design --json``, with numpy values.
+    def design(self) -> Design:
+        """The designed loop, by name (:class:`Design`: ``r.design.plant.Phi_tau``).
 
-        Matrices and vectors are float arrays (``r.design["plant"]["Phi_tau"]``),
-        eigenvalues and zeros complex arrays, the checks a list of mappings. The JSON
-        form itself: :func:`smartbeam_cli.experiment.describe`.
+        Matrices and vectors are float arrays, eigenvalues and zeros complex arrays, the
+        checks a list of mappings. The JSON form itself:
+        :func:`smartbeam_cli.experiment.describe`.
         """
-        return _native(describe(self.experiment))
+        return design(self.experiment)
 
     def _shown(self) -> list[tuple[str, str]]:
         return [(k, f"{self.metrics[k]:.4g}") for k in _REPR_METRICS if k in self.metrics]

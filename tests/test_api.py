@@ -189,6 +189,26 @@ def test_run_design_is_numpy_and_its_eigenvalues_complex():
     assert isinstance(design["checks"], list) and isinstance(design["checks"][0], dict)
 
 
+def test_the_design_by_name_without_running():
+    """sb.design: the designed loop without a run; sections by attribute or key (the same
+    arrays), tab completion lists them, its repr is one line, a wrong name says which
+    exist. The controller's closed-loop eigenvalues are those of Phi + Gamma F (u = F x
+    plus the switching term), computed here with numpy."""
+    d = sb.design(MAIN, {"observer.lam": 12})
+    assert isinstance(d, sb.Design) and d.plant.Phi_tau is d["plant"]["Phi_tau"]
+    assert {"plant", "observer", "controller", "checks"} <= set(dir(d))
+    assert "Phi_tau" in dir(d.plant) and "\n" not in repr(d) and "array(4, 4)" in repr(d.plant)
+    with pytest.raises(AttributeError, match="has no 'Phi'; it has tau, Phi_tau"):
+        _ = d.plant.Phi
+    p, c = d.plant, d.controller
+    expected = np.linalg.eigvals(p.Phi_tau + np.outer(p.Gamma_tau, c.F))
+    np.testing.assert_allclose(np.sort_complex(c.closed_loop_eigenvalues),
+                               np.sort_complex(expected), rtol=1e-9, atol=1e-12)
+    assert float(d.observer_input.weights.sum()) == pytest.approx(1.0, abs=1e-12)
+    r = sb.run(MAIN, overrides={"observer.lam": 12})
+    np.testing.assert_array_equal(r.design.observer.Gl, d.observer.Gl)
+
+
 def test_a_runs_repr_is_one_informative_line():
     r = sb.run(MAIN, seed=5)
     text = repr(r)
