@@ -49,6 +49,13 @@ def cold_and_warm(args: list[str], root: Path) -> tuple[float, float]:
         return timed(args, env, Path(tmp) / "a", root), timed(args, env, Path(tmp) / "b", root)
 
 
+def _commit(tree: Path) -> str:
+    """The short commit of ``tree`` (a git worktree), or its folder's name."""
+    done = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"],
+                          capture_output=True, text=True)
+    return done.stdout.strip() or tree.name
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--before", type=Path, help="folder holding an older smartbeam_cli")
@@ -68,8 +75,8 @@ def main() -> None:
     lines = [HEADING, "",
              "Fresh process each; cold: empty numba and smartbeam caches (a fresh install), "
              "warm: the same command again (benchmarks/bench_cold.py"
-             + (f" --before, against {opts.before.name}, {opts.rounds} interleaved rounds, "
-                "the best of each" if opts.before else "") + ").", ""]
+             + (f" --before, against {_commit(opts.before)}, {opts.rounds} interleaved "
+                "rounds, the best of each" if opts.before else "") + ").", ""]
     if opts.before is None:
         lines += ["| command | cold s | warm s | cold - warm s |", "|---|---:|---:|---:|"]
         lines += [f"| {n} | {c:.1f} | {w:.1f} | {c - w:.1f} |" for n, c, w in rows]
