@@ -1080,6 +1080,24 @@ def _print_tune(plan, outcome, out: Path, names: list[str]) -> None:
                       highlight=False, markup=False)
 
 
+def _tau_agrees(tau: float, t, time_column: str) -> None:
+    """DesignError unless evenly spaced times ``t`` step by ``tau``.
+
+    Uneven times pass: --tau is then the record's interval, as the even-step error
+    suggests.
+    """
+    import numpy as np
+
+    from smartbeam_cli.errors import DesignError
+
+    steps = np.diff(t)
+    typical = float(np.median(steps))
+    even = bool(np.all(np.abs(steps - typical) <= 1e-6 * abs(typical)))
+    if even and abs(typical - tau) > 1e-6 * tau:
+        raise DesignError(f"{tau:g} s, but the time column {time_column!r} steps by "
+                          f"{typical:.6g} s: give one of the two", key="--tau")
+
+
 @app.command()
 def frf(
     scenario: ScenarioArg,
@@ -1292,7 +1310,8 @@ def identify(
             "--horizon", help="Block rows of the Hankel matrices (default max(2 order, 20)).",
             show_default=False)] = None,
         tau: Annotated[float | None, typer.Option(
-            "--tau", help="Sampling interval, s (default: from the time column).",
+            "--tau", help="Sampling interval, s (default: from the time column; beside a "
+            "time column, the two must agree).",
             show_default=False)] = None,
         time_column: Annotated[str, typer.Option("--time-column", help="Time column, s.")]
         = "t",
@@ -1341,15 +1360,18 @@ def identify(
             raise DesignError(f"the column {both!r} is both an input and an output",
                               key="--output")
         wanted = [(c, "--input") for c, _ in inputs] + [(c, "--output") for c in output]
-        if tau is None:
-            wanted.append((time_column, "--time-column"))
-        elif not (math.isfinite(tau) and tau > 0):
+        wanted.append((time_column, "--time-column"))
+        if tau is not None and not (math.isfinite(tau) and tau > 0):
             raise DesignError(f"must be a finite number > 0, got {tau}", key="--tau")
-        columns = read_columns(data, wanted, key="DATA", named=False)
+        # With --tau the time column may be absent; present, it must agree with --tau.
+        columns = read_columns(data, wanted, key="DATA", named=False,
+                               optional=() if tau is None else (time_column,))
         u = np.column_stack(columns[:len(inputs)])
         y = np.column_stack(columns[len(inputs):len(inputs) + len(output)])
         if tau is None:
             tau = even_step(columns[-1], "--time-column")
+        elif columns[-1] is not None and len(columns[-1]) > 1:
+            _tau_agrees(tau, columns[-1], time_column)
         model, doc = study(u, y, tau, order, inputs, output, validation, horizon)
         doc["data"] = source
         name = f"identify-{data.stem}"

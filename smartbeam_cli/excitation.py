@@ -380,7 +380,7 @@ def _read_drive(path_text: str, stamp, column: str, time_column: str,
 
 
 def read_columns(path: Path, columns: list[tuple[str, str]], key: str,
-                 named: bool = True) -> list[np.ndarray]:
+                 named: bool = True, optional: tuple[str, ...] = ()) -> list[np.ndarray | None]:
     """Named numeric columns of a CSV file, each checked finite; errors name key and line.
 
     Parameters
@@ -393,6 +393,8 @@ def read_columns(path: Path, columns: list[tuple[str, str]], key: str,
         The key an error about the file itself names.
     named : bool
         Errors start with the file's path (where the error's source is another file).
+    optional : tuple of str
+        Columns that may be missing: None in their place (present, they are checked).
     """
     import pandas as pd
 
@@ -424,6 +426,9 @@ def read_columns(path: Path, columns: list[tuple[str, str]], key: str,
         raise DesignError(f"{where}line 1: the column {twice!r} appears twice", key=key)
     out = []
     for name, what in columns:
+        if name not in table.columns and name in optional:
+            out.append(None)
+            continue
         if name not in table.columns:
             raise DesignError(f"{where}has no column {name!r} (columns: "
                               f"{', '.join(map(repr, table.columns[:8]))})".lstrip(),

@@ -217,6 +217,10 @@ def _plant(text):
      ["--input", "u", "--output", "y"],
      "--order: the estimation part (21 of 30 samples): 21 samples are too few for a "
      "horizon of 20"),
+    # --tau beside a time column that says otherwise: not silently the one or the other.
+    ("t,u,y\n" + "".join(f"{k / 1000},{k % 7},{k % 5}\n" for k in range(400)),
+     ["--input", "u", "--output", "y", "--tau", "0.01"],
+     "--tau: 0.01 s, but the time column 't' steps by 0.001 s: give one of the two"),
 ])
 def test_bad_data_is_one_line_naming_file_key_and_line_exit_2(tmp_path, rows, args, message):
     path = tmp_path / "data.csv"
@@ -226,6 +230,19 @@ def test_bad_data_is_one_line_naming_file_key_and_line_exit_2(tmp_path, rows, ar
     assert message in done.output and done.output.startswith(f"error: {path}: ")
     assert done.output.count(str(path)) == 1 and len(done.output.strip().splitlines()) == 1
     assert "Traceback" not in done.output and not (tmp_path / "out").exists()
+
+
+def test_tau_beside_an_agreeing_or_no_time_column_is_taken(tmp_path):
+    """--tau with a time column that steps by it, or with no time column at all, runs."""
+    body = "".join(f"{k % 7},{(k * 3) % 11}\n" for k in range(400))
+    (tmp_path / "timed.csv").write_text("t,u,y\n" + "".join(
+        f"{k / 100},{line}" for k, line in enumerate(body.splitlines(keepends=True))))
+    (tmp_path / "bare.csv").write_text("u,y\n" + body)
+    for name in ("timed", "bare"):
+        done = _cli("identify", tmp_path / f"{name}.csv", "--input", "u", "--output", "y",
+                    "--order", 2, "--tau", 0.01, "--out", tmp_path / name, "--json")
+        assert done.exit_code == 0, done.output
+        assert json.loads(done.stdout)["tau"] == 0.01
 
 
 def test_input_roles():
