@@ -152,8 +152,8 @@ def _load(scenario: ScenarioLike, overrides: list[str]) -> Experiment:
     if isinstance(scenario, Path) or ("\n" not in scenario and Path(scenario).is_file()):
         return build(load_scenario(scenario, overrides, label="overrides"),
                      source=str(scenario))
-    if "\n" not in scenario and (scenario.endswith((".yaml", ".yml"))
-                                 or "/" in scenario or "\\" in scenario):
+    if "\n" not in scenario and (scenario.endswith((".yaml", ".yml")) or "/" in scenario
+                                 or "\\" in scenario or Path(scenario).is_dir()):
         # One line that names a file: a missing file, not YAML text missing every key.
         return build(load_scenario(scenario, overrides, label="overrides"),
                      source=str(scenario))
@@ -191,8 +191,9 @@ class Design(Mapping):
 
         d = sb.design("scenarios/fused_hosm.yaml")
         d.plant.Phi_tau            # (n, n): x(k+1) = Phi x(k) + Gamma u(k) + E d(k)
-        d["observer"]["Gl"]        # the same object as d.observer.Gl
+        d["observer"]["Gl"]        # the same array as d.observer.Gl
         d.controller.closed_loop_eigenvalues
+        d.to_dict()                # plain nested dicts of copies, to change or to store
 
     Sections: ``plant`` (``tau`` s, ``Phi_tau``, ``Gamma_tau`` per V, ``E_tau`` per unit
     of the drive d, output row ``C``, similarity ``T`` to the canonical form,
@@ -200,15 +201,28 @@ class Design(Mapping):
     ``weights`` and ``variance`` V^2), ``observer`` (its kind, gains and error
     eigenvalues), ``controller`` (its gains and closed-loop eigenvalues) and ``checks``
     (the design conditions, each a mapping with ``passed``). Which keys a section has
-    depends on its block: ``repr(d.observer)`` lists them.
+    depends on its block: ``repr(d.observer)`` lists them. Nothing can be assigned, and
+    the arrays are not writeable: a design is changed through its scenario.
     """
 
-    def __init__(self, data: Mapping):
-        self._data = dict(data)
+    def __init__(self, data: Mapping, name: str = "design"):
+        def frozen(key, value):
+            if isinstance(value, Mapping):
+                return Design(value, f"{name}.{key}")
+            if isinstance(value, np.ndarray):
+                value = value.copy()
+                value.setflags(write=False)
+            return value
+
+        object.__setattr__(self, "_name", name)
+        object.__setattr__(self, "_data", {k: frozen(k, v) for k, v in data.items()})
 
     def __getitem__(self, key):
-        value = self._data[key]
-        return Design(value) if isinstance(value, Mapping) else value
+        try:
+            return self._data[key]
+        except KeyError:
+            raise KeyError(f"{self._name} has no {key!r}; it has "
+                           f"{', '.join(self._data)}") from None
 
     def __iter__(self):
         return iter(self._data)
@@ -220,10 +234,29 @@ class Design(Mapping):
         if name.startswith("_"):
             raise AttributeError(name)
         try:
-            return self[name]
+            return self._data[name]
         except KeyError:
-            raise AttributeError(f"the design has no {name!r}; it has "
+            raise AttributeError(f"{self._name} has no {name!r}; it has "
                                  f"{', '.join(self._data)}") from None
+
+    def __setattr__(self, name: str, value) -> None:
+        raise AttributeError(f"{self._name} is read only: change the scenario "
+                             "(overrides) and design it again")
+
+    __delattr__ = __setattr__
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, Design) or list(self._data) != list(other._data):
+            return NotImplemented if not isinstance(other, Design) else False
+        return all(np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
+                   for a, b in zip(self._data.values(), other._data.values(), strict=True))
+
+    __hash__ = None
+
+    def to_dict(self) -> dict:
+        """Plain nested dicts with copies of the arrays (writeable)."""
+        return {k: v.to_dict() if isinstance(v, Design) else
+                np.array(v) if isinstance(v, np.ndarray) else v for k, v in self._data.items()}
 
     def __dir__(self) -> list[str]:
         return sorted(set(self._data) | set(super().__dir__()))
@@ -231,8 +264,10 @@ class Design(Mapping):
     def __repr__(self) -> str:
         def shown(v) -> str:
             if isinstance(v, np.ndarray):
-                return f"array{v.shape}" if v.ndim else repr(v.item())
-            if isinstance(v, Mapping):
+                if v.ndim == 0 or v.size <= 4:  # a short vector: its values
+                    return np.array2string(v, precision=4, separator=", ")
+                return f"array{v.shape}"
+            if isinstance(v, Design):
                 return "{" + ", ".join(v) + "}"
             if isinstance(v, list):
                 return f"[{len(v)} items]"

@@ -591,7 +591,8 @@ def sweep(
         raise typer.Exit(code=130)
     from smartbeam_cli.output import PARQUET_NEEDS
 
-    written = [n for n in ("sweep.csv", "sweep.parquet", "summary.csv") if (out / n).exists()]
+    written = [n for n in ("sweep.csv", "sweep.parquet", "summary.csv", "sweep.json")
+               if (out / n).exists()]
     if json_:
         import pandas as pd
 
@@ -605,13 +606,15 @@ def sweep(
         if outcome.n_failed:
             raise typer.Exit(code=EXIT_FAILED_RUN)
         return
-    console.print(f"{outcome.n_points} points x {len(plan.seeds)} seeds = {outcome.n_runs} runs"
-                  + (f" ({outcome.resumed_points} points resumed)" if outcome.resumed_points
-                     else "") + f"; wrote {', '.join(written)} to {out}/", highlight=False,
-                  markup=False)
+    resumed = outcome.resumed_points
+    console.print(f"{_count(outcome.n_points, 'point')} x {_count(len(plan.seeds), 'seed')} = "
+                  f"{_count(outcome.n_runs, 'run')}"
+                  + (f" ({_count(resumed, 'point')} resumed)" if resumed else "")
+                  + f"; wrote {', '.join(written)} to {out}/", highlight=False, markup=False)
     if "sweep.parquet" not in written:
+        # soft_wrap: the command to type stays on one line.
         console.print(f"(sweep.parquet, every double exact, needs {PARQUET_NEEDS})",
-                      highlight=False, markup=False)
+                      highlight=False, markup=False, soft_wrap=True)
     if outcome.n_failed:
         err_console.print(f"{outcome.n_failed} of {outcome.n_runs} runs failed (status and "
                           "message columns of sweep.csv)", highlight=False, markup=False)
@@ -1077,7 +1080,12 @@ def _print_tune(plan, outcome, out: Path, names: list[str]) -> None:
         from smartbeam_cli.output import PARQUET_NEEDS
 
         console.print(f"(trials.parquet, every double exact, needs {PARQUET_NEEDS})",
-                      highlight=False, markup=False)
+                      highlight=False, markup=False, soft_wrap=True)
+
+
+def _count(n: int, noun: str) -> str:
+    """``n`` and the noun, plural unless n is 1 ("1 point", "3 points")."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def _tau_agrees(tau: float, t, time_column: str) -> None:

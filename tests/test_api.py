@@ -198,8 +198,22 @@ def test_the_design_by_name_without_running():
     assert isinstance(d, sb.Design) and d.plant.Phi_tau is d["plant"]["Phi_tau"]
     assert {"plant", "observer", "controller", "checks"} <= set(dir(d))
     assert "Phi_tau" in dir(d.plant) and "\n" not in repr(d) and "array(4, 4)" in repr(d.plant)
-    with pytest.raises(AttributeError, match="has no 'Phi'; it has tau, Phi_tau"):
+    with pytest.raises(AttributeError, match="design.plant has no 'Phi'; it has tau, Phi_tau"):
         _ = d.plant.Phi
+    with pytest.raises(KeyError, match="design has no 'nope'; it has scenario, plant"):
+        _ = d["nope"]
+    # Read only: no assignment, no writeable array; to_dict gives copies to change.
+    with pytest.raises(AttributeError, match="read only"):
+        d.plant.tau = 5
+    with pytest.raises(ValueError, match="read-only"):
+        d.plant.Phi_tau[0, 0] = 1.0
+    plain = d.to_dict()
+    plain["plant"]["Phi_tau"][0, 0] = 1.0
+    assert d.plant.Phi_tau[0, 0] != 1.0 and d.plant is d.plant
+    assert d == sb.design(MAIN, {"observer.lam": 12}) and d != sb.design(MAIN)
+    for folder in (MAIN.parent, str(MAIN.parent)):
+        with pytest.raises(ScenarioError, match="is a directory"):
+            sb.design(folder)
     p, c = d.plant, d.controller
     expected = np.linalg.eigvals(p.Phi_tau + np.outer(p.Gamma_tau, c.F))
     np.testing.assert_allclose(np.sort_complex(c.closed_loop_eigenvalues),

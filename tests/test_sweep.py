@@ -218,7 +218,8 @@ def test_without_pyarrow_the_tables_are_csv_and_the_user_is_told(tmp_path):
     assert "smartbeam[parquet]" in r.stdout
     assert len(pd.read_csv(tmp_path / "s" / "sweep.csv")) == 4
     r = subprocess.run([*args, str(tmp_path / "j"), "--json"], capture_output=True, text=True)
-    assert r.returncode == 0 and json.loads(r.stdout)["files"] == ["sweep.csv", "summary.csv"]
+    assert r.returncode == 0
+    assert json.loads(r.stdout)["files"] == ["sweep.csv", "summary.csv", "sweep.json"]
 
 
 def test_worker_processes_give_the_same_table(tmp_path, monkeypatch):
