@@ -219,6 +219,7 @@ def test_the_design_by_name_without_running():
     np.testing.assert_allclose(np.sort_complex(c.closed_loop_eigenvalues),
                                np.sort_complex(expected), rtol=1e-9, atol=1e-12)
     assert float(d.observer_input.weights.sum()) == pytest.approx(1.0, abs=1e-12)
+    assert (d.observer.lam, d.observer.W) == (12.0, 4.0)  # the override, and the shipped W
     r = sb.run(MAIN, overrides={"observer.lam": 12})
     np.testing.assert_array_equal(r.design.observer.Gl, d.observer.Gl)
 

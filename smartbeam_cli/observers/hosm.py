@@ -215,6 +215,8 @@ class HOSMObserver(Observer):
         report = {
             "kind": "hosm",
             "form": self.form,
+            # The design inputs, so that a report shows what an override changed.
+            "lam": self.lam, "W": self.W, "rho": self.rho, "A22s": self.A22s,
             "Gl": self.Gl.tolist(),
             "Gn": self.Gn.tolist(),
             "C_E_tau": self.CE,
