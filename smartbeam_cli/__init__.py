@@ -16,13 +16,14 @@ composed by :mod:`.engine` (and its compiled twin :mod:`.batch`). The scenario l
 
 __version__ = "0.1.0"
 
-__all__ = ["Design", "Run", "Tuned", "__version__", "design", "load", "run", "run_many",
-           "tune"]
+__all__ = ["Design", "Run", "Tuned", "__version__", "design", "export", "load", "run",
+           "run_many", "to_control", "tune"]
 
 
 def __getattr__(name):
     # Imported on first use: `smartbeam --help` must not pay for numpy and scipy.
-    if name in ("Design", "Run", "Tuned", "design", "load", "run", "run_many", "tune"):
+    if name in ("Design", "Run", "Tuned", "design", "export", "load", "run", "run_many",
+                "to_control", "tune"):
         from smartbeam_cli import api
 
         return getattr(api, name)

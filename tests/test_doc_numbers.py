@@ -96,3 +96,24 @@ def test_the_noise_free_frequency_response_at_the_modes_is_the_one_quoted(tmp_pa
     assert_shows("docs/metrics.md",
                  f"first mode {hosm[0]:.1f} dB (HOSM) and {conventional[0]:.1f} dB "
                  f"(conventional), at the second {hosm[1]:.1f} dB and {conventional[1]:.1f} dB")
+
+
+def sci(x: float) -> str:
+    """``x`` as the docs write it: two significant digits, ``-1.1e-4`` (no padded exponent)."""
+    mantissa, exponent = f"{x:.1e}".split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
+@pytest.mark.extended
+def test_the_single_precision_export_is_the_one_quoted():
+    """docs/export.md's single-precision figures on the paper's loop: the report of
+    sb.export(..., precision="single") (the C step compiled and run in the loop, ~3 s)."""
+    import smartbeam as sb
+
+    _, doc = sb.export(ROOT / "scenarios" / "paper" / "hosm_fused.yaml", precision="single",
+                       timing=False)
+    single = doc["software_in_the_loop"]["single_precision"]
+    db, diff = single["attenuation_db"], single["attenuation_difference_db"]
+    assert_shows("docs/export.md",
+                 f"On the paper's loop: {db:.4f} dB against {db - diff:.4f} dB ({sci(diff)} dB) "
+                 f"and at most {sci(single['max_abs_u_difference_V'])} V of command difference")
