@@ -74,24 +74,61 @@ def test_the_beams_modes_are_the_quoted_frequencies():
     assert len(hz) == 2
     claim = f"first ({hz[0]} Hz) and second ({hz[1]} Hz) modes"
     assert_shows("README.md", claim)
+    exact = sorted({abs(e.imag) / (2 * np.pi) for e in np.round(eig, 12)})
+    assert_shows("docs/what-is-simulated.md",
+                 f"the paper's printed model: {exact[0]:.2f} and {exact[1]:.2f} Hz")
+
+
+def test_the_finite_element_beams_modes_are_the_quoted_frequencies():
+    """docs/what-is-simulated.md's default beam against the paper's 5.5 and 30.4 Hz: the
+    frequencies `smartbeam model --json` reports for the physical scenario."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from smartbeam_cli.beam import PAPER_FREQUENCIES_HZ
+    from smartbeam_cli.cli import app
+
+    res = CliRunner().invoke(app, ["model", str(ROOT / "scenarios" / "physical" /
+                                                "spillover_lqg.yaml"), "--json"])
+    assert res.exit_code == 0, res.output
+    f = json.loads(res.stdout)["plant"]["frequencies_hz"][:2]
+    below = [100 * (1 - fi / paper) for fi, paper in zip(f, PAPER_FREQUENCIES_HZ, strict=True)]
+    assert_shows("docs/what-is-simulated.md",
+                 f"**{f[0]:.2f} and {f[1]:.2f} Hz, {below[0]:.1f} % and {below[1]:.1f} % below "
+                 "the paper's**")
 
 
 @pytest.mark.extended
 def test_the_noise_free_frequency_response_at_the_modes_is_the_one_quoted(tmp_path):
-    """The metrics page's noise-free `smartbeam frf` attenuation at the two modes, for the
-    paper's HOSM and conventional fused loops (the CLI's --json, ~5 s each)."""
+    """The noise-free `smartbeam frf` at the modes: the metrics page's paper HOSM and
+    conventional fused loops, the commands page's main scenario with its largest
+    amplification (the CLI's --json, ~5 s each)."""
     import json
 
     from typer.testing import CliRunner
 
     from smartbeam_cli.cli import app
 
-    modes = {}
-    for name in ("hosm_fused", "conventional_fused"):
-        res = CliRunner().invoke(app, ["frf", str(ROOT / "scenarios" / "paper" / f"{name}.yaml"),
-                                       "--points", "8", "--json", "--out", str(tmp_path / name)])
+    modes, docs = {}, {}
+    # The modes' values do not depend on the grid; the largest amplification is refined
+    # between grid points, so the main scenario runs with the default grid, as quoted.
+    for name, path, grid in (("hosm_fused", "paper/hosm_fused.yaml", ["--points", "8"]),
+                             ("conventional_fused", "paper/conventional_fused.yaml",
+                              ["--points", "8"]),
+                             ("main", "fused_hosm.yaml", [])):
+        res = CliRunner().invoke(app, ["frf", str(ROOT / "scenarios" / path), *grid, "--json",
+                                       "--out", str(tmp_path / name)])
         assert res.exit_code == 0, res.output
-        modes[name] = [m["attenuation_db"] for m in json.loads(res.stdout)["modes"]]
+        docs[name] = json.loads(res.stdout)
+        modes[name] = [m["attenuation_db"] for m in docs[name]["modes"]]
+    main, worst = docs["main"], docs["main"]["largest_amplification"]
+    peaks = [m["open_loop_peak_hz"] for m in main["modes"]]
+    assert_shows("docs/commands.md",
+                 f"(found at {peaks[0]:.3f} and {peaks[1]:.3f})",
+                 f"The main scenario attenuates {modes['main'][0]:.1f} dB at the first mode and "
+                 f"{modes['main'][1]:.1f} dB at the second, but amplifies {worst['db']:.1f} dB "
+                 f"at {worst['frequency_hz']:.2f} Hz")
     hosm, conventional = modes["hosm_fused"], modes["conventional_fused"]
     assert_shows("docs/metrics.md",
                  f"first mode {hosm[0]:.1f} dB (HOSM) and {conventional[0]:.1f} dB "
