@@ -16,14 +16,15 @@ composed by :mod:`.engine` (and its compiled twin :mod:`.batch`). The scenario l
 
 __version__ = "0.1.0"
 
-__all__ = ["Design", "Run", "Tuned", "__version__", "design", "export", "load", "run",
-           "run_many", "to_control", "tune"]
+# Not export: that name is the module smartbeam_cli.export (`import smartbeam as sb` has
+# the function sb.export).
+__all__ = ["Design", "Run", "Tuned", "__version__", "design", "load", "run", "run_many",
+           "tune"]
 
 
 def __getattr__(name):
     # Imported on first use: `smartbeam --help` must not pay for numpy and scipy.
-    if name in ("Design", "Run", "Tuned", "design", "export", "load", "run", "run_many",
-                "to_control", "tune"):
+    if name in ("Design", "Run", "Tuned", "design", "load", "run", "run_many", "tune"):
         from smartbeam_cli import api
 
         return getattr(api, name)
