@@ -234,10 +234,9 @@ class Design(Mapping):
         if name.startswith("_"):
             raise AttributeError(name)
         try:
-            return self._data[name]
-        except KeyError:
-            raise AttributeError(f"{self._name} has no {name!r}; it has "
-                                 f"{', '.join(self._data)}") from None
+            return self[name]
+        except KeyError as exc:
+            raise AttributeError(*exc.args) from None
 
     def __setattr__(self, name: str, value) -> None:
         raise AttributeError(f"{self._name} is read only: change the scenario "
@@ -246,10 +245,11 @@ class Design(Mapping):
     __delattr__ = __setattr__
 
     def __eq__(self, other) -> bool:
-        if not isinstance(other, Design) or list(self._data) != list(other._data):
-            return NotImplemented if not isinstance(other, Design) else False
-        return all(np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
-                   for a, b in zip(self._data.values(), other._data.values(), strict=True))
+        if not isinstance(other, Design):
+            return NotImplemented
+        return list(self._data) == list(other._data) and all(
+            np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
+            for a, b in zip(self._data.values(), other._data.values(), strict=True))
 
     __hash__ = None
 

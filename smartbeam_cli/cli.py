@@ -589,8 +589,6 @@ def sweep(
         err_console.print(f"interrupted: finished points are kept in {out}/.journal; "
                           "rerun the same command with --resume", highlight=False, markup=False)
         raise typer.Exit(code=130)
-    from smartbeam_cli.output import PARQUET_NEEDS
-
     written = [n for n in ("sweep.csv", "sweep.parquet", "summary.csv", "sweep.json")
                if (out / n).exists()]
     if json_:
@@ -612,9 +610,7 @@ def sweep(
                   + (f" ({_count(resumed, 'point')} resumed)" if resumed else "")
                   + f"; wrote {', '.join(written)} to {out}/", highlight=False, markup=False)
     if "sweep.parquet" not in written:
-        # soft_wrap: the command to type stays on one line.
-        console.print(f"(sweep.parquet, every double exact, needs {PARQUET_NEEDS})",
-                      highlight=False, markup=False, soft_wrap=True)
+        _say_no_parquet("sweep.parquet")
     if outcome.n_failed:
         err_console.print(f"{outcome.n_failed} of {outcome.n_runs} runs failed (status and "
                           "message columns of sweep.csv)", highlight=False, markup=False)
@@ -1077,33 +1073,21 @@ def _print_tune(plan, outcome, out: Path, names: list[str]) -> None:
     console.print(table)
     console.print(f"wrote {', '.join(names)} to {out}/", highlight=False, markup=False)
     if "trials.parquet" not in names:
-        from smartbeam_cli.output import PARQUET_NEEDS
+        _say_no_parquet("trials.parquet")
 
-        console.print(f"(trials.parquet, every double exact, needs {PARQUET_NEEDS})",
-                      highlight=False, markup=False, soft_wrap=True)
+
+def _say_no_parquet(name: str) -> None:
+    """Say that ``name`` was not written and what would give it (pyarrow, an extra)."""
+    from smartbeam_cli.output import PARQUET_NEEDS
+
+    # soft_wrap: the command to type stays on one line.
+    console.print(f"({name}, every double exact, needs {PARQUET_NEEDS})", highlight=False,
+                  markup=False, soft_wrap=True)
 
 
 def _count(n: int, noun: str) -> str:
     """``n`` and the noun, plural unless n is 1 ("1 point", "3 points")."""
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
-
-
-def _tau_agrees(tau: float, t, time_column: str) -> None:
-    """DesignError unless evenly spaced times ``t`` step by ``tau``.
-
-    Uneven times pass: --tau is then the record's interval, as the even-step error
-    suggests.
-    """
-    import numpy as np
-
-    from smartbeam_cli.errors import DesignError
-
-    steps = np.diff(t)
-    typical = float(np.median(steps))
-    even = bool(np.all(np.abs(steps - typical) <= 1e-6 * abs(typical)))
-    if even and abs(typical - tau) > 1e-6 * tau:
-        raise DesignError(f"{tau:g} s, but the time column {time_column!r} steps by "
-                          f"{typical:.6g} s: give one of the two", key="--tau")
 
 
 @app.command()
@@ -1346,7 +1330,7 @@ def identify(
     from smartbeam_cli.errors import DesignError
     from smartbeam_cli.excitation import read_columns
     from smartbeam_cli.figures import identification
-    from smartbeam_cli.identify import even_step, model_yaml, parse_inputs, study
+    from smartbeam_cli.identify import check_tau, even_step, model_yaml, parse_inputs, study
 
     if (data is None) == (frf_file is None):
         raise _fail(SmartbeamError("give either a DATA file (a record) or --frf FILE (a "
@@ -1379,7 +1363,7 @@ def identify(
         if tau is None:
             tau = even_step(columns[-1], "--time-column")
         elif columns[-1] is not None and len(columns[-1]) > 1:
-            _tau_agrees(tau, columns[-1], time_column)
+            check_tau(tau, columns[-1], time_column)
         model, doc = study(u, y, tau, order, inputs, output, validation, horizon)
         doc["data"] = source
         name = f"identify-{data.stem}"

@@ -315,6 +315,21 @@ def even_step(t: np.ndarray, key: str) -> float:
     return float(f"{(t[-1] - t[0]) / (len(t) - 1):.12g}")
 
 
+def check_tau(tau: float, t: np.ndarray, time_column: str) -> None:
+    """DesignError unless evenly spaced times ``t`` step by ``tau`` s (given as --tau).
+
+    Times that are not evenly spaced (:func:`even_step` refuses them) pass: --tau is then
+    the record's interval, as that error suggests.
+    """
+    try:
+        step = even_step(t, "--time-column")
+    except DesignError:
+        return
+    if abs(step - tau) > 1e-6 * tau:
+        raise DesignError(f"{tau:g} s, but the time column {time_column!r} steps by "
+                          f"{step:.6g} s: give one of the two", key="--tau")
+
+
 def study(u: np.ndarray, y: np.ndarray, tau: float, order: int, inputs, outputs,
           validation: float = 0.3, horizon: int | None = None) -> tuple[Model, dict]:
     """Identify on the first ``1 - validation`` of the record, check on the rest.
