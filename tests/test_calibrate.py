@@ -14,6 +14,7 @@ import pytest
 from smartbeam_cli.calibrate import Free, calibrate, frequencies, parse_free, with_values
 from smartbeam_cli.errors import DesignError
 from smartbeam_cli.scenario import load_scenario
+from tests.doc_claims import assert_shows, joined
 
 BEAM = "scenarios/physical/spillover_lqg.yaml"
 
@@ -108,7 +109,15 @@ def test_calibrate_writes_a_scenario_whose_model_has_the_target_modes(tmp_path):
     folder = tmp_path / "spillover_lqg_calibrated"
     doc = json.loads((folder / "calibrate.json").read_text())
     # One parameter for two modes: the least-squares compromise, both within 0.2 %.
-    assert max(abs(f["residual_percent"]) for f in doc["frequencies"]) < 0.2
+    worst = max(abs(f["residual_percent"]) for f in doc["frequencies"])
+    assert worst < 0.2
+    before = [f["before_hz"] for f in doc["frequencies"]]
+    below = [100 * (1 - f["before_hz"] / f["target_hz"]) for f in doc["frequencies"]]
+    assert_shows("docs/identify.md",
+                 f"first two modes {joined(below, '.1f', ' and ')} % below the identified ones "
+                 f"({joined(before, '.2f')} Hz against 5.54 / 30.39 Hz)",
+                 f"the thickness alone ({doc['parameters'][0]['change_percent']:+.1f} %) "
+                 f"explains both identified modes within {worst:.2f} %")
     sc = load_scenario(folder / "calibrated.yaml")
     assert sc.plant.damping == [0.02, 0.002]
     got = frequencies(sc.plant, 2)

@@ -7,25 +7,13 @@ continuous model through numpy. When a number changes, the test names the page a
 text it should now show. Whitespace is collapsed, so a claim may wrap in the page.
 """
 
-import re
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.doc_claims import ROOT, assert_shows, sci
+
 PAPER = ROOT / "results" / "paper"
-
-
-def page(name: str) -> str:
-    return re.sub(r"\s+", " ", (ROOT / name).read_text(encoding="utf-8"))
-
-
-def assert_shows(name: str, *claims: str) -> None:
-    text = page(name)
-    missing = [c for c in claims if c not in text]
-    assert not missing, f"{name} should show: {missing}"
 
 
 def _attenuation():
@@ -133,12 +121,6 @@ def test_the_noise_free_frequency_response_at_the_modes_is_the_one_quoted(tmp_pa
     assert_shows("docs/metrics.md",
                  f"first mode {hosm[0]:.1f} dB (HOSM) and {conventional[0]:.1f} dB "
                  f"(conventional), at the second {hosm[1]:.1f} dB and {conventional[1]:.1f} dB")
-
-
-def sci(x: float) -> str:
-    """``x`` as the docs write it: two significant digits, ``-1.1e-4`` (no padded exponent)."""
-    mantissa, exponent = f"{x:.1e}".split("e")
-    return f"{mantissa}e{int(exponent)}"
 
 
 @pytest.mark.extended

@@ -15,6 +15,7 @@ import scipy.signal
 
 from smartbeam_cli.errors import DesignError
 from smartbeam_cli.identify import Model, fit, moesp, parse_inputs
+from tests.doc_claims import assert_shows, joined, sci
 
 PAPER = "scenarios/paper/hosm_fused.yaml"
 
@@ -126,6 +127,13 @@ def test_the_papers_plant_is_identified_from_noisy_smartbeam_data(record):
     # The residuals are the sensors' noise: their variance is the scenario's.
     resid = (y - model.simulate(u, model.x0)).var(axis=0)
     np.testing.assert_allclose(resid, ex.loop.sensors.variances, rtol=0.1)
+    (f, z), (f0, z0) = zip(*found, strict=True), zip(*true, strict=True)
+    assert_shows(
+        "docs/identify.md",
+        f"(measured: {joined(f, '.4f')} Hz against {joined(f0, '.4f')} Hz, damping "
+        f"{joined(z, '.3g')} against {joined(z0, '.3g')})",
+        f"({joined(map(sci, resid, [3, 3]), '', ' and ')} V^2 against "
+        f"{joined(map(sci, ex.loop.sensors.variances, [3, 3]), '', ' and ')})")
 
 
 def test_a_loop_designed_on_the_identified_model_works_on_the_true_plant(record):
@@ -133,25 +141,39 @@ def test_a_loop_designed_on_the_identified_model_works_on_the_true_plant(record)
     on the true model (measured: 6.17 against 6.50 dB).
 
     The paper's HOSM + DSMC (its c in the canonical coordinates) is far more sensitive to
-    the identified model: 7.28 dB here against 7.19 dB, but 3.4 to 6.6 dB over five other
-    records of 40-200 s and two drive levels (measured), while noise-free data give
-    7.1908 dB exactly; it must still attenuate.
+    the identified model (docs/identify.md quotes both); it must still attenuate. Noise-free
+    data (the record's true output) give the true model back, and the HOSM loop's
+    attenuation with it.
     """
     import smartbeam as sb
-    from smartbeam_cli.identify import model_yaml, study
 
     _, r = record
-    u, y = np.column_stack([r.u, r.d]), r.z
-    model, doc = study(u, y, 0.01, 4, [("u", "u"), ("d", "d")], ["z_sensor_I", "z_sensor_II"])
-    import yaml
-
-    plant = yaml.safe_load(model_yaml(model, doc, "record.csv"))["plant"]
-    design = "design_model=" + json.dumps({k: v for k, v in plant.items() if k != "tau"})
+    u = np.column_stack([r.u, r.d])
+    design = _design_model(u, r.z)
     lqg = ["observer={kind: kalman}", "controller={kind: lqr, r: 1e-3}"]
     true = sb.run(PAPER, overrides=lqg).metrics["attenuation_db"]
     ident = sb.run(PAPER, overrides=[*lqg, design]).metrics["attenuation_db"]
     assert abs(ident - true) < 1.0, (true, ident)
-    assert sb.run(PAPER, overrides=[design]).metrics["attenuation_db"] > 1.0
+    hosm_true = sb.run(PAPER).metrics["attenuation_db"]
+    hosm = sb.run(PAPER, overrides=[design]).metrics["attenuation_db"]
+    assert hosm > 1.0
+    exact = sb.run(PAPER, overrides=[_design_model(u, r.y[:, None])]).metrics["attenuation_db"]
+    assert exact == pytest.approx(hosm_true, abs=1e-6)
+    assert_shows("docs/identify.md", f"of the one designed on the true model ({ident:.2f} "
+                 f"against {true:.2f} dB)", f"{hosm:.2f} dB against {hosm_true:.2f} dB on this "
+                 f"record", f"though noise-free data give {exact:.4f} dB exactly")
+
+
+def _design_model(u, y):
+    """The override that designs the loop on the model identified from (u, y)."""
+    import yaml
+
+    from smartbeam_cli.identify import model_yaml, study
+
+    outputs = [f"y{i}" for i in range(y.shape[1])]
+    model, doc = study(u, y, 0.01, 4, [("u", "u"), ("d", "d")], outputs)
+    plant = yaml.safe_load(model_yaml(model, doc, "record.csv"))["plant"]
+    return "design_model=" + json.dumps({k: v for k, v in plant.items() if k != "tau"})
 
 
 # ------------------------------------------------------------------- the command
@@ -183,6 +205,12 @@ def test_identify_writes_a_plant_block_a_scenario_runs(record, tmp_path):
     text = (folder / "model.yaml").read_text()
     run = sb.run(PAPER, overrides=[f"plant={json.dumps(_plant(text))}"])
     assert np.isfinite(run.metrics["attenuation_db"])
+    # Its comment: the second sensor's row differs from the first's only by the noise.
+    import re
+
+    off = re.search(r"# z_sensor_II: row .* \((\S+) from the first", text).group(1)
+    assert float(off) < 0.01
+    assert_shows("docs/identify.md", f"only by the noise: {off} above")
 
 
 def _plant(text):
@@ -327,6 +355,10 @@ def test_the_modal_fit_gives_an_exact_discrete_response_back():
     got = [(m["frequency_hz"], m["damping_ratio"]) for m in doc["modes"]]
     np.testing.assert_allclose(got, _true_modes(c.loop.plant), rtol=1e-9)
     assert doc["relative_rms_error"] < 1e-12
+    # Fitted as if it were continuous, the same response gives biased damping ratios.
+    biased = [m["damping_ratio"] for m in modal_fit(f, h, 2)["modes"]]
+    assert abs(biased[1] / got[1][1] - 1) > 0.05
+    assert_shows("docs/identify.md", f"(measured: {joined(biased, '.2g')} from an exact response)")
 
 
 def test_the_modal_fit_gives_an_exact_continuous_response_back():
@@ -358,6 +390,10 @@ def test_identify_frf_fits_smartbeams_own_noisy_h1(tmp_path):
         assert m["frequency_hz"] == pytest.approx(f0, rel=0.005)
         assert m["damping_ratio"] == pytest.approx(z0, rel=0.2)
     assert {"frf_fit.json", "fig_frf_fit.png"} <= set(doc["files"])
+    f, z = zip(*[(m["frequency_hz"], m["damping_ratio"]) for m in doc["modes"]], strict=True)
+    f0, z0 = zip(*true, strict=True)
+    assert_shows("docs/identify.md", f"gives {joined(f, '.4f')} Hz and damping "
+                 f"{joined(z, '.3g')} against {joined(f0, '.4f')} Hz and {joined(z0, '.3g')}")
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -378,3 +414,44 @@ def test_bad_frf_input_is_one_line_exit_2(tmp_path, args, message):
     assert done.exit_code == 2, done.output
     assert message in done.output and "Traceback" not in done.output
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.extended
+def test_the_records_the_identify_page_quotes():
+    """docs/identify.md's measured claims beyond the one record, over five other records
+    (40-200 s, drives of 0.2 and 0.4 V rms): an LQG designed on each identified model
+    attenuates within 1 dB of the one designed on the true model, while the paper's HOSM +
+    DSMC spreads over the quoted range, worse than the open loop on some; and a
+    closed-loop record (the paper's loop running, no separate drive) gives biased modes
+    (~15 s)."""
+    import smartbeam as sb
+
+    def record(duration, rms, seed, control_drive=True):
+        segment = f"[{{kind: random, rms: {rms}, band: [0.5, 45], duration: {duration}"
+        overrides = [f"excitation={segment}, seed: {seed}}}]"]
+        if control_drive:
+            overrides += [f"loop.control_drive={segment}}}]", "controller={kind: none}"]
+        run = sb.run(PAPER, overrides=overrides)
+        return np.column_stack([run.result.u, run.result.d]), run.result.z
+
+    def attenuation(overrides):
+        return sb.run(PAPER, overrides=overrides).metrics["attenuation_db"]
+
+    lqg = ["observer={kind: kalman}", "controller={kind: lqr, r: 1e-3}"]
+    lqg_true = attenuation(lqg)
+    hosm = []
+    for r in ((40, 0.4, 1), (100, 0.4, 2), (200, 0.4, 3), (60, 0.2, 4), (120, 0.2, 5)):
+        design = _design_model(*record(*r))
+        assert abs(attenuation([*lqg, design]) - lqg_true) < 1.0, r
+        hosm.append(attenuation([design]))
+    worse = sum(db < 0 for db in hosm)
+    u, y = record(60, 0.4, 5, control_drive=False)
+    closed = sorted(m["frequency_hz"] for m in moesp(u, y, 4, 0.01).modes())
+    for true in (5.5411, 30.3894):  # none of the beam's modes is found
+        assert min(abs(f / true - 1) for f in closed) > 0.02, closed
+    assert_shows("docs/identify.md",
+                 f"but from {min(hosm):.1f} to {max(hosm):.1f} dB on five others",
+                 f"worse than the open loop on {worse} of them",
+                 f"(measured: the paper's loop, driven by 60 s of random disturbance, gave an "
+                 f"order-4 model with modes at {joined(closed, '.1f', ', ')} Hz, none of them the "
+                 "beam's)")
