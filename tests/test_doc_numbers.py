@@ -136,3 +136,184 @@ def test_the_single_precision_export_is_the_one_quoted():
     assert_shows("docs/export.md",
                  f"On the paper's loop: {db:.4f} dB against {db - diff:.4f} dB ({sci(diff)} dB) "
                  f"and at most {sci(single['max_abs_u_difference_V'])} V of command difference")
+
+
+def sig(x: float, digits: int) -> str:
+    """``x`` to ``digits`` significant digits in positional notation, trailing zeros kept
+    (``0.000060365``, ``0.0064200``), as docs/paper-notes.md's tables write them."""
+    return np.format_float_positional(x, precision=digits, unique=False, fractional=False,
+                                      trim="k")
+
+
+def section(name: str, heading: str) -> str:
+    """The text of one ``## heading`` section of a page, whitespace collapsed."""
+    from tests.doc_claims import page
+
+    text = page(name)
+    start = text.index(f"## {heading}")
+    end = text.find(" ## ", start + 3)
+    return text[start:end if end > 0 else None]
+
+
+def assert_section_shows(heading: str, *claims: str) -> None:
+    text = section("docs/paper-notes.md", heading)
+    missing = [c for c in claims if c not in text]
+    assert not missing, f"docs/paper-notes.md, '{heading}', should show: {missing}"
+
+
+@pytest.fixture(scope="module")
+def designs():
+    """What `smartbeam design --json` prints for the main scenario, the conventional
+    observer's case and the stated-noise case (the 'derived' column of the paper notes)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from smartbeam_cli.cli import app
+
+    def design(path):
+        res = CliRunner().invoke(app, ["design", str(ROOT / "scenarios" / path), "--json"])
+        assert res.exit_code == 0, res.output
+        return json.loads(res.stdout)
+
+    return {"main": design("fused_hosm.yaml"),
+            "conventional": design("paper/conventional_fused.yaml"),
+            "stated": design("paper/stated/hosm_fused.yaml")}
+
+
+def test_the_paper_notes_derived_model_and_observers_are_what_design_prints(designs):
+    d, plant = designs["main"], designs["main"]["plant"]
+    assert_section_shows(
+        "Discrete model (Eq. 2)",
+        *(f"{row[0]:.6f}" for row in plant["Phi_tau"]),
+        sig(plant["Gamma_tau"][0], 5) + ", " + ", ".join(sig(g, 5) for g in plant["Gamma_tau"][1:]),
+        *(sig(abs(e), 5) for e in plant["E_tau"]))
+    observer = d["observer"]
+    assert_section_shows(
+        "Measurement fusion (Eqs. 13, 14)",
+        "weights are {:.4f} and {:.4f}".format(*designs["stated"]["observer_input"]["weights"]),
+        f"the fused variance {designs['stated']['observer_input']['variance']:.6f} V^2")
+    assert_section_shows("Conventional observer (Section 4)",
+                         *(f"| {k:.6f} |" for k in designs["conventional"]["observer"]["Ke"]))
+    assert_section_shows(
+        "HOSM observer (Eqs. 5-8, Section 4)",
+        f"(C E_tau = {sci(observer['C_E_tau'], 5)})",
+        "invariant zeros " + ", ".join(f"{z:.5f}" for z in observer["invariant_zeros"]),
+        *(f"| {g:.6f} |" for g in observer["Gl"]),
+        "is [" + ", ".join(f"{g:.5f}".rstrip("0").rstrip(".") for g in observer["Gn"]) + "]",
+        ", ".join(sig(abs(e), 5) for e in plant["E_tau"][2:]))
+    assert_section_shows("Super-twisting (Eqs. 10-12) and the sufficient conditions (Eq. 11)",
+                         f"Phi <= {observer['eq11_rate_bound_max']:.4f}")
+    # The printed G_n's sign in element 3 would give G_l = (Phi - A22s I) E / (C E) with it.
+    e = np.array(plant["E_tau"]) * [1, 1, -1, 1]
+    gl = (np.array(plant["Phi_tau"]) - observer["A22s"] * np.eye(4)) @ (e / e[0])
+    assert_section_shows("HOSM observer (Eqs. 5-8, Section 4)", f"element 2 of G_l would be "
+                         f"about {gl[1]:.3f}, not {observer['Gl'][1]:.3f}")
+    tau, w = plant["tau"], observer["W"]
+    std = np.sqrt(designs["main"]["observer_input"]["variance"])
+    assert_section_shows(
+        "Disturbance estimate under noise (not in the paper)",
+        f"C E_tau = {sci(observer['C_E_tau'])} the factor tau / |C E_tau| is "
+        f"{tau / abs(observer['C_E_tau']):.1f}", f"the integral moves by up to tau W = {tau * w:g}",
+        f"dead zone tau^2 W = {sci(tau**2 * w, 1)} V", f"(std about {sci(std)} V fused)")
+
+
+def test_the_paper_notes_design_arithmetic(designs):
+    """The notes' own arithmetic, done here from the design's values and the paper's
+    printed numbers: the continuous modes, the misprinted Eq. 13's variance, Eq. 11's
+    amplitude bound, the DSMC's values, and what the printed Table 3 implies."""
+    import yaml
+
+    from smartbeam_cli.plant import paper_beam
+
+    eig = np.linalg.eigvals(paper_beam().A)
+    eig = sorted(eig[eig.imag > 0], key=lambda e: -abs(e))
+    assert_section_shows(
+        "Discrete model (Eq. 2)",
+        " and ".join(f"{e.real:.4f} ± {e.imag:.{2}f}j" for e in eig) + " rad/s",
+        " and ".join(f"{abs(e) / (2 * np.pi):.2f} Hz" for e in eig),
+        "damping ratios " + " and ".join(f"{-e.real / abs(e):.4f}" for e in eig))
+    # Eq. 13 as printed: weights -Ri/(Ri+Rj) on z^i and 1 + Ri/(Ri+Rj) on z^j.
+    ri, rj = 0.01, 0.05
+    w = ri / (ri + rj)
+    assert_section_shows("Measurement fusion (Eqs. 13, 14)",
+                         f"(for R = 0.01, 0.05: {w**2 * ri + (1 + w) ** 2 * rj:.4f} V^2)")
+    observer, plant = designs["main"]["observer"], designs["main"]["plant"]
+    bound, tau = observer["eq11_rate_bound_max"], plant["tau"]
+    per_volt = abs(observer["C_E_tau"]) / tau * 2 * np.pi
+    assert_section_shows(
+        "Super-twisting (Eqs. 10-12) and the sufficient conditions (Eq. 11)",
+        f"= {per_volt * 30.4:.3f} a at 30.4 Hz", f"**a <= {bound / (per_volt * 30.4):.3f} V**",
+        f"({bound / (per_volt * 5.5):.2f} V at 5.5 Hz)")
+    c = designs["main"]["controller"]
+    cl = c["closed_loop_eigenvalues"]
+    c_e = float(np.dot(c["c"], plant["E_tau"]))
+    assert_section_shows(
+        "Discrete sliding-mode controller (Eqs. 15-20, Section 4)",
+        f"c Gamma_tau = {sig(c['c_Gamma_tau'], 5)}",
+        "F = [" + ", ".join(sig(f, 6) for f in c["F"]) + "]", f"gamma = {c['gamma']:.6f}",
+        f"{cl[0][0]:.5f} ± {cl[0][1]:.5f}j, {cl[2]:.2f} (= 1 - q tau), {cl[3]:.6f}",
+        f"c E_tau = {sci(c_e, 3)}", f"= {c['feedforward_gain']:.7f} V/V")
+    assert c["feedforward_gain"] == pytest.approx(-c_e / c["c_Gamma_tau"], rel=1e-12)
+    # Table 3 read as sums over N samples of a Gaussian error: IAE^2 / (ISE 2 / pi) = N.
+    printed = yaml.safe_load((ROOT / "smartbeam_cli" / "data" / "paper_values.yaml")
+                             .read_text())["table3"]["hosm"]
+    cells = [printed[k] for k in ("sensor_I", "sensor_II", "fused")]
+    n = [p["observer_iae"] ** 2 / (p["observer_ise"] * 2 / np.pi) for p in cells]
+    assert_section_shows(
+        "Performance indices (Tables 3-5)", "give N = {:.0f}, {:.0f} and {:.0f}".format(*n),
+        "implied by Table 3 is " + ", ".join(f"{p['observer_ise'] / 1000:.4f}" for p in cells[:2])
+        + f" and {cells[2]['observer_ise'] / 1000:.4f} V^2")
+
+
+def test_the_paper_notes_noise_study_is_the_committed_reproductions():
+    """The 'Noise-level study' and the stated-noise figures of the paper notes against
+    results/paper/ (noise_study.csv, table3-5.csv, claims.json, beyond_the_paper.csv)."""
+    import json
+
+    study = pd.read_csv(PAPER / "noise_study.csv")
+
+    def best(column):
+        row = study.loc[study[column].idxmin()]
+        return row["scale"], row[column]
+
+    s3, r3 = best("geometric_mean_ratio_table3")
+    s45, r45 = best("geometric_mean_ratio_closed_loop")
+    s_all, r_all = best("geometric_mean_ratio")
+    stated = study.loc[study["scale"] == 1.0, "geometric_mean_ratio"].item()
+    heading = "Performance indices (Tables 3-5)"
+    assert_section_shows(
+        heading, f"closest at scale ~{s3:.2f} (ratio {r3:.1f})",
+        f"closest at scale ~{sci(s45)} (ratio {r45:.1f}): about 1/{float(sig(1 / s45, 2)):.0f} "
+        "of the stated noise", f"~{s3 / s45:.0f}x apart",
+        f"the best scale is 10^{np.log10(s_all):.1f} (ratio {r_all:.1f})",
+        f"at the stated covariances the ratio is {float(sig(stated, 2)):.0f}")
+    ratio = {t: pd.read_csv(PAPER / f"table{t}.csv")["ratio"] for t in (4, 5)}
+    t3 = pd.read_csv(PAPER / "table3.csv")
+    ise = t3.loc[t3["metric"] == "observer_ise"]
+    assert_section_shows(
+        heading, f"within {ratio[4].min():.2f}-{ratio[4].max():.1f}x (Table 4) and "
+        f"{ratio[5].min():.2f}-{ratio[5].max():.1f}x (Table 5)",
+        f"its Table 3 values ({float(sig(ise['mean'].min(), 1))}-{ise['mean'].max():.2f} V^2)",
+        f"the printed {ise['paper'].min():.0f}-{ise['paper'].max():.0f} V^2")
+    claims = {c["key"]: c for c in json.loads((PAPER / "claims.json").read_text())["claims"]}
+    hosm, shipped = study["claim_hosm_suppression"], claims["hosm_suppression"]["fraction"]
+    assert_section_shows(
+        heading, f"mixed at the shipped level ({100 * shipped:.0f} %)",
+        f"it peaks at {100 * hosm.max():.1f} % near {sci(study.loc[hosm.idxmax(), 'scale'])}",
+        f"falls to {100 * hosm.iloc[-1]:.0f} % at the stated ones")
+    beyond = pd.read_csv(PAPER / "beyond_the_paper.csv").set_index(["noise", "observer",
+                                                                      "controller"])
+    ise_stated = beyond.loc[("stated", "HOSM", "DSMC"), "output_ise_mean"]
+    assert_section_shows(heading, f"the HOSM/fused output ISE is {sci(ise_stated)} V^2 against "
+                         "the printed 0.0175")
+    # The disturbance estimate's error, as REPORT.md states it (generated from the study).
+    import re
+
+    report = (PAPER / "REPORT.md").read_text(encoding="utf-8")
+    shipped, lowest = map(float, re.search(
+        r"dhat \(fused input\) has an RMS error of (\S+) V .* goes from (\S+) V at scale 1e-06",
+        report).groups())
+    assert_section_shows("Disturbance estimate under noise (not in the paper)",
+                         f"RMS error {shipped:.1f} V at the shipped noise",
+                         f"{lowest:.2f} V even at 1e-6 of the stated covariances")
