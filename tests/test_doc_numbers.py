@@ -297,9 +297,9 @@ def test_the_paper_notes_noise_study_is_the_committed_reproductions():
         f"its Table 3 values ({float(sig(ise['mean'].min(), 1))}-{ise['mean'].max():.2f} V^2)",
         f"the printed {ise['paper'].min():.0f}-{ise['paper'].max():.0f} V^2")
     claims = {c["key"]: c for c in json.loads((PAPER / "claims.json").read_text())["claims"]}
-    hosm, shipped = study["claim_hosm_suppression"], claims["hosm_suppression"]["fraction"]
+    hosm, at_shipped = study["claim_hosm_suppression"], claims["hosm_suppression"]["fraction"]
     assert_section_shows(
-        heading, f"mixed at the shipped level ({100 * shipped:.0f} %)",
+        heading, f"mixed at the shipped level ({100 * at_shipped:.0f} %)",
         f"it peaks at {100 * hosm.max():.1f} % near {sci(study.loc[hosm.idxmax(), 'scale'])}",
         f"falls to {100 * hosm.iloc[-1]:.0f} % at the stated ones")
     beyond = pd.read_csv(PAPER / "beyond_the_paper.csv").set_index(["noise", "observer",
