@@ -109,20 +109,29 @@ def _reduced_frf(modal, hz, key, sensor):
                      for f in hz])
 
 
-@pytest.mark.parametrize("actuator, key", [("control", "B"), ("disturbance", "E")])
-@pytest.mark.parametrize("sensor", ["sensor_I", "sensor_II"])
-def test_the_truncated_model_converges_to_the_full_one_below_its_last_mode(actuator, key,
-                                                                          sensor):
+def truncation_errors():
+    """The largest difference between the truncated (2 and 20 modes) and the full
+    model's FRF up to 1.5 x the second mode, relative to the full one's peak, for each
+    actuator and sensor: ``{modes: [errors]}``."""
     fe = assemble()
-    hz = np.linspace(1.0, 37.0, 40)  # up to 1.5 x the second mode
-    full = fe.frf(hz, actuator, sensor, None)
-    err = {r: np.max(np.abs(_reduced_frf(modal_model(fe, r), hz, key, sensor) - full))
-           / np.max(np.abs(full)) for r in (2, 20)}
+    hz = np.linspace(1.0, 37.0, 40)
+    err = {2: [], 20: []}
+    for actuator, key in (("control", "B"), ("disturbance", "E")):
+        for sensor in ("sensor_I", "sensor_II"):
+            full = fe.frf(hz, actuator, sensor, None)
+            for r in err:
+                err[r].append(np.max(np.abs(_reduced_frf(modal_model(fe, r), hz, key, sensor)
+                                            - full)) / np.max(np.abs(full)))
+    return err
+
+
+def test_the_truncated_model_converges_to_the_full_one_below_its_last_mode():
     # A patch's moment pair bends the beam only under the patch when static, so the
     # higher modes' static residual is a few percent of the peak response (the
-    # modal model has no feedthrough): measured 1-15 % of the peak with 2 modes,
-    # 0.1-3.1 % with 20.
-    assert err[20] < 0.04 and err[20] < err[2] < 0.2
+    # modal model has no feedthrough; docs/paper-notes.md quotes the measured range).
+    err = truncation_errors()
+    for e2, e20 in zip(err[2], err[20], strict=True):
+        assert e20 < 0.04 and e20 < e2 < 0.2
 
 
 def test_modal_state_space_has_the_modal_eigenvalues():

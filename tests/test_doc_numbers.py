@@ -317,3 +317,63 @@ def test_the_paper_notes_noise_study_is_the_committed_reproductions():
     assert_section_shows("Disturbance estimate under noise (not in the paper)",
                          f"RMS error {shipped:.1f} V at the shipped noise",
                          f"{lowest:.2f} V even at 1e-6 of the stated covariances")
+
+
+def test_the_paper_notes_physical_beam():
+    """The 'physical beam' section of the paper notes: the finite-element frequencies
+    against Table 1, the bare cantilever (analytic), the overhang's effect, the patches'
+    modal gains (`smartbeam model --json`), the truncation's residual and the spillover
+    runs (the scenarios' own seeds, ~3 s)."""
+    import dataclasses
+    import json
+
+    from typer.testing import CliRunner
+
+    import smartbeam as sb
+    from smartbeam_cli.beam import Beam, assemble
+    from smartbeam_cli.cli import app
+    from smartbeam_cli.errors import SimulationError
+    from tests.test_beam import BARE, EI, RHO_A, cantilever_roots, truncation_errors
+
+    heading = "The physical beam (Section 2, Tables 1-2) against the printed model (Eq. 1)"
+    physical = ROOT / "scenarios" / "physical"
+    res = CliRunner().invoke(app, ["model", str(physical / "spillover_lqg.yaml"), "--json"])
+    assert res.exit_code == 0, res.output
+    plant = json.loads(res.stdout)["plant"]
+    paper = plant["paper"]
+    bare = cantilever_roots(2) ** 2 / (2 * np.pi * BARE.length**2) * np.sqrt(EI / RHO_A)
+    fe = assemble()
+    flush = [dataclasses.replace(p, length=BARE.length - p.position)
+             if p.position + p.length > BARE.length else p for p in fe.patches]
+    overhang = fe.frequencies_hz(1)[0] / assemble(Beam(), tuple(flush)).frequencies_hz(1)[0] - 1
+    gains = plant["actuator_gains"]
+    assert_section_shows(
+        heading,
+        "{:.2f} and {:.2f} Hz against Table 1's 5.5 and 30.4 Hz".format(
+            *(m["smartbeam_hz"] for m in paper)),
+        "({:.1f} %, {:.1f} %; `smartbeam model`)".format(
+            *(m["difference_percent"] for m in paper)),
+        "The bare aluminium beam has {:.2f} and {:.2f} Hz".format(*bare),
+        f"(it lowers the first frequency by {-100 * overhang:.1f} %)",
+        f"modal gain on mode 1 is {sci(gains['disturbance'][0])} against "
+        f"{sci(gains['disturbance'][1])} on mode 2 (the control patch at the root: "
+        f"{sci(gains['control'][0])} and {sci(gains['control'][1])})")
+    f = plant["frequencies_hz"]
+    assert_section_shows(heading, f"whose modes 3-6 ({f[2]:.0f}-{f[5]:.0f} Hz) lie above the "
+                         "50 Hz Nyquist frequency")
+    err = truncation_errors()
+    assert_section_shows(heading, f"({100 * min(err[2]):.0f}-{100 * max(err[2]):.0f} % with 2 "
+                         f"modes, {100 * min(err[20]):.1f}-{100 * max(err[20]):.1f} % with 20")
+
+    def attenuation(name, *overrides):
+        return sb.run(physical / f"{name}.yaml", overrides=list(overrides)).metrics[
+            "attenuation_db"]
+
+    with pytest.raises(SimulationError, match="the run diverged"):
+        attenuation("spillover_lqg", "controller.r=1e-5")
+    assert_section_shows(
+        heading, f"the loop attenuates the 6-mode beam by {attenuation('spillover_lqg'):.1f} dB "
+        f"({attenuation('spillover_lqg', 'plant.modes=2'):.1f} dB on a 2-mode beam; designed on "
+        f"all six: {attenuation('spillover_design_6_modes'):.1f} dB)",
+        "while the 6-mode design keeps "
+        f"{attenuation('spillover_design_6_modes', 'controller.r=1e-5'):.1f} dB")
