@@ -377,3 +377,56 @@ def test_the_paper_notes_physical_beam():
         f"all six: {attenuation('spillover_design_6_modes'):.1f} dB)",
         "while the 6-mode design keeps "
         f"{attenuation('spillover_design_6_modes', 'controller.r=1e-5'):.1f} dB")
+
+
+def test_the_paper_notes_robustness_runs():
+    """The HOSM + DSMC loop with a stuck sensor, and under converters and faults (the
+    oracles' front end), against the LQR under the same front end (~2 s)."""
+    import re
+
+    import smartbeam as sb
+    from smartbeam_cli.errors import SimulationError
+    from tests.test_oracles import ADC, CONTROLLERS, FAULTS
+
+    paper = ROOT / "scenarios" / "paper" / "hosm_fused.yaml"
+    stuck = ["sensors.0.faults=[{kind: stuck, start: 3.0, duration: 2.0}]"]
+    widest = "plant.state_bound=1e12"
+    with pytest.raises(SimulationError, match="the run diverged"):
+        sb.run(paper, overrides=stuck)
+    y = sb.run(paper, overrides=[*stuck, widest]).result.y
+    with pytest.raises(SimulationError, match="the run diverged") as diverged:
+        sb.run(paper, overrides=[*ADC, *FAULTS, widest])
+    when = re.search(r"\(t = (\S+) s\): observer \(state estimate\) exceeds the bound 1e\+12",
+                     str(diverged.value)).group(1)
+    x = sb.run(paper, overrides=[*ADC, *FAULTS, *CONTROLLERS["lqr"]]).result.x
+    assert_section_shows("Discrete sliding-mode controller (Eqs. 15-20, Section 4)",
+                         f"y reaching {sci(np.abs(y).max())} V by 10 s",
+                         f"its state estimate passes that bound at {when} s",
+                         f"keeps the state within {np.abs(x).max():.3f}")
+
+
+@pytest.mark.extended
+def test_the_paper_notes_uncertainty_study():
+    """The paper notes' uncertainty study: the 2-mode beam's uncertain scenarios with
+    their frequency spread set to 0 (1e-12), 1, 2, 5 and 10 %, 100 realisations a level
+    (sb.run_many, the sweep's seeds; ~25 s)."""
+    import smartbeam as sb
+
+    spreads = [1e-12, 0.01, 0.02, 0.05, 0.1]
+    medians, worse = {}, {}
+    for name in ("uncertain_beam", "uncertain_beam_hosm"):
+        runs = sb.run_many(ROOT / "scenarios" / "physical" / f"{name}.yaml", seeds=100,
+                           grid={"plant.uncertainty.frequency": spreads})
+        assert not runs["failed"].astype(bool).any()
+        by = runs.groupby("plant.uncertainty.frequency")["attenuation_db"]
+        medians[name] = by.median().to_numpy()
+        worse[name] = by.apply(lambda db: 100 * (db < 0).mean()).to_numpy()
+        assert np.all(np.diff(medians[name]) < 0)  # the wider the spread, the less it helps
+    lqg, hosm = medians["uncertain_beam"], medians["uncertain_beam_hosm"]
+    assert_section_shows(
+        "The physical beam (Section 2, Tables 1-2) against the printed model (Eq. 1)",
+        f"LQG {' / '.join(f'{m:.1f}' for m in lqg)} dB; HOSM + LQR "
+        f"{' / '.join(f'{m:.1f}' for m in hosm)} dB, with {worse['uncertain_beam_hosm'][3]:.0f} "
+        f"% and {worse['uncertain_beam_hosm'][4]:.0f} % of its realisations worse than the "
+        f"open loop at 5 and 10 % (LQG: {worse['uncertain_beam'][3]:.0f} % and "
+        f"{worse['uncertain_beam'][4]:.0f} %)")
