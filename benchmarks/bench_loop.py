@@ -32,7 +32,7 @@ import control as ct
 import numba
 import numpy as np
 
-from smartbeam_cli import _noise
+from smartbeam_cli import _noise, batch
 from smartbeam_cli.batch import _NO_RECORD, _NO_TABLES, LoopCase, simulate_batch, simulate_one
 from smartbeam_cli.engine import simulate
 from smartbeam_cli.experiment import build, case
@@ -199,10 +199,13 @@ def main() -> None:
     rows.append(("smartbeam compiled, one run, all signals recorded", 1, t_one))
     if _noise.tables() is None:
         sys.exit("smartbeam_cli._noise cannot reproduce this numpy's normal stream")
+    packed = batch._Packed([c])
+    draws = (packed.N + 1) * packed.m  # noise draws per run
     for B in (100, 1000, 10_000, 100_000):
         seeds = list(range(B))
         t_b, _ = best_of(lambda seeds=seeds: simulate_batch([c], seeds), 3 if B < 10**5 else 2)
-        rows.append((f"smartbeam batch of {B:,} runs (noise drawn in the loop)", B, t_b))
+        where = "in the loop" if B * draws >= batch.DRAW_IN_LOOP_FROM else "by numpy"
+        rows.append((f"smartbeam batch of {B:,} runs (noise drawn {where})", B, t_b))
     # The baselines' LQG (Kalman filter + LQR) and the paper's loop, alternating, same seeds.
     lqg = case(build(load_scenario(ROOT / "scenarios" / "baselines" / "lqg_fused.yaml")))
     seeds = list(range(10_000))
@@ -215,18 +218,28 @@ def main() -> None:
                  t_hosm))
     rows.append(("Kalman filter + LQR (LQG, scenarios/baselines) batch of 10,000 runs",
                  10_000, t_lqg))
-    # The same batch with numpy drawing the noise (the engine's fallback; same numbers).
-    B = 10_000
-    seeds = list(range(B))
-    in_loop = simulate_batch([c], seeds).metrics
-    tables, _noise.tables = _noise.tables, lambda: None
-    try:
-        if not np.array_equal(simulate_batch([c], seeds).metrics, in_loop, equal_nan=True):
-            sys.exit("noise drawn in the loop and by numpy give different metrics")
-        t_b, _ = best_of(lambda: simulate_batch([c], seeds), 2)
-    finally:
-        _noise.tables = tables
-    rows.append((f"smartbeam batch of {B:,} runs, noise drawn by numpy in threads", B, t_b))
+    # The same batches with the noise drawn the other way (batch.DRAW_IN_LOOP_FROM chooses;
+    # same numbers), alternating: where the threshold lies.
+    threshold = batch.DRAW_IN_LOOP_FROM
+    for B in (1000, 10_000):
+        seeds = list(range(B))
+        t = {}
+        try:
+            for _ in range(2):
+                for where, start in (("in the loop", 0), ("by numpy in threads", 10**18)):
+                    batch.DRAW_IN_LOOP_FROM = start
+                    got = simulate_batch([c], seeds).metrics
+                    if where == "in the loop":
+                        in_loop = got
+                    elif not np.array_equal(got, in_loop, equal_nan=True):
+                        sys.exit("noise drawn in the loop and by numpy give different metrics")
+                    t[where] = min(t.get(where, np.inf),
+                                   best_of(lambda seeds=seeds: simulate_batch([c], seeds), 2)[0])
+        finally:
+            batch.DRAW_IN_LOOP_FROM = threshold
+        for where, seconds in t.items():
+            rows.append((f"smartbeam batch of {B:,} runs, noise drawn {where} (forced)", B,
+                         seconds))
 
     # The compiled loop alone, on pre-drawn noise: what the kernel does per core.
     from smartbeam_cli import _kernel as K

@@ -41,6 +41,12 @@ from smartbeam_cli.metrics import BASE_METRICS, metric_names, rejected_metric
 #: sensors) and the time a call cannot be interrupted. Where the loop draws its own
 #: noise, 8192 ran no faster than 1024 (three process pairs, within 3 %).
 CHUNK = 1024
+#: Noise draws (runs x samples x sensors) from which the compiled loop draws its own
+#: noise (:mod:`smartbeam_cli._noise`); below, numpy draws it. The compiled draw must
+#: first compile its seeding and checking functions (~4 s on a fresh install, once) and
+#: check itself against numpy; numpy draws 10^7 normals in ~0.15 s, in threads beside the
+#: loop. The numbers are the same either way (tests/test_batch.py).
+DRAW_IN_LOOP_FROM = 10**7
 
 _FF = {"none": K.FF_NONE, "estimated": K.FF_ESTIMATED, "measured": K.FF_MEASURED}
 _BLOCKS = {K.FAIL_OBSERVER: "observer (state estimate)", K.FAIL_CONTROLLER:
@@ -464,7 +470,7 @@ def _simulate_shape(cases, seeds, index, jobs) -> BatchResult:
     rej = np.zeros((B, m))
     per_chunk = max(1, CHUNK // K.LANES)
     chunks = [blocks[i: i + per_chunk] for i in range(0, len(blocks), per_chunk)]
-    tables = _noise.tables()
+    tables = _noise.tables() if B * (N + 1) * m >= DRAW_IN_LOOP_FROM else None
     run_blocks = packed.kernel(B * packed.N).run_blocks
     if tables is not None:
         state = _generator_states(sorted_seeds)

@@ -271,16 +271,20 @@ def test_batch_runs_equal_single_runs_whatever_the_batch():
 def test_blocks_and_chunks_do_not_change_the_numbers(monkeypatch):
     # 150 runs of two loops, interleaved: several lane blocks per loop, a partial
     # last block, and (with small chunks) several kernel calls, double-buffered where
-    # numpy draws the noise.
+    # numpy draws the noise; and the loop drawing its own noise, as large batches do.
     cases = [case_for(), case_for("fusion={enabled: false, sensor: sensor_I}")]
     seeds = list(range(150))
     index = [b % 2 for b in seeds]
     assert len(seeds) // 2 > batch.K.LANES  # each loop fills one block and part of another
+    assert 150 * 1001 * 2 < batch.DRAW_IN_LOOP_FROM  # numpy draws this batch's noise
     whole = simulate_batch(cases, seeds, index).metrics
     monkeypatch.setattr(batch, "CHUNK", 40)
     np.testing.assert_array_equal(simulate_batch(cases, seeds, index, jobs=2).metrics, whole)
-    monkeypatch.setattr(batch._noise, "tables", lambda: None)  # numpy draws the noise
+    monkeypatch.setattr(batch, "DRAW_IN_LOOP_FROM", 0)  # the loop draws it
+    assert batch._noise.tables() is not None
     np.testing.assert_array_equal(simulate_batch(cases, seeds, index, jobs=2).metrics, whole)
+    monkeypatch.setattr(batch, "CHUNK", 1024)
+    np.testing.assert_array_equal(simulate_batch(cases, seeds, index).metrics, whole)
     for b in (0, 77, 149):
         np.testing.assert_array_equal(whole[b], simulate_batch([cases[index[b]]], [b]).metrics[0])
 
