@@ -42,11 +42,12 @@ from smartbeam_cli.metrics import BASE_METRICS, metric_names, rejected_metric
 #: noise, 8192 ran no faster than 1024 (three process pairs, within 3 %).
 CHUNK = 1024
 #: Noise draws (runs x samples x sensors) from which the compiled loop draws its own
-#: noise (:mod:`smartbeam_cli._noise`); below, numpy draws it. The compiled draw must
-#: first compile its seeding and checking functions (~4 s on a fresh install, once) and
-#: check itself against numpy; numpy draws 10^7 normals in ~0.15 s, in threads beside the
-#: loop. The numbers are the same either way (tests/test_batch.py).
-DRAW_IN_LOOP_FROM = 10**7
+#: noise (:mod:`smartbeam_cli._noise`); below, numpy draws it, in threads beside the
+#: loop. The compiled draw must first compile its seeding and checking functions (~4 s
+#: on a fresh install, once); numpy's draw costs the batch ~2-3x the loop's time (1000
+#: samples, 2 sensors: 1,000 runs ~40 ms more; benchmarks/bench_loop.py times both). The
+#: numbers are the same either way (tests/test_batch.py).
+DRAW_IN_LOOP_FROM = 2 * 10**6
 
 _FF = {"none": K.FF_NONE, "estimated": K.FF_ESTIMATED, "measured": K.FF_MEASURED}
 _BLOCKS = {K.FAIL_OBSERVER: "observer (state estimate)", K.FAIL_CONTROLLER:
