@@ -45,11 +45,21 @@ def test_metrics_page_quotes_the_reproductions_attenuation():
 
 
 def test_the_shipped_runs_verdict_is_the_one_quoted():
+    """The main scenario's run (its metrics, as `smartbeam run` prints them), and where
+    its seed lies among 1000 realisations (sb.run_many: the sweep's seeds)."""
     import smartbeam_cli as sb
 
-    db = sb.run(ROOT / "scenarios" / "fused_hosm.yaml").metrics["attenuation_db"]
+    metrics = sb.run(ROOT / "scenarios" / "fused_hosm.yaml").metrics
+    db = metrics["attenuation_db"]
     assert_shows("docs/metrics.md", f"reduces the output ISE by {db:.1f} dB",
                  f"HOSM/fused {db:+.1f} dB there")
+    assert_shows("README.md", f"What the {len(metrics)} printed metrics mean")
+    many = sb.run_many(ROOT / "scenarios" / "paper" / "hosm_fused.yaml", seeds=1000)
+    # The same realisations as the reproduction's attenuation table.
+    mean = _attenuation().loc[("HOSM", "fused"), "attenuation_db_mean"]
+    assert many["attenuation_db"].mean() == pytest.approx(mean, rel=1e-6)
+    top = 100 * (many["attenuation_db"] >= db).mean()
+    assert_shows("docs/metrics.md", f"in the top {top:.1f} % of the")
 
 
 def test_the_beams_modes_are_the_quoted_frequencies():
@@ -136,6 +146,8 @@ def test_the_single_precision_export_is_the_one_quoted():
     assert_shows("docs/export.md",
                  f"On the paper's loop: {db:.4f} dB against {db - diff:.4f} dB ({sci(diff)} dB) "
                  f"and at most {sci(single['max_abs_u_difference_V'])} V of command difference")
+    assert_shows("README.md", f"(--precision single: float, {sci(abs(diff), 1)} dB and "
+                 f"{sci(single['max_abs_u_difference_V'], 1)} V from double on the paper's loop)")
 
 
 def sig(x: float, digits: int) -> str:
@@ -430,3 +442,43 @@ def test_the_paper_notes_uncertainty_study():
         f"% and {worse['uncertain_beam_hosm'][4]:.0f} % of its realisations worse than the "
         f"open loop at 5 and 10 % (LQG: {worse['uncertain_beam'][3]:.0f} % and "
         f"{worse['uncertain_beam'][4]:.0f} %)")
+
+
+def _last_run_table(heading: str) -> pd.DataFrame:
+    """The first table under ``## heading`` in benchmarks/last_run.md."""
+    import io
+
+    text = (ROOT / "benchmarks" / "last_run.md").read_text(encoding="utf-8")
+    lines = text[text.index(f"## {heading}"):].splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    end = next((i for i in range(start, len(lines)) if not lines[i].startswith("|")),
+               len(lines))
+    body = [r for r in lines[start:end] if not set(r) <= set("|-: ")]
+    table = pd.read_csv(io.StringIO("\n".join(r.strip("|") for r in body)), sep="|",
+                        skipinitialspace=True, dtype=str).rename(columns=str.strip)
+    table = table.apply(lambda column: column.str.strip())
+    for name in table:
+        numbers = pd.to_numeric(table[name].str.replace(",", ""), errors="coerce")
+        if numbers.notna().all():
+            table[name] = numbers
+    return table
+
+
+def test_the_benchmark_figures_the_docs_quote_are_the_last_runs():
+    """Measured figures quoted in the docs are those of benchmarks/last_run.md, so that a
+    new benchmark run that changes them fails here until the pages say the same."""
+    tune = _last_run_table("tune")
+    one = tune[tune["processes"] == 1]
+    rate = one["trials/s"].astype(float)
+    share = one["Optuna's share"].str.rstrip(" %").astype(float)
+    assert_shows("docs/tune.md", f"in one process {rate.min():.1f}-{rate.max():.1f} trials/s, "
+                 f"of which {share.min():.0f}-{share.max():.0f} % is Optuna's own time")
+    jobs = tune[tune["candidates per batch"] == 8].set_index(["trials", "processes"])["trials/s"]
+    assert_shows("docs/tune.md", f"256 trials, {jobs[(256, 2)]:.1f} trials/s with `--jobs 2` "
+                 f"against {jobs[(256, 1)]:.1f} with one process; 64 trials, "
+                 f"{jobs[(64, 2)]:.1f} against {jobs[(64, 1)]:.1f}")
+    ns = _last_run_table("Exported C controller (bench_export.py)").set_index(
+        ["loop", "precision"])["ns per sb_step"]
+    hosm, lqg = ns[("HOSM + DSMC (the paper's)", "double")], ns[("LQG (Kalman + LQR)", "double")]
+    assert_shows("docs/export.md", f"HOSM + DSMC loop took about {hosm:.0f} ns, and of the LQG "
+                 f"(Kalman filter + LQR) about {lqg:.0f} ns")
