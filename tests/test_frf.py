@@ -12,6 +12,7 @@ from smartbeam_cli.cli import app
 from smartbeam_cli.experiment import build, case
 from smartbeam_cli.scenario import load_scenario
 from tests.conftest import SCENARIOS
+from tests.doc_claims import assert_shows, joined, sci
 
 MAIN = SCENARIOS / "fused_hosm.yaml"
 LINEAR = ["observer={kind: luenberger, poles: [0.3, 0.8, -0.3, -0.8]}",
@@ -42,16 +43,20 @@ def test_analytic_frf_equals_scipy_dfreqresp():
 def test_open_loop_stepped_sine_matches_the_analytic_frf():
     ol = frf.open_loop_case(quiet_case())
     got, want = frf.stepped_sine(ol, F30, 0.4), frf.analytic(ol, F30)
-    assert np.max(np.abs(got.magnitude_db - want.magnitude_db)) < 0.05
-    assert np.max(wrapped_deg(got.response, want.response)) < 0.5
+    db = np.max(np.abs(got.magnitude_db - want.magnitude_db))
+    deg = np.max(wrapped_deg(got.response, want.response))
+    assert db < 0.05 and deg < 0.5
+    assert_shows("docs/commands.md", f"(measured: {sci(db, 1)} dB, {sci(deg, 1)} deg)")
 
 
 def test_linear_closed_loop_stepped_sine_matches_the_analytic_frf():
     cl = quiet_case(*LINEAR)
     assert frf.linear_loop(cl.loop) is not None
     got, want = frf.stepped_sine(cl, F30, 0.4), frf.analytic(cl, F30)
-    assert np.max(np.abs(got.magnitude_db - want.magnitude_db)) < 0.1
+    db = np.max(np.abs(got.magnitude_db - want.magnitude_db))
+    assert db < 0.1
     assert np.max(wrapped_deg(got.response, want.response)) < 1.0
+    assert_shows("docs/commands.md", f"the linear closed loop within 0.1 dB ({sci(db, 1)} dB)")
     # The closed loop really differs from the open loop (the test is not vacuous).
     ol = frf.analytic(frf.open_loop_case(cl), F30)
     assert np.max(np.abs(want.magnitude_db - ol.magnitude_db)) > 3
@@ -76,14 +81,18 @@ def test_kalman_loops_stepped_sine_matches_the_analytic_frf(overrides):
     assert np.max(wrapped_deg(got.response, want.response)) < 1.0
 
 
-@pytest.mark.parametrize("method", ["chirp", "random"])
-def test_h1_matches_the_analytic_frf_where_coherent(method):
+def test_h1_matches_the_analytic_frf_where_coherent():
     ol = frf.open_loop_case(quiet_case())
-    got = frf.h1(ol, 1.0, 45.0, method, 0.4)
-    want = frf.analytic(ol, got.frequency)
-    good = got.coherence > 0.95
-    assert good.mean() > 0.9
-    assert np.max(np.abs(got.magnitude_db[good] - want.magnitude_db[good])) < 1.0
+    worst = []
+    for method in ("chirp", "random"):
+        got = frf.h1(ol, 1.0, 45.0, method, 0.4)
+        want = frf.analytic(ol, got.frequency)
+        good = got.coherence > 0.95
+        assert good.mean() > 0.9, method
+        worst.append(np.max(np.abs(got.magnitude_db[good] - want.magnitude_db[good])))
+        assert worst[-1] < 1.0, method
+    assert_shows("docs/commands.md", f"the coherence exceeds 0.95 ({joined(worst, '.2g', ' and ')} "
+                 "dB)")
 
 
 def test_nonlinear_loops_have_no_analytic_frf():
@@ -101,6 +110,9 @@ def test_open_loop_peaks_at_the_models_modes():
                     for ev in np.linalg.eigvals(paper_beam().A)})
     assert modes == pytest.approx([5.540, 30.389], abs=1e-3)
     assert peaks == pytest.approx(modes, abs=0.1)
+    default = [m["open_loop_peak_hz"] for m in frf.measure(quiet_case()).modes]  # as quoted
+    assert_shows("docs/commands.md", "model's damped natural frequencies "
+                 f"{joined(modes, '.3f', ' and ')} Hz (found at {joined(default, '.3f', ' and ')})")
     for m in study.modes:
         assert m["attenuation_db"] == pytest.approx(m["open_loop_peak_db"]
                                                     - m["closed_loop_db"])
@@ -128,6 +140,10 @@ def test_settling_follows_the_slowest_pole():
     rho = np.max(np.abs(np.linalg.eigvals(ol.loop.plant.Phi)))
     n = frf.settling_samples(ol.loop, 1e-5)
     assert rho ** n <= 1e-5 < rho ** (n - 1)
+    closed = frf.settling_samples(quiet_case().loop, 1e-5)
+    assert closed > n  # the DSMC's pole 0.998598 is slower than the beam's
+    assert_shows("docs/commands.md", f"{n:,} samples for the beam and {closed:,} for the paper's "
+                 "closed loops")
 
 
 def test_frf_command_writes_its_files(tmp_path):
