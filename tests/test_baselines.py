@@ -9,6 +9,7 @@ from smartbeam_cli.experiment import build, describe, run
 from smartbeam_cli.scenario import load_scenario
 
 from .conftest import SCENARIOS
+from .doc_claims import assert_shows, sci
 
 BASELINES = sorted((SCENARIOS / "baselines").glob("*.yaml"))
 PAPER_FUSED = SCENARIOS / "paper" / "hosm_fused.yaml"
@@ -49,3 +50,4 @@ def test_lqr_weight_follows_brysons_rule():
         spec = load_scenario(SCENARIOS / "baselines" / f"{name}.yaml").controller
         assert spec.q_output == 1.0 and spec.q_state == 0.0
         assert spec.r == pytest.approx(rule, rel=2e-3)
+    assert_shows("docs/scenario-format.md", f"(y_max / u_max)^2 = {sci(rule, 3)} from the open")

@@ -105,8 +105,9 @@ COMBOS = _combos()
 
 # The hardware blocks (actuation, converter, each fault kind, gating), each with the paper's
 # HOSM + DSMC and with a Kalman filter. A quantised HOSM + DSMC loop is chaotic (the
-# reference loop alone, its fusion weights changed by 1e-15, ends 50 % apart), so the
-# converter runs with the LQR, where reference and compiled agree to 1e-15.
+# reference loop alone, its fusion weights changed by 1e-15, ends percent apart:
+# docs/what-is-simulated.md), so the converter runs with the LQR, where reference and
+# compiled agree to 1e-15.
 FAULTS = {
     "bias": "{kind: bias, start: 3, duration: 7, value: 0.05}",
     "drift": "{kind: drift, start: 1, duration: 2, rate: 0.01}",

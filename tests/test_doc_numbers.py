@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tests.doc_claims import ROOT, assert_shows, sci
+from tests.doc_claims import ROOT, assert_shows, joined, sci
 
 PAPER = ROOT / "results" / "paper"
 
@@ -205,15 +205,21 @@ def test_the_paper_notes_derived_model_and_observers_are_what_design_prints(desi
         "Measurement fusion (Eqs. 13, 14)",
         "weights are {:.4f} and {:.4f}".format(*designs["stated"]["observer_input"]["weights"]),
         f"the fused variance {designs['stated']['observer_input']['variance']:.6f} V^2")
+    T = np.array(plant["T"])
+    assert np.abs(T - np.eye(4)).max() < 1e-6
+    assert_section_shows("Discrete model (Eq. 2), ZOH at tau = 0.01 s, observable canonical form",
+                         "the identity to within 1e-6")
     assert_section_shows("Conventional observer (Section 4)",
-                         *(f"| {k:.6f} |" for k in designs["conventional"]["observer"]["Ke"]))
+                         *(f"| {k:.6f} |" for k in designs["conventional"]["observer"]["Ke"]),
+                         f"Ke_2 = {plant['Phi_tau'][1][0]:.6f} - 0.73")
     assert_section_shows(
         "HOSM observer (Eqs. 5-8, Section 4)",
         f"(C E_tau = {sci(observer['C_E_tau'], 5)})",
         "invariant zeros " + ", ".join(f"{z:.5f}" for z in observer["invariant_zeros"]),
         *(f"| {g:.6f} |" for g in observer["Gl"]),
         "is [" + ", ".join(f"{g:.5f}".rstrip("0").rstrip(".") for g in observer["Gn"]) + "]",
-        ", ".join(sig(abs(e), 5) for e in plant["E_tau"][2:]))
+        "E_tau = [" + ", ".join(sig(e, 5) if e < 0 else ("**+**" if i == 2 else "")
+                                + sig(e, 5) for i, e in enumerate(plant["E_tau"])) + "]")
     assert_section_shows("Super-twisting (Eqs. 10-12) and the sufficient conditions (Eq. 11)",
                          f"Phi <= {observer['eq11_rate_bound_max']:.4f}")
     # The printed G_n's sign in element 3 would give G_l = (Phi - A22s I) E / (C E) with it.
@@ -227,7 +233,15 @@ def test_the_paper_notes_derived_model_and_observers_are_what_design_prints(desi
         "Disturbance estimate under noise (not in the paper)",
         f"C E_tau = {sci(observer['C_E_tau'])} the factor tau / |C E_tau| is "
         f"{tau / abs(observer['C_E_tau']):.1f}", f"the integral moves by up to tau W = {tau * w:g}",
-        f"dead zone tau^2 W = {sci(tau**2 * w, 1)} V", f"(std about {sci(std)} V fused)")
+        f"dead zone tau^2 W = {sci(tau**2 * w, 1)} V", f"(std about {sci(std)} V fused)",
+        f"dhat moves by up to {w * tau**2 / abs(observer['C_E_tau']):.0f} V a sample")
+    # Sensor I against the fused input: how much the fusion lowers the noise variance.
+    from smartbeam_cli.scenario import load_scenario
+
+    variances = [s.variance for s in load_scenario(ROOT / "scenarios" / "fused_hosm.yaml").sensors]
+    sensor_i = designs["main"]["observer_input"]["variance"] / variances[0]
+    assert_section_shows("Performance indices (Tables 3-5)",
+                         f"only {100 * (1 - sensor_i):.0f} % in noise variance")
 
 
 def test_the_paper_notes_design_arithmetic(designs):
@@ -272,10 +286,22 @@ def test_the_paper_notes_design_arithmetic(designs):
                              .read_text())["table3"]["hosm"]
     cells = [printed[k] for k in ("sensor_I", "sensor_II", "fused")]
     n = [p["observer_iae"] ** 2 / (p["observer_ise"] * 2 / np.pi) for p in cells]
+    per_sample = [p["observer_ise"] / 1000 for p in cells]
+    r = [0.01, 0.05, 1 / (1 / 0.01 + 1 / 0.05)]  # the stated variances and their fusion
+    std = np.sqrt(r)
+    peak = [yaml.safe_load((ROOT / "smartbeam_cli" / "data" / "paper_values.yaml").read_text())
+            [t][k]["max_abs_output"] for t in ("table4", "table5")
+            for k in ("sensor_I", "sensor_II", "fused")]
+    ratios = [s / p for s, p in zip(np.tile(std, 2), peak, strict=True)]
     assert_section_shows(
         "Performance indices (Tables 3-5)", "give N = {:.0f}, {:.0f} and {:.0f}".format(*n),
-        "implied by Table 3 is " + ", ".join(f"{p['observer_ise'] / 1000:.4f}" for p in cells[:2])
-        + f" and {cells[2]['observer_ise'] / 1000:.4f} V^2")
+        f"would imply N = {min(n) * tau:.0f}-{max(n) * tau:.0f} samples",
+        "implied by Table 3 is " + joined(per_sample[:2], ".4f", ", ")
+        + f" and {per_sample[2]:.4f} V^2",
+        f"plus {np.mean(np.subtract(per_sample, r)):.3f} V^2",
+        f"i.e. {std[0]:.1f} and {std[1]:.2f} V standard deviation",
+        f"are {min(ratios):.1f}-{max(ratios):.1f} times the printed maximum controlled outputs "
+        f"({min(peak):.3f}-{max(peak):.3f} V)")
 
 
 def test_the_paper_notes_noise_study_is_the_committed_reproductions():
@@ -359,6 +385,16 @@ def test_the_paper_notes_physical_beam():
              if p.position + p.length > BARE.length else p for p in fe.patches]
     overhang = fe.frequencies_hz(1)[0] / assemble(Beam(), tuple(flush)).frequencies_hz(1)[0] - 1
     gains = plant["actuator_gains"]
+    ratio = [m["smartbeam_hz"] / m["paper_hz"] for m in paper]
+    from smartbeam_cli.plant import paper_beam
+
+    eig = np.linalg.eigvals(paper_beam().A)
+    eig = sorted(eig[eig.imag > 0], key=abs)
+    assert_section_shows(
+        heading, f"The ratios are {joined(ratio, '.2f', ' and ')}, as if the beam were "
+        f"~{1 / np.mean(ratio) ** 2:.1f}x stiffer per unit mass",
+        "The printed model's A has " + joined([abs(e) / (2 * np.pi) for e in eig], ".2f", " and ")
+        + " Hz with damping " + joined([-e.real / abs(e) for e in eig], ".4f", " and "))
     assert_section_shows(
         heading,
         "{:.2f} and {:.2f} Hz against Table 1's 5.5 and 30.4 Hz".format(
@@ -482,3 +518,57 @@ def test_the_benchmark_figures_the_docs_quote_are_the_last_runs():
     hosm, lqg = ns[("HOSM + DSMC (the paper's)", "double")], ns[("LQG (Kalman + LQR)", "double")]
     assert_shows("docs/export.md", f"HOSM + DSMC loop took about {hosm:.0f} ns, and of the LQG "
                  f"(Kalman filter + LQR) about {lqg:.0f} ns")
+
+
+def test_the_testing_pages_diverging_front_end():
+    """docs/testing.md: the conventional observer + DSMC under the oracles' converters
+    diverges on the main scenario, past the default bound and past the largest."""
+    import re
+
+    import smartbeam as sb
+    from smartbeam_cli.errors import SimulationError
+    from tests.test_oracles import ADC, OBSERVERS
+
+    # A diverging loop amplifies rounding: when it passes a bound depends on the CPU
+    # (3.22 and 3.67 s here, 3.42 and 3.87 s with OpenBLAS's Sandybridge kernels).
+    for bound in ([], ["plant.state_bound=1e12"]):
+        with pytest.raises(SimulationError, match="the run diverged") as diverged:
+            sb.run(ROOT / "scenarios" / "fused_hosm.yaml",
+                   overrides=[*OBSERVERS["luenberger"], *ADC, *bound])
+        assert float(re.search(r"\(t = (\S+) s\)", str(diverged.value)).group(1)) < 4.0
+    assert_shows("docs/testing.md", "passes the default bound and the largest a scenario may "
+                 "set, 1e12, within 4 s")
+
+
+def test_the_lqr_feed_forward_against_a_constant_drive():
+    """docs/what-is-simulated.md: the LQR's one-step feed-forward against a persistent
+    (constant) drive, on the LQG baseline, without and with it."""
+    import smartbeam as sb
+
+    db = [sb.run(ROOT / "scenarios" / "baselines" / "lqg_fused.yaml",
+                 overrides=["excitation=[{kind: constant, amplitude: 0.4, duration: 10}]",
+                            f"controller.feedforward={ff}"]).metrics["attenuation_db"]
+          for ff in ("none", "measured")]
+    assert db[1] < db[0]  # the feed-forward makes it worse
+    assert_shows("docs/what-is-simulated.md", f"a constant 0.4 V drive gave {db[0]:.1f} dB "
+                 f"without it and {db[1]:.1f} dB with the measured drive")
+
+
+def test_a_quantised_sliding_mode_loop_amplifies_rounding():
+    """docs/what-is-simulated.md: the HOSM + DSMC loop with 12-bit converters, run twice by
+    the reference loop with the fusion weights changed by 1e-15 the second time."""
+    import smartbeam as sb
+    from smartbeam_cli.experiment import run
+
+    exp = sb.load(ROOT / "scenarios" / "paper" / "hosm_fused.yaml",
+                  ["sensors.0.adc={bits: 12, range: 0.05}",
+                   "sensors.1.adc={bits: 12, range: 0.05}"])
+    first, m1 = run(exp, 1, engine="reference")
+    exp.loop.observer_input.weights = exp.loop.observer_input.weights * (1 + np.array(
+        [1e-15, -1e-15]))
+    second, m2 = run(exp, 1, engine="reference")
+    state = np.linalg.norm(second.x[-1] - first.x[-1]) / np.linalg.norm(first.x[-1])
+    # 1e-15 grew by thirteen orders of magnitude or more; how far depends on the CPU's
+    # rounding (6 % here, 18 % with OPENBLAS_CORETYPE=Sandybridge).
+    assert state > 0.01
+    assert_shows("docs/what-is-simulated.md", "ends with states more than 1 % apart")

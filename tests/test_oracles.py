@@ -620,7 +620,7 @@ FRONT_END = {
     "gated": [*FAULTS, "fusion.gating={threshold: 100}"],
 }
 # The conventional observer with the LQR: with DSMC its loop diverges under the converters
-# (u reaches 1e22 V in 3 s), which no oracle can follow.
+# (docs/testing.md: its state passes any bound within 4 s), which no oracle can follow.
 FRONT_END_LOOPS = {"hosm": "dsmc", "luenberger": "lqr", "kalman": "lqr",
                    "kalman_walk": "lqr", "kalman_vector": "lqr", "kalman_vector_walk": "lqr"}
 #: The observers of these loops: the registry's, and a vector filter with a disturbance
