@@ -381,3 +381,39 @@ def test_every_shipped_scenario_exports_and_runs_the_reference_loop():
         assert_same_run(case)
         ran += 1
     assert ran >= 20
+
+
+def test_a_loop_replayed_from_its_timeseries_csv_drifts_as_the_page_says(tmp_path):
+    """docs/export.md: timeseries.csv holds 10 significant digits, so the paper's HOSM +
+    DSMC (whose controller alone is unstable) replayed from it through the exported C step
+    drifts from the recorded command, though the step itself is exact (above)."""
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    import smartbeam as sb
+    from smartbeam_cli.cli import app
+    from smartbeam_cli.experiment import case
+
+    from .conftest import SCENARIOS
+    from .doc_claims import assert_shows, sci
+
+    paper = SCENARIOS / "paper" / "hosm_fused.yaml"
+    done = CliRunner().invoke(app, ["run", str(paper), "--out", str(tmp_path)])
+    assert done.exit_code == 0, done.output
+    table = pd.read_csv(tmp_path / "hosm_fused" / "timeseries.csv")
+    c = case(sb.load(paper))
+    controller = export.compiled(c.loop, c.x_hat0)
+    z = table[["z_sensor_I", "z_sensor_II"]].to_numpy()
+    u = [controller.step(z[k], table["d"][k]) for k in range(200)]
+    drift = np.abs(np.subtract(u, table["u"][:200])).max()
+    assert 1e-9 < drift < 1e-4  # far beyond the 1e-10 of the printed digits
+    assert_shows("docs/export.md", f"(the paper's HOSM + DSMC: {sci(drift)} V after 200 samples)")
+
+
+def test_the_reference_loops_tolerances_are_the_ones_documented():
+    from .doc_claims import assert_shows
+
+    (key, rtol), = REFERENCE_RTOL.items()
+    assert key == ("limits", "kalman_vector_walk")
+    assert_shows("docs/export.md", "the reference loop's to 1e-12 of its size (one case, the "
+                 f"rate-limited vector Kalman filter, to {rtol:.0e}:")
