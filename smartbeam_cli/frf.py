@@ -177,11 +177,10 @@ def slowest_pole(loop: Loop) -> float:
     (state feedback) and the observer's error eigenvalues, or the whole linear
     loop's where :func:`linear_loop` has it.
     """
-    abc = linear_loop(loop)
+    abc = linear_loop(loop)  # the open loop's among them
     if abc is not None:
         return float(np.max(np.abs(np.linalg.eigvals(abc[0]))))
-    mags = [np.abs(np.linalg.eigvals(loop.plant.Phi)).max()] if isinstance(
-        loop.controller, OpenLoop) else []
+    mags = []
     for report in (loop.controller.design_report(), loop.observer.design_report()):
         for key in ("closed_loop_eigenvalues", "error_eigenvalues"):
             for v in report.get(key, []):

@@ -69,16 +69,20 @@ def test_linear_closed_loop_stepped_sine_matches_the_analytic_frf():
      "controller={kind: lqr, r: 1e-3, feedforward: estimated}"],
     ["observer={kind: kalman, disturbance: random_walk, disturbance_variance: 1e-4}",
      "controller.eps_tau=0", "controller.feedforward=measured"],
-], ids=["lqg", "sinusoid_model_estimated_ff", "walk_dsmc_measured_ff"])
+    ["observer={kind: kalman, disturbance: random_walk, disturbance_variance: 1e-4}",
+     "controller={kind: lqr, r: 1e-3, feedforward: estimated}"],
+], ids=["lqg", "sinusoid_model_estimated_ff", "walk_dsmc_measured_ff", "walk_estimated_ff"])
 def test_kalman_loops_stepped_sine_matches_the_analytic_frf(overrides):
     # The analytic FRF of every linear observer x linear controller, feed-forward included,
-    # against the compiled loop's first harmonic.
+    # against the compiled loop's first harmonic. Each run settles to 1e-5 of its start
+    # (frf.SETTLE_TOLERANCE), so the two agree to ~1e-4 dB (measured: 1e-9 to 1e-7 dB); a
+    # feed-forward term with the wrong sign in the analytic loop moved it by 8e-4-0.03 dB.
     cl = quiet_case(*overrides)
     assert frf.linear_loop(cl.loop) is not None
     f = F30[::3]
     got, want = frf.stepped_sine(cl, f, 0.4), frf.analytic(cl, f)
-    assert np.max(np.abs(got.magnitude_db - want.magnitude_db)) < 0.1
-    assert np.max(wrapped_deg(got.response, want.response)) < 1.0
+    assert np.max(np.abs(got.magnitude_db - want.magnitude_db)) < 1e-4
+    assert np.max(wrapped_deg(got.response, want.response)) < 1e-3
 
 
 def test_h1_matches_the_analytic_frf_where_coherent():

@@ -185,3 +185,161 @@ def test_a_drive_of_zero_measures_at_one_volt():
     assert frf.measure(c, points=3).amplitude == 1.0
     assert frf.measure(frf.without_noise(case(build(load_scenario(MAIN, LINEAR)))),
                        points=3).amplitude == 0.4
+
+
+# --- the second mutation pass (issue 29): what it showed no test noticed ---------------
+
+def test_a_noisy_measurement_is_its_seeds():
+    """With the sensor noise, each closed-loop run draws the noise of ``seed``: the same
+    seed gives the same numbers bit for bit, another seed others (the open loop's y is
+    the plant's own and does not depend on it)."""
+    c = case(build(load_scenario(MAIN, LINEAR)))
+    one, again, other = (frf.measure(c, points=5, noise=True, seed=s) for s in (3, 3, 4))
+    np.testing.assert_array_equal(one.closed_loop.response, again.closed_loop.response)
+    assert one.modes == again.modes and one.largest_amplification == again.largest_amplification
+    assert not np.allclose(one.closed_loop.response, other.closed_loop.response, rtol=1e-9)
+    f = [5.0, 30.0]
+    np.testing.assert_array_equal(frf.stepped_sine(c, f, 0.4, seed=3).response,
+                                  frf.stepped_sine(c, f, 0.4, seed=3).response)
+    quiet = frf.without_noise(c)
+    short = {"duration": 20.0, "nperseg": 512}
+    np.testing.assert_array_equal(frf.h1(c, 1.0, 45.0, "random", 0.4, seed=3, **short).response,
+                                  frf.h1(c, 1.0, 45.0, "random", 0.4, seed=3, **short).response)
+    assert not np.allclose(frf.h1(c, 1.0, 45.0, "random", 0.4, seed=4, **short).response,
+                           frf.h1(quiet, 1.0, 45.0, "random", 0.4, seed=4, **short).response)
+
+
+def test_the_random_drive_has_the_sines_rms_and_the_case_keeps_its_bound(monkeypatch):
+    """H1's band-limited drive has RMS A / sqrt 2 (a sine's of amplitude A), and its run
+    keeps the scenario's state bound."""
+    from smartbeam_cli import batch
+
+    seen = []
+    real = batch.simulate_one
+
+    def spy(run, seed, with_baseline=True):
+        seen.append(run)
+        return real(run, seed, with_baseline=with_baseline)
+
+    monkeypatch.setattr(batch, "simulate_one", spy)
+    c = frf.without_noise(case(build(load_scenario(MAIN, [*LINEAR, "plant.state_bound=0.5"]))))
+    frf.h1(c, 1.0, 45.0, "random", 0.4, duration=20.0, nperseg=512)
+    (run,) = seen
+    drive = run.disturbance[-round(20.0 / 0.01):]  # after the settling samples' zeros
+    assert np.sqrt(np.mean(np.square(drive))) == pytest.approx(0.4 / np.sqrt(2), rel=1e-9)
+    assert run.state_bound == 0.5
+
+
+def test_a_stepped_sine_of_a_diverging_loop_fails_at_its_bound():
+    """A loop without a steady state is refused before any run; a run that passes the
+    scenario's state bound fails; a frequency at or past Nyquist names the key ``frf``."""
+    from smartbeam_cli.errors import DesignError, SimulationError
+
+    unstable = frf.without_noise(case(build(load_scenario(
+        SCENARIOS / "physical" / "spillover_lqg.yaml", ["controller.r=1e-5"]))))
+    assert np.max(np.abs(np.linalg.eigvals(frf.linear_loop(unstable.loop)[0]))) > 1
+    with pytest.raises(DesignError):
+        frf.stepped_sine(unstable, [24.6], 0.4)
+    bounded = frf.without_noise(case(build(load_scenario(MAIN, [*LINEAR,
+                                                                "plant.state_bound=1e-4"]))))
+    with pytest.raises(SimulationError, match="exceeds the bound 0.0001"):
+        frf.stepped_sine(bounded, [5.5], 0.4)
+    with pytest.raises(DesignError) as err:
+        frf.stepped_sine(bounded, [60.0], 0.4)
+    assert err.value.key == "frf"
+
+
+def test_the_measurement_window_is_whole_periods_and_long_enough():
+    for f in (0.7, 1.0, 5.5, 13.0, 30.4, 44.0):
+        n = frf._window(f, 0.01)
+        periods = n * f * 0.01
+        assert periods >= frf.MIN_PERIODS - 0.5 and n * 0.01 >= frf.MIN_WINDOW_S - 0.01 / f
+        assert periods == pytest.approx(round(periods), abs=0.5)  # the nearest sample
+    assert frf._window(44.0, 0.01) == round(frf.MIN_WINDOW_S * 44 / 44 / 0.01)
+
+
+def test_peaks_are_those_of_the_prominence_given():
+    """find_peaks with a prominence of 3 dB by default: a 3.5 dB bump is a peak, a 2.5 dB
+    one is not (computed here on a synthetic response)."""
+    f = np.linspace(1, 40, 400)
+    level = np.zeros_like(f)
+    for centre, height in ((10.0, 3.5), (25.0, 2.5)):
+        level += height * np.exp(-0.5 * ((f - centre) / 0.5) ** 2)
+    response = frf.FRF(f, 10 ** (level / 20))
+    assert [round(f[i]) for i in frf.peaks(response)] == [10]
+    assert [round(f[i]) for i in frf.peaks(response, prominence_db=2.0)] == [10, 25]
+
+
+def test_merged_curves_keep_their_coherence_in_frequency_order():
+    a = frf.FRF(np.array([1.0, 3.0]), np.array([1.0, 3.0]), np.array([0.1, 0.3]))
+    b = frf.FRF(np.array([2.0]), np.array([2.0]), np.array([0.2]))
+    m = a.merged(b)
+    np.testing.assert_array_equal(m.frequency, [1, 2, 3])
+    np.testing.assert_array_equal(m.response, [1, 2, 3])
+    np.testing.assert_array_equal(m.coherence, [0.1, 0.2, 0.3])
+    assert a.merged(frf.FRF(np.array([2.0]), np.array([2.0]))).coherence is None
+    assert frf.FRF(np.array([2.0]), np.array([2.0])).merged(a).coherence is None
+
+
+def test_the_study_says_its_method_and_has_its_linear_loops_analytic_response():
+    c = frf.without_noise(case(build(load_scenario(MAIN, LINEAR))))
+    study = frf.measure(c, method="random", fmin=2.0, fmax=40.0)
+    assert study.method == "random"
+    want = closed_loop_response(c.loop, study.closed_loop.frequency)
+    np.testing.assert_allclose(study.analytic_closed_loop.response, want, rtol=1e-6)
+    # A chirp or random drive's largest amplification is read off its own grid.
+    assert study.largest_amplification["found"] == frf.ON_THE_GRID
+    t = frf.table(study)
+    np.testing.assert_array_equal(t["closed_loop_coherence"], study.closed_loop.coherence)
+    np.testing.assert_allclose(t["analytic_closed_loop_phase_deg"],
+                               np.degrees(np.unwrap(np.angle(want))), atol=1e-6)
+
+
+def test_a_linear_loops_settling_is_that_of_the_whole_loop_and_an_unstable_one_has_none():
+    """settling_samples against the eigenvalues of the loop's own state-space model
+    (frf.linear_loop): with a design model unlike the plant (2 of its 6 modes) the
+    design's eigenvalues differ from the loop's."""
+    import math
+
+    from smartbeam_cli.errors import DesignError
+
+    c = case(build(load_scenario(SCENARIOS / "physical" / "spillover_lqg.yaml")))
+    rho = np.max(np.abs(np.linalg.eigvals(frf.linear_loop(c.loop)[0])))
+    assert frf.slowest_pole(c.loop) == pytest.approx(rho, rel=1e-12)
+    assert frf.settling_samples(c.loop, 1e-5) == math.ceil(math.log(1e-5) / math.log(rho))
+    unstable = case(build(load_scenario(SCENARIOS / "physical" / "spillover_lqg.yaml",
+                                        ["controller.r=1e-5"])))
+    assert 1 < frf.slowest_pole(unstable.loop) < 2
+    with pytest.raises(DesignError):
+        frf.settling_samples(unstable.loop)
+
+
+def test_a_stepped_sine_too_long_for_its_lowest_frequency_is_refused():
+    from smartbeam_cli.errors import DesignError
+
+    c = frf.without_noise(case(build(load_scenario(MAIN, LINEAR))))
+    with pytest.raises(DesignError, match="needs runs of .* samples") as err:
+        frf.measure(c, fmin=1e-4, fmax=10.0, points=3)
+    assert err.value.key == "--fmin"
+
+
+def test_the_largest_amplification_at_either_end_of_the_grid():
+    """Where the closed/open-loop gain is largest at fmin (1-20 Hz: the closed loop's slow
+    drift) or at fmax (20-27 Hz, below the amplification peak near 28 Hz), the search
+    between the end's two grid points finds it there: its value is the two loops'
+    stepped sines' at the frequency found, and no grid point has more."""
+    c = frf.without_noise(case(build(load_scenario(MAIN))))
+    opened = frf.open_loop_case(c)
+    for fmin, fmax, end in ((1.0, 20.0, 0), (20.0, 27.0, -1)):
+        grid = np.geomspace(fmin, fmax, 8)
+        study = frf.measure(c, fmin=fmin, fmax=fmax, points=8)
+        worst = study.largest_amplification
+        inner = grid[1] if end == 0 else grid[-2]
+        assert min(inner, grid[end]) <= worst["frequency_hz"] <= max(inner, grid[end])
+        f = [worst["frequency_hz"]]
+        gain = (db(frf.stepped_sine(c, f, study.amplitude).response)
+                - db(frf.stepped_sine(opened, f, study.amplitude).response))
+        assert worst["db"] == pytest.approx(gain[0], abs=1e-9)
+        on_grid = (db(frf.stepped_sine(c, grid, study.amplitude).response)
+                   - db(frf.stepped_sine(opened, grid, study.amplitude).response))
+        assert int(np.argmax(on_grid)) == (end % 8) and worst["db"] >= on_grid.max() - 1e-9
