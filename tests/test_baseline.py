@@ -316,3 +316,28 @@ def test_an_unstable_open_loops_divergence_bound_is_what_a_marginal_one_could_re
     assert DIVERGENCE_FACTOR == 1e6
     assert divergence_bound(c) == pytest.approx(expected, rel=1e-9)
     assert not open_loop_stable(np.diag([1.0, 0.5])) and open_loop_stable(np.diag([0.999, 0.5]))
+
+
+def test_a_failed_run_has_no_open_loop_indices_and_an_unstable_baseline_none_at_all():
+    """attenuation() of runs one of which failed (NaN metrics): that run's open-loop
+    columns are NaN floats, the others the baseline's; from_output of an unstable open
+    loop: NaN indices, one NaN per segment, not stable (values written here)."""
+    from smartbeam_cli.baseline import from_output
+
+    y = np.array([0.1, -0.2, 0.3, -0.4])
+    base = from_output(y, [2, 4])
+    assert (base.output_ise, base.max_abs_output) == (pytest.approx(0.3), 0.4)
+    np.testing.assert_allclose(base.segment_ise, [0.05, 0.25])
+    out = attenuation([0.03, np.nan], [0.5, np.nan], [0.2, np.nan], [[0.005, 0.025],
+                                                                     [np.nan, np.nan]], base,
+                      open_loop=False)
+    for key, value in (("open_loop_output_ise", 0.3), ("open_loop_output_iae", 1.0),
+                       ("open_loop_max_abs_output", 0.4)):
+        assert out[key].dtype == float and out[key][0] == pytest.approx(value)
+        assert np.isnan(out[key][1])
+    assert out["attenuation_db"][0] == pytest.approx(10.0)  # 0.3 / 0.03
+    assert out["segment_1_attenuation_db"][0] == pytest.approx(10.0)
+    unstable = from_output([1.0, np.inf, 2.0], [1, 3], stable=False)
+    assert unstable.stable is False and np.isnan(unstable.output_ise)
+    assert unstable.segment_ise.shape == (2,) and np.isnan(unstable.segment_ise).all()
+    np.testing.assert_array_equal(unstable.y, [1.0, np.nan, 2.0])
