@@ -198,6 +198,10 @@ def test_a_noisy_measurement_is_its_seeds():
     np.testing.assert_array_equal(one.closed_loop.response, again.closed_loop.response)
     assert one.modes == again.modes and one.largest_amplification == again.largest_amplification
     assert not np.allclose(one.closed_loop.response, other.closed_loop.response, rtol=1e-9)
+    grid = np.geomspace(1.0, 45.0, 5)  # measure's own grid: each point is seed 3's run
+    on_grid = np.isin(one.closed_loop.frequency, grid)
+    np.testing.assert_array_equal(one.closed_loop.response[on_grid],
+                                  frf.stepped_sine(c, grid, one.amplitude, seed=3).response)
     f = [5.0, 30.0]
     np.testing.assert_array_equal(frf.stepped_sine(c, f, 0.4, seed=3).response,
                                   frf.stepped_sine(c, f, 0.4, seed=3).response)
