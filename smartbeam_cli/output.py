@@ -90,9 +90,9 @@ def columns_csv(columns: dict[str, np.ndarray], float_format: str = "%.10g") -> 
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerow(columns)
     if np.isnan(data).any():
-        # Formatted in Python, not by np.char.mod: an interrupt that lands inside numpy's
-        # string loop was lost there (the command ran on to its end; 2 of 100 Ctrl-Cs of
-        # compare, under load), and this is no slower.
+        # Formatted in Python, not by np.char.mod: an interrupt that landed inside numpy's
+        # string loop was lost there (the command ran on to its end: 8 of 260 Ctrl-Cs of
+        # compare under load), and this is no slower.
         buf.writelines(",".join("" if v != v else float_format % v for v in values) + "\n"
                        for values in data.tolist())
     else:  # the common case, 2.5x faster: one %-format per row
