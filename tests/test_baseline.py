@@ -341,3 +341,38 @@ def test_a_failed_run_has_no_open_loop_indices_and_an_unstable_baseline_none_at_
     assert unstable.stable is False and np.isnan(unstable.output_ise)
     assert unstable.segment_ise.shape == (2,) and np.isnan(unstable.segment_ise).all()
     np.testing.assert_array_equal(unstable.y, [1.0, np.nan, 2.0])
+
+
+def test_the_divergence_bound_covers_a_design_model_unlike_the_plant():
+    """With a design model (the paper's printed model on the finite-element beam: other
+    coordinates, other modes), the bound is 1e6 times the larger open-loop peak state of
+    the two, each computed here by the plain recurrence x(k+1) = Phi x + E_d d(k); the
+    drive is large enough that neither floor (1) nor plant hides the model's term. The
+    stepped sine's bound likewise takes the larger steady sine of the two."""
+    from smartbeam_cli.baseline import DIVERGENCE_FACTOR, divergence_bound, sine_divergence_bound
+
+    loud = ["excitation=[{kind: sine, frequency: 5.5, amplitude: 1000.0, duration: 2.0}]"]
+    c = case(build(load_scenario(SCENARIOS / "physical" / "paper_model_on_beam.yaml", loud)))
+    loop = c.loop
+    assert loop.model is not loop.plant
+
+    def peak(p):
+        x, top = np.zeros(p.n), 0.0
+        for dk in c.disturbance:
+            top = max(top, np.max(np.abs(x)))
+            x = p.Phi @ x + p.E_d[:, 0] * dk
+        return top
+
+    plant, model = peak(loop.plant), peak(loop.model)
+    assert model > max(plant, 1.0)  # the design model's term decides
+    assert divergence_bound(c) == pytest.approx(DIVERGENCE_FACTOR * model, rel=1e-9)
+
+    def steady(p, f, a):
+        z = np.exp(2j * np.pi * f * p.tau)
+        return a * np.max(np.abs(np.linalg.solve(z * np.eye(p.n) - p.Phi, p.E_d[:, 0])))
+
+    f = 5.5
+    want = max(1.0, steady(loop.plant, f, 1000.0), steady(loop.model, f, 1000.0))
+    assert steady(loop.model, f, 1000.0) > steady(loop.plant, f, 1000.0)
+    assert sine_divergence_bound(loop, 1000.0, f, 500) == pytest.approx(
+        DIVERGENCE_FACTOR * want, rel=1e-9)
