@@ -1802,8 +1802,24 @@ def _main(ctx: typer.Context,
     warnings.simplefilter("ignore", RuntimeWarning)
 
 
+def _only_the_command_asked_for() -> list:
+    """The registered commands, narrowed to the one ``sys.argv`` names, if it names one.
+
+    Typer builds every command's Click parameters from its signature at each start (~20
+    ms for the fifteen); a run needs only its own. ``smartbeam --help``, no command or an
+    unknown one keep them all (the list, suggestions and errors are the same).
+    """
+    every = list(app.registered_commands)
+    name = sys.argv[1] if len(sys.argv) > 1 else None
+    chosen = [c for c in every if (c.name or c.callback.__name__.replace("_", "-")) == name]
+    if len(chosen) == 1:
+        app.registered_commands[:] = chosen
+    return every
+
+
 def main() -> None:
     """Console-script entry point."""
+    every = _only_the_command_asked_for()
     try:
         app()
     except OSError as exc:
@@ -1821,3 +1837,5 @@ def main() -> None:
         except OSError:
             pass
         sys.exit(1)
+    finally:
+        app.registered_commands[:] = every

@@ -98,3 +98,38 @@ def test_metrics_csv_is_the_text_pandas_writes():
     assert metrics_csv(metrics) == metrics_frame(metrics).to_csv(index=False)
     # Where pandas would make a count a float to share a column with floats, it stays a count.
     assert "n_samples,1000,1," in metrics_csv({**metrics, "n_samples": 1000})
+
+
+def test_a_command_is_built_alone_and_the_app_keeps_every_command(monkeypatch, capsys):
+    """The console entry builds only the Click command that argv names (Typer introspects
+    every command's signature at each start otherwise); help, no command and an unknown
+    one keep them all, and main() gives the app its commands back."""
+    from smartbeam_cli import cli
+
+    every = [c.callback for c in cli.app.registered_commands]
+    for argv, built in ((["smartbeam", "validate", "x.yaml"], ["validate"]),
+                        (["smartbeam", "--help"], None), (["smartbeam"], None),
+                        (["smartbeam", "rnu"], None)):
+        monkeypatch.setattr(sys, "argv", argv)
+        seen = []
+        monkeypatch.setattr(cli, "app", _Spy(cli.app, seen))
+        with pytest.raises(SystemExit):
+            cli.main()
+        names = [c.callback.__name__ for c in seen[0]]
+        assert names == (built or [cb.__name__ for cb in every]), argv
+        assert [c.callback for c in cli.app.registered_commands] == every
+    capsys.readouterr()
+
+
+class _Spy:
+    """The Typer app, noting which commands it had when called."""
+
+    def __init__(self, app, seen):
+        self._app, self._seen = app, seen
+
+    def __getattr__(self, name):
+        return getattr(self._app, name)
+
+    def __call__(self, *args, **kwargs):
+        self._seen.append(list(self._app.registered_commands))
+        return self._app(*args, **kwargs)
