@@ -1806,12 +1806,13 @@ def _only_the_command_asked_for() -> list:
     """The registered commands, narrowed to the one ``sys.argv`` names, if it names one.
 
     Typer builds every command's Click parameters from its signature at each start (~20
-    ms for the fifteen); a run needs only its own. ``smartbeam --help``, no command or an
+    ms for the fourteen); a run needs only its own. ``smartbeam --help``, no command or an
     unknown one keep them all (the list, suggestions and errors are the same).
     """
     every = list(app.registered_commands)
     name = sys.argv[1] if len(sys.argv) > 1 else None
-    chosen = [c for c in every if (c.name or c.callback.__name__.replace("_", "-")) == name]
+    chosen = [c for c in every
+              if (c.name or typer.main.get_command_name(c.callback.__name__)) == name]
     if len(chosen) == 1:
         app.registered_commands[:] = chosen
     return every

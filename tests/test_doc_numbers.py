@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tests.doc_claims import ROOT, assert_shows, joined, sci
+from tests.doc_claims import ROOT, assert_shows, joined, page, sci
 
 PAPER = ROOT / "results" / "paper"
 
@@ -159,8 +159,6 @@ def sig(x: float, digits: int) -> str:
 
 def section(name: str, heading: str) -> str:
     """The text of one ``## heading`` section of a page, whitespace collapsed."""
-    from tests.doc_claims import page
-
     text = page(name)
     start = text.index(f"## {heading}")
     end = text.find(" ## ", start + 3)
@@ -282,15 +280,14 @@ def test_the_paper_notes_design_arithmetic(designs):
         f"c E_tau = {sci(c_e, 3)}", f"= {c['feedforward_gain']:.7f} V/V")
     assert c["feedforward_gain"] == pytest.approx(-c_e / c["c_Gamma_tau"], rel=1e-12)
     # Table 3 read as sums over N samples of a Gaussian error: IAE^2 / (ISE 2 / pi) = N.
-    printed = yaml.safe_load((ROOT / "smartbeam_cli" / "data" / "paper_values.yaml")
-                             .read_text())["table3"]["hosm"]
+    values = yaml.safe_load((ROOT / "smartbeam_cli" / "data" / "paper_values.yaml").read_text())
+    printed = values["table3"]["hosm"]
     cells = [printed[k] for k in ("sensor_I", "sensor_II", "fused")]
     n = [p["observer_iae"] ** 2 / (p["observer_ise"] * 2 / np.pi) for p in cells]
     per_sample = [p["observer_ise"] / 1000 for p in cells]
     r = [0.01, 0.05, 1 / (1 / 0.01 + 1 / 0.05)]  # the stated variances and their fusion
     std = np.sqrt(r)
-    peak = [yaml.safe_load((ROOT / "smartbeam_cli" / "data" / "paper_values.yaml").read_text())
-            [t][k]["max_abs_output"] for t in ("table4", "table5")
+    peak = [values[t][k]["max_abs_output"] for t in ("table4", "table5")
             for k in ("sensor_I", "sensor_II", "fused")]
     ratios = [s / p for s, p in zip(np.tile(std, 2), peak, strict=True)]
     assert_section_shows(

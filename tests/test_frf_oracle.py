@@ -259,7 +259,8 @@ def test_the_measurement_window_is_whole_periods_and_long_enough():
         periods = n * f * 0.01
         assert periods >= frf.MIN_PERIODS - 0.5 and n * 0.01 >= frf.MIN_WINDOW_S - 0.01 / f
         assert periods == pytest.approx(round(periods), abs=0.5)  # the nearest sample
-    assert frf._window(44.0, 0.01) == round(frf.MIN_WINDOW_S * 44 / 44 / 0.01)
+    # At 44 Hz the 2-s minimum decides: ceil(2 s x 44 Hz) = 88 periods of 1 / 44 s.
+    assert frf._window(44.0, 0.01) == round(88 / (44.0 * 0.01))
 
 
 def test_peaks_are_those_of_the_prominence_given():

@@ -132,13 +132,13 @@ def test_the_papers_plant_is_identified_from_noisy_smartbeam_data(record):
         "docs/identify.md",
         f"(measured: {joined(f, '.4f')} Hz against {joined(f0, '.4f')} Hz, damping "
         f"{joined(z, '.3g')} against {joined(z0, '.3g')})",
-        f"({joined(map(sci, resid, [3, 3]), '', ' and ')} V^2 against "
-        f"{joined(map(sci, ex.loop.sensors.variances, [3, 3]), '', ' and ')})")
+        f"({' and '.join(sci(v, 3) for v in resid)} V^2 against "
+        f"{' and '.join(sci(v, 3) for v in ex.loop.sensors.variances)})")
 
 
 def test_a_loop_designed_on_the_identified_model_works_on_the_true_plant(record):
     """An LQG designed on the identified model attenuates within 1 dB of the one designed
-    on the true model (measured: 6.17 against 6.50 dB).
+    on the true model (docs/identify.md quotes both).
 
     The paper's HOSM + DSMC (its c in the canonical coordinates) is far more sensitive to
     the identified model (docs/identify.md quotes both); it must still attenuate. Noise-free
