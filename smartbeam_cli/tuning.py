@@ -494,25 +494,26 @@ def _run_study(plan, storage, study_name, n_trials, sampler, seed, batch, resume
                                 "seeds or sampler; --resume needs the same command",
                                 source=storage)
     else:
-        study.set_user_attr("fingerprint", fingerprint)
         study.set_user_attr("plan", _plan_doc(plan))
         default = None if grid else _scenario_values(plan)  # a grid runs its own points
         if default is not None:
             study.enqueue_trial(default, user_attrs={"enqueued": "the scenario's own values"})
+        # Last: a study with its fingerprint is whole, one without is begun afresh.
+        study.set_user_attr("fingerprint", fingerprint)
     distributions = {p.key: p.distribution() for p in plan.params}
     started = time.perf_counter()
     rounds = _Rounds(study, plan, sampler, seed, distributions)
     pending = []
     if resume:
         # A killed process left its round's trials running, and perhaps not all asked:
-        # ask the rest of the round, then evaluate and tell it as the process would have.
-        rounds.ask(max(0, study.user_attrs.get("round_end", 0) - rounds.made()))
+        # finish the ask it was killed in, ask the rest of the round, then evaluate and
+        # tell the round as the process would have.
         for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-            if set(t.params) == set(distributions):
-                pending.append(optuna.trial.Trial(study, t._trial_id))
-            else:  # killed within study.ask, while it wrote the parameters
-                study._storage.set_trial_user_attr(t._trial_id, "reason", "interrupted")
-                study.tell(t.number, state=TrialState.FAIL)
+            if set(t.params) != set(distributions):
+                _finish_ask(study, t, plan, sampler, seed, distributions)
+        rounds.ask(max(0, study.user_attrs.get("round_end", 0) - rounds.made()))
+        pending = [optuna.trial.Trial(study, t._trial_id)
+                   for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))]
     if pending:
         rounds.run(pending)
     def tick():
@@ -855,6 +856,37 @@ def _run_workers(plan: TunePlan, storage, study_name: str, n_trials: int, sample
             proc.join(timeout=5)
 
 
+def _finish_ask(study, trial, plan: TunePlan, sampler: str, seed: int,
+                distributions: dict) -> None:
+    """Give a trial killed within ``Study.ask`` the parameters that ask would have drawn.
+
+    Optuna makes the trial, then writes its parameters one by one: a process killed in
+    between leaves a running trial with some or none of them. The ask is replayed on an
+    in-memory copy of the study as it was then (the trials before this one, and this
+    one's enqueued values if it had any), with the sampler seeded for its number; the
+    parameters (and the sampler's marks, such as the grid point) it lacks are written
+    from the replay. So the resumed study is the uninterrupted one, not one with a
+    failed trial and every later candidate drawn from a shifted seed.
+    """
+    import optuna
+
+    replay = optuna.create_study(directions=study.directions, sampler=make_sampler(
+        sampler, plan, seed if sampler == "grid" else _trial_seed(seed, trial.number)))
+    replay.add_trials([t for t in study.get_trials(deepcopy=False) if t.number < trial.number])
+    if "fixed_params" in trial.system_attrs:  # the enqueued trial, popped
+        replay.enqueue_trial(trial.system_attrs["fixed_params"])
+    drawn = replay.ask(distributions)
+    frozen = replay.get_trials(deepcopy=False)[-1]
+    storage = study._storage
+    for key, value in frozen.system_attrs.items():
+        if key not in trial.system_attrs:
+            storage.set_trial_system_attr(trial._trial_id, key, value)
+    for name, dist in distributions.items():
+        if name not in trial.params:
+            storage.set_trial_param(trial._trial_id, name,
+                                    dist.to_internal_repr(drawn.params[name]), dist)
+
+
 def _trial_seed(seed: int, number: int, worker: int | None = None) -> int:
     """The seed of the sampler that draws trial ``number`` of a study seeded ``seed``.
 
@@ -927,11 +959,13 @@ def _is_optuna_sqlite(path: Path) -> bool:
 
 
 def _unstarted(storage: str, study_name: str) -> bool:
-    """The study has no trial and no fingerprint: its process stopped while making it."""
+    """The study has no fingerprint and no trial asked: its process stopped while making it."""
     import optuna
+    from optuna.trial import TrialState
 
     study = optuna.load_study(study_name=study_name, storage=storage)
-    return not study.trials and "fingerprint" not in study.user_attrs
+    return ("fingerprint" not in study.user_attrs
+            and all(t.state == TrialState.WAITING for t in study.get_trials(deepcopy=False)))
 
 
 def _fingerprint(plan: TunePlan, sampler: str, seed: int) -> str:

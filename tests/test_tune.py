@@ -160,20 +160,27 @@ class _Killed(BaseException):
 
 
 def _kill_at(monkeypatch, where: str, call: int):
-    """Make the ``call``-th Study.ask, evaluate or tell of this process raise _Killed."""
+    """Make the ``call``-th Study.ask, evaluate or tell of this process raise _Killed,
+    or the ``call``-th trial made or parameter written in the study's database (within
+    Study.ask: the database keeps what was written)."""
     import optuna
 
     from smartbeam_cli import tuning
 
+    rdb = optuna.storages.RDBStorage
     target = {"ask": (optuna.study.Study, "ask"), "tell": (optuna.study.Study, "tell"),
-              "evaluate": (tuning, "evaluate")}[where]
+              "evaluate": (tuning, "evaluate"), "attr": (optuna.study.Study, "set_user_attr"),
+              "made": (rdb, "_create_new_trial"),
+              "param": (rdb, "_set_trial_param")}[where]
     real, calls = getattr(*target), []
+    written = where in ("made", "param")
 
     def dying(*args, **kwargs):
         calls.append(1)
+        out = real(*args, **kwargs) if written else None
         if len(calls) == call:
             raise _Killed
-        return real(*args, **kwargs)
+        return out if written else real(*args, **kwargs)
 
     monkeypatch.setattr(*target, dying)
 
@@ -182,14 +189,18 @@ def _kill_at(monkeypatch, where: str, call: int):
                                      pytest.param("nsga2", marks=pytest.mark.extended)])
 @pytest.mark.parametrize(("where", "call"), [
     pytest.param("ask", 2, marks=pytest.mark.extended), ("ask", 5), ("evaluate", 2),
-    pytest.param("tell", 8, marks=pytest.mark.extended)])
+    pytest.param("tell", 8, marks=pytest.mark.extended), ("made", 5), ("param", 9),
+    pytest.param("param", 1, marks=pytest.mark.extended), ("attr", 2)])
 def test_a_study_killed_at_any_moment_and_resumed_ends_as_if_never_interrupted(
         tmp_path, monkeypatch, sampler, where, call):
     """Killed while asking a round's candidates (the 2nd ask: just after the enqueued
     scenario's own values; the 5th: the middle of round 2 of 3-trial rounds), while
-    evaluating one (round 2) or while telling (the 8th tell), then
-    resumed: the same trials, parameters and values, bit for bit, as an uninterrupted
-    study with the same seed (seconds aside)."""
+    evaluating one (round 2) or while telling (the 8th tell), or within an ask, which
+    writes the trial before its parameters: trial 4 (round 2's second) made but none of
+    its two parameters written, or only its first, or only the first of the enqueued
+    trial 0's; or while making the study (its values enqueued, its fingerprint not yet
+    written); then resumed: the same trials, parameters and values, bit for bit, as an
+    uninterrupted study with the same seed (seconds aside)."""
     plan = plan_tune(MAIN, ["observer.lam=5:40:log", "observer.W=1:10"], ["output_ise:min"],
                      n_seeds=2)
     whole = run_study(plan, f"sqlite:///{tmp_path / 'a.db'}", "s", 13, sampler, seed=5,
