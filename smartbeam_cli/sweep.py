@@ -564,22 +564,17 @@ def run_sweep(plan: SweepPlan, out: Path, jobs: int = 1, resume: bool = False,
             finish(t, simulate_points(*args(t)))
     else:
         # spawn, not fork: numba's OpenMP thread pool does not survive a fork.
-        import signal
+        from smartbeam_cli._spawn import sigint_blocked
 
         pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(
             "spawn"), initializer=_worker_init)
-        # Workers are started by the submits: started with SIGINT ignored, a worker keeps
-        # it ignored from its first instant (Python leaves an inherited SIG_IGN alone).
-        import threading
-
-        main = threading.current_thread() is threading.main_thread()  # signal's rule
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        running = {}
         try:
-            running = {pool.submit(simulate_points, *args(t)): t for t in todo}
-        finally:
-            if main:
-                signal.signal(signal.SIGINT, previous)
-        try:
+            # Workers are started by the submits, with SIGINT blocked from their first
+            # instant; a Ctrl-C meanwhile is this process's once they are.
+            with sigint_blocked():
+                for t in todo:
+                    running[pool.submit(simulate_points, *args(t))] = t
             while running:
                 done, _ = wait(running, return_when=FIRST_COMPLETED)
                 for f in done:

@@ -806,30 +806,24 @@ def _run_workers(plan: TunePlan, storage, study_name: str, n_trials: int, sample
     """
     import multiprocessing
     import queue as queues
-    import signal
-    import threading
+
+    from smartbeam_cli._spawn import sigint_blocked
 
     if not isinstance(storage, str):
         raise ScenarioError("several processes need a storage URL they can share "
                             "(sqlite:///FILE, or a database's URL)", source="--jobs")
-    # spawn, not fork: numba's thread pool does not survive a fork. Started with SIGINT
-    # ignored, a worker keeps it ignored (the parent alone answers Ctrl-C). Plain
-    # processes, not a pool: stopped, they are gone at once (a pool's manager thread held
-    # the exit for ~2 s).
+    # spawn, not fork: numba's thread pool does not survive a fork. A worker never acts
+    # on Ctrl-C (the parent alone answers it). Plain processes, not a pool: stopped,
+    # they are gone at once (a pool's manager thread held the exit for ~2 s).
     ctx = multiprocessing.get_context("spawn")
     results = ctx.Queue()
     procs = [ctx.Process(target=_work_in_process, args=(results, plan, storage, study_name,
                                                         n_trials, sampler, seed, batch, w),
                          daemon=True) for w in range(jobs)]
-    main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:
-        for proc in procs:
-            proc.start()
-    finally:
-        if main:
-            signal.signal(signal.SIGINT, previous)
-    try:
+        with sigint_blocked():  # the workers ignore Ctrl-C from their first instant
+            for proc in procs:
+                proc.start()
         done = 0
         while done < jobs:
             try:
@@ -849,11 +843,13 @@ def _run_workers(plan: TunePlan, storage, study_name: str, n_trials: int, sample
         tick()
     except BaseException:
         for proc in procs:
-            proc.terminate()
+            if proc.pid is not None:  # started
+                proc.terminate()
         raise
     finally:
         for proc in procs:
-            proc.join(timeout=5)
+            if proc.pid is not None:
+                proc.join(timeout=5)
 
 
 def _finish_ask(study, trial, plan: TunePlan, sampler: str, seed: int,
@@ -946,16 +942,23 @@ def _study_names(storage: str) -> list[str]:
 def _is_optuna_sqlite(path: Path) -> bool:
     import sqlite3
 
-    try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    for mode in ("ro", "rw"):
         try:
-            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE "
-                                                "type='table'")}
-        finally:
-            con.close()
-    except sqlite3.Error:
-        return False
-    return {"studies", "trials"} <= tables
+            con = sqlite3.connect(f"file:{path}?mode={mode}", uri=True)
+            try:
+                tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE "
+                                                    "type='table'")}
+            finally:
+                con.close()
+        except sqlite3.Error as exc:
+            # A process killed within a transaction leaves a hot journal, which only a
+            # connection that may write rolls back (as Optuna's own would): read-only,
+            # SQLite refuses the file.
+            if getattr(exc, "sqlite_errorname", "") == "SQLITE_READONLY_ROLLBACK":
+                continue
+            return False
+        return {"studies", "trials"} <= tables
+    return False
 
 
 def _unstarted(storage: str, study_name: str) -> bool:

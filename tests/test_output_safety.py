@@ -419,6 +419,14 @@ def _read_all(fd):
 
 
 def test_concurrent_writers_and_a_polling_reader(tmp_path):
+    from smartbeam_cli import atomic
+
+    probe = (tmp_path / "probe-a", tmp_path / "probe-b")
+    for p in probe:
+        p.mkdir()
+    if not atomic._exchange(*probe):
+        pytest.skip("this file system has no RENAME_EXCHANGE: a replaced folder is missing "
+                    "between its two renames, which a polling reader may see")
     target = tmp_path / "out" / "result"
     names = ("metrics.json", "metrics.csv", "timeseries.csv")
     write_folder_atomically(target, dict.fromkeys(names, "init-0\n" * 20000) | {"tag": "init-0"})

@@ -301,6 +301,34 @@ def test_jobs_on_two_cores_run_in_one_process_and_say_so():
 _MAIN_YAML = Path(__file__).resolve().parent.parent / "scenarios" / "fused_hosm.yaml"
 
 
+def test_a_sigint_while_the_workers_start_is_not_lost(tmp_path):
+    """Ctrl-C landing while the worker processes are being started (here: at the first
+    submit) still ends the sweep; ignoring SIGINT for the start lost it, and the sweep ran
+    on to the end."""
+    import subprocess
+    import sys
+
+    code = ("import os, signal, sys\n"
+            "from concurrent.futures import ProcessPoolExecutor\n"
+            "from smartbeam_cli.sweep import plan_sweep, run_sweep\n"
+            "real = ProcessPoolExecutor.submit\n"
+            "def submit(self, *a, **k):\n"
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "    return real(self, *a, **k)\n"
+            "ProcessPoolExecutor.submit = submit\n"
+            f"plan = plan_sweep({str(_MAIN_YAML)!r}, ['observer.lam=8:20:200'], n_seeds=50)\n"
+            "try:\n"
+            f"    run_sweep(plan, {str(tmp_path / 'sw')!r}, jobs=2)\n"
+            "except KeyboardInterrupt:\n"
+            "    print('interrupted', file=sys.stderr)\n"
+            "    sys.exit(130)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 130 and proc.stderr.strip().splitlines() == ["interrupted"], (
+        proc.returncode, proc.stderr[-800:])
+    assert not (tmp_path / "sw" / "sweep.csv").exists()
+
+
 def test_one_sigint_stops_a_sweep_with_worker_processes_at_once(tmp_path):
     """Ctrl-C reaches the whole process group: the workers ignore it, the parent stops them
     (no worker traceback, no hang in a pipe) and keeps the journal."""

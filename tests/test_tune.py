@@ -132,6 +132,38 @@ def test_two_objectives_give_a_pareto_front_of_non_dominated_trials(tmp_path):
     assert sorted(front.trial) == sorted(done.trial.iloc[on_front])
 
 
+def test_a_study_killed_within_a_database_write_is_still_an_optuna_study(tmp_path):
+    """SIGKILL within a transaction leaves a hot journal (which SQLite refuses to read
+    without write access): the study is still found, rolled back, trials intact."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import optuna
+
+    from smartbeam_cli.tuning import _study_names
+
+    db = tmp_path / "study.db"
+    study = optuna.create_study(storage=f"sqlite:///{db}", study_name="s")
+    for x in (1.0, 2.0):
+        study.add_trial(optuna.trial.create_trial(
+            params={"x": x}, distributions={"x": optuna.distributions.FloatDistribution(0, 3)},
+            value=x))
+    # A transaction bigger than its page cache spills to the file: the journal is hot.
+    code = (f"import os, signal, sqlite3; con = sqlite3.connect({str(db)!r}); "
+            "con.execute('PRAGMA cache_size=1'); con.execute('BEGIN'); "
+            "con.execute('CREATE TABLE junk(b)'); "
+            "con.executemany('INSERT INTO junk VALUES (randomblob(1000))', [()] * 3000); "
+            "os.kill(os.getpid(), signal.SIGKILL)")
+    proc = subprocess.run([sys.executable, "-c", code])
+    assert proc.returncode == -signal.SIGKILL
+    assert os.path.getsize(f"{db}-journal") > 0  # hot: the kill came before the commit
+    assert _study_names(f"sqlite:///{db}") == ["s"]
+    reopened = optuna.load_study(study_name="s", storage=f"sqlite:///{db}")
+    assert [t.value for t in reopened.trials] == [1.0, 2.0]
+
+
 def test_resume_continues_the_study_and_a_second_study_is_refused(tmp_path):
     out = tmp_path / "r"
     args = [MAIN, "--param", "observer.lam=5:40", "--objective", "output_ise:min",
@@ -153,6 +185,24 @@ def test_the_same_seed_gives_the_same_study(tmp_path):
     a, b = (run_study(plan, f"sqlite:///{tmp_path / f'{n}.db'}", "s", 9, seed=7).trials
             for n in "ab")
     pd.testing.assert_frame_equal(a.drop(columns="seconds"), b.drop(columns="seconds"))
+
+
+def _finished_trials(db, at_least: int, within: float) -> int:
+    """Poll a study's database until it has ``at_least`` finished trials or ``within`` s
+    have passed; the count then."""
+    import sqlite3
+    import time
+
+    told, deadline = 0, time.monotonic() + within
+    while told < at_least and time.monotonic() < deadline:
+        time.sleep(0.02)
+        try:
+            with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
+                told = con.execute("SELECT count(*) FROM trials WHERE state IN "
+                                   "('COMPLETE', 'FAIL')").fetchone()[0]
+        except sqlite3.Error:  # not made yet, made without its tables, or mid-commit
+            pass
+    return told
 
 
 class _Killed(BaseException):
@@ -220,10 +270,8 @@ def test_a_study_killed_at_any_moment_and_resumed_ends_as_if_never_interrupted(
 def test_a_real_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path):
     import os
     import signal
-    import sqlite3
     import subprocess
     import sys
-    import time
 
     args = ["tune", str(MAIN), "--param", "observer.lam=5:40:log", "--objective",
             "output_ise:min", "--seeds", "2", "--batch", "2", "--trials", "40",
@@ -232,16 +280,8 @@ def test_a_real_sigkill_then_resume_gives_the_uninterrupted_table(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", code, *args, "--out", str(tmp_path / "k")],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env={**os.environ, "COLUMNS": "200"})
-    db, told, deadline = tmp_path / "k" / "study.db", 0, time.monotonic() + 120
-    while told < 5 and time.monotonic() < deadline:  # killed in the middle of the study
-        time.sleep(0.02)
-        try:
-            with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
-                told = con.execute("SELECT count(*) FROM trials WHERE state = 'COMPLETE'"
-                                   ).fetchone()[0]
-        except sqlite3.Error:  # not made yet, or made but without its tables
-            pass
-    proc.send_signal(signal.SIGKILL)
+    told = _finished_trials(tmp_path / "k" / "study.db", at_least=5, within=120)
+    proc.send_signal(signal.SIGKILL)  # in the middle of the study
     proc.wait(timeout=10)
     assert 5 <= told < 40
     assert invoke(*args[1:], "--out", tmp_path / "k", "--resume").exit_code == 0
@@ -310,19 +350,21 @@ def test_ctrl_c_ends_tune_with_130_and_the_study_resumes(tmp_path):
     out = tmp_path / "c"
     args = ["tune", str(MAIN), "--param", "observer.lam=5:40", "--objective", "output_ise:min",
             "--seeds", "2", "--batch", "2", "--out", str(out)]
-    code = "import sys; from smartbeam_cli.cli import main; sys.argv[0] = 'smartbeam'; main()"
+    # The console entry (smartbeam_cli._entry), as a user's smartbeam is started.
+    code = "import sys; from smartbeam_cli._entry import main; sys.argv[0] = 'smartbeam'; main()"
     proc = subprocess.Popen([sys.executable, "-c", code, *args, "--trials", "100000"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "COLUMNS": "200"})
-    deadline = time.monotonic() + 120
-    while not (out / "study.db").exists() and time.monotonic() < deadline:
-        time.sleep(0.2)
-    time.sleep(3)
+    # Interrupted once a trial is finished (before that, nothing is kept: another test),
+    # however long the first evaluation takes on a loaded machine.
+    assert _finished_trials(out / "study.db", at_least=1, within=120) >= 1
+    time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=10)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
-    assert "--resume continues the study" in err.strip().splitlines()[-1]
+    # The last line, however a long temporary path wraps it.
+    assert "--resume continues the study" in " ".join(err.split()[-40:])
     import optuna
 
     done = len(optuna.load_study(study_name="smartbeam-fused_hosm",
@@ -586,8 +628,11 @@ def test_a_dask_cluster_runs_the_rounds_and_each_trial_is_its_candidates_value(t
     import optuna
 
     made = optuna.load_study(study_name="s", storage=f"sqlite:///{tmp_path / 's.db'}").trials
-    # Both tasks made trials; this process only the first round (the enqueued trial's).
-    assert {t.user_attrs.get("worker") for t in made} == {0, 1, None}
+    # The tasks made the trials (which of the two made how many is the threads' timing:
+    # one may make them all); this process only the first round (the enqueued trial's).
+    workers = {t.user_attrs.get("worker") for t in made}
+    tasks = workers - {None}
+    assert None in workers and tasks and tasks <= {0, 1}
     assert sum(t.user_attrs.get("worker") is None for t in made) == 2
     t = out.trials
     assert 10 <= len(t) <= 10 + 2 * 2 and set(t.state) == {"COMPLETE"}
