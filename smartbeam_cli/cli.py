@@ -851,6 +851,7 @@ def tune(
         show_default=False)] = None,
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the "
                                           "optimisation history and the tuned loop.")] = True,
+    json_: JsonOpt = False,
 ) -> None:
     """Tune scenario fields with Optuna over noise realisations; validate the best.
 
@@ -980,7 +981,11 @@ def tune(
         write_owned_files(out, files, remove=TUNE_FILES)
     except SmartbeamError as exc:
         raise _fail(exc) from None
-    _print_tune(plan, outcome, out, sorted(files))
+    if json_:  # best.json's document, and where it went
+        print(json.dumps({**json.loads(files["best.json"]), "folder": str(out),
+                          "files": sorted(files)}, indent=2))
+    else:
+        _print_tune(plan, outcome, out, sorted(files))
     if not outcome.best:
         err_console.print("no trial was feasible: every candidate failed or broke a constraint "
                           "(trials.csv says why)", highlight=False, markup=False)

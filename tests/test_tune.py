@@ -164,6 +164,22 @@ def test_a_study_killed_within_a_database_write_is_still_an_optuna_study(tmp_pat
     assert [t.value for t in reopened.trials] == [1.0, 2.0]
 
 
+def test_tune_json_prints_best_json_and_where_it_went(tmp_path):
+    import json
+
+    out = tmp_path / "j"
+    done = invoke(MAIN, "--param", "observer.lam=5:40", "--objective", "output_ise:min",
+                  "--seeds", "2", "--trials", "3", "--no-figures", "--out", out, "--json")
+    assert done.exit_code == 0, done.output
+    doc = json.loads(done.stdout)  # JSON alone on stdout: no table
+    assert doc == {**json.loads((out / "best.json").read_text()), "folder": str(out),
+                   "files": sorted(p.name for p in out.iterdir()
+                                    if p.name not in ("study.db", ".smartbeam-manifest.json"))}
+    trials = pd.read_csv(out / "trials.csv")
+    assert doc["trials"] == len(trials) == 3
+    assert doc["best"][0]["number"] == trials.trial[trials.mean_output_ise.idxmin()]
+
+
 def test_resume_continues_the_study_and_a_second_study_is_refused(tmp_path):
     out = tmp_path / "r"
     args = [MAIN, "--param", "observer.lam=5:40", "--objective", "output_ise:min",
