@@ -119,8 +119,9 @@ def baseline(case) -> Baseline:
     p = case.loop.plant
     d = np.ascontiguousarray(case.disturbance, dtype=float)
     x0 = np.ascontiguousarray(case.x0, dtype=float)
-    key = (id(p), hashlib.blake2b(d.tobytes() + x0.tobytes(), digest_size=16).digest(),
-           tuple(case.segments))
+    digest = hashlib.blake2b(d, digest_size=16)  # the arrays' bytes, read in place
+    digest.update(x0)
+    key = (id(p), digest.digest(), tuple(case.segments))
     hit = _RECENT.get(key)
     if hit is not None and hit[0] is p:
         return hit[1]

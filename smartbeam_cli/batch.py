@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -212,17 +213,16 @@ class _Packed:
         L = len(cases)
         self.n, self.m, self.N, self.no, self.nv = n, m, N, no, nv
         rows = [_loop_row(c, shape) for c in cases]
-        # Fault tables over the N + 1 readings where any loop has a fault, else one row.
-        F = max(row["f_offset"].shape[1] for row in rows)
-        for name in _LOOP_ROW:
-            if L == 1:
-                value = rows[0][name]  # read only: the kernel writes none of its inputs
-            else:
+        if L == 1:  # read only: the kernel writes none of its inputs
+            self.__dict__.update(rows[0])
+        else:
+            # Fault tables over the N + 1 readings where any loop has a fault, else one row.
+            F = max(row["f_offset"].shape[1] for row in rows)
+            for name in _LOOP_ROW:
                 parts = [row[name] for row in rows]
                 if name in _FAULT_TABLES:
                     parts = [np.broadcast_to(a, (1, F, m)) for a in parts]
-                value = np.concatenate(parts)
-            setattr(self, name, value)
+                setattr(self, name, np.concatenate(parts))
         self.n_segments = max(len(c.segments) for c in cases)
         self.seg_end = np.full((L, self.n_segments), -1, dtype=np.int64)
         self.x0, self.wh0, self.bound, self.d = (np.zeros((L, n)), np.zeros((L, no)),
@@ -232,8 +232,9 @@ class _Packed:
             self.wh0[j] = _padded(np.asarray(case.x_hat0), (no,))
             self.bound[j] = case.bound
             self.d[j] = case.disturbance
-            ends = np.asarray(case.segments, dtype=np.int64)
-            if len(ends) == 0 or ends[-1] != N or np.any(np.diff(ends) < 1) or ends[0] < 1:
+            ends = case.segments  # a few ints: checked in Python (numpy's diff took ~15 us)
+            if (len(ends) == 0 or ends[-1] != N or ends[0] < 1
+                    or any(b <= a for a, b in itertools.pairwise(ends))):
                 raise DesignError(f"segment ends {case.segments} do not cover the {N} samples")
             self.seg_end[j, :len(ends)] = ends
 
@@ -325,7 +326,11 @@ def kernel_for(n: int, m: int, no: int, nv: int, work: int) -> K.Kernel:
     if n > K.WIDE_STATES:
         _remember(None)
         return K.kernel(n, m, no, nv)
+    from smartbeam_cli import cache
+
     shape = (n, m, no, nv)
+    if (cache.cache_dir(), shape) in _KNOWN:  # rule 2, known already: nothing to look up
+        return K.kernel(n, m, no, nv)
     if _compiled(shape) or work >= UNROLL_WORK or not _compiled(None):
         _remember(shape)
         return K.kernel(n, m, no, nv)

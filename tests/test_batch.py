@@ -444,3 +444,18 @@ def test_every_block_packs_to_the_one_argument_layout_the_loop_is_compiled_for(o
                                      *CONTROLLER_SETS[ctrl])])
     for name, value in zip(batch.K.LOOP_ARGS, packed.loop_args(), strict=True):
         assert value.flags.c_contiguous, name
+
+
+@pytest.mark.parametrize("ends", [(500, 999), (500, 500, 1000), (0, 1000), (600, 400, 1000)])
+def test_segment_ends_that_do_not_cover_the_samples_are_refused(ends):
+    """The excitation segments must end at N, each after the one before, the first
+    after sample 0 (here N = 1000): anything else is refused before the loop runs."""
+    import dataclasses
+
+    from smartbeam_cli.errors import DesignError
+
+    c = case(build(load_scenario(SCENARIOS / "paper" / "hosm_fused.yaml")))
+    assert len(c.disturbance) == 1000
+    simulate_batch([dataclasses.replace(c, segment_ends=(400, 1000))], [1])  # covers them
+    with pytest.raises(DesignError, match="do not cover the 1000 samples"):
+        simulate_batch([dataclasses.replace(c, segment_ends=ends)], [1])
