@@ -376,3 +376,67 @@ def test_the_divergence_bound_covers_a_design_model_unlike_the_plant():
     assert steady(loop.model, f, 1000.0) > steady(loop.plant, f, 1000.0)
     assert sine_divergence_bound(loop, 1000.0, f, 500) == pytest.approx(
         DIVERGENCE_FACTOR * want, rel=1e-9)
+
+
+def test_the_baseline_is_remembered_per_plant_and_drive_and_at_most_64_are_kept():
+    """A loop run again with the same plant, drive and start reuses its baseline (the
+    same object); another drive, start or plant object gets its own, and the memory
+    keeps the 64 latest. A stale entry is never returned for another plant."""
+    import dataclasses
+
+    from smartbeam_cli import baseline as bl
+
+    c = case(build(load_scenario(SCENARIOS / "paper" / "hosm_fused.yaml")))
+    first = baseline(c)
+    assert baseline(c) is first
+    louder = dataclasses.replace(c, disturbance=2 * c.disturbance)
+    assert baseline(louder) is not first
+    np.testing.assert_allclose(baseline(louder).y, 2 * first.y, rtol=1e-12, atol=1e-300)
+    other = dataclasses.replace(c, loop=dataclasses.replace(
+        c.loop, plant=dataclasses.replace(c.loop.plant)))  # an equal plant, another object
+    assert baseline(other) is not first
+    for k in range(70):
+        baseline(dataclasses.replace(c, disturbance=c.disturbance * (1 + k / 100)))
+    assert len(bl._RECENT) <= 64
+    assert baseline(c) is not first  # evicted: computed again, to the same values
+    np.testing.assert_array_equal(baseline(c).y, first.y)
+
+
+def _recurrence(Phi, E, C, d, x0):
+    """y(k) = C x(k), x(k+1) = Phi x(k) + E d(k), and max_k max_i |x_i(k)|, k < N."""
+    x, ys, peak = np.array(x0, dtype=float), [], 0.0
+    for dk in d:
+        ys.append(float(C @ x))
+        peak = max(peak, float(np.max(np.abs(x))))
+        x = Phi @ x + E * dk
+    return np.array(ys), peak
+
+
+@pytest.mark.parametrize("N", [1, 2, 3])
+def test_the_open_loop_response_of_the_shortest_drives(N):
+    """One sample (which scipy's dlsim cannot simulate: its output is C x0), two and
+    three, from a non-zero start, against the plain recurrence."""
+    from smartbeam_cli.baseline import open_loop_response
+
+    Phi = np.array([[0.9, 0.2], [-0.3, 0.8]])
+    E, C, x0 = np.array([0.5, -1.0]), np.array([1.0, 2.0]), np.array([0.7, -0.4])
+    d = np.array([1.5, -2.0, 0.25])[:N]
+    y, peak = open_loop_response(Phi, E, C, d, x0)
+    want_y, want_peak = _recurrence(Phi, E, C, d, x0)
+    assert y.shape == (N,)
+    np.testing.assert_allclose(y, want_y, rtol=1e-14, atol=1e-15)
+    assert peak == pytest.approx(want_peak, rel=1e-14)
+
+
+def test_an_overflowing_open_loop_says_so_without_a_warning():
+    """An unstable open loop whose state overflows: no finite output, peak inf, and no
+    numpy warning for the user (the run's message says what happened)."""
+    import warnings
+
+    from smartbeam_cli.baseline import open_loop_response
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        y, peak = open_loop_response(np.array([[2.0, 0.0], [0.0, 0.5]]), np.ones(2),
+                                     np.ones(2), np.ones(3000), np.zeros(2))
+    assert not np.all(np.isfinite(y)) and peak == np.inf
