@@ -137,8 +137,49 @@ def dgemm_flops() -> float:
     return 2 * 2000**3 / t
 
 
+#: The lines of _kernel.py that read the hardware features' flags (converters' limits
+#: aside, measured free), and what the "features compiled out" copy has instead: the
+#: paper's loop uses none of them, so its numbers are the same either way (checked).
+_FEATURES_ON = ("        masked = faulty or gated  # a sample may lack a measurement\n"
+                "        actuated = delay > 0 or du_max < np.inf or u_max < np.inf\n")
+_FEATURES_OFF = "        faulty = gated = masked = actuated = False\n"
+
+
+def _features_off_tree() -> Path | None:
+    """A copy of this tree with the hardware features' branches compiled out.
+
+    None if _kernel.py no longer has the lines this edits.
+    """
+    import shutil
+
+    src = (ROOT / "smartbeam_cli" / "_kernel.py").read_text()
+    if _FEATURES_ON not in src:
+        return None
+    tree = Path(tempfile.gettempdir()) / "smartbeam-bench-features-off"
+    package = ROOT / "smartbeam_cli"
+    want = {p.relative_to(package): p.read_bytes() for p in package.rglob("*.py")}
+    want[Path("_kernel.py")] = src.replace(_FEATURES_ON, _FEATURES_OFF).encode()
+    have = {p.relative_to(tree / "smartbeam_cli"): p.read_bytes()
+            for p in (tree / "smartbeam_cli").rglob("*.py")}
+    if have != want:  # else the copy, and numba's cache of it, stand
+        # numba's cache checks _kernel.py's time stamp only, not the lane steps it
+        # inlines from the block modules: any change is a fresh copy.
+        shutil.rmtree(tree, ignore_errors=True)
+        shutil.copytree(package, tree / "smartbeam_cli",
+                        ignore=shutil.ignore_patterns("__pycache__"))
+        (tree / "smartbeam_cli" / "_kernel.py").write_bytes(want[Path("_kernel.py")])
+    return tree
+
+
 def against(rev: str, rounds: int = 3, runs: int = 100_000) -> list[str]:
-    """Markdown lines: one recorded run and a batch, REV's code against this tree's."""
+    """Markdown lines: one recorded run and a batch, REV's code against this tree's.
+
+    Beside them, this tree with the hardware features' branches compiled out
+    (:func:`_features_off_tree`): the difference to this tree is what those branches
+    cost a loop that uses none of them; the rest of the difference to REV came with the
+    generic observer step (an observer state of any size, its injection and residual
+    feedback) that serves every registered observer kind in one compiled loop.
+    """
     tree = Path(tempfile.gettempdir()) / f"smartbeam-bench-{rev}"
     if not (tree / "smartbeam_cli").is_dir():
         tree.mkdir(parents=True, exist_ok=True)
@@ -146,9 +187,11 @@ def against(rev: str, rounds: int = 3, runs: int = 100_000) -> list[str]:
                                  capture_output=True).stdout
         subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
     script = Path(__file__).parent / "_one_run.py"
-    best = {"old": {}, "new": {}}
-    for _ in range(rounds):  # alternating, so that a slow spell of the machine hits both
-        for side, path in (("old", tree), ("new", ROOT)):
+    sides = {"old": tree, "off": _features_off_tree(), "new": ROOT}
+    sides = {k: v for k, v in sides.items() if v is not None}
+    best = {side: {} for side in sides}
+    for _ in range(rounds):  # alternating, so that a slow spell of the machine hits all
+        for side, path in sides.items():
             env = {**os.environ, "PYTHONPATH": str(path)}
             out = subprocess.run([sys.executable, str(script), str(SCENARIO), str(runs)],
                                  env=env, check=True, capture_output=True, text=True).stdout
@@ -156,16 +199,30 @@ def against(rev: str, rounds: int = 3, runs: int = 100_000) -> list[str]:
             if not got["package"].startswith(str(path)):
                 sys.exit(f"--against: the {side} run imported {got['package']}")
             b = best[side]
+            if "metrics" in b and b["metrics"] != got.get("metrics"):
+                sys.exit(f"--against: the {side} runs disagree")
+            b["metrics"] = got.get("metrics")
             b["one"] = min(b.get("one", np.inf), got["one_run_s"])
             b["rate"] = max(b.get("rate", 0.0), got["batch_steps_per_s"])
+    if "off" in best and best["off"]["metrics"] != best["new"]["metrics"]:
+        sys.exit("--against: compiling the features out changed the paper's numbers")
     old, new = best["old"], best["new"]
-    return ["", f"This tree against {rev}, {rounds} alternating pairs of fresh processes "
-            "(benchmarks/_one_run.py; best of each):", "",
-            f"| | {rev} | this tree | this tree / {rev} |", "|---|---:|---:|---:|",
-            f"| one compiled run, all signals recorded (ms) | {old['one'] * 1e3:.3f} | "
-            f"{new['one'] * 1e3:.3f} | {new['one'] / old['one']:.2f} |",
-            f"| batch of {runs:,} runs (sample-steps/s) | {old['rate']:.3g} | "
-            f"{new['rate']:.3g} | {new['rate'] / old['rate']:.2f} |"]
+    off = best.get("off")
+    head = f"| | {rev} |" + (" features compiled out |" if off else "")
+    rule = "|---|---:|" + ("---:|" if off else "")
+
+    def row(label, key, fmt, scale=1.0):
+        cells = [fmt.format(old[key] * scale)] + ([fmt.format(off[key] * scale)] if off else [])
+        return (f"| {label} | " + " | ".join(cells) + f" | {fmt.format(new[key] * scale)} | "
+                f"{new[key] / old[key]:.2f} |")
+
+    return ["", f"This tree against {rev}, {rounds} alternating rounds of fresh processes "
+            "(benchmarks/_one_run.py; best of each); \"features compiled out\" is this tree "
+            "with the hardware features' branches (faults, gating, actuation limits) removed "
+            "from the compiled loop, which the paper's loop does not use (same numbers):", "",
+            head + f" this tree | this tree / {rev} |", rule + "---:|---:|",
+            row("one compiled run, all signals recorded (ms)", "one", "{:.3f}", 1e3),
+            row(f"batch of {runs:,} runs (sample-steps/s)", "rate", "{:.3g}")]
 
 
 def main() -> None:
