@@ -455,3 +455,96 @@ def test_the_records_the_identify_page_quotes():
                  f"(measured: the paper's loop, driven by 60 s of random disturbance, gave an "
                  f"order-4 model with modes at {joined(closed, '.1f', ', ')} Hz, none of them the "
                  "beam's)")
+
+
+# ----------------------------------------- what the identified model reports (mutation run)
+
+def _model(A, B, C, D, tau=0.01):
+    A = np.atleast_2d(np.asarray(A, dtype=float))
+    return Model(A=A, B=np.asarray(B, float), C=np.asarray(C, float), D=np.asarray(D, float),
+                 tau=tau, x0=np.zeros(len(A)), singular_values=np.ones(len(A)))
+
+
+def test_fit_percentages_follow_their_definitions():
+    """NRMSE fit and VAF of each output, computed here from their definitions, for
+    outputs of very different scales (one with an offset, one of 1e-200 V, which must
+    not underflow) and a model output given flat for a single output; a constant output
+    has no fit (None), without a numpy warning."""
+    import warnings
+
+    k = np.arange(300)
+    y = np.column_stack([3e-6 * np.sin(k / 7), 50 + np.cos(k / 5), 1e-200 * np.sin(k / 3)])
+    y_model = y + np.random.default_rng(3).normal(size=y.shape) * [1e-6, 0.3, 4e-201]
+    got = fit(y, y_model)
+    for j, unit in enumerate([1e-6, 1.0, 1e-200]):  # both are ratios: any unit will do
+        e, dev = (y[:, j] - y_model[:, j]) / unit, (y[:, j] - y[:, j].mean()) / unit
+        nrmse = 100 * (1 - np.sqrt(np.sum(e ** 2)) / np.sqrt(np.sum(dev ** 2)))
+        vaf = 100 * (1 - np.var(e) / np.var(dev))
+        assert got["nrmse_fit"][j] == pytest.approx(nrmse, rel=1e-10)
+        assert got["vaf"][j] == pytest.approx(vaf, rel=1e-10)
+    assert 0 < got["nrmse_fit"][1] < got["vaf"][1] < 100  # a noisy fit: both below 100 %
+    alone = fit(y[:, 1], y_model[:, 1])  # one output, given flat
+    assert alone["nrmse_fit"] == pytest.approx([got["nrmse_fit"][1]], rel=1e-12)
+    assert alone["vaf"] == pytest.approx([got["vaf"][1]], rel=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        flat = fit(np.column_stack([y[:, 1], np.full(300, 2.0)]),
+                   np.column_stack([y_model[:, 1], np.full(300, 2.1)]))
+    assert flat["nrmse_fit"][1] is None and flat["vaf"][1] is None
+    assert flat["nrmse_fit"][0] == pytest.approx(got["nrmse_fit"][1], rel=1e-12)
+
+
+def test_the_models_frequency_response_is_scipys():
+    """C (zI - A)^-1 B + D on the unit circle, z = exp(2 pi j f tau), against
+    scipy.signal.dfreqresp of each input-output pair (a two-input, two-output model
+    with a direct term)."""
+    rng = np.random.default_rng(5)
+    A = np.array([[0.95, 0.2, 0.0], [-0.2, 0.95, 0.0], [0.0, 0.0, 0.6]])
+    B, C, D = rng.normal(size=(3, 2)), rng.normal(size=(2, 3)), rng.normal(size=(2, 2))
+    model = _model(A, B, C, D, tau=0.002)
+    f = np.array([0.3, 5.0, 31.0, 120.0, 249.0])
+    H = model.response(f)
+    assert H.shape == (5, 2, 2)
+    for i in range(2):
+        for j in range(2):
+            _, h = scipy.signal.dfreqresp((A, B[:, [j]], C[[i]], D[[i]][:, [j]], 0.002),
+                                          w=2 * np.pi * f * 0.002)
+            np.testing.assert_allclose(H[:, i, j], h, rtol=1e-11, atol=1e-13)
+
+
+def test_the_models_modes_one_per_pair_and_each_real_pole():
+    """A 5 Hz pair of damping 0.02, a slow real pole (s = -0.5 rad/s: damping 1) and an
+    integrator (z = 1: frequency 0, no damping), discretised exactly: each pair once
+    (its upper half), each real pole, lowest frequency first."""
+    tau, wn, zeta = 0.01, 2 * np.pi * 5.0, 0.02
+    s = -zeta * wn + 1j * wn * np.sqrt(1 - zeta**2)
+    z = np.exp(s * tau)
+    A = np.zeros((4, 4))
+    A[:2, :2] = [[z.real, -z.imag], [z.imag, z.real]]
+    A[2, 2], A[3, 3] = np.exp(-0.5 * tau), 1.0
+    modes = _model(A, np.ones((4, 1)), np.ones((1, 4)), np.zeros((1, 1)), tau).modes()
+    assert [m["frequency_hz"] for m in modes] == pytest.approx([0.0, 0.5 / (2 * np.pi), 5.0],
+                                                               rel=1e-12, abs=1e-12)
+    assert np.isnan(modes[0]["damping_ratio"])
+    assert modes[1]["damping_ratio"] == pytest.approx(1.0, rel=1e-12)
+    assert modes[2]["damping_ratio"] == pytest.approx(zeta, rel=1e-10)
+    assert modes[2]["eigenvalue"] == pytest.approx([z.real, z.imag], rel=1e-12)
+
+
+@pytest.mark.parametrize(("eigenvalues", "real"), [
+    ((0.5, 0.8), True), ((0.0, 0.5), False), ((-0.3, 0.5), False), ((1.0, 0.5), False)])
+def test_the_continuous_equivalent_exists_where_a_real_logarithm_does(eigenvalues, real):
+    """Real poles in (0, 1): the zero-order-hold equivalent, which scipy's cont2discrete
+    takes back to (A, B); a pole at 0 or on the negative real axis (no real logarithm)
+    or at 1 (an integrator): none."""
+    A, B = np.diag(eigenvalues), np.array([[1.0], [2.0]])
+    got = _model(A, B, np.ones((1, 2)), np.zeros((1, 1)), tau=0.01).continuous()
+    if not real:
+        assert got is None
+        return
+    Ac, Bc = got
+    np.testing.assert_allclose(Ac, np.diag(np.log(eigenvalues)) / 0.01, rtol=1e-12)
+    Ad, Bd, *_ = scipy.signal.cont2discrete((Ac, Bc, np.ones((1, 2)), np.zeros((1, 1))),
+                                            0.01, method="zoh")
+    np.testing.assert_allclose(Ad, A, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(Bd, B, rtol=1e-12)
