@@ -548,3 +548,54 @@ def test_the_continuous_equivalent_exists_where_a_real_logarithm_does(eigenvalue
                                             0.01, method="zoh")
     np.testing.assert_allclose(Ad, A, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(Bd, B, rtol=1e-12)
+
+
+def _first_order_record(N, seed=11):
+    """u (N, 1) and the output of x+ = 0.9 x + 0.5 u, y = 2 x, from rest."""
+    u = np.random.default_rng(seed).normal(size=(N, 1))
+    x, y = 0.0, np.empty((N, 1))
+    for k in range(N):
+        y[k, 0] = 2 * x
+        x = 0.9 * x + 0.5 * u[k, 0]
+    return u, y
+
+
+@pytest.mark.parametrize(("horizon", "shortest"), [(None, 119), (5, 29)])
+def test_the_shortest_record_a_horizon_takes_and_a_first_order_model(horizon, shortest):
+    """MOESP with horizon s needs N >= 2 s (m + l) + 2 s - 1 samples (one input, one
+    output: 119 at the default s = 20, 29 at s = 5); at exactly that many a first-order
+    system is identified (its pole 0.9 and its frequency response), one fewer is refused
+    naming the need and the option to change."""
+    u, y = _first_order_record(shortest)
+    model = moesp(u, y, order=1, tau=0.01, horizon=horizon)
+    assert np.linalg.eigvals(model.A) == pytest.approx([0.9], rel=1e-8)
+    f = np.array([0.5, 10.0, 40.0])
+    want = 2 * 0.5 / (np.exp(2j * np.pi * f * 0.01) - 0.9)
+    np.testing.assert_allclose(model.response(f)[:, 0, 0], want, rtol=1e-7)
+    with pytest.raises(DesignError, match=f"{shortest - 1} samples are too few .*need at "
+                                          f"least {shortest};") as err:
+        moesp(*_first_order_record(shortest - 1), order=1, tau=0.01, horizon=horizon)
+    assert err.value.key == ("--order" if horizon is None else "--horizon")
+
+
+@pytest.mark.parametrize(("order", "horizon", "message"), [
+    (0, None, "must be at least 1, got 0"), (2, 2, "must exceed the order 2, got 2")])
+def test_an_order_below_one_or_a_horizon_not_above_it_is_refused(order, horizon, message):
+    u, y = _first_order_record(400)
+    with pytest.raises(DesignError, match=message):
+        moesp(u, y, order=order, tau=0.01, horizon=horizon)
+
+
+def test_the_model_simulates_from_the_state_it_is_given():
+    """Model.simulate from x0 (and from rest by default) against the plain recurrence."""
+    A = np.array([[0.9, 0.3], [-0.3, 0.9]])
+    B, C, D = np.array([[1.0], [0.5]]), np.array([[1.0, -2.0]]), np.array([[0.25]])
+    model = _model(A, B, C, D)
+    u = np.random.default_rng(2).normal(size=(50, 1))
+    for x0 in (np.array([3.0, -1.0]), None):
+        x, want = np.zeros(2) if x0 is None else x0.copy(), []
+        for k in range(50):
+            want.append(C @ x + D @ u[k])
+            x = A @ x + B @ u[k]
+        got = model.simulate(u) if x0 is None else model.simulate(u, x0)
+        np.testing.assert_allclose(got, np.array(want), rtol=1e-12, atol=1e-12)
