@@ -599,3 +599,18 @@ def test_the_model_simulates_from_the_state_it_is_given():
             x = A @ x + B @ u[k]
         got = model.simulate(u) if x0 is None else model.simulate(u, x0)
         np.testing.assert_allclose(got, np.array(want), rtol=1e-12, atol=1e-12)
+
+
+def test_a_small_signal_is_not_a_constant_one_and_a_constant_one_is_named():
+    """A millivolt input (and output) identifies the same system as a volt one: only a
+    signal with no deviation at all is refused, under the option that gives it."""
+    u, y = _first_order_record(400)
+    small = moesp(1e-3 * u, 1e-3 * y, order=1, tau=0.01)
+    assert np.linalg.eigvals(small.A) == pytest.approx([0.9], rel=1e-8)
+    f = np.array([1.0, 20.0])
+    np.testing.assert_allclose(small.response(f), moesp(u, y, order=1, tau=0.01).response(f),
+                               rtol=1e-7)
+    for args, key in (((np.ones_like(u), y), "--input"), ((u, np.full_like(y, 3.0)), "--output")):
+        with pytest.raises(DesignError, match="is constant") as err:
+            moesp(*args, order=1, tau=0.01)
+        assert err.value.key == key
