@@ -491,6 +491,10 @@ def test_fit_percentages_follow_their_definitions():
         flat = fit(np.column_stack([y[:, 1], np.full(300, 2.0)]),
                    np.column_stack([y_model[:, 1], np.full(300, 2.1)]))
     assert flat["nrmse_fit"][1] is None and flat["vaf"][1] is None
+    with warnings.catch_warnings():  # a constant output fitted exactly: 0 / 0, no warning
+        warnings.simplefilter("error")
+        exact = fit(np.full(300, 2.0), np.full(300, 2.0))
+    assert exact == {"nrmse_fit": [None], "vaf": [None]}
     assert flat["nrmse_fit"][0] == pytest.approx(got["nrmse_fit"][1], rel=1e-12)
 
 
@@ -614,3 +618,11 @@ def test_a_small_signal_is_not_a_constant_one_and_a_constant_one_is_named():
         with pytest.raises(DesignError, match="is constant") as err:
             moesp(*args, order=1, tau=0.01)
         assert err.value.key == key
+
+
+def test_the_default_horizon_is_twice_the_order_from_order_eleven():
+    """The default horizon is max(2 n, 20): 22 block rows at order 11, which needs
+    2 * 22 * (1 + 1) + 2 * 22 - 1 = 131 samples of one input and one output."""
+    with pytest.raises(DesignError, match="130 samples are too few for a horizon of 22 block "
+                                          "rows .need at least 131;"):
+        moesp(*_first_order_record(130), order=11, tau=0.01)
