@@ -598,9 +598,11 @@ class _Interrupts:
         self.deferring = True
 
     def __call__(self, signum, frame) -> None:
-        if self.deferring:
-            self.held = True
-        else:
+        # Held even when raised: one raised inside a callback from C (a garbage-collection
+        # callback of SQLAlchemy's, CI found) is swallowed there, and the next safe point
+        # raises it again instead of losing it.
+        self.held = True
+        if not self.deferring:
             raise KeyboardInterrupt
 
     def check(self) -> None:

@@ -603,6 +603,24 @@ def test_worker_processes_share_one_study_and_each_trial_is_its_candidates_value
     assert "--jobs 2" in json.loads((tmp_path / "cli" / "best.json").read_text())["command"]
 
 
+def test_an_interrupt_swallowed_where_it_was_raised_is_raised_at_the_next_safe_point():
+    """Ctrl-C raised inside a callback from C (garbage collection, a ctypes callback) is
+    swallowed there ("Exception ignored in ..."): tune's handler keeps it, and the next
+    safe point raises it again, so that the study stops instead of running on."""
+    from smartbeam_cli.tuning import _Interrupts
+
+    interrupts = _Interrupts()
+    with pytest.raises(KeyboardInterrupt), interrupts.allowed():
+        try:  # a callback that swallows what is raised in it
+            interrupts(2, None)
+        except KeyboardInterrupt:
+            pass
+    interrupts.held = False
+    interrupts(2, None)  # outside the simulation: held, raised at the next safe point
+    with pytest.raises(KeyboardInterrupt):
+        interrupts.check()
+
+
 @pytest.mark.extended
 @pytest.mark.parametrize("delay", [0.05, 0.3, 0.7, 1.3, 2.1, 3.4])
 def test_ctrl_c_at_any_moment_of_a_study_is_one_line(tmp_path, delay):
@@ -617,7 +635,10 @@ def test_ctrl_c_at_any_moment_of_a_study_is_one_line(tmp_path, delay):
     import time
 
     out = tmp_path / "c"
-    code = "import sys; from smartbeam_cli.cli import main; sys.argv[0] = 'smartbeam'; main()"
+    # The console entry, as a user's smartbeam and python -m smartbeam_cli start: CI caught
+    # an interrupt swallowed in a garbage-collection callback (SQLAlchemy's), which only
+    # the entry's unraisable hook delivers again.
+    code = "import sys; from smartbeam_cli._entry import main; sys.argv[0] = 'smartbeam'; main()"
     proc = subprocess.Popen([sys.executable, "-c", code, "tune", str(MAIN), "--param",
                              "observer.lam=5:40", "--objective", "output_ise:min", "--seeds",
                              "2", "--batch", "1", "--trials", "100000", "--out", str(out)],
