@@ -25,6 +25,7 @@ import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -275,24 +276,27 @@ def _kernel_key(shape: tuple[int, int, int, int] | None) -> dict:
 _KNOWN: set = set()
 
 
-def _compiled(shape: tuple[int, int, int, int] | None) -> bool:
-    """Whether smartbeam's cache says the loop of ``shape`` (None: looped) is compiled."""
+def _compiled(shape: tuple[int, int, int, int] | None, folder: Path | None) -> bool:
+    """Whether smartbeam's cache says the loop of ``shape`` (None: looped) is compiled.
+
+    ``folder`` is the cache's (:func:`smartbeam_cli.cache.cache_dir`; None: it is off).
+    """
     from smartbeam_cli import cache
 
-    where = (cache.cache_dir(), shape)
-    if where[0] is None:  # the cache off: nothing is remembered
+    where = (folder, shape)
+    if folder is None:  # the cache off: nothing is remembered
         return False
     if where not in _KNOWN and cache.marked("kernel", _kernel_key(shape)):
         _KNOWN.add(where)
     return where in _KNOWN
 
 
-def _remember(shape: tuple[int, int, int, int] | None) -> None:
-    """Mark the loop of ``shape`` (None: looped) compiled, in smartbeam's cache."""
+def _remember(shape: tuple[int, int, int, int] | None, folder: Path | None) -> None:
+    """Mark the loop of ``shape`` (None: looped) compiled, in smartbeam's cache in ``folder``."""
     from smartbeam_cli import cache
 
-    where = (cache.cache_dir(), shape)
-    if where[0] is not None and where not in _KNOWN:
+    where = (folder, shape)
+    if folder is not None and where not in _KNOWN:
         cache.mark("kernel", _kernel_key(shape))
         _KNOWN.add(where)
 
@@ -323,16 +327,15 @@ def kernel_for(n: int, m: int, no: int, nv: int, work: int) -> K.Kernel:
     4. the looped one, if it is compiled (a small run of a new shape waits for no compile);
     5. else the unrolled one, the quicker to compile.
     """
-    if n > K.WIDE_STATES:
-        _remember(None)
-        return K.kernel(n, m, no, nv)
     from smartbeam_cli import cache
 
-    shape = (n, m, no, nv)
-    if (cache.cache_dir(), shape) in _KNOWN:  # rule 2, known already: nothing to look up
+    folder = cache.cache_dir()  # read once: kernel_for is on every recorded run's path
+    if n > K.WIDE_STATES:
+        _remember(None, folder)
         return K.kernel(n, m, no, nv)
-    if _compiled(shape) or work >= UNROLL_WORK or not _compiled(None):
-        _remember(shape)
+    shape = (n, m, no, nv)
+    if _compiled(shape, folder) or work >= UNROLL_WORK or not _compiled(None, folder):
+        _remember(shape, folder)
         return K.kernel(n, m, no, nv)
     return K.kernel(n, m, no, nv, unrolled=False)
 
@@ -345,7 +348,9 @@ def expect_looped() -> None:
     (:func:`kernel_for`'s rule 4), one compile instead of one per shape
     (benchmarks/last_run.md, "First use").
     """
-    _remember(None)
+    from smartbeam_cli import cache
+
+    _remember(None, cache.cache_dir())
 
 
 def _draw(seeds, N: int, m: int, out: np.ndarray) -> None:

@@ -343,6 +343,16 @@ def test_a_failed_run_has_no_open_loop_indices_and_an_unstable_baseline_none_at_
     np.testing.assert_array_equal(unstable.y, [1.0, np.nan, 2.0])
 
 
+def _recurrence(Phi, E, C, d, x0):
+    """y(k) = C x(k), x(k+1) = Phi x(k) + E d(k), and max_k max_i |x_i(k)|, k < N."""
+    x, ys, peak = np.array(x0, dtype=float), [], 0.0
+    for dk in d:
+        ys.append(float(C @ x))
+        peak = max(peak, float(np.max(np.abs(x))))
+        x = Phi @ x + E * dk
+    return np.array(ys), peak
+
+
 def test_the_divergence_bound_covers_a_design_model_unlike_the_plant():
     """With a design model (the paper's printed model on the finite-element beam: other
     coordinates, other modes), the bound is 1e6 times the larger open-loop peak state of
@@ -356,14 +366,8 @@ def test_the_divergence_bound_covers_a_design_model_unlike_the_plant():
     loop = c.loop
     assert loop.model is not loop.plant
 
-    def peak(p):
-        x, top = np.zeros(p.n), 0.0
-        for dk in c.disturbance:
-            top = max(top, np.max(np.abs(x)))
-            x = p.Phi @ x + p.E_d[:, 0] * dk
-        return top
-
-    plant, model = peak(loop.plant), peak(loop.model)
+    plant, model = (_recurrence(p.Phi, p.E_d[:, 0], p.C[0], c.disturbance, np.zeros(p.n))[1]
+                    for p in (loop.plant, loop.model))
     assert model > max(plant, 1.0)  # the design model's term decides
     assert divergence_bound(c) == pytest.approx(DIVERGENCE_FACTOR * model, rel=1e-9)
 
@@ -400,16 +404,6 @@ def test_the_baseline_is_remembered_per_plant_and_drive_and_at_most_64_are_kept(
     assert len(bl._RECENT) <= 64
     assert baseline(c) is not first  # evicted: computed again, to the same values
     np.testing.assert_array_equal(baseline(c).y, first.y)
-
-
-def _recurrence(Phi, E, C, d, x0):
-    """y(k) = C x(k), x(k+1) = Phi x(k) + E d(k), and max_k max_i |x_i(k)|, k < N."""
-    x, ys, peak = np.array(x0, dtype=float), [], 0.0
-    for dk in d:
-        ys.append(float(C @ x))
-        peak = max(peak, float(np.max(np.abs(x))))
-        x = Phi @ x + E * dk
-    return np.array(ys), peak
 
 
 @pytest.mark.parametrize("N", [1, 2, 3])
